@@ -1,0 +1,20 @@
+"""craft_sim: the Craft World simulator (plain Python + numpy; ROS adapters live in ros/)."""
+
+import gymnasium as _gym
+
+from .env import CraftConfig, CraftEnv, check_action
+from .render import OBS_SHAPE, render_batch, render_observation
+from .rules import N_ACTIONS, NOTHING, RULES
+from .tasks import SKILLS, parse_tasks, sample_tasks
+from .vec_env import VecConfig, VecCraftEnv
+from .world import World, sample_world
+
+ENV_ID = "CraftWorld-v0"
+if ENV_ID not in _gym.registry:
+    _gym.register(id=ENV_ID, entry_point="craft_sim.env:CraftEnv")
+
+__all__ = [
+    "CraftConfig", "CraftEnv", "ENV_ID", "N_ACTIONS", "NOTHING", "OBS_SHAPE", "RULES", "SKILLS",
+    "VecConfig", "VecCraftEnv", "World", "check_action", "parse_tasks", "render_batch",
+    "render_observation", "sample_tasks", "sample_world",
+]

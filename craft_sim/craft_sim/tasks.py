@@ -1,0 +1,54 @@
+"""Task lists: unordered multisets of skills, their object minimums and success."""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+
+from .rules import RULES
+
+SKILLS: tuple[str, ...] = tuple(RULES.skills)
+
+
+def parse_tasks(tasks: Iterable[str], field: str = "tasks") -> tuple[str, ...]:
+    """Validate a task list and return it as a sorted tuple (its canonical multiset form)."""
+    if isinstance(tasks, str):
+        raise ValueError(f"{field} must be a list of skill names, got the string {tasks!r}")
+    out = []
+    for name in tasks:
+        if name not in RULES.skills:
+            raise ValueError(f"unknown skill {name!r} in {field}; expected one of {list(SKILLS)}")
+        out.append(name)
+    return tuple(sorted(out))
+
+
+def minimum_counts(tasks: Sequence[str]) -> np.ndarray:
+    """Per-type object counts a map needs at reset so that the whole list can be done."""
+    mins = np.zeros(RULES.n_types, dtype=np.int64)
+    for name, mult in Counter(tasks).items():
+        skill = RULES.skills[name]
+        for obj, per in skill.consumes.items():
+            mins[obj] += per * mult
+        for tool in skill.tools:
+            mins[tool] = max(mins[tool], 1)
+    return mins
+
+
+def required_events(tasks: Sequence[str]) -> np.ndarray:
+    """Per-event counts that mean success: each skill's event, once per repeat."""
+    need = np.zeros(len(RULES.events), dtype=np.int64)
+    for name in tasks:
+        need[RULES.skills[name].event] += 1
+    return need
+
+
+def is_success(events: Sequence[int], required: Sequence[int]) -> bool:
+    return all(e >= r for e, r in zip(events, required))
+
+
+def sample_tasks(rng: np.random.Generator, size: int) -> tuple[str, ...]:
+    """A multiset of `size` skills drawn uniformly with replacement."""
+    idx = rng.integers(0, len(SKILLS), size=size)
+    return tuple(sorted(SKILLS[i] for i in idx))
