@@ -1,0 +1,27 @@
+from setuptools import find_packages, setup
+
+package_name = 'craft_sim'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'test.*', 'tests', 'tests.*']),
+    # Data files of the core (craft_sim/data/rules.yaml), for a non-symlink install.
+    package_data={package_name: ['data/*.yaml']},
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='CASE on ROS 2 developers',
+    maintainer_email='dev@case-ros2.invalid',
+    description='Craft World gridworld simulator (pure Python core) and its ROS 2 nodes.',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            # ROS 2 nodes go here, e.g. 'env_node = craft_sim.ros.env_node:main'.
+            # They are installed to lib/craft_sim so that 'ros2 run craft_sim <name>' finds them.
+        ],
+    },
+)
