@@ -1,0 +1,43 @@
+# CASE on ROS 2. The README's two commands are `make test` and `make demo`; both first run
+# `make setup`, an idempotent setup (venv, pinned requirements, colcon build of ros_ws).
+# See docs/setup.md.
+SHELL := /bin/bash
+.SHELLFLAGS := -eo pipefail -c
+
+VENV := .venv
+# Run a command in the venv with the ROS 2 environment sourced.
+ROS_ENV := source scripts/ros_env.sh &&
+
+.PHONY: all setup test lint pytest demo lock clean distclean
+
+all: test
+
+setup:
+	@bash scripts/setup_env.sh
+
+test: setup
+	$(ROS_ENV) ruff check .
+	$(ROS_ENV) python -m pytest -q tests
+
+lint: setup
+	$(ROS_ENV) ruff check .
+
+pytest: setup
+	$(ROS_ENV) python -m pytest -q tests
+
+demo: setup
+	$(ROS_ENV) python scripts/demo.py
+
+# Regenerate requirements-lock.txt (every distribution in the venv, pinned) after changing
+# requirements.txt: make lock && make setup
+lock:
+	@test -x $(VENV)/bin/python || bash scripts/setup_env.sh
+	$(VENV)/bin/python -m pip install --disable-pip-version-check -q -r requirements.txt
+	$(VENV)/bin/python scripts/setup/freeze_lock.py > requirements-lock.txt
+
+# Remove the colcon build; `distclean` also removes the venv.
+clean:
+	rm -rf ros_ws/build ros_ws/install ros_ws/log
+
+distclean: clean
+	rm -rf $(VENV)
