@@ -1,0 +1,93 @@
+"""Checks that the setup works: real rclpy, the built case_msgs, and a ROS-free core.
+
+These tests never skip: a broken setup must fail them. Run them in the ROS 2 environment
+(`make test` sources scripts/ros_env.sh).
+"""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_rclpy_node_can_be_created():
+    import rclpy
+    from std_msgs.msg import String
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        node = rclpy.create_node('case_setup_check', context=context)
+        try:
+            pub = node.create_publisher(String, 'case_setup_check', 1)
+            assert pub.topic_name == '/case_setup_check'
+            assert node.get_name() == 'case_setup_check'
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
+
+
+def test_case_msgs_action_round_trips():
+    from case_msgs.msg import Action
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    msg = Action()
+    msg.header.stamp.sec = 12
+    msg.header.stamp.nanosec = 345
+    msg.header.frame_id = 'craft_world'
+    msg.episode_id = 7
+    msg.step = 4_000_000_000  # uint32
+    msg.action = 255  # uint8
+
+    data = serialize_message(msg)
+    assert isinstance(data, bytes) and len(data) > 0
+    back = deserialize_message(data, Action)
+    assert back == msg
+    assert (back.episode_id, back.step, back.action) == (7, 4_000_000_000, 255)
+    assert back.header.frame_id == 'craft_world'
+
+    # Kilted checks field types and ranges only when asked (or ROS_PYTHON_CHECK_FIELDS=1).
+    with pytest.raises(AssertionError):
+        Action(action=256, check_fields=True)  # out of range for uint8
+
+
+BLOCK_ROS = textwrap.dedent('''
+    import importlib.abc
+    import sys
+
+    class BlockROS(importlib.abc.MetaPathFinder):
+        def find_spec(self, fullname, path=None, target=None):
+            top = fullname.split('.')[0]
+            if top == 'rclpy' or top.endswith('_msgs'):
+                raise ImportError(f'{fullname} is blocked: the core must not need ROS')
+            return None
+
+    sys.meta_path.insert(0, BlockROS())
+    for name in list(sys.modules):
+        top = name.split('.')[0]
+        if top == 'rclpy' or top.endswith('_msgs'):
+            del sys.modules[name]
+
+    import {module}
+    assert not any(
+        m.split('.')[0] == 'rclpy' or m.split('.')[0].endswith('_msgs') for m in sys.modules
+    )
+    print('imported', {module}.__name__)
+''')
+
+
+@pytest.mark.parametrize('module', ['craft_sim'])
+def test_core_imports_without_ros(module):
+    # A subprocess, so that nothing this test process imported counts; the parent's
+    # environment is passed on whole (the ROS wheels' bootstrapper needs LD_LIBRARY_PATH).
+    proc = subprocess.run(
+        [sys.executable, '-c', BLOCK_ROS.replace('{module}', module)],
+        cwd=REPO, env=dict(os.environ), capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert f'imported {module}' in proc.stdout
