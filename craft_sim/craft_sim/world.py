@@ -185,8 +185,9 @@ class World:
                                  f"{holding_name!r}")
             holding = RULES.type_index(holding_name, "layout.holding")
             if not PICKUPABLE[holding]:
+                names = [RULES.objects[t] for t in range(N_TYPES) if PICKUPABLE[t]]
                 raise ValueError(f"layout.holding: {holding_name!r} cannot be picked up "
-                                 f"(pickupable: {[RULES.objects[t] for t in range(N_TYPES) if PICKUPABLE[t]]})")
+                                 f"(pickupable: {names})")
             if holding not in cells[agent]:
                 raise ValueError(f"layout.holding: the held {holding_name!r} must be listed in "
                                  f"layout.objects at the agent's cell {list(divmod(agent, COLS))}")
@@ -196,7 +197,8 @@ class World:
             blockers = [RULES.objects[t] for t in contents if BLOCKING[t]]
             where = list(divmod(cell, COLS))
             if len(blockers) > 1:
-                raise ValueError(f"layout.objects: two blocking objects {blockers} in cell {where}")
+                raise ValueError(f"layout.objects: two blocking objects {blockers} in cell "
+                                 f"{where}")
             if blockers and cell == agent:
                 raise ValueError(f"layout.agent: the agent cannot stand on {blockers[0]!r} at "
                                  f"{where}")
