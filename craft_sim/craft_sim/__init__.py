@@ -1,5 +1,7 @@
 """craft_sim: the Craft World simulator (plain Python + numpy; ROS adapters live in ros/)."""
 
+__version__ = "0.1.0"
+
 import gymnasium as _gym
 
 from .env import CraftConfig, CraftEnv, check_action

@@ -122,18 +122,25 @@ def render_blocks(counts: np.ndarray, agent_here: np.ndarray, holding: np.ndarra
 def render_batch(counts: np.ndarray, agent: np.ndarray, holding: np.ndarray,
                  hunger: np.ndarray) -> np.ndarray:
     """Observations of B states: counts (B, cells, types), agent (B,) cell index,
-    holding (B,), hunger (B,). Returns (B, 33, 30, 3) uint8."""
+    holding (B,), hunger (B,) in [0, 1]. Returns (B, 33, 30, 3) uint8."""
+    hunger_px = (np.asarray(hunger, dtype=np.float64) * 255.0).astype(np.uint8)
+    return render_batch_status(counts, agent, holding, hunger_px)
+
+
+def render_batch_status(counts: np.ndarray, agent: np.ndarray, holding: np.ndarray,
+                        hunger_px: np.ndarray) -> np.ndarray:
+    """As render_batch, with hunger given as the status byte (255 * hunger, truncated)."""
     b = counts.shape[0]
+    holding = np.asarray(holding)
     agent_here = np.arange(N_CELLS)[None, :] == np.asarray(agent)[:, None]
-    held = np.broadcast_to(np.asarray(holding)[:, None], (b, N_CELLS))
+    held = np.broadcast_to(holding[:, None], (b, N_CELLS))
     blocks = render_blocks(counts, agent_here, held)  # (B, cells, 3, 3, 3)
     img = np.zeros((b,) + OBS_SHAPE, dtype=np.uint8)
     grid = blocks.reshape(b, ROWS, COLS, PX, PX, 3).transpose(0, 1, 3, 2, 4, 5)
     img[:, :ROWS * PX] = grid.reshape(b, ROWS * PX, COLS * PX, 3)
     top = STATUS_ROW * PX
-    hunger_px = (np.asarray(hunger, dtype=np.float64) * 255.0).astype(np.uint8)
-    img[:, top:, 0:PX, 2] = hunger_px[:, None, None]
-    img[:, top:, PX:2 * PX] = np.where(np.asarray(holding) != NOTHING, 255, 0).astype(
+    img[:, top:, 0:PX, 2] = np.asarray(hunger_px, dtype=np.uint8)[:, None, None]
+    img[:, top:, PX:2 * PX] = np.where(holding != NOTHING, 255, 0).astype(
         np.uint8)[:, None, None, None]
     return img
 

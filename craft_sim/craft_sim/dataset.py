@@ -1,0 +1,318 @@
+"""Paired-demonstration data: generation of chunks, storage, and a training-sample reader.
+
+A pair (U, R) is one task multiset solved by the expert on two independent random maps.
+On disk: ``<dir>/meta.json`` plus chunk files ``<split>-<index>.npz``, each holding the
+frames of its demos as compact codes (see demos.py), written atomically. Everything here
+is plain numpy: the torch side (case_agent) wraps ``PairData``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+import zipfile
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .demos import Demo, expert_demo, render_frames
+from .rules import RULES_PATH
+from .split import TEST, TRAIN, sample_split_tasks, split_of
+from .tasks import SKILLS
+from .waypoint import waypoint_index
+
+FORMAT_VERSION = 1
+CHUNK_KEYS = ("codes", "agent", "holding", "hunger", "actions", "demo_start", "demo_length",
+              "pair_tasks", "pair_size", "unsolvable")
+NO_ACTION = 255  # the action slot of a demo's last frame
+
+
+def code_version() -> str:
+    """Changes whenever the rules (and so the demos they produce) change."""
+    from . import __version__
+
+    digest = hashlib.sha256(RULES_PATH.read_bytes()).hexdigest()[:12]
+    return f"{__version__}+rules.{digest}"
+
+
+@dataclass(frozen=True)
+class GenerationConfig:
+    n_train: int = 2000
+    n_test: int = 400
+    sizes: tuple[int, ...] = (2, 3, 4, 5, 6, 7, 8)
+    test_fraction: float = 0.2
+    seed: int = 0
+    chunk_pairs: int = 1000
+
+    def __post_init__(self) -> None:
+        if self.n_train < 0 or self.n_test < 0:
+            raise ValueError("n_train and n_test must be >= 0")
+        if not self.sizes or any(not 1 <= s <= 16 for s in self.sizes):
+            raise ValueError(f"sizes must be a non-empty list of 1..16, got {self.sizes}")
+        if self.chunk_pairs < 1:
+            raise ValueError(f"chunk_pairs must be >= 1, got {self.chunk_pairs}")
+        object.__setattr__(self, "sizes", tuple(int(s) for s in self.sizes))
+
+    def chunks(self) -> list[tuple[str, int, int]]:
+        """(split, index, n_pairs) of every chunk."""
+        out = []
+        for split, total in ((TRAIN, self.n_train), (TEST, self.n_test)):
+            for i, start in enumerate(range(0, total, self.chunk_pairs)):
+                out.append((split, i, min(self.chunk_pairs, total - start)))
+        return out
+
+
+def chunk_name(split: str, index: int) -> str:
+    return f"{split}-{index:05d}.npz"
+
+
+def generate_chunk(config: GenerationConfig, split: str, index: int,
+                   n_pairs: int) -> dict[str, np.ndarray]:
+    """The pairs of one chunk. Seeded by (seed, split, index) only, so a chunk is the same
+    whichever worker makes it and whenever."""
+    split_id = 0 if split == TRAIN else 1
+    rng = np.random.default_rng(np.random.SeedSequence(config.seed, spawn_key=(split_id, index)))
+    demos: list[Demo] = []
+    tasks_counts = np.zeros((n_pairs, len(SKILLS)), dtype=np.uint8)
+    sizes = np.zeros(n_pairs, dtype=np.uint8)
+    unsolvable = np.zeros(17, dtype=np.int64)  # per size
+    for p in range(n_pairs):
+        size = int(config.sizes[rng.integers(0, len(config.sizes))])
+        tasks = sample_split_tasks(rng, size, split, config.test_fraction)
+        for _ in range(2):  # U then R, on independent maps
+            demo, bad = expert_demo(rng, tasks)
+            unsolvable[size] += bad
+            demos.append(demo)
+        sizes[p] = size
+        for name in tasks:
+            tasks_counts[p, SKILLS.index(name)] += 1
+    return _pack(demos, tasks_counts, sizes, unsolvable)
+
+
+def _pack(demos: Sequence[Demo], tasks_counts: np.ndarray, sizes: np.ndarray,
+          unsolvable: np.ndarray) -> dict[str, np.ndarray]:
+    lengths = np.array([d.length for d in demos], dtype=np.int32)
+    starts = np.concatenate([[0], np.cumsum(lengths + 1)[:-1]]).astype(np.int64)
+    actions = []
+    for d in demos:
+        actions.append(np.append(d.actions, NO_ACTION).astype(np.uint8))
+    return {
+        "codes": np.concatenate([d.codes for d in demos]),
+        "agent": np.concatenate([d.agent for d in demos]),
+        "holding": np.concatenate([d.holding for d in demos]),
+        "hunger": np.concatenate([d.hunger for d in demos]),
+        "actions": np.concatenate(actions),
+        "demo_start": starts,
+        "demo_length": lengths,
+        "pair_tasks": tasks_counts,
+        "pair_size": sizes,
+        "unsolvable": unsolvable,
+    }
+
+
+# --- files -------------------------------------------------------------------------------
+def atomic_write_bytes(path: Path, write: Any) -> None:
+    """Write through `write(fileobj)` to a temporary file beside `path`, then rename."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    atomic_write_bytes(path, lambda f: f.write((json.dumps(obj, indent=2) + "\n").encode()))
+
+
+def write_chunk(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    atomic_write_bytes(path, lambda f: np.savez_compressed(f, **arrays))
+
+
+def read_chunk(path: Path) -> dict[str, np.ndarray]:
+    """Load and check one chunk; any problem raises ValueError naming the file."""
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"{path}: chunk file is missing")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in CHUNK_KEYS if k not in z.files]
+            if missing:
+                raise ValueError(f"{path}: chunk is missing arrays {missing}")
+            arrays = {k: z[k] for k in CHUNK_KEYS}
+    except ValueError as e:
+        if str(path) in str(e):
+            raise
+        raise ValueError(f"{path}: corrupt chunk ({e})") from e
+    except (zipfile.BadZipFile, OSError, EOFError, KeyError) as e:
+        raise ValueError(f"{path}: truncated or corrupt chunk ({type(e).__name__}: {e})") from e
+    _check_chunk(path, arrays)
+    return arrays
+
+
+def _check_chunk(path: Path, a: dict[str, np.ndarray]) -> None:
+    n_frames = len(a["codes"])
+    n_demos = len(a["demo_start"])
+    problems = []
+    if a["codes"].ndim != 2 or a["codes"].shape[1] != 100:
+        problems.append(f"codes has shape {a['codes'].shape}")
+    for k in ("agent", "holding", "hunger", "actions"):
+        if a[k].shape != (n_frames,):
+            problems.append(f"{k} has shape {a[k].shape}, expected ({n_frames},)")
+    if len(a["demo_length"]) != n_demos or n_demos != 2 * len(a["pair_size"]):
+        problems.append("demo and pair counts disagree")
+    elif n_demos and int(a["demo_start"][-1] + a["demo_length"][-1] + 1) != n_frames:
+        problems.append("demo offsets do not cover the frames")
+    if problems:
+        raise ValueError(f"{path}: corrupt chunk: " + "; ".join(problems))
+
+
+# --- metadata ------------------------------------------------------------------------
+@dataclass
+class Meta:
+    format_version: int
+    code_version: str
+    config: dict[str, Any]
+    counts: dict[str, dict[str, int]] = field(default_factory=dict)  # split -> size -> n
+    unsolvable_maps: dict[str, int] = field(default_factory=dict)  # size -> n resampled
+    chunks: dict[str, list[str]] = field(default_factory=dict)
+    test_multisets: dict[str, list[list[str]]] = field(default_factory=dict)
+
+
+def read_meta(directory: Path) -> Meta:
+    path = Path(directory) / "meta.json"
+    if not path.exists():
+        raise ValueError(f"{path}: metadata file is missing (was generate_data.py run "
+                         "to the end?)")
+    try:
+        raw = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from e
+    if raw.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: format version {raw.get('format_version')!r}, this code "
+                         f"reads version {FORMAT_VERSION}; regenerate the data")
+    try:
+        return Meta(**raw)
+    except TypeError as e:
+        raise ValueError(f"{path}: unexpected metadata fields ({e})") from e
+
+
+def summarize(directory: Path, config: GenerationConfig) -> Meta:
+    from .split import test_multisets
+
+    directory = Path(directory)
+    counts: dict[str, dict[str, int]] = {TRAIN: {}, TEST: {}}
+    unsolvable = np.zeros(17, dtype=np.int64)
+    chunks: dict[str, list[str]] = {TRAIN: [], TEST: []}
+    for split, index, _ in config.chunks():
+        name = chunk_name(split, index)
+        arrays = read_chunk(directory / name)
+        chunks[split].append(name)
+        for s in arrays["pair_size"].tolist():
+            counts[split][str(s)] = counts[split].get(str(s), 0) + 1
+        unsolvable += arrays["unsolvable"]
+    held = {str(s): sorted(list(m) for m in test_multisets(s, config.test_fraction))
+            for s in config.sizes}
+    return Meta(FORMAT_VERSION, code_version(), _config_dict(config), counts,
+                {str(s): int(unsolvable[s]) for s in config.sizes}, chunks, held)
+
+
+def _config_dict(config: GenerationConfig) -> dict[str, Any]:
+    d = asdict(config)
+    d["sizes"] = list(config.sizes)
+    return d
+
+
+# --- reading samples -------------------------------------------------------------------
+class PairData:
+    """All pairs of one split in memory, as coded frames; renders samples on the fly."""
+
+    def __init__(self, directory: str | Path, split: str = TRAIN) -> None:
+        self.directory = Path(directory)
+        self.meta = read_meta(self.directory)
+        if split not in self.meta.chunks:
+            raise ValueError(f"{self.directory}: no split {split!r} in the metadata")
+        self.split = split
+        fraction = float(self.meta.config["test_fraction"])
+        parts = [read_chunk(self.directory / name) for name in self.meta.chunks[split]]
+        if not parts:
+            raise ValueError(f"{self.directory}: split {split!r} has no chunks")
+        offset = 0
+        starts = []
+        for part in parts:
+            starts.append(part["demo_start"] + offset)
+            offset += len(part["codes"])
+        self.codes = np.concatenate([p["codes"] for p in parts])
+        self.agent = np.concatenate([p["agent"] for p in parts])
+        self.holding = np.concatenate([p["holding"] for p in parts])
+        self.hunger = np.concatenate([p["hunger"] for p in parts])
+        self.actions = np.concatenate([p["actions"] for p in parts])
+        self.demo_start = np.concatenate(starts)
+        self.demo_length = np.concatenate([p["demo_length"] for p in parts]).astype(np.int64)
+        self.pair_tasks = np.concatenate([p["pair_tasks"] for p in parts])
+        self.pair_size = np.concatenate([p["pair_size"] for p in parts])
+        # No test multiset may be read as training data (and the reverse).
+        for i in range(len(self.pair_size)):
+            tasks = self.tasks(i)
+            if split_of(tasks, fraction) != split:
+                raise ValueError(f"{self.directory}: pair {i} of split {split!r} has the "
+                                 f"{split_of(tasks, fraction)} multiset {list(tasks)}")
+
+    def __len__(self) -> int:
+        return len(self.pair_size)
+
+    def tasks(self, pair: int) -> tuple[str, ...]:
+        counts = self.pair_tasks[pair]
+        return tuple(name for name, c in zip(SKILLS, counts.tolist()) for _ in range(c))
+
+    def frames(self, demo: int) -> np.ndarray:
+        """All observations of one demo (2 * pair = U, 2 * pair + 1 = R)."""
+        s, n = int(self.demo_start[demo]), int(self.demo_length[demo])
+        sl = slice(s, s + n + 1)
+        return render_frames(self.codes[sl], self.agent[sl], self.holding[sl], self.hunger[sl])
+
+    def demo_actions(self, demo: int) -> np.ndarray:
+        s, n = int(self.demo_start[demo]), int(self.demo_length[demo])
+        return self.actions[s:s + n]
+
+    def render(self, frame_index: np.ndarray) -> np.ndarray:
+        f = np.asarray(frame_index)
+        flat = f.reshape(-1)
+        obs = render_frames(self.codes[flat], self.agent[flat], self.holding[flat],
+                            self.hunger[flat])
+        return obs.reshape(*f.shape, *obs.shape[1:])
+
+    def sample_indices(self, rng: np.random.Generator, batch: int,
+                       k: int) -> dict[str, np.ndarray]:
+        """Random (pair, t) and the waypoint indices: t uniform in 0..N-1."""
+        pair = rng.integers(0, len(self), size=batch)
+        n = self.demo_length[2 * pair]
+        T = self.demo_length[2 * pair + 1]
+        t = np.floor(rng.random(batch) * n).astype(np.int64)
+        return {"pair": pair, "t": t, "N": n, "T": T, "I": waypoint_index(t, n, T, k)}
+
+    def batch(self, idx: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The training sample of each (pair, t): observations U_0, U_t, U_N, R_0, R_I,
+        R_T (B, 33, 30, 3) uint8, the expert action a_t and t, N, T, I."""
+        pair, t, n, T, i = idx["pair"], idx["t"], idx["N"], idx["T"], idx["I"]
+        u0 = self.demo_start[2 * pair]
+        r0 = self.demo_start[2 * pair + 1]
+        frames = np.stack([u0, u0 + t, u0 + n, r0, r0 + i, r0 + T], axis=1)  # (B, 6)
+        obs = self.render(frames)
+        out = {name: obs[:, j] for j, name in enumerate(("U0", "Ut", "UN", "R0", "RI", "RT"))}
+        out.update(action=self.actions[u0 + t].astype(np.int64), t=t, N=n, T=T, I=i)
+        return out
+
+    def sample(self, rng: np.random.Generator, batch: int, k: int) -> dict[str, np.ndarray]:
+        return self.batch(self.sample_indices(rng, batch, k))

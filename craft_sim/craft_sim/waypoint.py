@@ -1,0 +1,26 @@
+"""The CASE waypoint rule (paper, Sec. III-B): the reference frame R_I with the same
+fraction of progress as the agent, k steps ahead: p / T = t / N, I = min(p + k, T)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def progress_index(t: int | np.ndarray, n: int | np.ndarray,
+                   T: int | np.ndarray) -> int | np.ndarray:
+    """p = round(t * T / N), rounding halves up (not to even) so that it is the same in
+    Python, numpy and torch; t beyond N is clamped to the reference's end."""
+    t, n, T = np.asarray(t), np.asarray(n), np.asarray(T)
+    if np.any(n <= 0):
+        raise ValueError(f"waypoint: N must be >= 1, got {n}")
+    p = np.minimum(np.floor(t * T / n + 0.5).astype(np.int64), T)
+    return int(p) if p.ndim == 0 else p
+
+
+def waypoint_index(t: int | np.ndarray, n: int | np.ndarray, T: int | np.ndarray,
+                   k: int) -> int | np.ndarray:
+    if k < 0:
+        raise ValueError(f"waypoint: k must be >= 0, got {k}")
+    p = progress_index(t, n, T)
+    i = np.minimum(np.asarray(p) + k, np.asarray(T))
+    return int(i) if np.ndim(i) == 0 else i

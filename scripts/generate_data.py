@@ -1,0 +1,117 @@
+#!/usr/bin/env python3
+"""Generate paired expert demonstrations (U, R) for training and unseen-task testing.
+
+    python scripts/generate_data.py --out data/small                 # quick default
+    python scripts/generate_data.py --out data/paper --n-train 150000 --n-test 15000
+
+Chunks are written atomically as they finish; rerunning the same command resumes where an
+interrupted run stopped (finished chunks are kept). Uses all cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, fields
+from multiprocessing import get_context
+from pathlib import Path
+
+from tqdm import tqdm
+
+from craft_sim.dataset import (FORMAT_VERSION, GenerationConfig, atomic_write_json, chunk_name,
+                               code_version, generate_chunk, read_chunk, summarize, write_chunk)
+
+
+def _job(args: tuple[GenerationConfig, str, str, int, int]) -> tuple[str, int, float]:
+    config, out, split, index, n_pairs = args
+    t0 = time.perf_counter()
+    arrays = generate_chunk(config, split, index, n_pairs)
+    write_chunk(Path(out) / chunk_name(split, index), arrays)
+    return chunk_name(split, index), n_pairs, time.perf_counter() - t0
+
+
+def parse_args(argv: list[str] | None) -> tuple[GenerationConfig, argparse.Namespace]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("data/small"))
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    defaults = GenerationConfig()
+    for f in fields(GenerationConfig):
+        flag = "--" + f.name.replace("_", "-")
+        value = getattr(defaults, f.name)
+        if isinstance(value, tuple):
+            parser.add_argument(flag, type=int, nargs="+", default=list(value))
+        else:
+            parser.add_argument(flag, type=type(value), default=value)
+    args = parser.parse_args(argv)
+    try:
+        config = GenerationConfig(**{f.name: getattr(args, f.name) for f in fields(
+            GenerationConfig)})
+    except ValueError as e:
+        parser.error(str(e))
+    if args.workers < 1:
+        parser.error(f"--workers must be >= 1, got {args.workers}")
+    return config, args
+
+
+def main(argv: list[str] | None = None) -> int:
+    config, args = parse_args(argv)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    identity = {"format_version": FORMAT_VERSION, "code_version": code_version(),
+                "config": {**asdict(config), "sizes": list(config.sizes)}}
+    ident_path = out / "config.json"
+    if ident_path.exists():
+        previous = json.loads(ident_path.read_text())
+        if previous != identity:
+            print(f"error: {out} holds data made with another configuration or code version:\n"
+                  f"  there: {previous}\n  now:   {identity}\n"
+                  "Use another --out (or delete that folder).", file=sys.stderr)
+            return 2
+    else:
+        atomic_write_json(ident_path, identity)
+
+    todo = []
+    done_pairs = 0
+    for split, index, n_pairs in config.chunks():
+        path = out / chunk_name(split, index)
+        if path.exists():
+            try:
+                read_chunk(path)
+                done_pairs += n_pairs
+                continue
+            except ValueError as e:
+                print(f"warning: {e}; regenerating it", file=sys.stderr)
+        todo.append((config, str(out), split, index, n_pairs))
+    total = config.n_train + config.n_test
+    if done_pairs:
+        print(f"resuming: {done_pairs} of {total} pairs already in {out}")
+
+    t0 = time.perf_counter()
+    with tqdm(total=total, initial=done_pairs, unit="pair", desc="generating") as bar:
+        if args.workers == 1 or len(todo) <= 1:
+            for job in todo:
+                bar.update(_job(job)[1])
+        else:
+            with get_context("fork").Pool(min(args.workers, len(todo))) as pool:
+                for _, n, _ in pool.imap_unordered(_job, todo):
+                    bar.update(n)
+    elapsed = time.perf_counter() - t0
+
+    meta = summarize(out, config)
+    atomic_write_json(out / "meta.json", asdict(meta))
+    size_mb = sum(p.stat().st_size for p in out.glob("*.npz")) / 1e6
+    print(f"wrote {out}: {config.n_train} train + {config.n_test} test pairs, "
+          f"{size_mb:.1f} MB, {elapsed:.1f} s for {len(todo)} new chunks")
+    for split, per_size in meta.counts.items():
+        print(f"  {split}: " + ", ".join(f"size {s}: {n}" for s, n in sorted(
+            per_size.items(), key=lambda kv: int(kv[0]))))
+    print("  unsolvable maps detected and resampled, per size: "
+          + ", ".join(f"{s}: {n}" for s, n in meta.unsolvable_maps.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
