@@ -1,0 +1,149 @@
+#!/usr/bin/env python3
+"""Run a few Craft World episodes and save pictures of one of them.
+
+For now the agent takes random actions (a later change swaps in the expert). Writes, under
+--out: ``episode_<k>.gif`` (the human view of episode k, animated) and
+``episode_<k>_first_last.png`` (its first and last frames side by side), and prints each
+episode's outcome.
+
+    python scripts/demo.py [--episodes 3] [--seed 0] [--out runs/demo] [--gif-episode 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import cv2
+import imageio.v3 as iio
+import numpy as np
+
+from craft_sim import CraftEnv
+
+
+@dataclass
+class EpisodeResult:
+    index: int
+    seed: int
+    tasks: list[str]
+    steps: int
+    success: bool
+    events: dict[str, int]
+    frames: list[np.ndarray] = field(default_factory=list, repr=False)
+
+    @property
+    def outcome(self) -> str:
+        return "success" if self.success else "step limit"
+
+
+def run_episode(index: int, seed: int, keep_frames: bool) -> EpisodeResult:
+    """One episode with random actions; `seed` seeds both the map and the actions."""
+    env = CraftEnv(render_mode="rgb_array")
+    rng = np.random.default_rng(seed)
+    _, info = env.reset(seed=seed)
+    frames = [env.render()] if keep_frames else []
+    terminated = truncated = False
+    while not (terminated or truncated):
+        _, _, terminated, truncated, info = env.step(int(rng.integers(env.action_space.n)))
+        if keep_frames:
+            frames.append(env.render())
+    env.close()
+    return EpisodeResult(index, seed, list(info["tasks"]), info["step"], bool(info["success"]),
+                         dict(info["events"]), frames)
+
+
+def write_atomic(path: str, write: Callable[[str], None]) -> None:
+    """Call write(tmp) on a temporary name in the same folder, then rename it to path."""
+    folder = os.path.dirname(os.path.abspath(path))
+    suffix = os.path.splitext(path)[1]  # writers pick the format from the extension
+    # Not mkstemp: its files are private (0600); this one gets the usual permissions.
+    tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.tmp{suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_gif(path: str, frames: list[np.ndarray], fps: float) -> None:
+    def write(tmp: str) -> None:
+        iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0)
+
+    write_atomic(path, write)
+
+
+def save_first_last(path: str, frames: list[np.ndarray]) -> None:
+    first, last = frames[0], frames[-1]
+    gap = np.full((first.shape[0], 8, 3), 255, dtype=np.uint8)
+    side_by_side = np.concatenate([first, gap, last], axis=1)
+    bgr = cv2.cvtColor(side_by_side, cv2.COLOR_RGB2BGR)
+
+    def write(tmp: str) -> None:
+        if not cv2.imwrite(tmp, bgr):
+            raise OSError(f"cv2.imwrite could not write {tmp}")
+
+    write_atomic(path, write)
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        description="Run Craft World episodes (random actions) and save a GIF and a PNG.")
+    parser.add_argument("--episodes", type=int, default=3, help="episodes to run (>= 1)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the first episode; episode k uses seed + k (>= 0)")
+    parser.add_argument("--out", default=os.path.join("runs", "demo"),
+                        help="output folder (created if missing)")
+    parser.add_argument("--gif-episode", type=int, default=0,
+                        help="which episode (0-based) to save as GIF and PNG")
+    parser.add_argument("--fps", type=float, default=8.0, help="GIF frames per second")
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
+    if not 0 <= args.gif_episode < args.episodes:
+        parser.error(f"--gif-episode must be in 0..{args.episodes - 1}, got {args.gif_episode}")
+    if not args.fps > 0:
+        parser.error(f"--fps must be > 0, got {args.fps}")
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        parser.error(f"--out {args.out!r} exists and is not a folder")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        os.makedirs(args.out, exist_ok=True)
+    except OSError as e:
+        print(f"demo.py: cannot create the output folder {args.out!r}: {e}", file=sys.stderr)
+        return 1
+    start = time.perf_counter()
+    results = []
+    for k in range(args.episodes):
+        r = run_episode(k, args.seed + k, keep_frames=k == args.gif_episode)
+        results.append(r)
+        done = {e: n for e, n in r.events.items() if n}
+        print(f"episode {k} (seed {r.seed}): {r.outcome} after {r.steps} steps; "
+              f"tasks {r.tasks}; events {done or 'none'}")
+
+    shown = results[args.gif_episode]
+    gif = os.path.join(args.out, f"episode_{shown.index}.gif")
+    png = os.path.join(args.out, f"episode_{shown.index}_first_last.png")
+    save_gif(gif, shown.frames, args.fps)
+    save_first_last(png, shown.frames)
+    n_success = sum(r.success for r in results)
+    print(f"{n_success}/{len(results)} episodes succeeded (random actions) "
+          f"in {time.perf_counter() - start:.1f} s")
+    print(f"GIF of episode {shown.index} ({len(shown.frames)} frames): {gif}")
+    print(f"first and last frames of episode {shown.index}: {png}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,68 @@
+"""Shared helpers for the simulator tests: hand-built layouts and small probes."""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from craft_sim import CraftConfig, CraftEnv
+
+UP, RIGHT, DOWN, LEFT, PICKUP, DROP = range(6)
+OBJECTS = ("rock", "hammer", "tree", "axe", "bread", "sticks", "house", "wheat")
+PICKUPABLE = ("hammer", "axe", "sticks")
+BLOCKING = ("rock", "tree")
+EVENTS = ("tree_chopped", "rock_broken", "house_built", "bread_made", "bread_eaten")
+
+
+def make_layout(agent: Sequence[int], objects: Sequence[Sequence[Any]] = (),
+                holding: str | None = None, hunger: float = 1.0) -> dict[str, Any]:
+    """A layout dict; a held object is added at the agent's cell automatically."""
+    objs = [list(o) for o in objects]
+    if holding is not None:
+        objs.append([holding, agent[0], agent[1]])
+    return {"agent": list(agent), "objects": objs, "holding": holding, "hunger": hunger}
+
+
+def env_from_layout(layout: dict[str, Any], tasks: Sequence[str] = ("EatBread",),
+                    **config: Any) -> tuple[CraftEnv, np.ndarray, dict[str, Any]]:
+    env = CraftEnv(CraftConfig(**config))
+    obs, info = env.reset(seed=0, options={"layout": layout, "tasks": list(tasks)})
+    return env, obs, info
+
+
+def block(obs: np.ndarray, r: int, c: int) -> np.ndarray:
+    """The 3x3x3 pixel block of cell (r, c) (r = 10 is the status row)."""
+    return obs[3 * r:3 * r + 3, 3 * c:3 * c + 3]
+
+
+def contents(env: CraftEnv, r: int, c: int) -> Counter:
+    """Floor objects of a cell (the held object excluded), by name."""
+    return Counter(OBJECTS[t] for t in env.world.cells[r * 10 + c])
+
+
+def type_counts(env: CraftEnv) -> Counter:
+    """All objects in the world by name, the held one included."""
+    return Counter({OBJECTS[t]: int(n) for t, n in enumerate(env.world.object_counts()) if n})
+
+
+def random_crowded_layout(rng: np.random.Generator, region: int = 4) -> dict[str, Any]:
+    """A layout that packs many objects (duplicates included) into a small corner, with at
+    most one blocking object per cell and none under the agent, and a random held tool."""
+    agent = [int(rng.integers(region)), int(rng.integers(region))]
+    objects: list[list[Any]] = []
+    blocked: set[tuple[int, int]] = set()
+    for _ in range(int(rng.integers(10, 40))):
+        name = OBJECTS[int(rng.integers(len(OBJECTS)))]
+        r, c = int(rng.integers(region)), int(rng.integers(region))
+        if name in BLOCKING:
+            if (r, c) in blocked or [r, c] == agent:
+                continue
+            blocked.add((r, c))
+        objects.append([name, r, c])
+    choice = int(rng.integers(len(PICKUPABLE) + 1))
+    holding = None if choice == len(PICKUPABLE) else PICKUPABLE[choice]
+    hunger = float(rng.choice([0.0, 0.3, 0.5, 1.0]))
+    return make_layout(agent, objects, holding, hunger)
