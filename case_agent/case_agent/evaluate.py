@@ -1,0 +1,157 @@
+"""One-shot unseen-task evaluation, batched.
+
+Each episode: a test multiset, a fresh map (solvable), the goal image U_N (the last frame
+of an expert solution in that map; nothing else of it is given to the agent, except its
+length N in the privileged 'oracle' progress mode), and one expert reference demo of the
+same multiset in a different map. All episodes step together in a VecCraftEnv with one
+forward pass per step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from craft_sim import CraftConfig, VecConfig, VecCraftEnv, render_observation
+from craft_sim.demos import expert_demo, render_frames
+from craft_sim.expert import Unsolvable, solve
+from craft_sim.split import TEST, sample_split_tasks
+from craft_sim.world import sample_world
+
+from .policy import PRIVILEGED_MODES, PROGRESS_MODES, BatchPolicy
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    episodes: int = 1000
+    sizes: tuple[int, ...] = (2, 3, 4, 5, 6, 7, 8)
+    split: str = TEST
+    test_fraction: float = 0.2
+    seed: int = 10_000  # apart from training seeds
+    progress: str = "latent"
+    greedy: bool = False
+    batch: int = 1000  # episodes stepped together
+
+    def __post_init__(self) -> None:
+        if self.progress not in PROGRESS_MODES:
+            raise ValueError(f"progress must be one of {PROGRESS_MODES}, got {self.progress!r}")
+        if self.episodes < 1 or self.batch < 1:
+            raise ValueError("episodes and batch must be >= 1")
+        object.__setattr__(self, "sizes", tuple(int(s) for s in self.sizes))
+
+
+@dataclass
+class Episode:
+    tasks: tuple[str, ...]
+    layout: dict[str, Any]
+    goal: np.ndarray  # U_N (33, 30, 3)
+    expert_actions: np.ndarray  # the own-map solution (privileged; used by oracle N/tests)
+    reference: np.ndarray  # R_0..R_T frames (T+1, 33, 30, 3)
+    reference_actions: np.ndarray
+
+    @property
+    def expert_length(self) -> int:
+        return len(self.expert_actions)
+
+
+def make_episodes(config: EvalConfig) -> list[Episode]:
+    """The evaluation episodes, a function of the config only (seeded per episode)."""
+    out = []
+    for i in range(config.episodes):
+        rng = np.random.default_rng(np.random.SeedSequence(config.seed, spawn_key=(i,)))
+        size = config.sizes[i % len(config.sizes)]
+        tasks = sample_split_tasks(rng, size, config.split, config.test_fraction)
+        while True:
+            world = sample_world(rng, tasks)
+            try:
+                plan = solve(world, tasks)
+                break
+            except Unsolvable:
+                continue
+        ref, _ = expert_demo(rng, tasks)
+        out.append(Episode(tasks, world.to_layout(), render_observation(plan.world),
+                           np.asarray(plan.actions, dtype=np.int64),
+                           render_frames(ref.codes, ref.agent, ref.holding, ref.hunger),
+                           ref.actions.astype(np.int64)))
+    return out
+
+
+Actor = Callable[[np.ndarray, int, np.ndarray], np.ndarray]  # (obs, t, rows) -> actions
+
+
+def run_episodes(episodes: Sequence[Episode], make_actor: Callable[[Sequence[Episode],
+                 np.ndarray], Actor], batch: int = 1000) -> dict[str, np.ndarray]:
+    """Step the episodes to the end in batches; `make_actor(episodes, first_obs)` gives
+    the acting function of one batch. Returns per-episode success, steps, sizes."""
+    success, steps, sizes = [], [], []
+    for start in range(0, len(episodes), batch):
+        eps = list(episodes[start:start + batch])
+        env = VecCraftEnv(VecConfig(num_envs=len(eps), env=CraftConfig()))
+        obs, _ = env.reset(options=[{"tasks": list(e.tasks), "layout": e.layout} for e in eps])
+        actor = make_actor(eps, obs)
+        t = 0
+        while not env.done.all():
+            rows = np.flatnonzero(~env.done)
+            actions = np.zeros(len(eps), dtype=np.int64)
+            actions[rows] = actor(obs[rows], t, rows)
+            obs, _, _, _, _ = env.step(actions)
+            t += 1
+        success.append(env.success.copy())
+        steps.append(env.steps.copy())
+        sizes.append(np.array([len(e.tasks) for e in eps]))
+    return {"success": np.concatenate(success), "steps": np.concatenate(steps),
+            "size": np.concatenate(sizes)}
+
+
+def policy_actor(policy: BatchPolicy) -> Callable[[Sequence[Episode], np.ndarray], Actor]:
+    def make(eps: Sequence[Episode], first_obs: np.ndarray) -> Actor:
+        policy.begin(first_obs, np.stack([e.goal for e in eps]), [e.reference for e in eps],
+                     np.array([e.expert_length for e in eps]))
+        return lambda obs, t, rows: policy.act(obs, t, rows)
+    return make
+
+
+def expert_replay_actor(eps: Sequence[Episode], first_obs: np.ndarray) -> Actor:
+    """Replays each episode's own expert solution: checks the harness, not a model."""
+    def act(obs: np.ndarray, t: int, rows: np.ndarray) -> np.ndarray:
+        return np.array([eps[r].expert_actions[t] if t < eps[r].expert_length else 0
+                         for r in rows])
+    return act
+
+
+def summarize(result: dict[str, np.ndarray], config: EvalConfig,
+              extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    ok, steps, size = result["success"], result["steps"], result["size"]
+    per_size = {}
+    for s in sorted(set(size.tolist())):
+        m = size == s
+        per_size[str(s)] = {"episodes": int(m.sum()), "success": float(ok[m].mean()),
+                            "mean_success_length": float(steps[m & ok].mean())
+                            if (m & ok).any() else None}
+    return {
+        "config": {**asdict(config), "sizes": list(config.sizes)},
+        "privileged": config.progress in PRIVILEGED_MODES,
+        "episodes": int(len(ok)),
+        "success": float(ok.mean()),
+        "mean_success_length": float(steps[ok].mean()) if ok.any() else None,
+        "per_size": per_size,
+        **(extra or {}),
+    }
+
+
+def format_table(summary: dict[str, Any]) -> str:
+    mode = summary["config"]["progress"]
+    label = f"{mode} (PRIVILEGED: uses the expert length N)" if summary["privileged"] else mode
+    lines = [f"progress mode: {label}; greedy: {summary['config']['greedy']}",
+             "| tasks | episodes | success | mean length (successes) |",
+             "|---|---|---|---|"]
+    for s, row in summary["per_size"].items():
+        length = "-" if row["mean_success_length"] is None else f"{row['mean_success_length']:.1f}"
+        lines.append(f"| {s} | {row['episodes']} | {row['success']:.3f} | {length} |")
+    overall = summary["mean_success_length"]
+    lines.append(f"| all | {summary['episodes']} | {summary['success']:.3f} | "
+                 f"{'-' if overall is None else f'{overall:.1f}'} |")
+    return "\n".join(lines)

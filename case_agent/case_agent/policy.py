@@ -1,0 +1,124 @@
+"""Acting with a trained model on a batch of episodes (evaluation) or on one (the ROS
+policy node, through agent.py): the same code, so both give the same actions.
+
+Waypoint progress modes (how p in I = min(p + k, T) is found at test time):
+  oracle     p = round(t * T / N) with N = the length of an expert solution of the
+             episode's own map: PRIVILEGED (the agent is not given that solution);
+  reference  the same with N = T (assumes the agent is as fast as the reference);
+  latent     p = argmin_j || g(U_t, U_N) - g(R_j, R_T) ||: the reference frame whose
+             "what is left" embedding matches the agent's; uses nothing privileged.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from craft_sim.waypoint import waypoint_index
+
+from .model import CaseModel, cpv_todo, to_input, waypoint_embedding
+
+PROGRESS_MODES = ("oracle", "reference", "latent")
+PRIVILEGED_MODES = ("oracle",)
+
+
+class BatchPolicy:
+    def __init__(self, model: CaseModel, k: int, progress: str = "latent",
+                 greedy: bool = False, seed: int = 0, plan_source: str | None = None) -> None:
+        if progress not in PROGRESS_MODES:
+            raise ValueError(f"progress must be one of {PROGRESS_MODES}, got {progress!r}")
+        if k < 0:
+            raise ValueError(f"k must be >= 0, got {k}")
+        self.model = model.eval()
+        self.k = int(k)
+        self.progress = progress
+        self.greedy = greedy
+        self.cpv = model.config.is_cpv
+        # CPV plans from the reference (cpv_full) or from the episode's own goal (cpv_goal).
+        if plan_source is None:
+            plan_source = "goal" if model.config.variant == "cpv_goal" else "reference"
+        if plan_source not in ("reference", "goal"):
+            raise ValueError(f"plan_source must be 'reference' or 'goal', got {plan_source!r}")
+        self.plan_source = plan_source
+        self.generator = torch.Generator().manual_seed(seed)
+
+    @torch.no_grad()
+    def begin(self, first_obs: np.ndarray, goals: np.ndarray,
+              references: Sequence[np.ndarray], expert_lengths: np.ndarray | None = None
+              ) -> None:
+        """Start B episodes: their first frames U_0, goal images U_N, reference frames
+        R_0..R_T (one array each) and, for the oracle mode only, the expert lengths N."""
+        g = self.model.encode_pairs
+        b = len(goals)
+        if len(references) != b or len(first_obs) != b:
+            raise ValueError("begin: first_obs, goals and references must have one entry "
+                             "per episode")
+        self.u0 = to_input(torch.from_numpy(np.ascontiguousarray(first_obs)))
+        self.goal = to_input(torch.from_numpy(np.ascontiguousarray(goals)))
+        self.T = np.array([len(r) - 1 for r in references], dtype=np.int64)
+        if np.any(self.T < 1):
+            raise ValueError("begin: every reference needs at least 2 frames")
+        if self.progress == "oracle":
+            if expert_lengths is None:
+                raise ValueError("progress mode 'oracle' needs the expert lengths N")
+            self.N = np.asarray(expert_lengths, dtype=np.int64)
+        else:
+            self.N = self.T.copy()
+        if self.cpv:
+            r0 = to_input(torch.from_numpy(np.stack([r[0] for r in references])))
+            rt = to_input(torch.from_numpy(np.stack([r[-1] for r in references])))
+            self.whole = g(r0, rt) if self.plan_source == "reference" else g(self.u0,
+                                                                                self.goal)
+            return
+        # g(R_j, R_T) for every frame j of every reference, padded to (B, Tmax + 1, D).
+        frames = to_input(torch.from_numpy(np.concatenate(references)))
+        ends = torch.from_numpy(np.repeat(np.cumsum(self.T + 1) - 1, self.T + 1))
+        emb = torch.cat([g(frames[i:i + 4096], frames[ends[i:i + 4096]])
+                         for i in range(0, len(frames), 4096)])
+        t_max = int(self.T.max())
+        self.ref_emb = torch.zeros(b, t_max + 1, emb.shape[1])
+        self.ref_valid = torch.zeros(b, t_max + 1, dtype=torch.bool)
+        start = 0
+        for i, n in enumerate((self.T + 1).tolist()):
+            self.ref_emb[i, :n] = emb[start:start + n]
+            self.ref_valid[i, :n] = True
+            start += n
+
+    @torch.no_grad()
+    def waypoints(self, x: torch.Tensor, g_current: torch.Tensor, t: np.ndarray,
+                  rows: np.ndarray) -> np.ndarray:
+        if self.progress == "latent":
+            d = torch.cdist(g_current[:, None, :], self.ref_emb[rows])[:, 0]
+            d[~self.ref_valid[rows]] = float("inf")
+            p = d.argmin(dim=1).numpy()
+            return np.minimum(p + self.k, self.T[rows])
+        return np.asarray(waypoint_index(t, self.N[rows], self.T[rows], self.k))
+
+    @torch.no_grad()
+    def logits(self, obs: np.ndarray, t: np.ndarray | int, rows: np.ndarray | None = None
+               ) -> tuple[torch.Tensor, np.ndarray | None]:
+        """Logits for the episodes `rows` (default all) given their current frames
+        obs (len(rows), 33, 30, 3) at steps t. Also returns the waypoint indices I."""
+        if rows is None:
+            rows = np.arange(len(self.goal))
+        rows = np.asarray(rows)
+        t = np.broadcast_to(np.asarray(t, dtype=np.int64), rows.shape)
+        x = to_input(torch.from_numpy(np.ascontiguousarray(obs)))
+        g = self.model.encode_pairs
+        if self.cpv:
+            return self.model.logits(cpv_todo(self.whole[rows], g(self.u0[rows], x)), x), None
+        g_current = g(x, self.goal[rows])
+        idx = self.waypoints(x, g_current, t, rows)
+        w = waypoint_embedding(g_current, self.ref_emb[rows, torch.from_numpy(idx)])
+        return self.model.logits(w, x), idx
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, t: np.ndarray | int, rows: np.ndarray | None = None
+            ) -> np.ndarray:
+        logits, _ = self.logits(obs, t, rows)
+        if self.greedy:
+            return logits.argmax(dim=1).numpy()
+        probs = torch.softmax(logits, dim=1)
+        return torch.multinomial(probs, 1, generator=self.generator)[:, 0].numpy()
