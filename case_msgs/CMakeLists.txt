@@ -8,10 +8,20 @@ endif()
 find_package(ament_cmake REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
 find_package(std_msgs REQUIRED)
+find_package(sensor_msgs REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Action.msg"
-  DEPENDENCIES std_msgs
+  "msg/Counters.msg"
+  "msg/EpisodeGoal.msg"
+  "msg/EpisodeResult.msg"
+  "msg/Observation.msg"
+  "msg/ReferenceTrajectory.msg"
+  "msg/Waypoint.msg"
+  "srv/GetReference.srv"
+  "srv/GetWaypoint.srv"
+  "srv/ResetEpisode.srv"
+  DEPENDENCIES std_msgs sensor_msgs
 )
 
 # Workaround for the ROS 2 PyPI wheels (ros-*): their

@@ -1,0 +1,12 @@
+# An expert reference trajectory R_0..R_T of a task multiset in another (seeded) map.
+std_msgs/Header header
+# Assigned by the reference server; 0 is never used. Valid until that server forgets it
+# (restart or LRU eviction): GetWaypoint then answers ok=false.
+uint32 reference_id
+# The seed of the reference map (GetReference's seed, or the one the server drew for -1).
+int64 seed
+string[] tasks
+# T+1 frames R_0..R_T (rgb8, 33 x 30 each).
+sensor_msgs/Image[] frames
+# The T expert actions between them.
+uint8[] actions
