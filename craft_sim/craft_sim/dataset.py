@@ -13,6 +13,7 @@ import json
 import os
 import tempfile
 import zipfile
+import zlib
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -155,7 +156,7 @@ def read_chunk(path: Path) -> dict[str, np.ndarray]:
         if str(path) in str(e):
             raise
         raise ValueError(f"{path}: corrupt chunk ({e})") from e
-    except (zipfile.BadZipFile, OSError, EOFError, KeyError) as e:
+    except (zipfile.BadZipFile, zlib.error, OSError, EOFError, KeyError) as e:
         raise ValueError(f"{path}: truncated or corrupt chunk ({type(e).__name__}: {e})") from e
     _check_chunk(path, arrays)
     return arrays
@@ -273,8 +274,10 @@ class PairData:
         return len(self.pair_size)
 
     def tasks(self, pair: int) -> tuple[str, ...]:
+        """The pair's multiset in its canonical form (a sorted tuple, as in split.py)."""
         counts = self.pair_tasks[pair]
-        return tuple(name for name, c in zip(SKILLS, counts.tolist()) for _ in range(c))
+        return tuple(sorted(name for name, c in zip(SKILLS, counts.tolist())
+                            for _ in range(c)))
 
     def frames(self, demo: int) -> np.ndarray:
         """All observations of one demo (2 * pair = U, 2 * pair + 1 = R)."""
@@ -308,9 +311,9 @@ class PairData:
         pair, t, n, T, i = idx["pair"], idx["t"], idx["N"], idx["T"], idx["I"]
         u0 = self.demo_start[2 * pair]
         r0 = self.demo_start[2 * pair + 1]
-        frames = np.stack([u0, u0 + t, u0 + n, r0, r0 + i, r0 + T], axis=1)  # (B, 6)
-        obs = self.render(frames)
-        out = {name: obs[:, j] for j, name in enumerate(("U0", "Ut", "UN", "R0", "RI", "RT"))}
+        frames = np.stack([u0, u0 + t, u0 + n, r0, r0 + i, r0 + T])  # (6, B)
+        obs = self.render(frames)  # (6, B, ...): each frame kind is contiguous
+        out = {name: obs[j] for j, name in enumerate(("U0", "Ut", "UN", "R0", "RI", "RT"))}
         out.update(action=self.actions[u0 + t].astype(np.int64), t=t, N=n, T=T, I=i)
         return out
 

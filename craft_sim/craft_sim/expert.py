@@ -21,7 +21,7 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from .rules import AXE, DROP, HAMMER, NOTHING, PICKUP, RULES, STICKS
+from .rules import AXE, DROP, HAMMER, NOTHING, PICKUP, RULES, STICKS, WHEAT
 from .tasks import required_events
 from .world import EFFECT, N_CELLS, N_MOVES, N_TYPES, NEXT_CELL, World
 
@@ -314,6 +314,22 @@ class _Planner:
             self.act(a)
         return True
 
+    def bake_step(self) -> bool:
+        """Bake a wheat into bread with the axe: for EatBread when no bread is left or
+        none can be reached (the solvability check counts reachable wheat as bread)."""
+        wheat = self.cells_with(WHEAT)
+        if not wheat:
+            return False
+        trial = _Planner(self.w, [])
+        if not (trial.fetch(AXE) and trial.walk_to_any(set(wheat))):
+            return False
+        for a in trial.actions:
+            self.act(a)
+        return True
+
+    def unstick(self, left: Counter) -> bool:
+        return self.clear_step() or ("EatBread" in left and self.bake_step())
+
     def run(self) -> Plan:
         while True:
             left = self.remaining()
@@ -321,7 +337,7 @@ class _Planner:
                 return Plan(self.actions, self.w)
             choice = self.estimate(left)
             if choice is None:
-                if not self.clear_step():
+                if not self.unstick(left):
                     raise ExpertFailure(f"stuck with {dict(left)} left")
                 continue
             name, hold = choice
@@ -329,7 +345,7 @@ class _Planner:
             if hold is not None and hold != self.w.holding and not self.fetch(hold):
                 raise ExpertFailure(f"could not fetch {RULES.objects[hold]} for {name}")
             if not self.walk_to_any(set(self.cells_with(target))):
-                if not self.clear_step():
+                if not self.unstick(left):
                     raise ExpertFailure(f"could not reach a {RULES.objects[target]} for {name}")
 
 
