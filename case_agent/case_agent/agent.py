@@ -1,0 +1,97 @@
+"""One episode at a time, for the ROS policy node: the BatchPolicy of evaluation with a
+batch of one, so that both give the same actions for the same inputs.
+
+    agent = Agent.from_checkpoint("case_agent/checkpoints/default.pt", progress="latent")
+    agent.begin_episode(first_obs, goal_image, reference_frames)   # R_0..R_T
+    i = agent.waypoint_index(t, obs)        # I, from the agent's own progress estimate
+    a = agent.act(obs, t)                   # uses g(R_I, R_T) from the reference frames
+    a = agent.act_with_waypoint(obs, r_i, r_t)   # or with frames served from elsewhere
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .checkpoint import load_checkpoint, model_from_checkpoint
+from .model import CaseModel, to_input, waypoint_embedding
+from .policy import BatchPolicy
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "default.pt"
+_ROW = np.zeros(1, dtype=np.int64)
+
+
+class Agent:
+    def __init__(self, model: CaseModel, k: int = 4, progress: str = "latent",
+                 greedy: bool = True, seed: int = 0, plan_source: str | None = None) -> None:
+        self.policy = BatchPolicy(model, k=k, progress=progress, greedy=greedy, seed=seed,
+                                  plan_source=plan_source)
+        self.started = False
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path = DEFAULT_CHECKPOINT, k: int | None = None,
+                        **kwargs: object) -> Agent:
+        """Load a checkpoint (ValueError naming the file if it is missing or bad). k
+        defaults to the k the model was trained with."""
+        payload = load_checkpoint(path)
+        model = model_from_checkpoint(payload, path)
+        if k is None:
+            k = int(payload.get("train_config", {}).get("k", 4))
+        return cls(model, k=k, **kwargs)
+
+    @property
+    def k(self) -> int:
+        return self.policy.k
+
+    @property
+    def progress(self) -> str:
+        return self.policy.progress
+
+    def begin_episode(self, first_obs: np.ndarray, goal_image: np.ndarray,
+                      reference_frames: np.ndarray, expert_length: int | None = None) -> None:
+        self.policy.begin(first_obs[None], goal_image[None], [reference_frames],
+                          None if expert_length is None else np.array([expert_length]))
+        self.reference_length = len(reference_frames) - 1
+        self.started = True
+
+    def _check(self) -> None:
+        if not self.started:
+            raise RuntimeError("Agent: call begin_episode() first")
+
+    def n_estimate(self, t: int) -> int:
+        """N for the waypoint rule p = round(t * T / N): the expert length in 'oracle'
+        mode, T in 'reference' mode; 'latent' mode does not use N (T is returned)."""
+        self._check()
+        return int(self.policy.N[0])
+
+    def waypoint_index(self, t: int, obs: np.ndarray) -> int:
+        self._check()
+        p = self.policy
+        if p.cpv:
+            raise ValueError("CPV models do not use waypoints")
+        with torch.no_grad():
+            x = to_input(torch.from_numpy(np.ascontiguousarray(obs[None])))
+            g_current = p.model.encode_pairs(x, p.goal)
+            return int(p.waypoints(x, g_current, np.array([t]), _ROW)[0])
+
+    def act(self, obs: np.ndarray, t: int) -> int:
+        self._check()
+        return int(self.policy.act(obs[None], t, _ROW)[0])
+
+    @torch.no_grad()
+    def act_with_waypoint(self, obs: np.ndarray, r_i: np.ndarray, r_t: np.ndarray) -> int:
+        """The action given the waypoint frames R_I, R_T (as a waypoint server sends)."""
+        self._check()
+        p = self.policy
+        if p.cpv:
+            return self.act(obs, 0)
+        g = p.model.encode_pairs
+        x = to_input(torch.from_numpy(np.ascontiguousarray(obs[None])))
+        w = waypoint_embedding(g(x, p.goal), g(to_input(torch.from_numpy(r_i[None].copy())),
+                                               to_input(torch.from_numpy(r_t[None].copy()))))
+        logits = p.model.logits(w, x)
+        if p.greedy:
+            return int(logits.argmax(dim=1)[0])
+        return int(torch.multinomial(torch.softmax(logits, 1), 1, generator=p.generator)[0, 0])
