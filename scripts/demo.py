@@ -1,12 +1,14 @@
 #!/usr/bin/env python3
 """Run a few Craft World episodes and save pictures of one of them.
 
-For now the agent takes random actions (a later change swaps in the expert). Writes, under
+The actor is the expert planner (craft_sim.expert) by default, or random actions
+(--actor random). Writes, under
 --out: ``episode_<k>.gif`` (the human view of episode k, animated) and
 ``episode_<k>_first_last.png`` (its first and last frames side by side), and prints each
 episode's outcome.
 
     python scripts/demo.py [--episodes 3] [--seed 0] [--out runs/demo] [--gif-episode 0]
+                           [--actor expert|random]
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import imageio.v3 as iio
 import numpy as np
 
 from craft_sim import CraftEnv
+from craft_sim.expert import Unsolvable, solve
 
 
 @dataclass
@@ -40,15 +43,24 @@ class EpisodeResult:
         return "success" if self.success else "step limit"
 
 
-def run_episode(index: int, seed: int, keep_frames: bool) -> EpisodeResult:
-    """One episode with random actions; `seed` seeds both the map and the actions."""
+def run_episode(index: int, seed: int, keep_frames: bool, actor: str = "expert"
+                ) -> EpisodeResult:
+    """One episode; `seed` seeds the map (and the random actions). The expert plans once
+    from the start state; on an unsolvable map it says so and acts randomly."""
     env = CraftEnv(render_mode="rgb_array")
     rng = np.random.default_rng(seed)
     _, info = env.reset(seed=seed)
+    plan: list[int] = []
+    if actor == "expert":
+        try:
+            plan = list(solve(env.world, env.tasks).actions)
+        except Unsolvable as e:
+            print(f"episode {index}: unsolvable map ({e}); acting randomly")
     frames = [env.render()] if keep_frames else []
     terminated = truncated = False
     while not (terminated or truncated):
-        _, _, terminated, truncated, info = env.step(int(rng.integers(env.action_space.n)))
+        action = plan.pop(0) if plan else int(rng.integers(env.action_space.n))
+        _, _, terminated, truncated, info = env.step(action)
         if keep_frames:
             frames.append(env.render())
     env.close()
@@ -93,7 +105,9 @@ def save_first_last(path: str, frames: list[np.ndarray]) -> None:
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
-        description="Run Craft World episodes (random actions) and save a GIF and a PNG.")
+        description="Run Craft World episodes (the expert acting) and save a GIF and a PNG.")
+    parser.add_argument("--actor", choices=("expert", "random"), default="expert",
+                        help="who acts (default: the expert planner)")
     parser.add_argument("--episodes", type=int, default=3, help="episodes to run (>= 1)")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the first episode; episode k uses seed + k (>= 0)")
@@ -126,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     results = []
     for k in range(args.episodes):
-        r = run_episode(k, args.seed + k, keep_frames=k == args.gif_episode)
+        r = run_episode(k, args.seed + k, keep_frames=k == args.gif_episode, actor=args.actor)
         results.append(r)
         done = {e: n for e, n in r.events.items() if n}
         print(f"episode {k} (seed {r.seed}): {r.outcome} after {r.steps} steps; "
@@ -138,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     save_gif(gif, shown.frames, args.fps)
     save_first_last(png, shown.frames)
     n_success = sum(r.success for r in results)
-    print(f"{n_success}/{len(results)} episodes succeeded (random actions) "
+    print(f"{n_success}/{len(results)} episodes succeeded ({args.actor} actor) "
           f"in {time.perf_counter() - start:.1f} s")
     print(f"GIF of episode {shown.index} ({len(shown.frames)} frames): {gif}")
     print(f"first and last frames of episode {shown.index}: {png}")

@@ -103,7 +103,7 @@ def draw_world(world: World, tasks: Sequence[str] = (), step: int = 0,
     cv2.putText(img, f"holding {held}", (74 + bar_w, top + 16), font, 0.42, (230, 230, 230), 1,
                 cv2.LINE_AA)
     status = "SUCCESS" if success else f"step {step}"
-    cv2.putText(img, status, (w - 86, top + 16), font, 0.42,
+    cv2.putText(img, status, (6, h - 10), font, 0.42,
                 (120, 255, 120) if success else (230, 230, 230), 1, cv2.LINE_AA)
     line, y = "", top + 40
     for name in tasks:  # the task list, wrapped
