@@ -18,8 +18,9 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            # ROS 2 nodes go here, e.g. 'env_node = case_agent.ros.env_node:main'.
-            # They are installed to lib/case_agent so that 'ros2 run case_agent <name>' finds them.
+            # Installed to lib/case_agent (setup.cfg), so that 'ros2 run case_agent <name>' finds them.
+            'policy_node = case_agent.ros.policy_node:main',
+            'run_episodes = case_agent.ros.run_episodes:main',
         ],
     },
 )

@@ -20,8 +20,9 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            # ROS 2 nodes go here, e.g. 'env_node = craft_sim.ros.env_node:main'.
-            # They are installed to lib/craft_sim so that 'ros2 run craft_sim <name>' finds them.
+            # Installed to lib/craft_sim (setup.cfg), so that 'ros2 run craft_sim <name>' finds them.
+            'sim_node = craft_sim.ros.sim_node:main',
+            'reference_server = craft_sim.ros.reference_server:main',
         ],
     },
 )

@@ -5,7 +5,8 @@
 #   2. the pinned requirements in it (requirements.txt, constrained by requirements-lock.txt),
 #   3. the fix of the ROS 2 wheels' rosidl CMake exports (scripts/setup/fix_rosidl_cmake.py),
 #   4. a .pth file putting craft_sim/ and case_agent/ (the pure-Python cores) on sys.path,
-#   5. a colcon build of ros_ws (case_msgs, craft_sim, case_agent) with --symlink-install.
+#   5. a colcon build of ros_ws (case_msgs, craft_sim, case_agent) with --symlink-install,
+#   6. the `ros2` stand-in (scripts/ros2) as .venv/bin/ros2, unless a real ros2 is on PATH.
 # Stamp files make a second run with nothing to do take well under a second.
 # See docs/setup.md.
 set -euo pipefail
@@ -107,6 +108,26 @@ if [ "${#stale[@]}" -gt 0 ]; then
     (cd "$WS" && AMENT_PREFIX_PATH="$VENV" "$VENV/bin/colcon" build --symlink-install \
         --event-handlers status- --packages-select "${stale[@]}")
     for pkg in "${stale[@]}"; do mv "$STAMPS/$pkg.stamp.new" "$STAMPS/$pkg.stamp"; done
+fi
+
+# --- 6. ros2 stand-in ----------------------------------------------------------------------
+# ros2cli is not on PyPI. scripts/ros2 implements `ros2 run` and `ros2 bag info`; it is
+# installed as .venv/bin/ros2 only when no ros2 is found on the PATH outside the venv (a
+# real ROS 2 install wins), and removed again once one is. See docs/ros.md.
+STANDIN="$VENV/bin/ros2"
+STANDIN_WANT="$(printf '#!/bin/sh\n# ros2-standin: written by scripts/setup_env.sh; see docs/ros.md\nexec "%s" "%s" "$@"' \
+    "$VPY" "$ROOT/scripts/ros2")"
+SYS_PATH="$(printf '%s' "${PATH:-}" | tr ':' '\n' | grep -vxF "$VENV/bin" | paste -sd: - || true)"
+if (PATH="$SYS_PATH"; command -v ros2 >/dev/null 2>&1); then
+    if [ -f "$STANDIN" ] && grep -q 'ros2-standin' "$STANDIN"; then
+        log "a real ros2 is on PATH: removing the stand-in $STANDIN"
+        rm -f "$STANDIN"
+    fi
+elif [ "$(cat "$STANDIN" 2>/dev/null)" != "$STANDIN_WANT" ]; then
+    log "installing the ros2 stand-in as $STANDIN"
+    printf '%s\n' "$STANDIN_WANT" > "$STANDIN.tmp"
+    chmod +x "$STANDIN.tmp"
+    mv "$STANDIN.tmp" "$STANDIN"
 fi
 
 log "ready (source scripts/ros_env.sh for the ROS 2 environment)"

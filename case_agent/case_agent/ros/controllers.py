@@ -1,0 +1,91 @@
+"""What the policy node asks for an action, without ROS.
+
+``ExpertController`` (expert / teacher mode) plans with craft_sim.expert from the
+PRIVILEGED state the simulator publishes on ``state_layout``; it keeps its plan while the
+state is the one the plan predicted and plans again when it is not. ``NetworkController``
+(network mode) wraps ``case_agent.agent.Agent``, imported only when that mode is used.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from craft_sim.expert import ExpertFailure, Unsolvable, solve
+from craft_sim.rules import RULES
+from craft_sim.world import World
+
+
+def remaining_tasks(tasks: Sequence[str], events: Mapping[str, int]) -> tuple[str, ...]:
+    """The skills of `tasks` not yet proven by the episode's event counts."""
+    left = []
+    for name, mult in sorted(Counter(tasks).items()):
+        done = int(events[RULES.events[RULES.skills[name].event]])
+        left.extend([name] * max(mult - done, 0))
+    return tuple(left)
+
+
+class ExpertController:
+    FALLBACK_ACTION = 0  # when the state cannot be solved (only after a bad action)
+
+    def __init__(self) -> None:
+        self.plans = 0
+        self.failures = 0
+        self.reset()
+
+    def reset(self) -> None:
+        self._plan: list[int] = []
+        self._expect: dict[str, Any] | None = None
+
+    def act(self, state: Mapping[str, Any]) -> tuple[int, str]:
+        """(action, problem): problem is "" or why the fallback action was taken."""
+        layout = state["layout"]
+        problem = ""
+        if not (self._plan and self._expect == layout):
+            self._plan = []
+            world = World.from_layout(layout)
+            left = remaining_tasks(state["tasks"], state["events"])
+            if left:
+                try:
+                    self._plan = list(solve(world, left).actions)
+                    self.plans += 1
+                except (Unsolvable, ExpertFailure) as e:
+                    self.failures += 1
+                    problem = f"expert cannot solve {list(left)} from step {state['step']}: {e}"
+        action = self._plan.pop(0) if self._plan else self.FALLBACK_ACTION
+        world = World.from_layout(layout)
+        world.step(action)
+        self._expect = world.to_layout() if self._plan else None
+        return action, problem
+
+
+class NetworkController:
+    """The trained CASE agent (case_agent.agent.Agent) behind the policy node."""
+
+    def __init__(self, checkpoint: str | Path, k: int, progress: str, greedy: bool) -> None:
+        path = Path(checkpoint)
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"network mode needs a checkpoint, and {path} does not exist (train one with "
+                "scripts/train.py, or pass -p checkpoint:=PATH, or use -p mode:=expert)")
+        from case_agent.agent import Agent  # torch and the model only in this mode
+
+        self.agent = Agent.from_checkpoint(path, k=k, progress=progress, greedy=greedy)
+        self.k = self.agent.k
+
+    def begin(self, first_obs: np.ndarray, goal_image: np.ndarray,
+              reference_frames: np.ndarray, expert_length: int) -> None:
+        # expert_length is PRIVILEGED: the agent uses it only in its 'oracle' mode.
+        self.agent.begin_episode(first_obs, goal_image, reference_frames,
+                                 expert_length=expert_length)
+
+    def n_estimate(self, t: int, obs: np.ndarray) -> int:
+        return max(int(self.agent.n_estimate(t)), 1)
+
+    def act(self, obs: np.ndarray, t: int, r_i: np.ndarray, r_t: np.ndarray) -> int:
+        if getattr(self.agent, "progress", None) == "latent":
+            return int(self.agent.act(obs, t))  # its own waypoint from the latent progress
+        return int(self.agent.act_with_waypoint(obs, r_i, r_t))

@@ -1,0 +1,220 @@
+"""Messages <-> core types, in one place (the only module of craft_sim that knows both).
+
+Images are always ``sensor_msgs/Image`` with encoding ``rgb8``, ``is_bigendian`` 0, ``step``
+= 3 * width and a ``std_msgs/Header``; observations are 33 rows x 30 columns
+(``craft_sim.OBS_SHAPE``). Every ``*_from_msg`` / ``*_to_numpy`` function checks what it
+reads and raises ``ValueError`` naming the problem, so that a node can log it, count it and
+keep serving.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from case_msgs.msg import (Action, Counters, EpisodeGoal, EpisodeResult, Observation,
+                           ReferenceTrajectory, Waypoint)
+from sensor_msgs.msg import Image
+from std_msgs.msg import Header, String
+
+from ..env import check_action
+from ..render import OBS_SHAPE
+from ..rules import RULES
+from ..tasks import parse_tasks
+from .session import Reference
+
+ENCODING = "rgb8"
+FRAME_ID = "craft_world"
+OBS_HW = OBS_SHAPE[:2]
+
+
+def header(stamp: Time | None = None, frame_id: str = FRAME_ID) -> Header:
+    return Header(stamp=stamp if stamp is not None else Time(), frame_id=frame_id)
+
+
+# --- images --------------------------------------------------------------------------------
+def numpy_to_image(array: np.ndarray, stamp: Time | None = None,
+                   frame_id: str = FRAME_ID) -> Image:
+    """An (H, W, 3) uint8 RGB array as an rgb8 Image."""
+    array = np.asarray(array)
+    if array.ndim != 3 or array.shape[2] != 3:
+        raise ValueError(f"image array must be (height, width, 3) RGB, got shape {array.shape}")
+    if array.dtype != np.uint8:
+        raise ValueError(f"image array must be uint8, got {array.dtype}")
+    h, w = array.shape[:2]
+    msg = Image(header=header(stamp, frame_id), height=h, width=w, encoding=ENCODING,
+                is_bigendian=0, step=3 * w)
+    msg.data = np.ascontiguousarray(array).tobytes()
+    return msg
+
+
+def image_to_numpy(msg: Image, shape: tuple[int, int] | None = None,
+                   what: str = "image") -> np.ndarray:
+    """An rgb8 Image as an (H, W, 3) uint8 array (a copy). `shape`: the (height, width) it
+    must have."""
+    if msg.encoding != ENCODING:
+        raise ValueError(f"{what}: encoding must be {ENCODING!r}, got {msg.encoding!r}")
+    h, w = int(msg.height), int(msg.width)
+    if shape is not None and (h, w) != tuple(shape):
+        raise ValueError(f"{what}: size must be {shape[0]}x{shape[1]} (height x width), "
+                         f"got {h}x{w}")
+    if h == 0 or w == 0:
+        raise ValueError(f"{what}: empty image ({h}x{w})")
+    if int(msg.step) != 3 * w:
+        raise ValueError(f"{what}: step must be 3 * width = {3 * w} bytes, got {msg.step}")
+    n = len(msg.data)
+    if n != 3 * w * h:
+        raise ValueError(f"{what}: data must hold step * height = {3 * w * h} bytes, got {n}")
+    return np.frombuffer(msg.data, dtype=np.uint8).reshape(h, w, 3).copy()
+
+
+def obs_to_image(obs: np.ndarray, stamp: Time | None = None,
+                 frame_id: str = FRAME_ID) -> Image:
+    """A Craft World observation (33 x 30 x 3 uint8) as an Image."""
+    obs = np.asarray(obs)
+    if obs.shape != OBS_SHAPE:
+        raise ValueError(f"observation must have shape {OBS_SHAPE}, got {obs.shape}")
+    return numpy_to_image(obs, stamp, frame_id)
+
+
+def image_to_obs(msg: Image, what: str = "observation image") -> np.ndarray:
+    """An Image that must be a 33 x 30 rgb8 Craft World observation."""
+    return image_to_numpy(msg, OBS_HW, what)
+
+
+# --- tasks ---------------------------------------------------------------------------------
+def tasks_from_msg(tasks: Iterable[str], field: str = "tasks") -> tuple[str, ...]:
+    """A task list field as the canonical sorted tuple (ValueError on an unknown skill)."""
+    return parse_tasks(list(tasks), field)
+
+
+# --- observation, action -------------------------------------------------------------------
+def observation_msg(episode_id: int, step: int, obs: np.ndarray, done: bool = False,
+                    stamp: Time | None = None, frame_id: str = FRAME_ID) -> Observation:
+    return Observation(header=header(stamp, frame_id), episode_id=episode_id, step=step,
+                       done=bool(done), image=obs_to_image(obs, stamp, frame_id))
+
+
+def observation_from_msg(msg: Observation) -> tuple[int, int, bool, np.ndarray]:
+    """(episode_id, step, done, image)."""
+    return int(msg.episode_id), int(msg.step), bool(msg.done), image_to_obs(msg.image)
+
+
+def action_msg(episode_id: int, step: int, action: int, stamp: Time | None = None,
+               frame_id: str = FRAME_ID) -> Action:
+    return Action(header=header(stamp, frame_id), episode_id=episode_id, step=step,
+                  action=check_action(action))
+
+
+def action_from_msg(msg: Action) -> tuple[int, int, int]:
+    """(episode_id, step, action); ValueError if the action is not in 0..5."""
+    return int(msg.episode_id), int(msg.step), check_action(int(msg.action))
+
+
+# --- episode goal and result ---------------------------------------------------------------
+def goal_msg(episode_id: int, tasks: Sequence[str], goal_image: np.ndarray,
+             expert_length: int, stamp: Time | None = None,
+             frame_id: str = FRAME_ID) -> EpisodeGoal:
+    return EpisodeGoal(header=header(stamp, frame_id), episode_id=episode_id,
+                       tasks=list(tasks), goal_image=obs_to_image(goal_image, stamp, frame_id),
+                       expert_length=expert_length)
+
+
+def goal_from_msg(msg: EpisodeGoal) -> tuple[int, tuple[str, ...], np.ndarray, int]:
+    """(episode_id, tasks, goal image, expert_length). expert_length is PRIVILEGED."""
+    return (int(msg.episode_id), tasks_from_msg(msg.tasks, "EpisodeGoal.tasks"),
+            image_to_obs(msg.goal_image, "EpisodeGoal.goal_image"), int(msg.expert_length))
+
+
+def result_msg(episode_id: int, success: bool, steps: int, tasks: Sequence[str], reason: str,
+               stamp: Time | None = None, frame_id: str = FRAME_ID) -> EpisodeResult:
+    return EpisodeResult(header=header(stamp, frame_id), episode_id=episode_id,
+                         success=bool(success), steps=steps, tasks=list(tasks), reason=reason)
+
+
+def result_to_dict(msg: EpisodeResult) -> dict[str, Any]:
+    return {"episode_id": int(msg.episode_id), "success": bool(msg.success),
+            "steps": int(msg.steps), "tasks": list(msg.tasks), "reason": msg.reason}
+
+
+# --- references and waypoints --------------------------------------------------------------
+def reference_msg(ref: Reference, stamp: Time | None = None,
+                  frame_id: str = FRAME_ID) -> ReferenceTrajectory:
+    msg = ReferenceTrajectory(header=header(stamp, frame_id), reference_id=ref.reference_id,
+                              seed=ref.seed, tasks=list(ref.tasks))
+    msg.frames = [obs_to_image(f, stamp, frame_id) for f in ref.frames]
+    msg.actions = np.asarray(ref.actions, dtype=np.uint8).tobytes()
+    return msg
+
+
+def reference_from_msg(msg: ReferenceTrajectory) -> Reference:
+    if len(msg.frames) < 1:
+        raise ValueError("ReferenceTrajectory: no frames")
+    if len(msg.actions) != len(msg.frames) - 1:
+        raise ValueError(f"ReferenceTrajectory: {len(msg.frames)} frames need "
+                         f"{len(msg.frames) - 1} actions, got {len(msg.actions)}")
+    frames = np.stack([image_to_obs(f, f"ReferenceTrajectory.frames[{i}]")
+                       for i, f in enumerate(msg.frames)])
+    actions = np.frombuffer(bytes(msg.actions), dtype=np.uint8).copy()
+    if actions.size and int(actions.max()) >= len(RULES.actions):
+        raise ValueError(f"ReferenceTrajectory: action {int(actions.max())} is not in "
+                         f"0..{len(RULES.actions) - 1}")
+    return Reference(int(msg.reference_id), int(msg.seed),
+                     tasks_from_msg(msg.tasks, "ReferenceTrajectory.tasks"), frames, actions)
+
+
+def waypoint_msg(episode_id: int, reference_id: int, t: int, n_estimate: int, k: int,
+                 index: int, waypoint: Image, reference_goal: Image,
+                 stamp: Time | None = None, frame_id: str = FRAME_ID) -> Waypoint:
+    return Waypoint(header=header(stamp, frame_id), episode_id=episode_id,
+                    reference_id=reference_id, t=t, n_estimate=n_estimate, k=k, index=index,
+                    waypoint=waypoint, reference_goal=reference_goal)
+
+
+# --- privileged state (expert / teacher mode, recording) -----------------------------------
+def state_msg(episode_id: int, step: int, tasks: Sequence[str], events: Mapping[str, int],
+              layout: Mapping[str, Any]) -> String:
+    """The simulator's full state as JSON on a std_msgs/String (PRIVILEGED)."""
+    return String(data=json.dumps({"episode_id": episode_id, "step": step,
+                                   "tasks": list(tasks), "events": dict(events),
+                                   "layout": layout}, separators=(",", ":")))
+
+
+def state_from_msg(msg: String) -> dict[str, Any]:
+    """The state JSON as a dict with episode_id, step, tasks (canonical), events, layout;
+    ValueError naming what is missing or wrong (the layout itself is checked by
+    World.from_layout)."""
+    try:
+        state = json.loads(msg.data)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"state_layout: not JSON ({e})") from None
+    if not isinstance(state, dict):
+        raise ValueError("state_layout: must be a JSON object")
+    for key in ("episode_id", "step", "tasks", "events", "layout"):
+        if key not in state:
+            raise ValueError(f"state_layout: missing the field {key!r}")
+    for key in ("episode_id", "step"):
+        if not isinstance(state[key], int) or isinstance(state[key], bool) or state[key] < 0:
+            raise ValueError(f"state_layout.{key} must be a non-negative integer, "
+                             f"got {state[key]!r}")
+    state["tasks"] = tasks_from_msg(state["tasks"], "state_layout.tasks")
+    events = state["events"]
+    if not isinstance(events, dict) or set(events) != set(RULES.events):
+        raise ValueError(f"state_layout.events must map each of {list(RULES.events)} to a "
+                         f"count, got {events!r}")
+    return state
+
+
+# --- diagnostics ---------------------------------------------------------------------------
+def counters_msg(node: str, counters: Mapping[str, int], last_warning: str = "",
+                 stamp: Time | None = None) -> Counters:
+    names = sorted(counters)
+    return Counters(header=header(stamp, ""), node=node, names=names,
+                    values=[int(counters[n]) for n in names], last_warning=last_warning)
+
+
+def counters_to_dict(msg: Counters) -> dict[str, int]:
+    return dict(zip(msg.names, (int(v) for v in msg.values)))

@@ -1,0 +1,134 @@
+"""One ROS parameter per field of a node's config dataclass.
+
+A config dataclass lists each parameter once: its type (int, float, bool, str or
+tuple[str, ...]), its default, ``metadata={"description": ...}`` and, in
+``__post_init__``, its checks (ValueError naming the parameter). ``declare_config``
+declares them on a node (with descriptions, so that ``ros2 param describe`` shows them)
+and builds the config from their values; ``ConfigUpdater`` is an on-set-parameters callback
+that refuses a change the dataclass refuses, with its message as the reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.exceptions import ParameterException, ParameterUninitializedException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+C = TypeVar("C")
+
+_TYPES = {
+    int: Parameter.Type.INTEGER,
+    float: Parameter.Type.DOUBLE,
+    bool: Parameter.Type.BOOL,
+    str: Parameter.Type.STRING,
+    tuple[str, ...]: Parameter.Type.STRING_ARRAY,
+}
+
+
+class ConfigError(ValueError):
+    """A parameter value the node refuses (the message names the parameter)."""
+
+
+def param(default: Any, description: str) -> Any:
+    """A config dataclass field that is a ROS parameter."""
+    return dataclasses.field(default=default, metadata={"description": description})
+
+
+def _field_types(cls: type) -> dict[str, Parameter.Type]:
+    hints = typing.get_type_hints(cls)
+    out = {}
+    for f in dataclasses.fields(cls):
+        t = hints[f.name]
+        if t not in _TYPES:
+            raise TypeError(f"{cls.__name__}.{f.name}: unsupported parameter type {t}")
+        out[f.name] = _TYPES[t]
+    return out
+
+
+def _to_field(value: Any, ptype: Parameter.Type) -> Any:
+    if ptype == Parameter.Type.STRING_ARRAY:
+        return tuple(value)
+    return value
+
+
+def declare_config(node: Node, cls: type[C]) -> C:
+    """Declare one parameter per field of `cls` and return the config they give.
+    ConfigError when a value has the wrong type or the dataclass refuses it."""
+    types = _field_types(cls)
+    values = {}
+    for f in dataclasses.fields(cls):
+        ptype = types[f.name]
+        default = f.default
+        desc = ParameterDescriptor(name=f.name, type=int(ptype),
+                                   description=f.metadata.get("description", ""))
+        try:
+            if ptype == Parameter.Type.STRING_ARRAY:
+                # An empty list has no element type: declare the type, then set the default.
+                node.declare_parameter(f.name, ptype, desc)
+                try:
+                    value = node.get_parameter(f.name).value
+                except ParameterUninitializedException:
+                    value = list(default)
+                    node.set_parameters([Parameter(f.name, ptype, value)])
+            else:
+                value = node.declare_parameter(f.name, default, desc).value
+        except ParameterException as e:
+            raise ConfigError(f"parameter {f.name} ({ptype.name.lower()}, "
+                              f"{desc.description}): {e}") from None
+        values[f.name] = _to_field(value, ptype)
+    try:
+        return cls(**values)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+def config_from_params(node: Node, cls: type[C]) -> C:
+    types = _field_types(cls)
+    return cls(**{name: _to_field(node.get_parameter(name).value, t)
+                  for name, t in types.items()})
+
+
+class ConfigUpdater:
+    """An on-set-parameters callback: builds the config the new values would give; refuses
+    (successful=False, the dataclass's message as the reason) or accepts and calls
+    `apply(new_config)` once the values are set (from a post-set callback)."""
+
+    def __init__(self, node: Node, cls: type[C], get: Callable[[], C],
+                 apply: Callable[[C], None]) -> None:
+        self.node, self.cls, self.get, self.apply = node, cls, get, apply
+        self.types = _field_types(cls)
+        node.add_on_set_parameters_callback(self._on_set)
+        node.add_post_set_parameters_callback(self._post_set)
+        self._pending: C | None = None
+
+    def _on_set(self, params: list[Parameter]) -> SetParametersResult:
+        current = dataclasses.asdict(self.get())
+        changes = {}
+        for p in params:
+            if p.name not in self.types:
+                continue  # e.g. use_sim_time
+            if p.type_ != self.types[p.name]:
+                return SetParametersResult(successful=False, reason=(
+                    f"parameter {p.name} must be of type {self.types[p.name].name}, "
+                    f"got {p.type_.name}"))
+            changes[p.name] = _to_field(p.value, self.types[p.name])
+        if not changes:
+            return SetParametersResult(successful=True)
+        try:
+            new = self.cls(**{**current, **changes})
+        except ValueError as e:
+            self.node.get_logger().warning(f"refused parameter change: {e}")
+            return SetParametersResult(successful=False, reason=str(e))
+        self._pending = new
+        return SetParametersResult(successful=True)
+
+    def _post_set(self, params: list[Parameter]) -> None:
+        new, self._pending = self._pending, None
+        if new is not None:
+            self.apply(new)

@@ -1,0 +1,319 @@
+"""What the ROS nodes of craft_sim do, without ROS: the simulator's episode bookkeeping
+(``SimSession``) and the reference server's store (``ReferenceStore``).
+
+The nodes (``sim_node.py``, ``reference_server.py``) only turn messages into calls of these
+classes and their results back into messages (``convert.py``). This module imports no
+rclpy and no message package, so it is tested without ROS.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..demos import expert_demo, render_frames
+from ..env import CraftConfig, CraftEnv, check_action
+from ..expert import ExpertFailure, Unsolvable, solve
+from ..render import render_observation
+from ..rules import RULES
+from ..split import TEST, TRAIN, sample_split_tasks, split_of, stable_hash
+from ..tasks import parse_tasks, sample_tasks
+from ..waypoint import waypoint_index
+from ..world import sample_world
+
+SPLITS = ("", TRAIN, TEST)
+UINT32_MAX = 2**32 - 1
+
+
+class Rejected(Exception):
+    """An action the simulator does not take; `kind` is the diagnostics counter name."""
+
+    def __init__(self, kind: str, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+# --- the simulator -------------------------------------------------------------------------
+@dataclass(frozen=True)
+class EpisodeSettings:
+    max_steps: int = 0  # 0: the per-size limits of the rules
+    min_tasks: int = 2
+    max_tasks: int = 8
+    default_tasks: tuple[str, ...] = ()  # empty: sampled
+    default_split: str = ""  # "", "train" or "test"
+    test_fraction: float = 0.2
+    max_map_tries: int = 1000
+
+
+@dataclass
+class EpisodeStart:
+    episode_id: int
+    seed: int
+    tasks: tuple[str, ...]
+    split: str  # the split the task multiset belongs to
+    obs: np.ndarray
+    goal_image: np.ndarray  # U_N: the last frame of the expert solution in this map
+    expert_length: int  # N (privileged)
+    unsolvable_maps: int  # maps resampled because the list could not be done there
+    step_limit: int
+
+
+@dataclass
+class StepOutcome:
+    obs: np.ndarray
+    step: int
+    done: bool
+    success: bool
+    reason: str  # "success", "step_limit" or "" while running
+
+
+@dataclass
+class EpisodeEnd:
+    episode_id: int
+    success: bool
+    steps: int
+    tasks: tuple[str, ...]
+    reason: str
+
+
+class SimSession:
+    """One CraftEnv and the episode protocol around it: seeded resets with solvable maps
+    and a goal image, step checks (episode id, step, action range), episode ends."""
+
+    def __init__(self, settings: EpisodeSettings, first_seed: int = 0) -> None:
+        self.settings = settings
+        self.env = CraftEnv(self._env_config(settings))
+        self.next_seed = first_seed
+        self.episode_id = 0
+        self.active = False
+        self.current: EpisodeStart | None = None
+
+    @staticmethod
+    def _env_config(s: EpisodeSettings) -> CraftConfig:
+        return CraftConfig(min_tasks=s.min_tasks, max_tasks=s.max_tasks,
+                           max_steps=s.max_steps or None)
+
+    def configure(self, settings: EpisodeSettings) -> None:
+        """New settings, used from the next reset on."""
+        self.settings = settings
+        self.env.config = self._env_config(settings)
+
+    @property
+    def step_count(self) -> int:
+        return self.env.steps
+
+    # --- reset -----------------------------------------------------------------------------
+    def _tasks_for(self, rng: np.random.Generator, tasks: Sequence[str],
+                   split: str) -> tuple[str, ...]:
+        s = self.settings
+        if tasks:
+            canon = parse_tasks(tasks)
+            if split and split_of(canon, s.test_fraction) != split:
+                raise ValueError(f"tasks {list(canon)} belong to the "
+                                 f"{split_of(canon, s.test_fraction)!r} split, not {split!r}")
+            return canon
+        size = int(rng.integers(s.min_tasks, s.max_tasks + 1))
+        if split:
+            return sample_split_tasks(rng, size, split, s.test_fraction)
+        if s.default_tasks:
+            return s.default_tasks
+        return sample_tasks(rng, size)
+
+    def reset(self, tasks: Sequence[str] = (), seed: int = -1, split: str = "") -> EpisodeStart:
+        """Start the next episode. ValueError (nothing changes) for a bad request: an
+        unknown skill, a bad split, a seed < -1, no solvable map. The caller ends a running
+        episode first (``end("reset")``)."""
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
+        if seed < -1:
+            raise ValueError(f"seed must be >= 0, or -1 for the next seed; got {seed}")
+        split = split or self.settings.default_split
+        use_seed = self.next_seed if seed == -1 else int(seed)
+        rng = np.random.default_rng(use_seed)
+        canon = self._tasks_for(rng, tasks, split)
+        unsolvable = 0
+        for _ in range(self.settings.max_map_tries):
+            world = sample_world(rng, canon)
+            try:
+                plan = solve(world.copy(), canon)
+            except (Unsolvable, ExpertFailure):
+                unsolvable += 1
+                continue
+            break
+        else:
+            raise ValueError(f"no solvable map for {list(canon)} in "
+                             f"{self.settings.max_map_tries} tries (seed {use_seed})")
+        obs, _ = self.env.reset(seed=use_seed,
+                                options={"tasks": list(canon), "layout": world.to_layout()})
+        if seed == -1:
+            self.next_seed += 1
+        self.episode_id = self.episode_id + 1 if self.episode_id < UINT32_MAX else 1
+        self.active = True
+        self.current = EpisodeStart(
+            episode_id=self.episode_id, seed=use_seed, tasks=canon,
+            split=split_of(canon, self.settings.test_fraction), obs=obs,
+            goal_image=render_observation(plan.world), expert_length=len(plan.actions),
+            unsolvable_maps=unsolvable, step_limit=self.env.step_limit)
+        return self.current
+
+    # --- steps -----------------------------------------------------------------------------
+    def check(self, episode_id: int, step: int, action: Any) -> int:
+        """The action as an int, or Rejected (kind: invalid_action, no_episode,
+        wrong_episode, stale_step, future_step) saying why it is not taken."""
+        try:
+            a = check_action(action)
+        except ValueError as e:
+            raise Rejected("invalid_action", str(e)) from None
+        if not self.active:
+            raise Rejected("no_episode", f"no episode is running (episode {episode_id}, "
+                           f"step {step}); the last one was {self.episode_id}")
+        if episode_id != self.episode_id:
+            raise Rejected("wrong_episode", f"action for episode {episode_id}, but episode "
+                           f"{self.episode_id} is running")
+        if step < self.env.steps:
+            raise Rejected("stale_step", f"stale action for step {step} of episode "
+                           f"{episode_id}; the episode is at step {self.env.steps}")
+        if step > self.env.steps:
+            raise Rejected("future_step", f"action for step {step} of episode {episode_id}, "
+                           f"which is only at step {self.env.steps}")
+        return a
+
+    def step(self, action: int) -> StepOutcome:
+        if not self.active:
+            raise RuntimeError("SimSession.step() without a running episode")
+        obs, _, terminated, truncated, info = self.env.step(action)
+        done = bool(terminated or truncated)
+        reason = "success" if terminated else "step_limit" if truncated else ""
+        if done:
+            self.active = False
+        return StepOutcome(obs, int(info["step"]), done, bool(info["success"]), reason)
+
+    def result(self, reason: str) -> EpisodeEnd:
+        """The result of the current (or just finished) episode, as it stands."""
+        return EpisodeEnd(self.episode_id, bool(self.env.success), int(self.env.steps),
+                          tuple(self.env.tasks), reason)
+
+    def end(self, reason: str) -> EpisodeEnd:
+        """End the current episode; its result."""
+        self.active = False
+        return self.result(reason)
+
+    def state(self) -> dict[str, Any]:
+        """PRIVILEGED: the full state (for an expert policy and recording)."""
+        return {"episode_id": self.episode_id, "step": int(self.env.steps),
+                "tasks": list(self.env.tasks),
+                "events": dict(zip(RULES.events, self.env.world.events)),
+                "layout": self.env.layout()}
+
+
+# --- the reference server ------------------------------------------------------------------
+REFERENCE_SALT = 0x5EF0  # reference maps are drawn apart from episode maps of the same seed
+
+
+@dataclass
+class Reference:
+    reference_id: int
+    seed: int
+    tasks: tuple[str, ...]
+    frames: np.ndarray  # (T+1, 33, 30, 3) uint8: R_0..R_T
+    actions: np.ndarray  # (T,) uint8
+    # What a server derives from it once (e.g. its messages); dropped with it.
+    extras: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def T(self) -> int:
+        return len(self.frames) - 1
+
+
+def reference_rng(tasks: Sequence[str], seed: int) -> np.random.Generator:
+    return np.random.default_rng([int(seed), stable_hash(tasks) & 0xFFFFFFFF, REFERENCE_SALT])
+
+
+def make_reference(tasks: Sequence[str], seed: int, reference_id: int) -> Reference:
+    """An expert demo of `tasks` on a map drawn from (tasks, seed), unsolvable maps
+    resampled."""
+    canon = parse_tasks(tasks)
+    demo, _ = expert_demo(reference_rng(canon, seed), canon)
+    frames = render_frames(demo.codes, demo.agent, demo.holding, demo.hunger)
+    return Reference(reference_id, int(seed), canon, frames, demo.actions.copy())
+
+
+class ReferenceStore:
+    """References by (tasks, seed) and by id, least recently used dropped past `capacity`.
+    Ids start at a per-process random base, so that an id from before a restart is
+    unknown (not someone else's reference) afterwards."""
+
+    def __init__(self, capacity: int = 64, seed: int = 0, first_id: int | None = None) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        self.capacity = capacity
+        self._seeds = np.random.default_rng(seed)
+        if first_id is None:
+            first_id = (time.time_ns() ^ (os.getpid() << 16)) % (2**31) + 1
+        self._next_id = first_id
+        self._by_key: OrderedDict[tuple[tuple[str, ...], int], Reference] = OrderedDict()
+        self._by_id: dict[int, tuple[tuple[str, ...], int]] = {}
+        self.created = 0
+        self.hits = 0
+        self.evicted = 0
+
+    def __len__(self) -> int:
+        return len(self._by_key)
+
+    def _new_id(self) -> int:
+        rid = self._next_id
+        self._next_id = rid + 1 if rid < UINT32_MAX else 1
+        return rid
+
+    def get(self, tasks: Sequence[str], seed: int = -1) -> tuple[Reference, bool]:
+        """(reference, whether it was cached). seed -1: the next seed of the store's own
+        sequence. ValueError for an unknown skill, an empty list or a seed < -1."""
+        canon = parse_tasks(tasks)
+        if not canon:
+            raise ValueError("tasks must name at least one skill")
+        if seed < -1:
+            raise ValueError(f"seed must be >= 0, or -1 for the next seed; got {seed}")
+        if seed == -1:
+            seed = int(self._seeds.integers(0, 2**31))
+        key = (canon, int(seed))
+        ref = self._by_key.get(key)
+        if ref is not None:
+            self._by_key.move_to_end(key)
+            self.hits += 1
+            return ref, True
+        ref = make_reference(canon, seed, self._new_id())
+        self._by_key[key] = ref
+        self._by_id[ref.reference_id] = key
+        self.created += 1
+        while len(self._by_key) > self.capacity:
+            _, old = self._by_key.popitem(last=False)
+            del self._by_id[old.reference_id]
+            self.evicted += 1
+        return ref, False
+
+    def __contains__(self, reference_id: int) -> bool:
+        return reference_id in self._by_id
+
+    def lookup(self, reference_id: int) -> Reference:
+        key = self._by_id.get(reference_id)
+        if key is None:
+            raise KeyError(f"unknown reference_id {reference_id} (never served by this server, "
+                           f"or dropped from its cache of {self.capacity}); call get_reference "
+                           "again")
+        self._by_key.move_to_end(key)
+        return self._by_key[key]
+
+    def waypoint(self, reference_id: int, t: int, n_estimate: int,
+                 k: int) -> tuple[int, Reference]:
+        """(I, reference): I = waypoint_index(t, n_estimate, T, k). KeyError for an unknown
+        id, ValueError for n_estimate < 1."""
+        ref = self.lookup(reference_id)
+        if n_estimate < 1:
+            raise ValueError(f"n_estimate must be >= 1, got {n_estimate}")
+        return int(waypoint_index(t, n_estimate, ref.T, k)), ref

@@ -1,0 +1,222 @@
+"""``ros2 run craft_sim sim_node``: the Craft World simulator as a ROS 2 node.
+
+Owns one CraftEnv (through ``session.SimSession``). Publishes, per step, ``observation``
+(case_msgs/Observation), ``observation_image`` (sensor_msgs/Image), ``state_layout``
+(PRIVILEGED state JSON, for an expert policy and recording) and, with
+``publish_human_view``, ``human_view``; per episode the latched ``episode_goal`` and
+``episode_result``; its counters on ``~/counters``. Takes ``action`` (case_msgs/Action)
+and serves ``reset_episode`` (case_msgs/ResetEpisode). See docs/ros.md.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+
+import rclpy
+from case_msgs.msg import Action, EpisodeGoal, EpisodeResult, Observation
+from case_msgs.srv import ResetEpisode
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+
+from ..split import TEST, TRAIN
+from ..tasks import parse_tasks
+from . import convert
+from .diagnostics import CounterBoard
+from .interface import EVENTS, qos_of
+from .params import ConfigError, ConfigUpdater, declare_config, param
+from .session import EpisodeSettings, Rejected, SimSession
+
+REJECTIONS = ("invalid_action", "no_episode", "wrong_episode", "stale_step", "future_step")
+
+
+@dataclass(frozen=True)
+class SimNodeConfig:
+    seed: int = param(0, "seed of the first episode reset with seed -1; each such reset "
+                         "uses the next one")
+    max_steps: int = param(0, "step limit of every episode; 0: the per-size limits of the "
+                              "rules (90 for 1-2 skills, 160 for 4, 280 for 8, 550 for 16)")
+    publish_human_view: bool = param(False, "also publish a large picture on human_view")
+    default_tasks: tuple[str, ...] = param((), "task list of a reset that names none and no "
+                                               "split; empty: sampled")
+    default_split: str = param("", "split of a reset that names none: '', 'train' or 'test'")
+    min_tasks: int = param(2, "fewest skills of a sampled task list")
+    max_tasks: int = param(8, "most skills of a sampled task list")
+    test_fraction: float = param(0.2, "fraction of the multisets of each size held out as "
+                                      "the test split (craft_sim.split)")
+    auto_reset: bool = param(False, "start an episode at startup and a new one after each "
+                                    "episode ends")
+    max_map_tries: int = param(1000, "unsolvable maps resampled before a reset is refused")
+    frame_id: str = param("craft_world", "frame_id of the headers")
+
+    def __post_init__(self) -> None:
+        if self.seed < 0:
+            raise ValueError(f"parameter seed must be >= 0, got {self.seed}")
+        if self.max_steps < 0:
+            raise ValueError(f"parameter max_steps must be >= 0 (0 = the per-size limits of "
+                             f"the rules), got {self.max_steps}")
+        if not 1 <= self.min_tasks <= self.max_tasks <= 16:
+            raise ValueError(f"parameters min_tasks, max_tasks need 1 <= min_tasks <= "
+                             f"max_tasks <= 16, got {self.min_tasks}, {self.max_tasks}")
+        if not 0.0 <= self.test_fraction < 1.0:
+            raise ValueError(f"parameter test_fraction must be in [0, 1), got "
+                             f"{self.test_fraction}")
+        if self.default_split not in ("", TRAIN, TEST):
+            raise ValueError(f"parameter default_split must be '', {TRAIN!r} or {TEST!r}, "
+                             f"got {self.default_split!r}")
+        if self.max_map_tries < 1:
+            raise ValueError(f"parameter max_map_tries must be >= 1, got {self.max_map_tries}")
+        parse_tasks(self.default_tasks, "parameter default_tasks")
+
+    def episode_settings(self) -> EpisodeSettings:
+        return EpisodeSettings(
+            max_steps=self.max_steps, min_tasks=self.min_tasks, max_tasks=self.max_tasks,
+            default_tasks=parse_tasks(self.default_tasks), default_split=self.default_split,
+            test_fraction=self.test_fraction, max_map_tries=self.max_map_tries)
+
+
+class SimNode(Node):
+    def __init__(self, **kwargs) -> None:
+        super().__init__("sim_node", **kwargs)
+        self.config = declare_config(self, SimNodeConfig)
+        self.session = SimSession(self.config.episode_settings(), self.config.seed)
+        self.counters = CounterBoard(self, ("actions", "episodes_started", "episodes_finished",
+                                            "episodes_succeeded", "resets_refused",
+                                            "unsolvable_maps") + REJECTIONS)
+        self.pub_obs = self.create_publisher(Observation, "observation", qos_of("observation"))
+        self.pub_image = self.create_publisher(Image, "observation_image",
+                                               qos_of("observation_image"))
+        self.pub_state = self.create_publisher(String, "state_layout", qos_of("state_layout"))
+        self.pub_goal = self.create_publisher(EpisodeGoal, "episode_goal",
+                                              qos_of("episode_goal"))
+        self.pub_result = self.create_publisher(EpisodeResult, "episode_result",
+                                                qos_of("episode_result"))
+        self.pub_human = None
+        self.create_subscription(Action, "action", self._on_action, EVENTS)
+        self.create_service(ResetEpisode, "reset_episode", self._on_reset)
+        ConfigUpdater(self, SimNodeConfig, lambda: self.config, self._apply_config)
+        self._apply_config(self.config)
+        self._auto_timer = None
+        if self.config.auto_reset:
+            self._schedule_auto_reset()
+        self.get_logger().info(
+            f"ready: seed {self.config.seed}, step limit "
+            f"{self.config.max_steps or 'per size'}, waiting for reset_episode"
+            + (" (auto_reset)" if self.config.auto_reset else ""))
+
+    # --- parameters ----------------------------------------------------------------------
+    def _apply_config(self, config: SimNodeConfig) -> None:
+        self.config = config
+        self.session.configure(config.episode_settings())
+        if config.publish_human_view and self.pub_human is None:
+            self.pub_human = self.create_publisher(Image, "human_view", qos_of("human_view"))
+
+    # --- episodes ------------------------------------------------------------------------
+    def _stamp(self):
+        return self.get_clock().now().to_msg()
+
+    def _on_reset(self, request: ResetEpisode.Request,
+                  response: ResetEpisode.Response) -> ResetEpisode.Response:
+        try:
+            tasks = convert.tasks_from_msg(request.tasks, "ResetEpisode.tasks")
+            ok, message, episode_id = self._reset(tasks, int(request.seed), request.split)
+        except ValueError as e:
+            ok, message, episode_id = False, str(e), self.session.episode_id
+            self.counters.warn("resets_refused", message)
+        response.accepted, response.message, response.episode_id = ok, message, episode_id
+        return response
+
+    def _reset(self, tasks: tuple[str, ...], seed: int, split: str) -> tuple[bool, str, int]:
+        # A refused reset changes nothing (SimSession.reset raises before it changes
+        # anything): the running episode goes on. Else that episode ends as "reset".
+        previous = self.session.result("reset") if self.session.active else None
+        start = self.session.reset(tasks, seed, split)
+        if previous is not None:
+            self._publish_result(previous)
+        if start.unsolvable_maps:
+            self.counters.inc("unsolvable_maps", start.unsolvable_maps)
+        self.counters.inc("episodes_started")
+        stamp, fid = self._stamp(), self.config.frame_id
+        self.pub_goal.publish(convert.goal_msg(start.episode_id, start.tasks, start.goal_image,
+                                               start.expert_length, stamp, fid))
+        self._publish_step(start.obs, 0, False)
+        message = (f"episode {start.episode_id}: tasks {list(start.tasks)} ({start.split}), "
+                   f"seed {start.seed}, expert length {start.expert_length}, step limit "
+                   f"{start.step_limit}")
+        self.get_logger().info(message)
+        return True, message, start.episode_id
+
+    def _publish_step(self, obs, step: int, done: bool) -> None:
+        s, stamp, fid = self.session, self._stamp(), self.config.frame_id
+        st = s.state()
+        self.pub_state.publish(convert.state_msg(st["episode_id"], st["step"], st["tasks"],
+                                                 st["events"], st["layout"]))
+        msg = convert.observation_msg(s.episode_id, step, obs, done, stamp, fid)
+        self.pub_image.publish(msg.image)
+        self.pub_obs.publish(msg)
+        if self.config.publish_human_view and self.pub_human is not None:
+            from ..human_view import draw_world  # OpenCV only when asked for
+
+            env = s.env
+            self.pub_human.publish(convert.numpy_to_image(
+                draw_world(env.world, env.tasks, env.steps, env.success), stamp, fid))
+
+    def _publish_result(self, end) -> None:
+        self.counters.inc("episodes_finished")
+        if end.success:
+            self.counters.inc("episodes_succeeded")
+        self.pub_result.publish(convert.result_msg(end.episode_id, end.success, end.steps,
+                                                   end.tasks, end.reason, self._stamp(),
+                                                   self.config.frame_id))
+        self.get_logger().info(f"episode {end.episode_id} ended: {end.reason}, "
+                               f"{end.steps} steps, tasks {list(end.tasks)}")
+        self.counters.flush()
+
+    def _on_action(self, msg: Action) -> None:
+        try:
+            action = self.session.check(int(msg.episode_id), int(msg.step), int(msg.action))
+        except Rejected as r:
+            self.counters.warn(r.kind, f"rejected action {int(msg.action)}: {r}")
+            return
+        out = self.session.step(action)
+        self.counters.inc("actions")
+        self._publish_step(out.obs, out.step, out.done)
+        if out.done:
+            self._publish_result(self.session.end(out.reason))
+            if self.config.auto_reset:
+                self._schedule_auto_reset()
+
+    def _schedule_auto_reset(self) -> None:
+        if self._auto_timer is not None:
+            self.destroy_timer(self._auto_timer)
+
+        def fire() -> None:
+            self.destroy_timer(self._auto_timer)
+            self._auto_timer = None
+            if not self.session.active:
+                try:
+                    self._reset((), -1, "")
+                except ValueError as e:
+                    self.counters.warn("resets_refused", str(e))
+
+        self._auto_timer = self.create_timer(0.05, fire)
+
+
+def main(args: list[str] | None = None) -> int:
+    try:
+        with rclpy.init(args=args):
+            try:
+                node = SimNode()
+            except ConfigError as e:
+                print(f"sim_node: refused: {e}", file=sys.stderr)
+                return 2
+            rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
