@@ -1,0 +1,388 @@
+"""One-shot evaluation (case_agent.evaluate, case_agent.policy) and the single-episode Agent
+(case_agent.agent): the episodes, the harness checked by replaying the expert, model runs
+in every progress mode, Agent == BatchPolicy, and scripts/evaluate.py."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from case_agent.agent import Agent
+from case_agent.checkpoint import save_checkpoint
+from case_agent.evaluate import (EvalConfig, Episode, expert_replay_actor, format_table,
+                                 make_episodes, policy_actor, run_episodes, summarize)
+from case_agent.model import CaseModel, ModelConfig
+from case_agent.policy import PROGRESS_MODES, BatchPolicy
+from craft_sim import CraftConfig, CraftEnv
+from craft_sim.rules import RULES
+from craft_sim.split import TEST, TRAIN, split_of
+from craft_sim.waypoint import waypoint_index
+
+ROOT = Path(__file__).resolve().parents[1]
+SIZES = (2, 3, 4, 5, 6, 7, 8)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread() -> Iterator[None]:
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def episodes() -> list[Episode]:
+    return make_episodes(EvalConfig(episodes=14, sizes=SIZES, seed=123))
+
+
+def lively_model(variant: str = "case_ci_l", seed: int = 1) -> CaseModel:
+    """A tiny untrained model whose greedy actions depend on its inputs (a plain random
+    init is dominated by its biases and picks one action everywhere)."""
+    torch.manual_seed(seed)
+    model = CaseModel(ModelConfig(variant=variant, embed_dim=16, hidden=16))
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.endswith("bias"):
+                p.zero_()
+            else:
+                p.mul_(2.0)
+    return model.eval()
+
+
+def initial_obs(e: Episode) -> np.ndarray:
+    env = CraftEnv(CraftConfig())
+    obs, _ = env.reset(options={"tasks": list(e.tasks), "layout": e.layout})
+    return obs
+
+
+def replay(e: Episode) -> list[np.ndarray]:
+    """The observations of the episode's own expert solution, replayed in CraftEnv."""
+    env = CraftEnv(CraftConfig(max_steps=100_000))
+    obs, info = env.reset(options={"tasks": list(e.tasks), "layout": e.layout})
+    assert not info["success"]
+    out = [obs]
+    for i, a in enumerate(e.expert_actions.tolist()):
+        obs, _, terminated, truncated, _ = env.step(a)
+        out.append(obs)
+        assert terminated == (i == e.expert_length - 1) and not truncated
+    return out
+
+
+def recording(make_actor, log: dict[int, list[int]]):
+    """Wraps make_actor to record the actions of each episode (by its batch row)."""
+    def make(eps: Sequence[Episode], first_obs: np.ndarray):
+        act = make_actor(eps, first_obs)
+
+        def recorded(obs: np.ndarray, t: int, rows: np.ndarray) -> np.ndarray:
+            actions = act(obs, t, rows)
+            for r, a in zip(rows.tolist(), actions.tolist()):
+                log.setdefault(r, []).append(int(a))
+            return actions
+        return recorded
+    return make
+
+
+# --- the episodes ----------------------------------------------------------------------
+def same_episode(a: Episode, b: Episode) -> bool:
+    return (a.tasks == b.tasks and a.layout == b.layout and np.array_equal(a.goal, b.goal)
+            and np.array_equal(a.expert_actions, b.expert_actions)
+            and np.array_equal(a.reference, b.reference)
+            and np.array_equal(a.reference_actions, b.reference_actions))
+
+
+def test_make_episodes_is_deterministic(episodes: list[Episode]) -> None:
+    again = make_episodes(EvalConfig(episodes=14, sizes=SIZES, seed=123))
+    assert len(again) == 14 and all(same_episode(a, b) for a, b in zip(episodes, again))
+    # Episode i does not depend on how many episodes are made, nor on the batch size.
+    fewer = make_episodes(EvalConfig(episodes=3, sizes=SIZES, seed=123, batch=2))
+    assert all(same_episode(a, b) for a, b in zip(episodes, fewer))
+    other = make_episodes(EvalConfig(episodes=14, sizes=SIZES, seed=124))
+    assert not any(same_episode(a, b) for a, b in zip(episodes, other))
+
+
+def test_episodes_use_unseen_tasks_and_another_map(episodes: list[Episode]) -> None:
+    assert [len(e.tasks) for e in episodes] == list(SIZES) * 2
+    for e in episodes:
+        assert split_of(e.tasks) == TEST, e.tasks
+        assert e.reference.shape == (len(e.reference_actions) + 1, 33, 30, 3)
+        assert e.reference.dtype == np.uint8 and e.goal.shape == (33, 30, 3)
+        assert e.expert_length == len(e.expert_actions) >= 1
+        # The reference is a demo of the same tasks on another map.
+        assert not np.array_equal(e.reference[0], initial_obs(e))
+    train_eps = make_episodes(EvalConfig(episodes=7, sizes=SIZES, split=TRAIN, seed=5))
+    assert all(split_of(e.tasks) == TRAIN for e in train_eps)
+
+
+def test_goal_is_the_last_frame_of_the_own_expert_solution(episodes: list[Episode]) -> None:
+    for e in episodes:
+        frames = replay(e)
+        assert np.array_equal(frames[-1], e.goal)
+        assert not np.array_equal(frames[0], e.goal)
+        assert e.expert_length <= RULES.step_limit(len(e.tasks))
+
+
+def test_config_checks() -> None:
+    for bad in ({"progress": "nope"}, {"episodes": 0}, {"batch": 0}):
+        with pytest.raises(ValueError):
+            EvalConfig(**bad)
+    with pytest.raises(ValueError, match="progress"):
+        BatchPolicy(lively_model(), k=4, progress="nope")
+    with pytest.raises(ValueError, match="k must be"):
+        BatchPolicy(lively_model(), k=-1)
+    with pytest.raises(ValueError, match="plan_source"):
+        BatchPolicy(lively_model("cpv_full"), k=4, plan_source="nope")
+
+
+# --- the harness -----------------------------------------------------------------------
+def test_expert_replay_succeeds_everywhere(episodes: list[Episode]) -> None:
+    config = EvalConfig(episodes=14, sizes=SIZES, seed=123, progress="reference")
+    result = run_episodes(episodes, expert_replay_actor, batch=5)  # several batches
+    assert result["success"].all()
+    assert np.array_equal(result["steps"], [e.expert_length for e in episodes])
+    assert np.array_equal(result["size"], [len(e.tasks) for e in episodes])
+    summary = summarize(result, config, {"actor": "expert replay"})
+    assert summary["success"] == 1.0 and summary["episodes"] == 14
+    assert summary["privileged"] is False and summary["actor"] == "expert replay"
+    assert sorted(summary["per_size"], key=int) == [str(s) for s in SIZES]
+    for s, row in summary["per_size"].items():
+        lengths = [e.expert_length for e in episodes if len(e.tasks) == int(s)]
+        assert row == {"episodes": 2, "success": 1.0,
+                       "mean_success_length": pytest.approx(float(np.mean(lengths)))}
+    table = format_table(summary)
+    assert "| all | 14 | 1.000 |" in table and "PRIVILEGED" not in table
+
+
+def test_run_episodes_stops_at_the_step_limit(episodes: list[Episode]) -> None:
+    """An actor that does nothing useful fails every episode, at the size's step limit."""
+    result = run_episodes(episodes[:7], lambda eps, obs: lambda o, t, rows: np.zeros(
+        len(rows), dtype=np.int64))
+    assert not result["success"].any()
+    assert result["steps"].tolist() == [RULES.step_limit(s) for s in SIZES]
+    summary = summarize(result, EvalConfig(episodes=7))
+    assert summary["success"] == 0.0 and summary["mean_success_length"] is None
+    assert all(row["mean_success_length"] is None for row in summary["per_size"].values())
+    assert "| all | 7 | 0.000 | - |" in format_table(summary)
+
+
+# --- models ----------------------------------------------------------------------------
+@pytest.mark.parametrize("variant,progress", [(v, p) for p in PROGRESS_MODES
+                                              for v in ("case", "case_ci_l")]
+                         + [("cpv_full", "latent"), ("cpv_goal", "latent")])
+def test_model_evaluation_end_to_end(episodes: list[Episode], variant: str,
+                                     progress: str) -> None:
+    config = EvalConfig(episodes=7, sizes=SIZES, seed=123, progress=progress, greedy=False)
+    policy = BatchPolicy(lively_model(variant), k=4, progress=progress, greedy=False, seed=0)
+    result = run_episodes(episodes[:7], policy_actor(policy), batch=4)
+    assert result["success"].dtype == bool and len(result["success"]) == 7
+    assert (result["steps"] >= 1).all()
+    assert (result["steps"] <= [RULES.step_limit(s) for s in SIZES]).all()
+    summary = summarize(result, config)
+    assert summary["privileged"] == (progress == "oracle")
+    assert sorted(summary["per_size"], key=int) == [str(s) for s in SIZES]
+    assert all(row["episodes"] == 1 for row in summary["per_size"].values())
+    assert ("PRIVILEGED" in format_table(summary)) == (progress == "oracle")
+    json.dumps(summary)  # serializable as is
+
+
+def test_oracle_needs_the_expert_lengths(episodes: list[Episode]) -> None:
+    e = episodes[0]
+    policy = BatchPolicy(lively_model(), k=4, progress="oracle")
+    with pytest.raises(ValueError, match="expert lengths"):
+        policy.begin(initial_obs(e)[None], e.goal[None], [e.reference])
+    agent = Agent(lively_model(), k=4, progress="oracle")
+    with pytest.raises(ValueError, match="expert lengths"):
+        agent.begin_episode(initial_obs(e), e.goal, e.reference)
+    with pytest.raises(ValueError, match="one entry per episode"):
+        BatchPolicy(lively_model(), k=4).begin(initial_obs(e)[None], e.goal[None],
+                                                 [e.reference, e.reference])
+    with pytest.raises(ValueError, match="at least 2 frames"):
+        BatchPolicy(lively_model(), k=4).begin(initial_obs(e)[None], e.goal[None],
+                                                 [e.reference[:1]])
+
+
+# --- Agent == BatchPolicy --------------------------------------------------------------
+def make_agents(model: CaseModel, eps: Sequence[Episode], progress: str, k: int = 4
+                ) -> list[Agent]:
+    agents = []
+    for e in eps:
+        agent = Agent(model, k=k, progress=progress, greedy=True)
+        agent.begin_episode(initial_obs(e), e.goal, e.reference, e.expert_length)
+        agents.append(agent)
+    return agents
+
+
+@pytest.mark.parametrize("variant", ("case_ci_l", "case", "cpv_full"))
+@pytest.mark.parametrize("progress", PROGRESS_MODES)
+def test_agent_equals_batch_policy_on_expert_states(episodes: list[Episode], variant: str,
+                                                    progress: str) -> None:
+    """Along the expert's own trajectories (varied states), each step: Agent.act ==
+    BatchPolicy over all episodes (row by row) == BatchPolicy with a batch of one; the
+    logits agree too, and act_with_waypoint(R_I, R_T) == act."""
+    model = lively_model(variant)
+    eps = episodes[:5]
+    agents = make_agents(model, eps, progress)
+    batch = BatchPolicy(model, k=4, progress=progress, greedy=True)
+    singles = [BatchPolicy(model, k=4, progress=progress, greedy=True) for _ in eps]
+    seen_actions: set[int] = set()
+    checked = [0]
+
+    def make(eps_: Sequence[Episode], first_obs: np.ndarray):
+        batch.begin(first_obs, np.stack([e.goal for e in eps_]), [e.reference for e in eps_],
+                    np.array([e.expert_length for e in eps_]))
+        for i, e in enumerate(eps_):
+            singles[i].begin(first_obs[i:i + 1], e.goal[None], [e.reference],
+                             np.array([e.expert_length]))
+        replay_act = expert_replay_actor(eps_, first_obs)
+
+        def act(obs: np.ndarray, t: int, rows: np.ndarray) -> np.ndarray:
+            together = batch.act(obs, t, rows)
+            logits, idx = batch.logits(obs, t, rows)
+            for j, r in enumerate(rows.tolist()):
+                one = singles[r].act(obs[j:j + 1], t)
+                one_logits, one_idx = singles[r].logits(obs[j:j + 1], t)
+                a = agents[r].act(obs[j], t)
+                assert a == one[0] == together[j], (r, t)
+                torch.testing.assert_close(one_logits[0], logits[j], rtol=1e-5, atol=1e-5)
+                if model.config.is_cpv:
+                    assert idx is None and one_idx is None
+                    assert agents[r].act_with_waypoint(obs[j], eps_[r].reference[0],
+                                                       eps_[r].reference[-1]) == a
+                else:
+                    i = agents[r].waypoint_index(t, obs[j])
+                    assert i == one_idx[0] == idx[j]
+                    if progress != "latent":
+                        assert i == waypoint_index(t, singles[r].N[0], len(eps_[r].reference)
+                                                   - 1, 4)
+                    ref = eps_[r].reference
+                    assert agents[r].act_with_waypoint(obs[j], ref[i], ref[-1]) == a
+                seen_actions.add(a)
+                checked[0] += 1
+            return replay_act(obs, t, rows)
+        return act
+
+    result = run_episodes(eps, make)
+    assert result["success"].all()
+    assert checked[0] == sum(e.expert_length for e in eps)
+    assert len(seen_actions) >= 2  # the model's choice does depend on the state
+
+
+@pytest.mark.parametrize("progress", PROGRESS_MODES)
+def test_agent_episodes_equal_batched_evaluation(episodes: list[Episode],
+                                                 progress: str) -> None:
+    """Closed loop: an Agent acting alone in CraftEnv takes the same actions as the batched
+    evaluation of several episodes, and as a batch of one."""
+    model = lively_model()
+    eps = [e for e in episodes if len(e.tasks) <= 4]
+    batched: dict[int, list[int]] = {}
+    result = run_episodes(eps, recording(policy_actor(BatchPolicy(
+        model, k=4, progress=progress, greedy=True)), batched))
+    for r, e in enumerate(eps):
+        agent = make_agents(model, [e], progress)[0]
+        env = CraftEnv(CraftConfig())
+        obs, _ = env.reset(options={"tasks": list(e.tasks), "layout": e.layout})
+        own, t, done = [], 0, False
+        while not done:
+            a = agent.act(obs, t)
+            own.append(a)
+            obs, _, terminated, truncated, _ = env.step(a)
+            t += 1
+            done = terminated or truncated
+        assert own == batched[r], (r, e.tasks)
+        assert env.success == bool(result["success"][r]) and t == result["steps"][r]
+    assert len({a for actions in batched.values() for a in actions}) >= 2
+    single: dict[int, list[int]] = {}
+    run_episodes(eps[:2], recording(policy_actor(BatchPolicy(
+        model, k=4, progress=progress, greedy=True)), single), batch=1)
+    # batch=1 restarts the row numbers in every batch: episode 1 is row 0 again.
+    assert single[0] == batched[0] + batched[1]
+    # Sampling (not greedy): the same seed draws the same actions for one episode.
+    e = eps[0]
+    sampled: dict[int, list[int]] = {}
+    run_episodes([e], recording(policy_actor(BatchPolicy(
+        model, k=4, progress=progress, greedy=False, seed=7)), sampled))
+    agent = Agent(model, k=4, progress=progress, greedy=False, seed=7)
+    agent.begin_episode(initial_obs(e), e.goal, e.reference, e.expert_length)
+    env = CraftEnv(CraftConfig())
+    obs, _ = env.reset(options={"tasks": list(e.tasks), "layout": e.layout})
+    for t, want in enumerate(sampled[0]):
+        a = agent.act(obs, t)
+        assert a == want, t
+        obs, *_ = env.step(a)
+    assert len(set(sampled[0])) >= 2
+
+
+def test_agent_basics(tmp_path: Path, episodes: list[Episode]) -> None:
+    model = lively_model()
+    agent = Agent(model, k=3, progress="reference")
+    assert agent.k == 3 and agent.progress == "reference"
+    e = episodes[0]
+    with pytest.raises(RuntimeError, match="begin_episode"):
+        agent.act(initial_obs(e), 0)
+    agent.begin_episode(initial_obs(e), e.goal, e.reference)
+    assert agent.n_estimate(0) == agent.reference_length == len(e.reference) - 1
+    assert agent.waypoint_index(0, initial_obs(e)) == min(3, len(e.reference) - 1)
+    oracle = make_agents(model, [e], "oracle")[0]
+    assert oracle.n_estimate(0) == e.expert_length
+    # From a checkpoint: k defaults to the training run's; a bad path names the file.
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, model, train_config={"k": 2})
+    assert Agent.from_checkpoint(path).k == 2
+    assert Agent.from_checkpoint(path, k=5, progress="latent").k == 5
+    with pytest.raises(ValueError, match="nope.pt"):
+        Agent.from_checkpoint(tmp_path / "nope.pt")
+    cpv = Agent(lively_model("cpv_full"))
+    cpv.begin_episode(initial_obs(e), e.goal, e.reference)
+    with pytest.raises(ValueError, match="CPV"):
+        cpv.waypoint_index(0, initial_obs(e))
+
+
+# --- scripts/evaluate.py ---------------------------------------------------------------
+def run_script(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / "evaluate.py"), *args,
+                           "--threads", "1"], capture_output=True, text=True, timeout=180)
+
+
+def test_evaluate_script_expert_replay(tmp_path: Path) -> None:
+    out = tmp_path / "deep" / "eval.json"
+    proc = run_script("--expert-replay", "--episodes", "14", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(out.read_text())
+    assert summary["success"] == 1.0 and summary["episodes"] == 14
+    assert summary["actor"] == "expert replay"
+    assert sorted(summary["per_size"], key=int) == [str(s) for s in SIZES]
+    assert "| all | 14 | 1.000 |" in proc.stdout
+
+
+def test_evaluate_script_with_a_checkpoint(tmp_path: Path) -> None:
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, lively_model("case"), train_config={"k": 3})
+    out = tmp_path / "eval.json"
+    proc = run_script("--checkpoint", str(path), "--episodes", "4", "--sizes", "2", "3",
+                      "--progress", "oracle", "--greedy", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(out.read_text())
+    assert summary["privileged"] is True and summary["variant"] == "case"
+    assert summary["k"] == 3 and summary["episodes"] == 4
+    assert sorted(summary["per_size"]) == ["2", "3"]
+    assert "PRIVILEGED" in proc.stdout
+
+
+def test_evaluate_script_errors(tmp_path: Path) -> None:
+    missing = tmp_path / "missing.pt"
+    proc = run_script("--checkpoint", str(missing), "--episodes", "2")
+    assert proc.returncode == 2 and str(missing) in proc.stderr, proc.stderr
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    proc = run_script("--checkpoint", str(bad), "--episodes", "2")
+    assert proc.returncode == 2 and str(bad) in proc.stderr, proc.stderr
+    for args in ((), ("--expert-replay", "--checkpoint", str(bad)),
+                 ("--expert-replay", "--episodes", "0")):
+        proc = run_script(*args)
+        assert proc.returncode == 2 and "error" in proc.stderr, (args, proc.stderr)

@@ -1,0 +1,232 @@
+"""The CASE model and its baselines (case_agent.model): shapes, the waypoint embedding W and
+CPV's to-do arithmetic, the assistive losses L_H / L_P, which loss parts each variant has,
+and that every variant can fit one batch. Pure PyTorch on random frames, no dataset."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+import torch
+
+from case_agent.model import (FRAMES, VARIANTS, CaseModel, ModelConfig, cpv_todo, to_input,
+                              waypoint_embedding)
+from craft_sim import N_ACTIONS, OBS_SHAPE
+
+EMBED, HIDDEN, B = 16, 32, 6
+WITH_F = ("case_ci", "case_ci_l", "cpv_full", "cpv_goal")
+ASSISTIVE = ("case_ci_l", "cpv_full", "cpv_goal")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread() -> Iterator[None]:
+    """Small convolutions on busy cores are much faster (and reproducible) on one thread."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def make_model(variant: str, seed: int = 0, **kwargs: float) -> CaseModel:
+    torch.manual_seed(seed)
+    return CaseModel(ModelConfig(variant=variant, embed_dim=EMBED, hidden=HIDDEN, **kwargs))
+
+
+def random_frames(n: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (n, *OBS_SHAPE), generator=g, dtype=torch.uint8)
+
+
+def random_batch(b: int = B, seed: int = 0) -> dict[str, torch.Tensor]:
+    batch = {name: random_frames(b, seed * 100 + i) for i, name in enumerate(FRAMES)}
+    batch["action"] = torch.randint(0, N_ACTIONS, (b,),
+                                    generator=torch.Generator().manual_seed(seed))
+    return batch
+
+
+# --- configuration ---------------------------------------------------------------------
+def test_bad_config_raises() -> None:
+    with pytest.raises(ValueError, match="variant"):
+        ModelConfig(variant="nope")
+    with pytest.raises(ValueError, match="variant"):
+        CaseModel(ModelConfig(variant="CASE"))
+    for bad in ({"embed_dim": 0}, {"hidden": 0}):
+        with pytest.raises(ValueError, match=">= 1"):
+            ModelConfig(variant="case", **bad)
+
+
+def test_variant_properties() -> None:
+    assert set(VARIANTS) == {"case", "case_ci", "case_ci_l", "cpv_full", "cpv_goal"}
+    for v in VARIANTS:
+        c = ModelConfig(variant=v)
+        assert c.uses_current_image == (v in WITH_F)
+        assert c.uses_assistive_losses == (v in ASSISTIVE)
+        assert c.is_cpv == v.startswith("cpv")
+        assert ModelConfig(**c.to_dict()) == c
+
+
+# --- shapes ----------------------------------------------------------------------------
+def test_to_input() -> None:
+    frames = random_frames(3, 0)
+    x = to_input(frames)
+    assert x.shape == (3, 3, OBS_SHAPE[0], OBS_SHAPE[1]) and x.dtype == torch.float32
+    assert torch.equal(x, frames.permute(0, 3, 1, 2).float() / 255.0)
+    assert 0.0 <= float(x.min()) and float(x.max()) <= 1.0
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_shapes(variant: str) -> None:
+    model = make_model(variant)
+    a, b = to_input(random_frames(B, 1)), to_input(random_frames(B, 2))
+    emb = model.encode_pairs(a, b)
+    assert emb.shape == (B, EMBED)
+    plan = waypoint_embedding(emb, model.encode_pairs(b, a))
+    assert plan.shape == (B, EMBED)
+    if variant in WITH_F:
+        assert model.f is not None
+        assert model.f(a).shape == (B, EMBED)
+        assert model.logits(plan, a).shape == (B, N_ACTIONS)
+        with pytest.raises(ValueError, match="current image"):
+            model.logits(plan, None)
+    else:  # `case` has no current-image branch: the current frame is not used
+        assert model.f is None
+        assert not any(name.startswith("f.") for name in model.state_dict())
+        out = model.logits(plan, None)
+        assert out.shape == (B, N_ACTIONS)
+        assert torch.equal(model.logits(plan, a), out)
+    # g is the same CNN for any pair, shared by the current and the reference trajectory.
+    assert torch.equal(model.encode_pairs(a[:2], b[:2]), model.g(torch.cat([a, b], 1))[:2])
+
+
+def test_case_has_fewer_inputs_than_case_ci() -> None:
+    case, case_ci = make_model("case"), make_model("case_ci")
+    assert case.policy[0].in_features == EMBED
+    assert case_ci.policy[0].in_features == 2 * EMBED
+
+
+# --- W and CPV's to-do -----------------------------------------------------------------
+def test_waypoint_embedding_and_cpv_todo_arithmetic() -> None:
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.randn(4, EMBED, generator=g), torch.randn(4, EMBED, generator=g)
+    assert torch.equal(waypoint_embedding(x, y), x - y)
+    assert torch.equal(cpv_todo(x, y), x - y)
+    assert torch.equal(waypoint_embedding(x, x), torch.zeros_like(x))
+    assert torch.equal(cpv_todo(x, torch.zeros_like(x)), x)
+
+
+@pytest.mark.parametrize("variant", ("case", "case_ci", "case_ci_l"))
+def test_w_is_zero_at_the_reference_end(variant: str) -> None:
+    """With U_t == R_I and U_N == R_T, W = g(U_t, U_N) - g(R_I, R_T) is exactly 0: both
+    directly and inside loss() (which must feed W, not something else, to the policy)."""
+    model = make_model(variant)
+    batch = random_batch()
+    batch["RI"], batch["RT"] = batch["Ut"].clone(), batch["UN"].clone()
+    x = {k: to_input(batch[k]) for k in ("Ut", "UN", "RI", "RT")}
+    g = model.encode_pairs
+    w = waypoint_embedding(g(x["Ut"], x["UN"]), g(x["RI"], x["RT"]))
+    assert torch.equal(w, torch.zeros(B, EMBED))
+    seen = []
+    logits = model.logits
+    model.logits = lambda plan, current: seen.append(plan.detach()) or logits(plan, current)
+    model.loss(batch)
+    assert len(seen) == 1 and torch.equal(seen[0], torch.zeros(B, EMBED))
+    # ... and W is not 0 when the agent is elsewhere.
+    batch["Ut"] = batch["U0"]
+    model.loss(batch)
+    assert not torch.equal(seen[1], torch.zeros(B, EMBED))
+
+
+@pytest.mark.parametrize("variant", ("cpv_full", "cpv_goal"))
+def test_cpv_plan_in_loss_is_the_todo(variant: str) -> None:
+    model = make_model(variant)
+    batch = random_batch()
+    x = {k: to_input(batch[k]) for k in FRAMES}
+    g = model.encode_pairs
+    want = cpv_todo(g(x["R0"], x["RT"]), g(x["U0"], x["Ut"]))
+    seen = []
+    logits = model.logits
+    model.logits = lambda plan, current: seen.append(plan.detach()) or logits(plan, current)
+    model.loss(batch)
+    assert len(seen) == 1
+    torch.testing.assert_close(seen[0], want, rtol=1e-5, atol=1e-5)
+
+
+# --- losses ----------------------------------------------------------------------------
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_loss_parts_per_variant(variant: str) -> None:
+    model = make_model(variant, lambda_h=0.5, lambda_p=2.0)
+    total, parts = model.loss(random_batch())
+    base = {"loss", "loss_a", "accuracy"}
+    assert set(parts) == (base | {"loss_h", "loss_p"} if variant in ASSISTIVE else base)
+    assert total.shape == () and total.requires_grad
+    assert parts["loss"] == pytest.approx(float(total.detach()))
+    assert 0.0 <= parts["accuracy"] <= 1.0
+    want = parts["loss_a"]
+    if variant in ASSISTIVE:
+        want += 0.5 * parts["loss_h"] + 2.0 * parts["loss_p"]
+        assert parts["loss_h"] >= 0.0 and parts["loss_p"] >= 0.0
+    assert parts["loss"] == pytest.approx(want, rel=1e-5)
+    # Gradients reach g, the policy and (where there is one) f.
+    total.backward()
+    for name, module in (("g", model.g), ("policy", model.policy), ("f", model.f)):
+        if module is None:
+            continue
+        assert all(p.grad is not None and torch.isfinite(p.grad).all()
+                   for p in module.parameters()), name
+        assert any(bool(p.grad.abs().sum() > 0) for p in module.parameters()), name
+
+
+def additive_encoder(scale: float, seed: int = 0):
+    """g(a, b) = phi(b) - phi(a) for a fixed linear phi: g(U0, Ut) + g(Ut, UN) == g(U0, UN)
+    up to rounding, the relation L_H asks for."""
+    gen = torch.Generator().manual_seed(seed)
+    proj = torch.randn(3 * OBS_SHAPE[0] * OBS_SHAPE[1], EMBED, generator=gen) * scale
+
+    def g(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+        return second.flatten(1) @ proj - first.flatten(1) @ proj
+    return g
+
+
+@pytest.mark.parametrize("variant", ASSISTIVE)
+def test_loss_h_is_zero_for_an_additive_encoder(variant: str) -> None:
+    model = make_model(variant, margin=1.0)
+    batch = random_batch(seed=3)
+    model.encode_pairs = additive_encoder(scale=1.0)
+    # The negatives (other samples' g(U0, UN)) are far: the random frames differ a lot.
+    x = {k: to_input(batch[k]) for k in FRAMES}
+    whole = model.encode_pairs(x["U0"], x["UN"])
+    assert float(torch.cdist(whole, whole.roll(1, 0)).diagonal().min()) > 10.0
+    _, parts = model.loss(batch)
+    assert parts["loss_h"] == 0.0
+    # Not vacuous: with every distance below the margin, L_H is positive.
+    model.encode_pairs = additive_encoder(scale=1e-4)
+    _, parts = model.loss(batch)
+    assert parts["loss_h"] > 0.5
+
+
+def test_loss_p_is_zero_when_u_and_r_embed_alike() -> None:
+    """L_P pulls g(U0, UN) to g(R0, RT): with the same frames for U and R and far
+    negatives it is 0."""
+    model = make_model("case_ci_l")
+    batch = random_batch(seed=4)
+    batch["R0"], batch["RT"] = batch["U0"].clone(), batch["UN"].clone()
+    model.encode_pairs = additive_encoder(scale=1.0)
+    _, parts = model.loss(batch)
+    assert parts["loss_p"] == 0.0 and parts["loss_h"] == 0.0
+
+
+@pytest.mark.parametrize("variant", ("case", "case_ci_l", "cpv_full"))
+def test_fits_one_batch(variant: str) -> None:
+    model = make_model(variant)
+    batch = random_batch(b=16, seed=5)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(100):
+        loss, parts = model.loss(batch)
+        first = first or parts
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert parts["loss_a"] < 0.1 * first["loss_a"]
+    assert parts["accuracy"] == 1.0
+    assert parts["loss"] < first["loss"]

@@ -1,0 +1,341 @@
+"""Offline training (case_agent.train) and checkpoints (case_agent.checkpoint): a tiny run
+lowers the loss, save/load round trips, resume after a kill gives the very same weights,
+same seed same run, refused resumes, bad checkpoint files, and scripts/train.py's errors."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from collections.abc import Iterator
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+import case_agent.train as train_mod
+from case_agent.checkpoint import (FORMAT_VERSION, load_checkpoint, load_model,
+                                   model_from_checkpoint, save_checkpoint)
+from case_agent.model import CaseModel, ModelConfig
+from case_agent.train import TrainConfig, train
+
+ROOT = Path(__file__).resolve().parents[1]
+BATCH = 16
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread() -> Iterator[None]:
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="session")
+def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("train_data") / "tiny"
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "generate_data.py"),
+                           "--out", str(out), "--n-train", "60", "--n-test", "10",
+                           "--chunk-pairs", "30", "--workers", "1"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out
+
+
+def config(data_dir: Path, runs: Path, name: str, steps: int, **kw: Any) -> TrainConfig:
+    base = dict(data=str(data_dir), variant="case_ci_l", k=4, seed=0, samples=steps * BATCH,
+                batch_size=BATCH, lr=1e-3, embed_dim=16, name=name, runs_dir=str(runs),
+                checkpoint_every=1000, log_every=1000, threads=1, progress_bar=False)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def weights(path: Path) -> dict[str, torch.Tensor]:
+    return load_checkpoint(path)["model"]
+
+
+def assert_same_tensors(a: Any, b: Any, where: str = "") -> None:
+    """Recursively equal: dicts/lists of tensors compared with torch.equal."""
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype, where
+        assert torch.equal(a, b), where
+    elif isinstance(a, dict):
+        assert isinstance(b, dict) and sorted(a, key=str) == sorted(b, key=str), where
+        for k in a:
+            assert_same_tensors(a[k], b[k], f"{where}/{k}")
+    elif isinstance(a, (list, tuple)):
+        assert isinstance(b, (list, tuple)) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same_tensors(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, where
+
+
+def differs(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
+    return any(not torch.equal(a[k], b[k]) for k in a)
+
+
+class Stop(Exception):
+    """Stands in for a kill in the middle of a run."""
+
+
+def stop_after(monkeypatch: pytest.MonkeyPatch, n_batches: int) -> None:
+    """The run dies when it asks for batch n_batches + 1."""
+    calls = [0]
+    real = train_mod.to_torch
+
+    def to_torch(batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        calls[0] += 1
+        if calls[0] > n_batches:
+            raise Stop
+        return real(batch)
+    monkeypatch.setattr(train_mod, "to_torch", to_torch)
+
+
+# --- config ----------------------------------------------------------------------------
+def test_train_config_checks() -> None:
+    assert TrainConfig(samples=1000, batch_size=256).steps == 4
+    assert TrainConfig(variant="case", k=2, seed=3).name == "case_k2_s3"
+    for bad in ({"variant": "nope"}, {"samples": 0}, {"batch_size": 0}, {"k": -1},
+                {"lr": 0.0}, {"checkpoint_every": 0}, {"log_every": 0}, {"embed_dim": 0}):
+        with pytest.raises(ValueError):
+            TrainConfig(**bad)
+
+
+# --- a tiny run ------------------------------------------------------------------------
+def test_tiny_run_lowers_the_loss(data_dir: Path, tmp_path: Path,
+                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    seen: list[dict[str, float]] = []
+    real = CaseModel.loss
+
+    def loss(self: CaseModel, batch: dict[str, torch.Tensor]) -> Any:
+        total, parts = real(self, batch)
+        seen.append(parts)
+        return total, parts
+    monkeypatch.setattr(CaseModel, "loss", loss)
+    cfg = config(data_dir, tmp_path, "tiny", steps=100, batch_size=32, samples=3200, lr=3e-3,
+                 log_every=10, checkpoint_every=40)
+    summary = train(cfg)
+    assert len(seen) == cfg.steps == 100
+    first, last = seen[:10], seen[-10:]
+    mean = lambda parts, key: float(np.mean([p[key] for p in parts]))  # noqa: E731
+    assert mean(last, "loss") < mean(first, "loss") - 0.5
+    assert mean(last, "loss_a") < mean(first, "loss_a")
+    assert mean(last, "loss_h") < mean(first, "loss_h")
+    assert summary["steps"] == 100 and summary["resumed_from"] == 0
+    assert summary["final"] == seen[-1]
+    # The run folder: config, summary, resume point and final model (same weights).
+    run = tmp_path / "tiny"
+    assert json.loads((run / "config.json").read_text())["lr"] == 3e-3
+    assert json.loads((run / "train_summary.json").read_text())["steps"] == 100
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    assert ckpt["step"] == 100 and ckpt["train_config"]["name"] == "tiny"
+    final = load_model(run / "model.pt")
+    assert not final.training and final.config == cfg.model_config()
+    assert_same_tensors(final.state_dict(), ckpt["model"])
+    assert not list(run.glob(".*.tmp"))  # no temporary files left behind
+    # TensorBoard logs, every log_every steps, on a samples axis.
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run))
+    events.Reload()
+    tags = events.Tags()["scalars"]
+    for tag in ("train/loss", "train/loss_a", "train/loss_h", "train/loss_p",
+                "train/accuracy", "perf/samples_per_s"):
+        assert tag in tags, tags
+    logged = events.Scalars("train/loss")
+    assert [e.step for e in logged] == [32 * s for s in range(10, 101, 10)]
+    assert logged[-1].value == pytest.approx(seen[-1]["loss"])
+
+
+# --- checkpoints -----------------------------------------------------------------------
+class NotAllowed:
+    """A pickled object of an arbitrary class: weights_only=True must refuse it."""
+
+
+def test_checkpoint_roundtrip(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    model = CaseModel(ModelConfig(variant="cpv_full", embed_dim=8, hidden=12, margin=0.5))
+    path = tmp_path / "sub" / "m.pt"
+    save_checkpoint(path, model, step=7, note="hello")
+    assert [p.name for p in path.parent.iterdir()] == ["m.pt"]
+    raw = torch.load(path, map_location="cpu", weights_only=True)  # safe loading works
+    assert raw["format_version"] == FORMAT_VERSION and raw["step"] == 7
+    payload = load_checkpoint(path)
+    assert payload["note"] == "hello" and payload["model_config"] == model.config.to_dict()
+    loaded = load_model(path)
+    assert loaded.config == model.config and not loaded.training
+    assert_same_tensors(loaded.state_dict(), model.state_dict())
+    # Overwriting is atomic in the sense that the file is always a whole checkpoint.
+    save_checkpoint(path, loaded, step=8)
+    assert load_checkpoint(path)["step"] == 8
+
+
+def test_checkpoint_is_loaded_with_weights_only(tmp_path: Path) -> None:
+    model = CaseModel(ModelConfig(variant="case", embed_dim=8, hidden=8))
+    path = tmp_path / "evil.pt"
+    torch.save({"format_version": FORMAT_VERSION, "model_config": model.config.to_dict(),
+                "model": model.state_dict(), "extra": NotAllowed()}, path)
+    assert isinstance(torch.load(path, weights_only=False)["extra"], NotAllowed)
+    with pytest.raises(ValueError, match="evil.pt"):
+        load_checkpoint(path)
+
+
+def test_bad_checkpoint_files(tmp_path: Path) -> None:
+    model = CaseModel(ModelConfig(variant="case_ci", embed_dim=8, hidden=8))
+    good = tmp_path / "good.pt"
+    save_checkpoint(good, model)
+    data = good.read_bytes()
+    cases = {
+        "random.pt": np.random.default_rng(0).bytes(len(data)),
+        "truncated.pt": data[:len(data) // 2],
+        "empty.pt": b"",
+    }
+    for name, content in cases.items():
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(ValueError, match=name):
+            load_checkpoint(tmp_path / name)
+        with pytest.raises(ValueError, match=name):
+            load_model(tmp_path / name)
+    with pytest.raises(ValueError, match="missing.pt.*not found"):
+        load_checkpoint(tmp_path / "missing.pt")
+    payload = load_checkpoint(good)
+
+    def write(name: str, obj: Any) -> Path:
+        torch.save(obj, tmp_path / name)
+        return tmp_path / name
+    with pytest.raises(ValueError, match=r"version.pt.*version 99"):
+        load_checkpoint(write("version.pt", {**payload, "format_version": 99}))
+    with pytest.raises(ValueError, match=r"nover.pt.*format_version"):
+        load_checkpoint(write("nover.pt", {k: v for k, v in payload.items()
+                                           if k != "format_version"}))
+    with pytest.raises(ValueError, match=r"tensor.pt"):
+        load_checkpoint(write("tensor.pt", torch.zeros(3)))
+    with pytest.raises(ValueError, match=r"noweights.pt.*'model'"):
+        load_checkpoint(write("noweights.pt", {k: v for k, v in payload.items()
+                                               if k != "model"}))
+    # A readable file whose config or weights do not make a model.
+    bad_cfg = write("badcfg.pt", {**payload, "model_config": {"variant": "nope"}})
+    with pytest.raises(ValueError, match=r"badcfg.pt.*model config"):
+        load_model(bad_cfg)
+    for bad in ({"hidden": 0}, {"no_such_field": 1}):
+        with pytest.raises(ValueError, match=r"somewhere.pt: bad model config"):
+            model_from_checkpoint({**payload, "model_config": bad}, "somewhere.pt")
+    other = CaseModel(ModelConfig(variant="case_ci", embed_dim=4, hidden=8))
+    misfit = write("misfit.pt", {**payload, "model": other.state_dict()})
+    with pytest.raises(ValueError, match=r"misfit.pt.*do not fit"):
+        load_model(misfit)
+
+
+# --- resume and determinism -----------------------------------------------------------
+def test_resume_after_a_kill_gives_identical_weights(data_dir: Path, tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    steps = 8
+    whole = config(data_dir, tmp_path, "whole", steps, checkpoint_every=3)
+    train(whole)
+    # Killed during step 6: the last checkpoint is at step 3, steps 4-5 are lost.
+    broken = replace(whole, name="broken")
+    stop_after(monkeypatch, 5)
+    with pytest.raises(Stop):
+        train(broken)
+    run = tmp_path / "broken"
+    assert load_checkpoint(run / "checkpoint.pt")["step"] == 3
+    assert not (run / "model.pt").exists()
+    monkeypatch.undo()
+    # Resumed (with other checkpoint/log intervals, which do not change the result).
+    summary = train(replace(broken, checkpoint_every=2, log_every=1))
+    assert summary["resumed_from"] == 3 and summary["steps"] == steps
+    a, b = load_checkpoint(tmp_path / "whole" / "checkpoint.pt"), load_checkpoint(
+        run / "checkpoint.pt")
+    assert a["step"] == b["step"] == steps
+    assert_same_tensors(a["model"], b["model"], "model")
+    assert_same_tensors(a["optimizer"], b["optimizer"], "optimizer")
+    assert a["data_rng"] == b["data_rng"]
+    assert_same_tensors(weights(tmp_path / "whole" / "model.pt"), weights(run / "model.pt"))
+    # Running a finished run again trains nothing and keeps its weights.
+    again = train(broken)
+    assert again["resumed_from"] == steps
+    assert_same_tensors(weights(run / "model.pt"), a["model"])
+
+
+def test_same_seed_same_run(data_dir: Path, tmp_path: Path) -> None:
+    for variant in ("case", "cpv_full"):
+        runs = [config(data_dir, tmp_path, f"{variant}_{i}", 4, variant=variant, seed=seed)
+                for i, seed in enumerate((5, 5, 6))]
+        out = []
+        for run in runs:
+            train(run)
+            out.append(weights(tmp_path / run.name / "model.pt"))
+        assert_same_tensors(out[0], out[1], variant)
+        assert differs(out[0], out[2]), variant
+
+
+def test_resume_with_another_config_is_refused(data_dir: Path, tmp_path: Path,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    cfg = config(data_dir, tmp_path, "run", 4, checkpoint_every=1)
+    stop_after(monkeypatch, 2)
+    with pytest.raises(Stop):
+        train(cfg)
+    monkeypatch.undo()
+    ckpt = tmp_path / "run" / "checkpoint.pt"
+    before = ckpt.read_bytes()
+    for change, field in (({"lr": 3e-3}, "lr"), ({"seed": 1}, "seed"), ({"k": 2}, "k"),
+                          ({"variant": "case"}, "variant"), ({"batch_size": 8}, "batch_size"),
+                          ({"embed_dim": 8}, "embed_dim")):
+        with pytest.raises(ValueError, match=rf"checkpoint.pt.*'{field}'"):
+            train(replace(cfg, **change))
+    assert ckpt.read_bytes() == before  # a refused resume leaves the run as it was
+    assert train(cfg)["resumed_from"] == 2
+
+
+@pytest.mark.parametrize("damage", ("random", "truncated"))
+def test_resume_from_a_bad_checkpoint_names_the_file(data_dir: Path, tmp_path: Path,
+                                                     damage: str) -> None:
+    cfg = config(data_dir, tmp_path, "run", 2)
+    train(cfg)
+    ckpt = tmp_path / "run" / "checkpoint.pt"
+    data = ckpt.read_bytes()
+    ckpt.write_bytes(np.random.default_rng(1).bytes(len(data)) if damage == "random"
+                     else data[:len(data) // 2])
+    with pytest.raises(ValueError, match=re.escape(str(ckpt))):
+        train(cfg)
+
+
+# --- scripts/train.py ------------------------------------------------------------------
+def run_script(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), *args],
+                          capture_output=True, text=True, timeout=180)
+
+
+@pytest.mark.parametrize("args,message", [
+    (("--variant", "nope"), "variant must be one of"),
+    (("--samples", "0"), "samples must be >= 1"),
+    (("--lr", "abc"), "invalid float value"),
+    (("--no-such-flag",), "unrecognized arguments"),
+])
+def test_train_script_bad_args(args: tuple[str, ...], message: str, tmp_path: Path) -> None:
+    proc = run_script(*args, "--runs-dir", str(tmp_path))
+    assert proc.returncode != 0
+    assert message in proc.stderr, proc.stderr
+    assert not any(tmp_path.iterdir())  # nothing was started
+
+
+def test_train_script_runs_and_reports_bad_data(data_dir: Path, tmp_path: Path) -> None:
+    common = ("--runs-dir", str(tmp_path), "--samples", "32", "--batch-size", "16",
+              "--embed-dim", "8", "--threads", "1", "--no-progress-bar")
+    proc = run_script("--data", str(data_dir), "--name", "ok", *common)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert str(tmp_path / "ok" / "model.pt") in proc.stdout
+    assert load_model(tmp_path / "ok" / "model.pt").config.embed_dim == 8
+    proc = run_script("--data", str(tmp_path / "nowhere"), "--name", "bad", *common)
+    assert proc.returncode == 2
+    assert "error:" in proc.stderr and str(tmp_path / "nowhere") in proc.stderr
+    # The checkpoint of the good run, corrupted: the rerun names it.
+    ckpt = tmp_path / "ok" / "checkpoint.pt"
+    ckpt.write_bytes(ckpt.read_bytes()[:100])
+    proc = run_script("--data", str(data_dir), "--name", "ok", *common)
+    assert proc.returncode == 2 and str(ckpt) in proc.stderr, proc.stderr
