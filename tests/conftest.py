@@ -1,0 +1,33 @@
+"""Shared pytest configuration (generic).
+
+ROS isolation: every test run (each pytest process, and each pytest-xdist worker) uses its
+own ROS_DOMAIN_ID, derived from the process id, set before any test creates a ROS context;
+processes the tests start inherit it. Set CASE_TEST_ROS_DOMAIN_ID to choose it.
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+# Fast DDS accepts domain ids 0..232 (port numbers); 0 is the default of everyone else.
+_DOMAIN_LO, _DOMAIN_N = 1, 200
+
+
+def _domain_id() -> int:
+    if os.environ.get("CASE_TEST_ROS_DOMAIN_ID"):
+        return int(os.environ["CASE_TEST_ROS_DOMAIN_ID"])
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    n = int(worker[2:]) if worker[2:].isdigit() else 0
+    return _DOMAIN_LO + (os.getpid() + 53 * n) % _DOMAIN_N
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    os.environ["ROS_DOMAIN_ID"] = str(_domain_id())
+
+
+@pytest.fixture(scope="session")
+def ros_domain_id() -> int:
+    """The ROS_DOMAIN_ID of this test run."""
+    return int(os.environ["ROS_DOMAIN_ID"])

@@ -1,0 +1,152 @@
+"""Helpers for the ROS tests: node processes started with `ros2 run`, and a probe node in
+the test process that spins only while a test waits on it.
+
+Run in the ROS 2 environment (`source scripts/ros_env.sh`; `make test` does). Nothing here
+skips when ROS is missing: the tests then fail, as a broken setup should.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def ros2() -> str:
+    path = shutil.which("ros2")
+    assert path, "no ros2 on PATH: run `make setup` and `source scripts/ros_env.sh`"
+    return path
+
+
+def wait_for(cond: Callable[[], Any], timeout: float, what: str, interval: float = 0.05) -> Any:
+    deadline = time.monotonic() + timeout
+    while True:
+        value = cond()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+        time.sleep(interval)
+
+
+class NodeProcess:
+    """`ros2 run PKG EXE ARGS` in the background, its output in a log file."""
+
+    def __init__(self, log_dir: Path, name: str, pkg: str, exe: str, *args: str) -> None:
+        self.name = name
+        self.log_path = Path(log_dir) / f"{name}.log"
+        self._log = open(self.log_path, "ab")
+        self.proc = subprocess.Popen([ros2(), "run", pkg, exe, *args], stdout=self._log,
+                                     stderr=subprocess.STDOUT, env=dict(os.environ))
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def wait_log(self, text: str, timeout: float = 10.0) -> None:
+        wait_for(lambda: text in self.log(), timeout, f"{text!r} in the log of {self.name}")
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def children(self) -> list[int]:
+        """The pids of the stand-in's child (the node process)."""
+        try:
+            text = Path(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children").read_text()
+        except OSError:
+            return []
+        return [int(p) for p in text.split()]
+
+    def kill_node(self) -> None:
+        """SIGKILL the node itself (as a crash would): no clean shutdown at all."""
+        for pid in self.children():
+            os.kill(pid, signal.SIGKILL)
+        self.proc.wait(timeout=10)
+        self._log.close()
+
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 10.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                for pid in self.children():
+                    os.kill(pid, signal.SIGKILL)
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+        self._log.close()
+        return self.proc.returncode
+
+
+class Probe:
+    """A node in the test process (own context), spun only inside `spin_until`."""
+
+    def __init__(self, name: str = "test_probe") -> None:
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.context)
+
+    def spin_until(self, cond: Callable[[], Any], timeout: float, what: str) -> Any:
+        deadline = time.monotonic() + timeout
+        while True:
+            value = cond()
+            if value:
+                return value
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+            self.executor.spin_once(timeout_sec=min(left, 0.05))
+
+    def spin_for(self, seconds: float) -> None:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            self.executor.spin_once(timeout_sec=0.02)
+
+    def collect(self, msg_type: type, topic: str, qos: Any) -> list:
+        """Subscribe; the returned list fills as messages arrive."""
+        box: list = []
+        self.node.create_subscription(msg_type, topic, box.append, qos)
+        return box
+
+    def client(self, srv_type: type, name: str, timeout: float = 10.0):
+        cli = self.node.create_client(srv_type, name)
+        self.spin_until(cli.service_is_ready, timeout, f"service {name}")
+        return cli
+
+    def call(self, client, request, timeout: float = 10.0):
+        future = client.call_async(request)
+        self.spin_until(future.done, timeout, f"an answer from {client.srv_name}")
+        return future.result()
+
+    def publisher(self, msg_type: type, topic: str, qos: Any, subscribers: int = 1,
+                  timeout: float = 10.0):
+        """A publisher, once `subscribers` subscriptions have matched it."""
+        pub = self.node.create_publisher(msg_type, topic, qos)
+        self.spin_until(lambda: pub.get_subscription_count() >= subscribers, timeout,
+                        f"{subscribers} subscriber(s) of {topic}")
+        return pub
+
+    def counters(self, node_ns_name: str) -> Callable[[], dict[str, int]]:
+        """A function returning the latest counters of a node (e.g. '/sim_node')."""
+        from case_msgs.msg import Counters
+        from craft_sim.ros import convert
+        from craft_sim.ros.interface import LATCHED
+
+        box = self.collect(Counters, f"{node_ns_name}/counters", LATCHED)
+        return lambda: convert.counters_to_dict(box[-1]) if box else {}

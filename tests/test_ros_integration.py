@@ -1,0 +1,303 @@
+"""The ROS nodes as separate processes started with `ros2 run`: a full run through
+run_episodes, and each node refusing bad input with a logged reason while it keeps serving.
+
+The nodes are started once for the module: the policy node first (it must work when started
+before the simulator), then sim_node and reference_server; a second sim_node in the
+namespace /probe, with no policy, is driven by hand. The last test stops them all and checks
+that SIGINT and SIGTERM (forwarded by `ros2 run`) end them cleanly.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+from case_msgs.msg import Action, EpisodeGoal, EpisodeResult, Observation
+from case_msgs.srv import GetReference, GetWaypoint, ResetEpisode
+from craft_sim.ros import convert
+from craft_sim.ros.interface import EVENTS, LATCHED, STREAM
+from craft_sim.waypoint import waypoint_index
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.srv import SetParameters
+from rclpy.parameter import Parameter
+
+from ros_helpers import NodeProcess, Probe, ros2, wait_for
+
+FAST_RETRY = ("-p", "service_timeout:=1.0", "-p", "retry_period:=0.2")
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    return tmp_path_factory.mktemp("ros_logs")
+
+
+@pytest.fixture(scope="module")
+def probe():
+    p = Probe("test_probe")
+    yield p
+    p.close()
+
+
+@pytest.fixture(scope="module")
+def stack(logs, probe):
+    procs: dict[str, NodeProcess] = {}
+    try:
+        procs["policy"] = NodeProcess(logs, "policy_node", "case_agent", "policy_node",
+                                      "--ros-args", *FAST_RETRY)
+        probe.spin_until(lambda: "policy_node" in probe.node.get_node_names(), 30,
+                         "policy_node in the graph")
+        procs["sim"] = NodeProcess(logs, "sim_node", "craft_sim", "sim_node")
+        procs["ref"] = NodeProcess(logs, "reference_server", "craft_sim", "reference_server")
+        procs["probe_sim"] = NodeProcess(logs, "probe_sim", "craft_sim", "sim_node",
+                                         "--ros-args", "-r", "__ns:=/probe",
+                                         "-p", "max_steps:=30")
+        for name in ("reset_episode", "get_reference", "get_waypoint", "/probe/reset_episode"):
+            probe.client(ResetEpisode if "reset" in name else GetWaypoint
+                         if "waypoint" in name else GetReference, name, 30)
+        yield procs
+    finally:
+        for p in procs.values():
+            p.stop()
+
+
+@pytest.fixture(scope="module")
+def results(probe, stack):
+    return probe.collect(EpisodeResult, "episode_result", EVENTS)
+
+
+def run_episodes(tmp_path, *args: str, timeout: float = 120) -> tuple[subprocess.CompletedProcess,
+                                                                     dict]:
+    summary = tmp_path / "summary.json"
+    proc = subprocess.run([ros2(), "run", "case_agent", "run_episodes", *args, "--summary",
+                           str(summary), "--wait", "30"], capture_output=True, text=True,
+                          timeout=timeout)
+    data = json.loads(summary.read_text()) if summary.exists() else {}
+    return proc, data
+
+
+def play_one(probe, results, tasks=("EatBread",), seed=1) -> dict:
+    """Reset the main simulator; the policy plays; the episode's result."""
+    res = probe.call(probe.client(ResetEpisode, "reset_episode"),
+                     ResetEpisode.Request(tasks=list(tasks), seed=seed))
+    assert res.accepted, res.message
+    eid = res.episode_id
+    msg = probe.spin_until(lambda: next((r for r in results if r.episode_id == eid), None),
+                           30, f"the result of episode {eid}")
+    return convert.result_to_dict(msg)
+
+
+def test_run_episodes_all_succeed_with_the_expert_policy(tmp_path, stack, probe):
+    t0 = time.monotonic()
+    proc, summary = run_episodes(tmp_path, "--episodes", "3", "--split", "test", "--seed", "0")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert summary["n_episodes"] == 3 and summary["n_success"] == 3, summary
+    assert all(e["reason"] == "success" and e["steps"] > 0 for e in summary["episodes"])
+    assert summary["policy"]["mode"] == "expert" and summary["privileged"] is True
+    assert "episode 3/3" in proc.stdout and "success 3/3 (100.0%)" in proc.stdout
+    print(f"3 episodes, {summary['total_steps']} steps, {summary['steps_per_s']} steps/s "
+          f"through ROS; run_episodes took {time.monotonic() - t0:.1f} s")
+
+
+def test_bad_observation_images_are_counted_and_the_policy_keeps_serving(stack, probe,
+                                                                         results):
+    counters = probe.counters("/policy_node")
+    pub = probe.publisher(Observation, "observation", STREAM)
+    try:
+        bad_size = Observation(episode_id=0, step=0)
+        bad_size.image = convert.numpy_to_image(np.zeros((10, 10, 3), np.uint8))
+        bad_encoding = convert.observation_msg(0, 0, np.zeros((33, 30, 3), np.uint8))
+        bad_encoding.image.encoding = "bgr8"
+        pub.publish(bad_size)
+        pub.publish(bad_encoding)
+        probe.spin_until(lambda: counters().get("bad_observation", 0) >= 2, 10,
+                         "two bad_observation counts")
+    finally:
+        probe.node.destroy_publisher(pub)
+    stack["policy"].wait_log("size must be 33x30 (height x width), got 10x10")
+    stack["policy"].wait_log("encoding must be 'rgb8', got 'bgr8'")
+    assert play_one(probe, results)["success"]
+
+
+def test_reset_with_an_unknown_task_is_refused(stack, probe, results):
+    res = probe.call(probe.client(ResetEpisode, "reset_episode"),
+                     ResetEpisode.Request(tasks=["ChopTree", "FlyToMoon"], seed=-1))
+    assert not res.accepted and "unknown skill 'FlyToMoon'" in res.message
+    res = probe.call(probe.client(ResetEpisode, "reset_episode"),
+                     ResetEpisode.Request(tasks=[], seed=-1, split="dev"))
+    assert not res.accepted and "split must be" in res.message
+    stack["sim"].wait_log("resets_refused: unknown skill 'FlyToMoon'")
+    assert play_one(probe, results, ("ChopTree", "EatBread"), 3)["success"]
+
+
+def test_waypoint_for_an_unknown_reference_is_refused(stack, probe):
+    wp = probe.client(GetWaypoint, "get_waypoint")
+    res = probe.call(wp, GetWaypoint.Request(reference_id=0, t=0, n_estimate=5, k=4))
+    assert not res.ok and "unknown reference_id 0" in res.message
+    stack["ref"].wait_log("unknown_reference: unknown reference_id 0")
+    bad = probe.call(probe.client(GetReference, "get_reference"),
+                     GetReference.Request(tasks=["Fly"], seed=1))
+    assert not bad.ok and "unknown skill 'Fly'" in bad.message
+    # Still serving.
+    ref = probe.call(probe.client(GetReference, "get_reference"),
+                     GetReference.Request(tasks=["EatBread", "ChopTree"], seed=7))
+    assert ref.ok, ref.message
+    r = convert.reference_from_msg(ref.reference)
+    assert r.tasks == ("ChopTree", "EatBread") and r.seed == 7
+    res = probe.call(wp, GetWaypoint.Request(reference_id=r.reference_id, t=3, n_estimate=10,
+                                             k=4))
+    assert res.ok and res.index == waypoint_index(3, 10, r.T, 4)
+    assert (convert.image_to_obs(res.waypoint) == r.frames[res.index]).all()
+    assert (convert.image_to_obs(res.reference_goal) == r.frames[-1]).all()
+    res = probe.call(wp, GetWaypoint.Request(reference_id=r.reference_id, t=3, n_estimate=0,
+                                             k=4))
+    assert not res.ok and "n_estimate must be >= 1" in res.message
+    again = probe.call(probe.client(GetReference, "get_reference"),
+                       GetReference.Request(tasks=["ChopTree", "EatBread"], seed=7))
+    assert again.ok and again.reference.reference_id == r.reference_id  # cached
+
+
+@pytest.fixture(scope="module")
+def probe_episode(stack, probe):
+    """Drive the /probe simulator by hand: (reset, act, observations, results, counters)."""
+    obs = probe.collect(Observation, "/probe/observation", EVENTS)
+    res = probe.collect(EpisodeResult, "/probe/episode_result", EVENTS)
+    goals = probe.collect(EpisodeGoal, "/probe/episode_goal", LATCHED)
+    counters = probe.counters("/probe/sim_node")
+    action = probe.publisher(Action, "/probe/action", EVENTS)
+    reset_client = probe.client(ResetEpisode, "/probe/reset_episode")
+
+    def reset(tasks=("EatBread",), seed=5) -> int:
+        r = probe.call(reset_client, ResetEpisode.Request(tasks=list(tasks), seed=seed))
+        assert r.accepted, r.message
+        probe.spin_until(lambda: any(o.episode_id == r.episode_id for o in obs), 10,
+                         "the first observation")
+        return r.episode_id
+
+    def act(episode_id, step, a, expect_step=None) -> None:
+        action.publish(Action(episode_id=episode_id, step=step, action=a))
+        if expect_step is not None:
+            probe.spin_until(lambda: any(o.episode_id == episode_id and o.step == expect_step
+                                         for o in obs), 10, f"observation step {expect_step}")
+
+    return reset, act, obs, res, goals, counters
+
+
+def test_bad_actions_are_rejected_and_the_simulator_keeps_serving(stack, probe, probe_episode):
+    reset, act, obs, _, _, counters = probe_episode
+    eid = reset()
+    act(eid, 0, 4, expect_step=1)  # pickup on an empty cell: nothing happens
+    for args, kind in [((eid, 1, 9), "invalid_action"), ((eid + 7, 1, 4), "wrong_episode"),
+                       ((eid, 0, 4), "stale_step"), ((eid, 5, 4), "future_step")]:
+        before = counters().get(kind, 0)
+        act(*args)
+        probe.spin_until(lambda kind=kind, before=before: counters().get(kind, 0) > before, 10,
+                         f"a {kind} count")
+    log = stack["probe_sim"]
+    log.wait_log("invalid_action: rejected action 9: action must be in 0..5, got 9")
+    log.wait_log(f"wrong_episode: rejected action 4: action for episode {eid + 7}, but "
+                 f"episode {eid} is running")
+    log.wait_log(f"stale_step: rejected action 4: stale action for step 0 of episode {eid}")
+    log.wait_log("future_step")
+    act(eid, 1, 5, expect_step=2)  # still serving, at the right step
+    assert [o.step for o in obs if o.episode_id == eid] == [0, 1, 2]
+
+
+def test_reset_during_an_episode_ends_it_as_reset(stack, probe, probe_episode):
+    reset, act, obs, res, goals, _ = probe_episode
+    first = reset(seed=8)
+    act(first, 0, 4, expect_step=1)
+    second = reset(seed=9)
+    assert second > first
+    end = probe.spin_until(lambda: next((r for r in res if r.episode_id == first), None), 10,
+                           "the result of the reset episode")
+    assert (end.reason, end.success, end.steps) == ("reset", False, 1)
+    probe.spin_until(lambda: goals and goals[-1].episode_id == second, 10, "the new goal")
+
+
+def test_step_limit_parameter_and_a_bad_value_refused_at_run_time(stack, probe, probe_episode):
+    reset, act, obs, res, _, _ = probe_episode
+    set_params = probe.client(SetParameters, "/probe/sim_node/set_parameters")
+
+    def set_param(name, value):
+        msg = ParameterMsg(name=name, value=Parameter(name, value=value).get_parameter_value())
+        return probe.call(set_params, SetParameters.Request(parameters=[msg])).results[0]
+
+    bad = set_param("max_steps", -1)
+    assert not bad.successful
+    assert "parameter max_steps must be >= 0 (0 = the per-size limits of the rules), got -1" \
+        in bad.reason
+    stack["probe_sim"].wait_log("refused parameter change: parameter max_steps must be >= 0")
+    assert not set_param("max_steps", 2.5).successful  # wrong type
+    assert set_param("max_steps", 4).successful
+    eid = reset(seed=10)
+    for t in range(4):
+        act(eid, t, 4 + t % 2, expect_step=t + 1)
+    end = probe.spin_until(lambda: next((r for r in res if r.episode_id == eid), None), 10,
+                           "the result")
+    assert (end.reason, end.steps, end.success) == ("step_limit", 4, False)
+    done = [o for o in obs if o.episode_id == eid and o.done]
+    assert [o.step for o in done] == [4]
+    assert set_param("max_steps", 30).successful
+
+
+def test_bad_startup_parameters_are_refused_with_a_clear_message(stack):
+    runs = {
+        "max_steps": (["craft_sim", "sim_node", "--ros-args", "-p", "max_steps:=-1"],
+                      "parameter max_steps must be >= 0"),
+        "type": (["craft_sim", "sim_node", "--ros-args", "-p", "test_fraction:=1"],
+                 "parameter test_fraction"),
+        "checkpoint": (["case_agent", "policy_node", "--ros-args", "-p", "mode:=network",
+                        "-p", "checkpoint:=/nonexistent/model.pt"],
+                       "network mode needs a checkpoint, and /nonexistent/model.pt does not "
+                       "exist"),
+    }
+    procs = {k: subprocess.Popen([ros2(), "run", *cmd], stdout=subprocess.PIPE,
+                                 stderr=subprocess.STDOUT, text=True)
+             for k, (cmd, _) in runs.items()}
+    for k, proc in procs.items():
+        out, _ = proc.communicate(timeout=60)
+        assert proc.returncode == 2, (k, out)
+        assert runs[k][1] in out, (k, out)
+        assert "refused" in out
+
+
+def test_run_goes_on_when_the_reference_server_is_killed_and_restarted(tmp_path, logs, stack,
+                                                                      probe):
+    counters = probe.counters("/policy_node")
+    out = tmp_path / "run.log"
+    summary = tmp_path / "summary.json"
+    with open(out, "w") as f:
+        runner = subprocess.Popen([ros2(), "run", "case_agent", "run_episodes", "--episodes",
+                                   "25", "--seed", "100", "--summary", str(summary)],
+                                  stdout=f, stderr=subprocess.STDOUT)
+    try:
+        wait_for(lambda: "episode 2/25" in out.read_text(), 60, "two episodes")
+        stack["ref"].kill_node()
+        time.sleep(1.5)  # the policy waits, retries and logs
+        assert runner.poll() is None, "the run ended before the server came back"
+        stack["ref"] = NodeProcess(logs, "reference_server_2", "craft_sim", "reference_server")
+        assert runner.wait(timeout=120) == 0, out.read_text()
+    finally:
+        if runner.poll() is None:
+            runner.kill()
+    data = json.loads(summary.read_text())
+    assert data["n_success"] == 25, data
+    probe.spin_for(0.6)  # the counters are published twice a second
+    c = counters()
+    assert c["waypoint_failures"] + c["reference_failures"] + c["unknown_reference"] >= 1, c
+    stack["policy"].wait_log("retrying every 0.2 s")
+    stack["ref"].wait_log("reference ")
+
+
+def test_nodes_stop_cleanly_on_sigint_and_sigterm(stack):
+    # ros2 run forwards the signal to the node; the node shuts down and exits 0.
+    codes = {name: p.stop(signal.SIGTERM if name == "ref" else signal.SIGINT)
+             for name, p in stack.items()}
+    assert codes == {name: 0 for name in stack}, codes
+    for name, p in stack.items():
+        assert "Traceback" not in p.log(), (name, p.log())
+

@@ -1,0 +1,70 @@
+"""The `ros2` stand-in (scripts/ros2, installed as .venv/bin/ros2 by make setup): `ros2 run`
+behaves as ros2run does, `ros2 bag info` reads bags through rosbags, and a real ros2 later
+on PATH wins."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from pathlib import Path
+
+from ros_helpers import REPO, ros2
+
+
+def run(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([ros2(), *args], capture_output=True, text=True, timeout=60,
+                          env=env or dict(os.environ))
+
+
+def test_the_stand_in_is_the_ros2_on_path():
+    text = Path(ros2()).read_text()
+    assert "ros2-standin" in text and str(REPO / "scripts" / "ros2") in text
+
+
+def test_ros2_run_errors_as_ros2run():
+    r = run("run", "no_such_package", "x")
+    assert r.returncode == 1 and r.stderr.strip() == "Package 'no_such_package' not found"
+    r = run("run", "craft_sim", "no_such_executable")
+    assert r.returncode == 1 and r.stderr.strip() == "No executable found"
+
+
+def test_ros2_run_passes_arguments_and_the_exit_code():
+    r = run("run", "case_agent", "run_episodes", "--episodes", "0")
+    assert r.returncode == 2 and "--episodes must be >= 1" in r.stderr
+    r = run("run", "case_agent", "run_episodes", "--help")
+    assert r.returncode == 0 and "--summary" in r.stdout
+
+
+def test_ros2_bag_info(tmp_path):
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_KILTED)
+    String = store.types["std_msgs/msg/String"]
+    bag = tmp_path / "bag"
+    with Writer(bag, version=9) as w:
+        a = w.add_connection("/chatter", "std_msgs/msg/String", typestore=store)
+        b = w.add_connection("/other", "std_msgs/msg/String", typestore=store)
+        for i, conn in enumerate([a, a, a, b]):
+            w.write(conn, 1_000_000_000 + i * 250_000_000,
+                    store.serialize_cdr(String(data=f"m{i}"), "std_msgs/msg/String"))
+    r = run("bag", "info", str(bag))
+    assert r.returncode == 0, r.stderr
+    out = r.stdout
+    assert "Messages:          4" in out
+    assert "Duration:          0.750000000s" in out
+    assert "Topic: /chatter | Type: std_msgs/msg/String | Count: 3" in out
+    assert "Topic: /other | Type: std_msgs/msg/String | Count: 1" in out
+    r = run("bag", "info", str(tmp_path / "missing"))
+    assert r.returncode == 1 and "does not exist" in r.stderr
+
+
+def test_a_real_ros2_later_on_path_wins(tmp_path):
+    fake = tmp_path / "ros2"
+    fake.write_text('#!/bin/sh\necho "real ros2 $*"\n')
+    fake.chmod(0o755)
+    env = dict(os.environ)
+    venv_bin = str(Path(ros2()).parent)
+    env["PATH"] = os.pathsep.join([venv_bin, str(tmp_path), env.get("PATH", "")])
+    r = run("run", "pkg", "exe", "--ros-args", "-p", "a:=1", env=env)
+    assert r.returncode == 0 and r.stdout.strip() == "real ros2 run pkg exe --ros-args -p a:=1"
