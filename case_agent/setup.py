@@ -18,7 +18,7 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            # Installed to lib/case_agent (setup.cfg), so that 'ros2 run case_agent <name>' finds them.
+            # Installed to lib/case_agent (setup.cfg): 'ros2 run case_agent <name>' finds them.
             'policy_node = case_agent.ros.policy_node:main',
             'run_episodes = case_agent.ros.run_episodes:main',
         ],

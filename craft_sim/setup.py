@@ -20,7 +20,7 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            # Installed to lib/craft_sim (setup.cfg), so that 'ros2 run craft_sim <name>' finds them.
+            # Installed to lib/craft_sim (setup.cfg): 'ros2 run craft_sim <name>' finds them.
             'sim_node = craft_sim.ros.sim_node:main',
             'reference_server = craft_sim.ros.reference_server:main',
         ],
