@@ -93,12 +93,17 @@ def train(config: TrainConfig) -> dict[str, Any]:
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     rng = np.random.default_rng(np.random.SeedSequence(config.seed))
     start = 0
+    last_saved: dict[str, float] = {}
     ckpt_path = run_dir / "checkpoint.pt"
     if ckpt_path.exists():
         payload = load_checkpoint(ckpt_path)
         saved = payload.get("train_config", {})
         changed = {k for k in set(saved) | set(asdict(config))
                    if saved.get(k) != asdict(config).get(k)} - _RESUMABLE_DIFFERENCES
+        # A larger sample budget extends a run: the data stream and the steps are the same
+        # as a run made with that budget from the start (no schedule depends on it).
+        if "samples" in changed and int(saved.get("samples", 0)) <= config.samples:
+            changed.discard("samples")
         if changed:
             raise ValueError(f"{ckpt_path}: belongs to a run with another config "
                              f"(differs in {sorted(changed)}); use another --name")
@@ -107,6 +112,10 @@ def train(config: TrainConfig) -> dict[str, Any]:
         optimizer.load_state_dict(payload["optimizer"])
         rng.bit_generator.state = json.loads(payload["data_rng"])
         start = int(payload["step"])
+        last_saved = json.loads(payload.get("last_parts", "{}"))
+        if start > config.steps:
+            raise ValueError(f"{ckpt_path}: the run is at step {start}, beyond the "
+                             f"{config.steps} steps of --samples {config.samples}")
     atomic_write_json(run_dir / "config.json", asdict(config))
 
     from torch.utils.tensorboard import SummaryWriter
@@ -115,7 +124,7 @@ def train(config: TrainConfig) -> dict[str, Any]:
     writer = SummaryWriter(str(run_dir))
     model.train()
     t0 = time.perf_counter()
-    last: dict[str, float] = {}
+    last: dict[str, float] = last_saved
     bar = tqdm(total=config.steps, initial=start, unit="step", desc=config.name,
                disable=not config.progress_bar)
     step = start
@@ -137,21 +146,24 @@ def train(config: TrainConfig) -> dict[str, Any]:
                                   done * config.batch_size)
                 bar.set_postfix(loss=f"{parts['loss']:.3f}", acc=f"{parts['accuracy']:.2f}")
             if done % config.checkpoint_every == 0 or done == config.steps:
-                _save(ckpt_path, model, optimizer, rng, done, config)
+                _save(ckpt_path, model, optimizer, rng, done, config, parts)
             bar.update(1)
     finally:
         bar.close()
         writer.close()
     elapsed = time.perf_counter() - t0
     save_checkpoint(run_dir / "model.pt", model, train_config=asdict(config))
+    ran = config.steps - start
     summary = {"name": config.name, "steps": config.steps, "resumed_from": start,
-               "samples_per_s": (config.steps - start) * config.batch_size / max(elapsed, 1e-9),
+               "samples_per_s": ran * config.batch_size / elapsed if ran else None,
                "final": last}
     atomic_write_json(run_dir / "train_summary.json", summary)
     return summary
 
 
 def _save(path: Path, model: CaseModel, optimizer: torch.optim.Optimizer,
-          rng: np.random.Generator, step: int, config: TrainConfig) -> None:
+          rng: np.random.Generator, step: int, config: TrainConfig,
+          parts: dict[str, float]) -> None:
     save_checkpoint(path, model, optimizer=optimizer.state_dict(), step=step,
-                    data_rng=json.dumps(rng.bit_generator.state), train_config=asdict(config))
+                    data_rng=json.dumps(rng.bit_generator.state), train_config=asdict(config),
+                    last_parts=json.dumps(parts))
