@@ -339,3 +339,18 @@ def test_train_script_runs_and_reports_bad_data(data_dir: Path, tmp_path: Path) 
     ckpt.write_bytes(ckpt.read_bytes()[:100])
     proc = run_script("--data", str(data_dir), "--name", "ok", *common)
     assert proc.returncode == 2 and str(ckpt) in proc.stderr, proc.stderr
+
+
+def test_a_larger_budget_extends_a_run_to_the_same_weights(data_dir: Path,
+                                                          tmp_path: Path) -> None:
+    """Training 4 steps, then rerunning with a budget of 8, equals training 8 directly;
+    a budget below what a run has done is refused."""
+    direct = config(data_dir, tmp_path, "direct", 8)
+    train(direct)
+    short = config(data_dir, tmp_path, "grown", 4)
+    train(short)
+    train(replace(short, samples=8 * BATCH))
+    assert_same_tensors(weights(tmp_path / "direct" / "model.pt"),
+                        weights(tmp_path / "grown" / "model.pt"))
+    with pytest.raises(ValueError, match="samples"):
+        train(replace(short, samples=2 * BATCH))
