@@ -72,8 +72,8 @@ def results(probe, stack):
 def run_episodes(tmp_path, *args: str, timeout: float = 120) -> tuple[subprocess.CompletedProcess,
                                                                      dict]:
     summary = tmp_path / "summary.json"
-    proc = subprocess.run([ros2(), "run", "case_agent", "run_episodes", *args, "--summary",
-                           str(summary), "--wait", "30"], capture_output=True, text=True,
+    proc = subprocess.run([ros2(), "run", "case_agent", "run_episodes", "--summary",
+                           str(summary), "--wait", "30", *args], capture_output=True, text=True,
                           timeout=timeout)
     data = json.loads(summary.read_text()) if summary.exists() else {}
     return proc, data
@@ -263,6 +263,39 @@ def test_bad_startup_parameters_are_refused_with_a_clear_message(stack):
         assert proc.returncode == 2, (k, out)
         assert runs[k][1] in out, (k, out)
         assert "refused" in out
+
+
+
+def test_network_mode_runs_episodes_with_a_checkpoint(tmp_path, logs, stack):
+    # A randomly initialised model: the point is the plumbing (load, begin_episode, the
+    # served waypoint into act_with_waypoint), not success. Its own simulator in /net;
+    # the reference server of the root namespace.
+    import torch
+    from case_agent.checkpoint import save_checkpoint
+    from case_agent.model import CaseModel, ModelConfig
+
+    torch.manual_seed(0)
+    ckpt = tmp_path / "random.pt"
+    save_checkpoint(ckpt, CaseModel(ModelConfig()))
+    ns = ("-r", "__ns:=/net", "-r", "get_reference:=/get_reference",
+          "-r", "get_waypoint:=/get_waypoint")
+    procs = [NodeProcess(logs, "net_sim", "craft_sim", "sim_node", "--ros-args", *ns,
+                         "-p", "max_steps:=12"),
+             NodeProcess(logs, "net_policy", "case_agent", "policy_node", "--ros-args", *ns,
+                         "-p", "mode:=network", "-p", f"checkpoint:={ckpt}",
+                         "-p", "progress_mode:=oracle")]
+    try:
+        proc, summary = run_episodes(tmp_path, "--episodes", "2", "--seed", "0",
+                                     "--ros-args", "-r", "__ns:=/net")
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        assert [e["reason"] for e in summary["episodes"]] in (
+            ["step_limit", "step_limit"], ["success", "step_limit"], ["step_limit", "success"],
+            ["success", "success"])
+        assert all(e["steps"] <= 12 for e in summary["episodes"])
+        assert summary["policy"]["mode"] == "network" and summary["privileged"] is True
+    finally:
+        codes = [p.stop() for p in procs]
+    assert codes == [0, 0], [p.log() for p in procs]
 
 
 def test_run_goes_on_when_the_reference_server_is_killed_and_restarted(tmp_path, logs, stack,
