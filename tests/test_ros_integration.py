@@ -19,11 +19,12 @@ import pytest
 from case_msgs.msg import Action, EpisodeGoal, EpisodeResult, Observation
 from case_msgs.srv import GetReference, GetWaypoint, ResetEpisode
 from craft_sim.ros import convert
-from craft_sim.ros.interface import EVENTS, LATCHED, STREAM
+from craft_sim.ros.interface import EVENTS, LATCHED, STREAM, qos_of
 from craft_sim.waypoint import waypoint_index
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
+from sensor_msgs.msg import Image
 
 from ros_helpers import NodeProcess, Probe, ros2, wait_for
 
@@ -54,7 +55,8 @@ def stack(logs, probe):
         procs["ref"] = NodeProcess(logs, "reference_server", "craft_sim", "reference_server")
         procs["probe_sim"] = NodeProcess(logs, "probe_sim", "craft_sim", "sim_node",
                                          "--ros-args", "-r", "__ns:=/probe",
-                                         "-p", "max_steps:=30")
+                                         "-p", "max_steps:=30",
+                                         "-p", "publish_human_view:=true")
         for name in ("reset_episode", "get_reference", "get_waypoint", "/probe/reset_episode"):
             probe.client(ResetEpisode if "reset" in name else GetWaypoint
                          if "waypoint" in name else GetReference, name, 30)
@@ -216,6 +218,19 @@ def test_reset_during_an_episode_ends_it_as_reset(stack, probe, probe_episode):
                            "the result of the reset episode")
     assert (end.reason, end.success, end.steps) == ("reset", False, 1)
     probe.spin_until(lambda: goals and goals[-1].episode_id == second, 10, "the new goal")
+
+
+
+def test_human_view_is_published_when_asked(stack, probe, probe_episode):
+    views = probe.collect(Image, "/probe/human_view", qos_of("human_view"))
+    plain = probe.collect(Image, "/probe/observation_image", EVENTS)
+    probe.spin_for(0.3)  # let the new subscriptions match
+    reset, *_ = probe_episode
+    reset(seed=12)
+    probe.spin_until(lambda: views and plain, 10, "human_view and observation_image")
+    big = convert.image_to_numpy(views[-1])
+    assert big.shape[0] > 100 and big.shape[1] > 100 and views[-1].encoding == "rgb8"
+    assert convert.image_to_obs(plain[-1]).shape == (33, 30, 3)
 
 
 def test_step_limit_parameter_and_a_bad_value_refused_at_run_time(stack, probe, probe_episode):
