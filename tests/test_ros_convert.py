@@ -9,7 +9,7 @@ import pytest
 from case_msgs.msg import Action, EpisodeGoal, Observation, ReferenceTrajectory
 from craft_sim import OBS_SHAPE, CraftEnv
 from craft_sim.ros import convert
-from craft_sim.ros.session import Reference
+from craft_sim.session import Reference
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Image
 from std_msgs.msg import String

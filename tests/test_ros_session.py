@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from case_agent.ros.controllers import ExpertController, remaining_tasks
+from case_agent.controllers import ExpertController, remaining_tasks
 from craft_sim.expert import solve
 from craft_sim.render import render_observation
-from craft_sim.ros.session import EpisodeSettings, ReferenceStore, Rejected, SimSession
+from craft_sim.session import EpisodeSettings, ReferenceStore, Rejected, SimSession
 from craft_sim.split import split_of
 from craft_sim.waypoint import waypoint_index
 from craft_sim.world import World

@@ -81,7 +81,12 @@ BLOCK_ROS = textwrap.dedent('''
 ''')
 
 
-@pytest.mark.parametrize('module', ['craft_sim'])
+# The cores, and the ROS-free logic behind the nodes that lives in them.
+CORE_MODULES = ['craft_sim', 'craft_sim.session', 'case_agent', 'case_agent.controllers',
+                'case_agent.agent', 'case_agent.evaluate']
+
+
+@pytest.mark.parametrize('module', CORE_MODULES)
 def test_core_imports_without_ros(module):
     # A subprocess, so that nothing this test process imported counts; the parent's
     # environment is passed on whole (the ROS wheels' bootstrapper needs LD_LIBRARY_PATH).

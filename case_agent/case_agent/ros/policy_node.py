@@ -31,13 +31,13 @@ from craft_sim.ros.calls import ServiceCaller
 from craft_sim.ros.diagnostics import CounterBoard
 from craft_sim.ros.interface import EVENTS, qos_of
 from craft_sim.ros.params import ConfigError, ConfigUpdater, declare_config, param
-from craft_sim.ros.session import Reference
+from craft_sim.session import Reference
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from .controllers import ExpertController, NetworkController
+from ..controllers import ExpertController, NetworkController
 
 # The shipped default checkpoint (it may not exist yet: network mode then refuses to start).
 DEFAULT_CHECKPOINT = str(Path(__file__).resolve().parents[2] / "checkpoints" / "default.pt")

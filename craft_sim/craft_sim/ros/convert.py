@@ -24,7 +24,7 @@ from ..env import check_action
 from ..render import OBS_SHAPE
 from ..rules import RULES
 from ..tasks import parse_tasks
-from .session import Reference
+from ..session import Reference
 
 ENCODING = "rgb8"
 FRAME_ID = "craft_world"

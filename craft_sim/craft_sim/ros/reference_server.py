@@ -22,7 +22,7 @@ from ..expert import ExpertFailure
 from . import convert
 from .diagnostics import CounterBoard
 from .params import ConfigError, ConfigUpdater, declare_config, param
-from .session import Reference, ReferenceStore
+from ..session import Reference, ReferenceStore
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,8 @@
 """``ros2 run craft_sim sim_node``: the Craft World simulator as a ROS 2 node.
 
-Owns one CraftEnv (through ``session.SimSession``). Publishes, per step, ``observation``
-(case_msgs/Observation), ``observation_image`` (sensor_msgs/Image), ``state_layout``
-(PRIVILEGED state JSON, for an expert policy and recording) and, with
+Owns one CraftEnv (through the core's ``craft_sim.session.SimSession``). Publishes, per
+step, ``observation`` (case_msgs/Observation), ``observation_image`` (sensor_msgs/Image),
+``state_layout`` (PRIVILEGED state JSON, for an expert policy and recording) and, with
 ``publish_human_view``, ``human_view``; per episode the latched ``episode_goal`` and
 ``episode_result``; its counters on ``~/counters``. Takes ``action`` (case_msgs/Action)
 and serves ``reset_episode`` (case_msgs/ResetEpisode). See docs/ros.md.
@@ -27,7 +27,7 @@ from . import convert
 from .diagnostics import CounterBoard
 from .interface import EVENTS, qos_of
 from .params import ConfigError, ConfigUpdater, declare_config, param
-from .session import EpisodeSettings, Rejected, SimSession
+from ..session import EpisodeSettings, Rejected, SimSession
 
 REJECTIONS = ("invalid_action", "no_episode", "wrong_episode", "stale_step", "future_step")
 

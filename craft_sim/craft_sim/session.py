@@ -1,9 +1,9 @@
 """What the ROS nodes of craft_sim do, without ROS: the simulator's episode bookkeeping
 (``SimSession``) and the reference server's store (``ReferenceStore``).
 
-The nodes (``sim_node.py``, ``reference_server.py``) only turn messages into calls of these
-classes and their results back into messages (``convert.py``). This module imports no
-rclpy and no message package, so it is tested without ROS.
+The nodes (``ros/sim_node.py``, ``ros/reference_server.py``) only turn messages into calls
+of these classes and their results back into messages (``ros/convert.py``). This core
+module imports no rclpy and no message package, so it is tested without ROS.
 """
 
 from __future__ import annotations
@@ -17,15 +17,15 @@ from typing import Any
 
 import numpy as np
 
-from ..demos import expert_demo, render_frames
-from ..env import CraftConfig, CraftEnv, check_action
-from ..expert import ExpertFailure, Unsolvable, solve
-from ..render import render_observation
-from ..rules import RULES
-from ..split import TEST, TRAIN, sample_split_tasks, split_of, stable_hash
-from ..tasks import parse_tasks, sample_tasks
-from ..waypoint import waypoint_index
-from ..world import sample_world
+from .demos import expert_demo, render_frames
+from .env import CraftConfig, CraftEnv, check_action
+from .expert import ExpertFailure, Unsolvable, solve
+from .render import render_observation
+from .rules import RULES
+from .split import TEST, TRAIN, sample_split_tasks, split_of, stable_hash
+from .tasks import parse_tasks, sample_tasks
+from .waypoint import waypoint_index
+from .world import sample_world
 
 SPLITS = ("", TRAIN, TEST)
 UINT32_MAX = 2**32 - 1

@@ -1,4 +1,4 @@
-"""What the policy node asks for an action, without ROS.
+"""What the policy node (``case_agent/ros/policy_node.py``) asks for an action, without ROS.
 
 ``ExpertController`` (expert / teacher mode) plans with craft_sim.expert from the
 PRIVILEGED state the simulator publishes on ``state_layout``; it keeps its plan while the
