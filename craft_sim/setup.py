@@ -23,6 +23,7 @@ setup(
             # Installed to lib/craft_sim (setup.cfg): 'ros2 run craft_sim <name>' finds them.
             'sim_node = craft_sim.ros.sim_node:main',
             'reference_server = craft_sim.ros.reference_server:main',
+            'bag_recorder = craft_sim.ros.recorder:main',
         ],
     },
 )

@@ -1,0 +1,507 @@
+"""Bags without processes: the BagWriter / read_bag layer over rosbags (messages serialized
+by rclpy, read back by rosbags and by rclpy), type hashes against rosidl's, the
+`.partial` rule, `ros2 bag info` on a written bag, the recorder's episode routing
+(recording.EpisodeBags), the exact inverse of the render (decode.py) and bag -> dataset
+(bag_dataset.py, scripts/bag_to_dataset.py) on bags written from env episodes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from case_msgs.msg import Action, EpisodeGoal, EpisodeResult, Observation
+from craft_sim import CraftEnv
+from craft_sim.bag_dataset import check_actions, read_episodes
+from craft_sim.bags import (BagWriter, TopicQos, bag_topics, case_msgs_dir, find_bags,
+                            partial_path, read_bag, type_hash, typestore)
+from craft_sim.dataset import PairData
+from craft_sim.decode import AmbiguousObservation, decode_frames, decode_observation
+from craft_sim.demos import expert_demo, record, render_frames
+from craft_sim.ros import convert
+from craft_sim.recording import (EpisodeBags, Message, cdr_episode_id, cdr_stamp,
+                                 state_episode_id)
+from craft_sim.split import split_of
+from craft_sim.world import World
+from rclpy.serialization import deserialize_message, serialize_message
+from std_msgs.msg import String
+
+from ros_helpers import REPO, ros2
+
+TO_DATASET = REPO / "scripts" / "bag_to_dataset.py"
+T0 = 1_700_000_000_000_000_000
+
+
+# --- the writer and the reader -------------------------------------------------------------
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_bag_writer_and_reader_round_trip(tmp_path, storage):
+    obs = [convert.observation_msg(3, t, np.full((33, 30, 3), t, np.uint8), t == 2)
+           for t in range(3)]
+    acts = [convert.action_msg(3, t, t + 1) for t in range(2)]
+    img = convert.numpy_to_image(np.arange(2970, dtype=np.uint8).reshape(33, 30, 3) % 251)
+    bag = tmp_path / "bag"
+    w = BagWriter(bag, storage)
+    assert partial_path(bag).is_dir() and not bag.exists()  # only the .partial while open
+    w.add_topic("/observation", "case_msgs/msg/Observation", TopicQos(10, True, True))
+    w.add_topic("/action", "case_msgs/Action")  # the short form
+    w.add_topic("/observation_image", "sensor_msgs/msg/Image")
+    w.add_topic("/state_layout", "std_msgs/msg/String")
+    raw = {}
+    for t, m in enumerate(obs):
+        raw[("/observation", t)] = serialize_message(m)
+        w.write("/observation", raw[("/observation", t)], T0 + 10 * t)
+    for t, m in enumerate(acts):
+        w.write("/action", serialize_message(m), T0 + 10 * t + 5)
+    w.write("/observation_image", serialize_message(img), T0 + 1)
+    w.write("/state_layout", serialize_message(String(data='{"a": 1}')), T0 + 2)
+    with pytest.raises(KeyError, match="was not added"):
+        w.write("/nope", b"", T0)
+    with pytest.raises(ValueError, match="is case_msgs/msg/Action in this bag"):
+        w.add_topic("/action", "std_msgs/msg/String")
+    assert w.close() == bag
+    assert bag.is_dir() and not partial_path(bag).exists()
+    assert sorted(p.name for p in bag.iterdir()) == sorted(
+        ["metadata.yaml", f"bag.{'mcap' if storage == 'mcap' else 'db3'}"])
+    w.close()  # idempotent
+
+    msgs = list(read_bag(bag))
+    assert [m.timestamp - T0 for m in msgs] == sorted(m.timestamp - T0 for m in msgs)
+    got_obs = [m for m in msgs if m.topic == "/observation"]
+    assert [(o.msg.episode_id, o.msg.step, o.msg.done) for o in got_obs] == [
+        (3, 0, False), (3, 1, False), (3, 2, True)]
+    assert all((np.asarray(o.msg.image.data) == t).all() for t, o in enumerate(got_obs))
+    assert [m.msg.action for m in msgs if m.topic == "/action"] == [1, 2]
+    (im,) = [m.msg for m in msgs if m.topic == "/observation_image"]
+    assert (im.height, im.width, im.encoding) == (33, 30, "rgb8")
+    assert bytes(np.asarray(im.data)) == bytes(img.data)
+    assert [m.msg.data for m in msgs if m.topic == "/state_layout"] == ['{"a": 1}']
+    assert bag_topics(bag) == {"/observation": ("case_msgs/msg/Observation", 3),
+                               "/action": ("case_msgs/msg/Action", 2),
+                               "/observation_image": ("sensor_msgs/msg/Image", 1),
+                               "/state_layout": ("std_msgs/msg/String", 1)}
+
+    # The stored bytes are the rclpy ones: rclpy deserializes them back.
+    from rosbags.rosbag2 import Reader
+
+    with Reader(bag) as r:
+        for conn, stamp, data in r.messages():
+            if conn.topic == "/observation":
+                t = (stamp - T0) // 10
+                assert bytes(data) == raw[("/observation", t)]
+                back = deserialize_message(bytes(data), Observation)
+                assert back.step == t and bytes(back.image.data) == bytes(obs[t].image.data)
+        qos = {c.topic: c.ext.offered_qos_profiles for c in r.connections}
+    assert qos["/observation"][0].depth == 10
+    assert qos["/observation"][0].durability.name == "TRANSIENT_LOCAL"
+    assert qos["/action"] == []
+
+
+def test_type_hashes_equal_rosidl_and_the_msg_files_are_found():
+    assert (case_msgs_dir() / "Observation.msg").is_file()
+    share = case_msgs_dir()
+    names = sorted(p.stem for p in share.glob("*.msg"))
+    assert "EpisodeGoal" in names and "Waypoint" in names
+    venv_share = Path(sys.prefix) / "share"
+    checked = 0
+    for msgtype, json_path in [(f"case_msgs/msg/{n}", share / f"{n}.json") for n in names] + [
+            ("sensor_msgs/msg/Image", venv_share / "sensor_msgs/msg/Image.json"),
+            ("std_msgs/msg/String", venv_share / "std_msgs/msg/String.json")]:
+        rosidl = json.loads(json_path.read_text())["type_hashes"][0]
+        assert rosidl["type_name"] == msgtype
+        assert type_hash(msgtype) == rosidl["hash_string"], msgtype
+        checked += 1
+    assert checked == len(names) + 2
+    assert "case_msgs/msg/Observation" in typestore().fielddefs
+
+
+def test_the_bag_folder_appears_only_when_complete(tmp_path):
+    bag = tmp_path / "b"
+    with BagWriter(bag) as w:
+        w.add_topic("/s", "std_msgs/msg/String")
+        w.write("/s", serialize_message(String(data="x")), T0)
+        assert not bag.exists() and find_bags([tmp_path]) == []  # .partial is left out
+    assert find_bags([tmp_path]) == [bag] and find_bags([bag]) == [bag]
+    with pytest.raises(FileExistsError, match="never overwritten"):
+        BagWriter(bag)
+    with pytest.raises(ValueError, match="storage must be one of"):
+        BagWriter(tmp_path / "c", storage="zip")
+    # A writer that ends in an exception still finishes what it wrote.
+    with pytest.raises(RuntimeError, match="boom"):
+        with BagWriter(tmp_path / "d", storage="sqlite3") as w:
+            w.add_topic("/s", "std_msgs/String")
+            w.write("/s", serialize_message(String(data="kept")), T0)
+            raise RuntimeError("boom")
+    assert [m.msg.data for m in read_bag(tmp_path / "d")] == ["kept"]
+    # abort() discards; a .partial left behind blocks a new writer with a clear message.
+    w = BagWriter(tmp_path / "e")
+    w.abort()
+    assert not (tmp_path / "e").exists() and not partial_path(tmp_path / "e").exists()
+    partial_path(tmp_path / "f").mkdir()
+    with pytest.raises(FileExistsError, match="killed"):
+        BagWriter(tmp_path / "f")
+
+
+def test_ros2_bag_info_reports_the_topics_and_counts(tmp_path):
+    bag = tmp_path / "episode_000007"
+    with BagWriter(bag) as w:
+        w.add_topic("/observation", "case_msgs/msg/Observation")
+        w.add_topic("/action", "case_msgs/msg/Action")
+        for t in range(4):
+            w.write("/observation", serialize_message(
+                convert.observation_msg(7, t, np.zeros((33, 30, 3), np.uint8))),
+                T0 + t * 100_000_000)
+        for t in range(3):
+            w.write("/action", serialize_message(convert.action_msg(7, t, 0)),
+                    T0 + t * 100_000_000 + 1)
+    r = subprocess.run([ros2(), "bag", "info", str(bag)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "Storage id:        mcap" in r.stdout and "Messages:          7" in r.stdout
+    assert "Duration:          0.300000000s" in r.stdout
+    assert ("Topic: /observation | Type: case_msgs/msg/Observation | Count: 4 | "
+            "Serialization Format: cdr") in r.stdout
+    assert "Topic: /action | Type: case_msgs/msg/Action | Count: 3" in r.stdout
+    assert "episode_000007.mcap" in r.stdout
+
+
+# --- the recorder's routing ----------------------------------------------------------------
+@pytest.mark.parametrize("frame_id", ["", "w", "craft_world", "abcd"])
+def test_the_stamp_and_episode_id_read_from_the_cdr_bytes(frame_id):
+    from builtin_interfaces.msg import Time
+
+    stamp = Time(sec=1_700_000_123, nanosec=987_654_321)
+    image = np.zeros((33, 30, 3), np.uint8)
+    for msg in [convert.observation_msg(4_000_000_001, 3, image, False, stamp, frame_id),
+                convert.action_msg(17, 2, 5, stamp, frame_id),
+                convert.result_msg(18, True, 9, ["EatBread"], "success", stamp, frame_id),
+                convert.goal_msg(19, ["EatBread"], image, 4, stamp, frame_id),
+                convert.waypoint_msg(20, 1, 2, 3, 4, 5, convert.numpy_to_image(image),
+                                     convert.numpy_to_image(image), stamp, frame_id)]:
+        data = serialize_message(msg)
+        assert cdr_stamp(data)[0] == (stamp.sec, stamp.nanosec)
+        assert cdr_episode_id(data) == msg.episode_id
+    img = convert.numpy_to_image(image, stamp, frame_id)
+    assert cdr_stamp(serialize_message(img))[0] == (stamp.sec, stamp.nanosec)
+    state = convert.state_msg(21, 0, ["EatBread"], {e: 0 for e in (
+        "tree_chopped", "rock_broken", "house_built", "bread_made", "bread_eaten")},
+        {"agent": [0, 0], "objects": []})
+    assert state_episode_id(serialize_message(state)) == 21
+    with pytest.raises(ValueError, match="without an episode_id"):
+        state_episode_id(serialize_message(String(data="{}")))
+    with pytest.raises(ValueError):
+        cdr_episode_id(b"\x00\x01\x00\x00")
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_episode_routing_waits_for_the_goal_links_images_and_closes_after_the_result(
+        tmp_path):
+    clock = FakeClock()
+    logs: list[str] = []
+    bags = EpisodeBags(tmp_path, close_delay=0.5, pending_timeout=2.0, log=logs.append,
+                       clock=clock)
+
+    def msg(topic, msgtype, data, e=None, link=None, result=False, tasks=None):
+        return Message(topic, msgtype, serialize_message(data), T0 + len(logs), episode_id=e,
+                       link=link, tasks=tasks, is_result=result)
+
+    def obs(e, t):
+        return msg("/observation", "case_msgs/msg/Observation",
+                   convert.observation_msg(e, t, np.zeros((33, 30, 3), np.uint8)), e, (e, t))
+
+    image = msg("/observation_image", "sensor_msgs/msg/Image",
+                convert.numpy_to_image(np.zeros((33, 30, 3), np.uint8)), link=(1, 0))
+    goal = msg("/episode_goal", "case_msgs/msg/EpisodeGoal", EpisodeGoal(episode_id=1), 1)
+    bags.data(image)  # before its observation: waits for the link
+    bags.data(obs(1, 0))  # before the goal: waits for the goal
+    assert not bags.bags and list(tmp_path.iterdir()) == []
+    bags.goal(goal, (10, 0), ("EatBread",))
+    bags.goal(goal, (10, 0), ("EatBread",))  # the latched goal again: ignored
+    assert bags.counts["duplicate_goals"] == 1
+    bags.data(msg("/action", "case_msgs/msg/Action", Action(episode_id=1, step=0), 1))
+    bags.data(obs(1, 1))
+    bags.data(msg("/episode_result", "case_msgs/msg/EpisodeResult",
+                  EpisodeResult(episode_id=1, steps=1, reason="success"), 1, result=True))
+    clock.t = 0.4
+    bags.tick()
+    assert 1 in bags.bags  # still open: close_delay
+    bags.data(msg("/action", "case_msgs/msg/Action", Action(episode_id=1, step=1), 1))  # late
+    clock.t = 0.6
+    bags.tick()
+    assert not bags.bags and bags.finished == [tmp_path / "episode_000001"]
+    assert bag_topics(tmp_path / "episode_000001") == {
+        "/episode_goal": ("case_msgs/msg/EpisodeGoal", 1),
+        "/observation_image": ("sensor_msgs/msg/Image", 1),
+        "/observation": ("case_msgs/msg/Observation", 2),
+        "/action": ("case_msgs/msg/Action", 2),
+        "/episode_result": ("case_msgs/msg/EpisodeResult", 1)}
+    bags.data(obs(1, 2))  # after its bag was closed: counted, not recorded
+    assert bags.counts["dropped_stale"] == 1
+    # A message whose goal never comes is dropped after pending_timeout; an episode still
+    # open at exit is finished by close_all; a reused id with a new stamp gets a new bag.
+    bags.data(obs(5, 0))
+    clock.t = 3.0
+    bags.tick()
+    assert bags.counts["dropped_no_goal"] == 1
+    bags.goal(msg("/episode_goal", "case_msgs/msg/EpisodeGoal", EpisodeGoal(episode_id=1), 1),
+              (20, 0), ("EatBread",))
+    bags.data(obs(1, 0))
+    # A reference is routed by its stamp and tasks, also when it comes after a newer goal.
+    bags.goal(msg("/episode_goal", "case_msgs/msg/EpisodeGoal", EpisodeGoal(episode_id=2), 2),
+              (30, 0), ("EatBread",))
+    bags.goal(msg("/episode_goal", "case_msgs/msg/EpisodeGoal", EpisodeGoal(episode_id=3), 3),
+              (40, 0), ("ChopTree",))
+
+    def reference(stamp, tasks):
+        return Message("/reference_trajectory", "case_msgs/msg/ReferenceTrajectory",
+                       serialize_message(String()), T0, tasks=tasks, stamp=stamp)
+
+    bags.data(reference((25, 5), ("EatBread",)))  # -> episode 1 (second bag)
+    bags.data(reference((41, 0), ("EatBread",)))  # -> episode 2: the latest EatBread goal
+    bags.data(reference((45, 0), ("ChopTree",)))  # -> episode 3
+    bags.data(reference((15, 0), ("EatBread",)))  # the closed first bag of episode 1
+    assert bags.counts["dropped_stale"] == 2
+    assert sorted(bags.close_all()) == [tmp_path / n for n in (
+        "episode_000001_1", "episode_000002", "episode_000003")]
+    for name, n in (("episode_000001_1", 1), ("episode_000002", 1), ("episode_000003", 1)):
+        assert bag_topics(tmp_path / name)["/reference_trajectory"][1] == n
+    assert bag_topics(tmp_path / "episode_000001_1")["/observation"][1] == 1
+
+
+# --- decoding observations -----------------------------------------------------------------
+def test_decode_inverts_the_render_exactly_and_resolves_the_held_object():
+    rng = np.random.default_rng(3)
+    frames = 0
+    for size in (1, 3, 5):
+        demo, _ = expert_demo(rng, tuple(rng.choice(["ChopTree", "EatBread", "BuildHouse",
+                                                     "MakeBread", "ChopRock"], size)))
+        images = render_frames(demo.codes, demo.agent, demo.holding, demo.hunger)
+        d = decode_frames(images)
+        for k in ("codes", "agent", "holding", "hunger"):
+            assert np.array_equal(d[k], getattr(demo, k)), k
+        frames += len(images)
+    # Random play: many pickups and drops (the held object over another pickupable one).
+    env = CraftEnv()
+    ambiguous = 0
+    for seed in range(12):
+        obs, _ = env.reset(seed=seed)
+        world0 = env.world.copy()
+        actions = np.random.default_rng(seed).integers(0, 6, 120)
+        images = [obs] + [env.step(int(a))[0] for a in actions]
+        d = decode_frames(np.stack(images))
+        demo = record(world0, env.tasks, actions)
+        for k in ("codes", "agent", "holding", "hunger"):
+            assert np.array_equal(d[k], getattr(demo, k)), (seed, k)
+        assert check_actions(d, actions) == ""
+        for i, img in enumerate(images):
+            try:
+                decode_observation(img)
+            except AmbiguousObservation:
+                ambiguous += 1
+                f = decode_observation(img, holding=int(d["holding"][i]) - 1)
+                assert f.holding == d["holding"][i]
+        frames += len(images)
+    assert frames > 1000
+
+
+def test_the_ambiguous_cell_and_invalid_images():
+    # The agent holds a hammer and stands on an axe: the image equals "holds the axe, on a
+    # hammer"; the hint decides, and each hint renders the same image.
+    w = World([()] * 100, agent=11, holding=1)  # hammer
+    w.cells[11] = (3,)  # axe on the floor
+    from craft_sim.render import render_observation
+
+    img = render_observation(w)
+    with pytest.raises(AmbiguousObservation, match="pass the held type"):
+        decode_observation(img)
+    assert decode_observation(img, holding=1).holding == 2  # hammer + 1
+    f = decode_observation(img, holding=3)
+    assert f.holding == 4 and f.codes[11] == 2  # axe held, hammer on the floor
+    good = render_observation(World([()] * 100, agent=0))
+    bad_cases = {
+        "shape": (good[:32], "shape"),
+        "dtype": (good.astype(np.int32), "dtype"),
+        "two agents": (_set(good, (3, 3), [255, 0, 0]), "2 cells show the agent"),
+        "no agent": (np.zeros_like(good), "0 cells show the agent"),
+        "stray colour": (_set(good, (4, 4), [1, 2, 3]), "decoded state renders"),
+        "wrong colour": (_set(good, (3, 4), [1, 2, 3]), "decoded state renders"),
+        "two objects": (_set(_set(good, (3, 4), [211, 211, 211]), (3, 5), [0, 204, 204]),
+                        "shows 2 objects"),
+        "status row": (_set(good, (31, 20), [0, 0, 7]), "decoded state renders"),
+    }
+    for name, (image, text) in bad_cases.items():
+        with pytest.raises(ValueError, match=text):
+            decode_observation(image)
+    with pytest.raises(ValueError, match="frame 1: "):
+        decode_frames(np.stack([good, np.zeros_like(good)]))
+
+
+def _set(img: np.ndarray, rc: tuple[int, int], value) -> np.ndarray:
+    out = img.copy()
+    out[rc] = value
+    return out
+
+
+# --- bags -> dataset -----------------------------------------------------------------------
+def write_episode_bag(path: Path, episode_id: int, demo, reason: str = "success",
+                      actions=None, reference=None) -> None:
+    """A bag as bag_recorder writes one (goal, observations, actions, result)."""
+    images = render_frames(demo.codes, demo.agent, demo.holding, demo.hunger)
+    actions = demo.actions if actions is None else actions
+    n = len(actions)
+    with BagWriter(path) as w:
+        for topic, t in [("/episode_goal", "EpisodeGoal"), ("/observation", "Observation"),
+                         ("/action", "Action"), ("/episode_result", "EpisodeResult"),
+                         ("/reference_trajectory", "ReferenceTrajectory")]:
+            w.add_topic(topic, f"case_msgs/msg/{t}")
+        w.write("/episode_goal", serialize_message(convert.goal_msg(
+            episode_id, demo.tasks, images[-1], n)), T0)
+        for t in range(n + 1):  # actions first: the order in a bag does not matter
+            if t < n:
+                w.write("/action", serialize_message(convert.action_msg(
+                    episode_id, t, int(actions[t]))), T0 + 10 * t + 11)
+            w.write("/observation", serialize_message(convert.observation_msg(
+                episode_id, t, images[t], t == n)), T0 + 10 * t + 12)
+        if reference is not None:
+            frames = render_frames(reference.codes, reference.agent, reference.holding,
+                                   reference.hunger)
+            ref = SimpleNamespace(reference_id=99, seed=5, tasks=reference.tasks,
+                                  frames=frames, actions=reference.actions)
+            w.write("/reference_trajectory", serialize_message(convert.reference_msg(ref)),
+                    T0 + 1)
+        w.write("/episode_result", serialize_message(convert.result_msg(
+            episode_id, reason == "success", n, demo.tasks, reason)), T0 + 10 * n + 20)
+
+
+def test_bags_to_dataset_pairs_equal_multisets_and_reports_the_rest(tmp_path):
+    rng = np.random.default_rng(11)
+    a, b = ("ChopTree", "EatBread"), ("BuildHouse", "ChopRock", "MakeBread")
+    demos = [expert_demo(rng, tasks)[0] for tasks in (a, a, b, a, b, a, b)]
+    refs = {tasks: expert_demo(rng, tasks)[0] for tasks in (a, b)}
+    bags = tmp_path / "bags"
+    bags.mkdir()
+    for i, d in enumerate(demos[:5]):
+        write_episode_bag(bags / f"episode_{i + 1:06d}", i + 1, d, reference=refs[d.tasks])
+    write_episode_bag(bags / "episode_000006", 6, demos[5], reason="step_limit")
+    wrong = demos[6].actions.copy()
+    wrong[2] = (wrong[2] + 1) % 4
+    write_episode_bag(bags / "episode_000007", 7, demos[6], actions=wrong)
+    partial_path(bags / "episode_000008").mkdir()  # an unfinished bag: left out
+    assert len(read_episodes(bags / "episode_000001")) == 1
+
+    out = tmp_path / "data"
+    r = subprocess.run([sys.executable, str(TO_DATASET), str(bags), "--out", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "2 pairs" in r.stdout and "1 unpaired, 2 skipped" in r.stdout
+    assert "not a demonstration: the episode ended with 'step_limit'" in r.stdout
+    assert "does not lead from frame 2 to frame 3" in r.stdout
+    report = json.loads((out / "bags.json").read_text())
+    used = {row["episode_id"]: row["used"] for row in report["episodes"]}
+    assert used == {1: "U", 2: "R", 3: "U", 4: "unpaired", 5: "R", 6: "skipped",
+                    7: "skipped"}
+    loaded = {}
+    for split in ("train", "test"):
+        try:
+            loaded[split] = PairData(out, split)
+        except ValueError as e:
+            assert "has no chunks" in str(e)
+    pairs = [(data, i) for data in loaded.values() for i in range(len(data))]
+    assert sorted(data.tasks(i) for data, i in pairs) == sorted([a, b])
+    for data, i in pairs:
+        u, rr = (demos[0], demos[1]) if data.tasks(i) == a else (demos[2], demos[4])
+        assert split_of(data.tasks(i)) == data.split
+        for j, d in ((2 * i, u), (2 * i + 1, rr)):
+            assert np.array_equal(data.frames(j), render_frames(d.codes, d.agent, d.holding,
+                                                                d.hunger))
+            assert np.array_equal(data.demo_actions(j), d.actions)
+        data.sample(np.random.default_rng(0), 8, 4)
+
+    # Pairing with the recorded reference: every successful episode is a pair.
+    out2 = tmp_path / "data_ref"
+    r = subprocess.run([sys.executable, str(TO_DATASET), str(bags), "--out", str(out2),
+                        "--pairing", "reference"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "5 pairs" in r.stdout and "0 unpaired, 2 skipped" in r.stdout
+    data = PairData(out2, split_of(a))
+    i = next(i for i in range(len(data)) if data.tasks(i) == a)
+    ra = refs[a]
+    assert np.array_equal(data.frames(2 * i + 1), render_frames(ra.codes, ra.agent,
+                                                                ra.holding, ra.hunger))
+    r = subprocess.run([sys.executable, str(TO_DATASET), str(bags), "--out", str(out2)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--overwrite" in r.stderr
+    empty = tmp_path / "none"
+    empty.mkdir()
+    r = subprocess.run([sys.executable, str(TO_DATASET), str(empty), "--out",
+                        str(tmp_path / "x")], capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ))
+    assert r.returncode == 1 and "no bags found" in r.stderr
+
+
+def test_a_bag_with_a_bad_observation_image_is_reported(tmp_path):
+    demo, _ = expert_demo(np.random.default_rng(2), ("EatBread",))
+    bag = tmp_path / "b"
+    images = render_frames(demo.codes, demo.agent, demo.holding, demo.hunger)
+    images[1, 5, 5] = [9, 9, 9]
+    n = demo.length
+    with BagWriter(bag) as w:
+        for topic, t in [("/episode_goal", "EpisodeGoal"), ("/observation", "Observation"),
+                         ("/action", "Action"), ("/episode_result", "EpisodeResult")]:
+            w.add_topic(topic, f"case_msgs/msg/{t}")
+        w.write("/episode_goal", serialize_message(convert.goal_msg(
+            1, demo.tasks, images[-1], n)), T0)
+        for t in range(n + 1):
+            w.write("/observation", serialize_message(convert.observation_msg(
+                1, t, images[t], t == n)), T0 + t + 1)
+            if t < n:
+                w.write("/action", serialize_message(convert.action_msg(
+                    1, t, int(demo.actions[t]))), T0 + t + 1)
+        w.write("/episode_result", serialize_message(convert.result_msg(
+            1, True, n, demo.tasks, "success")), T0 + n + 2)
+    (ep,) = read_episodes(bag)
+    assert not ep.usable and ep.problem.startswith("frame 1: not an observation")
+
+
+BLOCKED = '''
+import importlib.abc, sys
+
+class BlockROS(importlib.abc.MetaPathFinder):
+    def find_spec(self, fullname, path=None, target=None):
+        top = fullname.split(".")[0]
+        if top == "rclpy" or top.endswith("_msgs"):
+            raise ImportError(f"{fullname} is blocked: the core must not need ROS")
+
+sys.meta_path.insert(0, BlockROS())
+from craft_sim import bag_dataset, bags, decode, recording
+(ep,) = bag_dataset.read_episodes(sys.argv[1])
+assert ep.usable, ep.problem
+with bags.BagWriter(sys.argv[2], "sqlite3") as w:
+    w.add_topic("/s", "std_msgs/msg/String")
+    w.write_message("/s", bags.typestore().types["std_msgs/msg/String"](data="x"), 1)
+assert [m.msg.data for m in bags.read_bag(sys.argv[2])] == ["x"]
+assert not any(m.split(".")[0] == "rclpy" or m.split(".")[0].endswith("_msgs")
+               for m in sys.modules)
+print("ok", ep.steps)
+'''
+
+
+def test_bags_decoding_and_conversion_need_no_ros(tmp_path):
+    demo, _ = expert_demo(np.random.default_rng(5), ("ChopTree",))
+    write_episode_bag(tmp_path / "ep", 1, demo)
+    r = subprocess.run([sys.executable, "-c", BLOCKED, str(tmp_path / "ep"),
+                        str(tmp_path / "s")], capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.split() == ["ok", str(demo.length)]

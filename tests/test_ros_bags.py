@@ -1,0 +1,242 @@
+"""Recording through the real system: sim_node, reference_server, policy_node (expert mode)
+and two bag_recorders (one bag per episode in mcap; one bag for the whole run in sqlite3),
+each a separate `ros2 run` process, driven by `ros2 run case_agent run_episodes`. The bags
+are converted with scripts/bag_to_dataset.py and checked against CraftEnv: the first
+frame's layout, replayed with the recorded actions, gives every recorded observation.
+Then, in the middle of an episode driven by hand, one recorder gets SIGINT and the other
+SIGTERM: both leave complete, readable bags."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from case_msgs.msg import Action, Observation
+from case_msgs.srv import ResetEpisode
+from craft_sim import CraftEnv
+from craft_sim.bags import PARTIAL, bag_topics, find_bags, read_bag
+from craft_sim.dataset import PairData
+from craft_sim.decode import decode_frames, frame_world
+from craft_sim.ros.interface import EVENTS
+from craft_sim.ros.recorder import EPISODE_TOPICS
+from craft_sim.split import split_of
+
+from ros_helpers import REPO, NodeProcess, Probe, ros2, wait_for
+
+TASKS = ("ChopTree", "EatBread", "MakeBread")
+N_EPISODES = 4
+TO_DATASET = REPO / "scripts" / "bag_to_dataset.py"
+
+
+@pytest.fixture(scope="module")
+def tmp(tmp_path_factory):
+    return tmp_path_factory.mktemp("bags")
+
+
+@pytest.fixture(scope="module")
+def probe():
+    p = Probe("bags_probe")
+    yield p
+    p.close()
+
+
+@pytest.fixture(scope="module")
+def system(tmp, probe):
+    procs: dict[str, NodeProcess] = {}
+    try:
+        procs["rec"] = NodeProcess(tmp, "bag_recorder", "craft_sim", "bag_recorder",
+                                   "--ros-args", "-p", f"out_dir:={tmp / 'bags'}")
+        procs["run_rec"] = NodeProcess(tmp, "run_recorder", "craft_sim", "bag_recorder",
+                                       "--ros-args", "-r", "__node:=run_recorder",
+                                       "-p", f"out_dir:={tmp / 'run'}",
+                                       "-p", "per_episode:=false", "-p", "storage:=sqlite3")
+        procs["sim"] = NodeProcess(tmp, "sim_node", "craft_sim", "sim_node")
+        procs["ref"] = NodeProcess(tmp, "reference_server", "craft_sim", "reference_server")
+        procs["policy"] = NodeProcess(tmp, "policy_node", "case_agent", "policy_node",
+                                      "--ros-args", "-p", "service_timeout:=1.0",
+                                      "-p", "retry_period:=0.2")
+        for name in ("bag_recorder", "run_recorder"):
+            procs["rec" if name == "bag_recorder" else "run_rec"].wait_log("recording [", 30)
+
+        def recorders_subscribed() -> bool:
+            return all({"bag_recorder", "run_recorder"} <= {
+                i.node_name for i in probe.node.get_subscriptions_info_by_topic(f"/{t}")}
+                for t in EPISODE_TOPICS)
+
+        probe.spin_until(recorders_subscribed, 30, "both recorders on every topic")
+        probe.client(ResetEpisode, "reset_episode", 30)
+        probe.spin_for(1.0)  # the other processes match the recorders too
+        yield procs
+    finally:
+        for p in procs.values():
+            p.stop()
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp, system):
+    """Run the episodes; the per-episode bags once the recorder has finished them."""
+    summary = tmp / "summary.json"
+    t0 = time.monotonic()
+    proc = subprocess.run([ros2(), "run", "case_agent", "run_episodes", "--episodes",
+                           str(N_EPISODES), "--tasks", *TASKS, "--seed", "0", "--summary",
+                           str(summary), "--wait", "30"], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    episodes = json.loads(summary.read_text())["episodes"]
+    assert [e["reason"] for e in episodes] == ["success"] * N_EPISODES
+    bags = tmp / "bags"
+    wait_for(lambda: len(find_bags([bags])) == N_EPISODES, 10, f"{N_EPISODES} finished bags")
+    print(f"{N_EPISODES} episodes ({sum(e['steps'] for e in episodes)} steps) recorded in "
+          f"{time.monotonic() - t0:.1f} s")
+    return episodes, find_bags([bags])
+
+
+def by_topic(bag) -> dict[str, list]:
+    out: dict[str, list] = {}
+    for m in read_bag(bag):
+        out.setdefault(m.topic.lstrip("/"), []).append(m.msg)
+    return out
+
+
+def test_every_episode_is_recorded_whole_in_its_own_bag(recorded):
+    episodes, bags = recorded
+    assert [b.name for b in bags] == [f"episode_{e['episode_id']:06d}" for e in episodes]
+    for e, bag in zip(episodes, bags):
+        n = e["steps"]
+        counts = {t.lstrip("/"): c for t, (_, c) in bag_topics(bag).items()}
+        assert counts == {"episode_goal": 1, "observation": n + 1, "observation_image": n + 1,
+                          "state_layout": n + 1, "action": n, "waypoint": n,
+                          "reference_trajectory": 1, "episode_result": 1}, bag
+        msgs = by_topic(bag)
+        assert {m.episode_id for t in ("observation", "action", "waypoint", "episode_goal",
+                                       "episode_result") for m in msgs[t]} == {e["episode_id"]}
+        assert sorted(m.step for m in msgs["observation"]) == list(range(n + 1))
+        assert sorted(m.step for m in msgs["action"]) == list(range(n))
+        assert list(msgs["reference_trajectory"][0].tasks) == list(TASKS)
+        for obs, img in zip(sorted(msgs["observation"], key=lambda m: m.step),
+                            msgs["observation_image"]):
+            assert bytes(np.asarray(obs.image.data)) == bytes(np.asarray(img.data))
+
+
+def test_ros2_bag_info_on_a_recorded_bag(recorded):
+    episodes, bags = recorded
+    r = subprocess.run([ros2(), "bag", "info", str(bags[0])], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    n = episodes[0]["steps"]
+    assert f"Messages:          {3 * (n + 1) + 2 * n + 3}" in r.stdout
+    for topic, msgtype, count in [
+            ("/observation", "case_msgs/msg/Observation", n + 1),
+            ("/observation_image", "sensor_msgs/msg/Image", n + 1),
+            ("/action", "case_msgs/msg/Action", n),
+            ("/episode_goal", "case_msgs/msg/EpisodeGoal", 1),
+            ("/episode_result", "case_msgs/msg/EpisodeResult", 1),
+            ("/state_layout", "std_msgs/msg/String", n + 1)]:
+        assert f"Topic: {topic} | Type: {msgtype} | Count: {count} |" in r.stdout, r.stdout
+
+
+def replay_and_compare(bag) -> tuple[np.ndarray, np.ndarray]:
+    """The bag's frames and actions; asserts that CraftEnv, reset to the decoded first
+    frame's layout and stepped with the recorded actions, shows every recorded frame."""
+    msgs = by_topic(bag)
+    obs = sorted(msgs["observation"], key=lambda m: m.step)
+    images = np.stack([np.asarray(o.image.data, np.uint8).reshape(33, 30, 3) for o in obs])
+    actions = np.array([a.action for a in sorted(msgs["action"], key=lambda m: m.step)])
+    first = decode_frames(images[:1])
+    world = frame_world(first["codes"][0], first["agent"][0], first["holding"][0],
+                        first["hunger"][0])
+    state0 = next(json.loads(s.data) for s in msgs["state_layout"]
+                  if json.loads(s.data)["step"] == 0)
+    assert world.to_layout() == state0["layout"]  # the decoded frame is the sim's state
+    env = CraftEnv()
+    got, _ = env.reset(options={"layout": world.to_layout(), "tasks": list(TASKS)})
+    assert np.array_equal(got, images[0])
+    for t, a in enumerate(actions):
+        got, _, terminated, _, _ = env.step(int(a))
+        assert np.array_equal(got, images[t + 1]), f"{bag}: step {t + 1}"
+    assert terminated and env.success
+    return images, actions
+
+
+def test_bags_convert_to_training_data_equal_to_what_the_env_produced(tmp, recorded):
+    episodes, bags = recorded
+    out = tmp / "data"
+    r = subprocess.run([sys.executable, str(TO_DATASET), str(tmp / "bags"), "--out", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"{N_EPISODES // 2} pairs" in r.stdout and "0 unpaired, 0 skipped" in r.stdout
+    data = PairData(out, split_of(TASKS))
+    assert len(data) == N_EPISODES // 2 and all(data.tasks(i) == TASKS for i in range(len(data)))
+    report = json.loads((out / "bags.json").read_text())
+    for row in report["episodes"]:
+        images, actions = replay_and_compare(row["bag"])
+        demo = 2 * row["pair"] + (row["used"] == "R")
+        assert np.array_equal(data.frames(demo), images)
+        assert np.array_equal(data.demo_actions(demo), actions)
+    batch = data.sample(np.random.default_rng(0), 16, 4)
+    assert batch["Ut"].shape == (16, 33, 30, 3)
+
+
+def test_recorders_stopped_by_sigint_and_sigterm_mid_episode_leave_complete_bags(
+        tmp, system, recorded, probe):
+    assert system["policy"].stop(signal.SIGINT) == 0  # from now on the episode is by hand
+    seen = probe.collect(Observation, "observation", EVENTS)
+    action = probe.publisher(Action, "action", EVENTS, subscribers=3)  # sim, two recorders
+    res = probe.call(probe.client(ResetEpisode, "reset_episode"),
+                     ResetEpisode.Request(tasks=["EatBread"], seed=50))
+    assert res.accepted, res.message
+    eid = res.episode_id
+    for t in range(3):
+        probe.spin_until(lambda t=t: any(o.episode_id == eid and o.step == t for o in seen),
+                         10, f"observation {t}")
+        action.publish(Action(episode_id=eid, step=t, action=4 + t % 2))  # pickup / drop
+    probe.spin_until(lambda: any(o.episode_id == eid and o.step == 3 for o in seen), 10,
+                     "observation 3")
+    probe.spin_for(0.5)  # the recorders get them too
+
+    rec = system["rec"]
+    assert rec.stop(signal.SIGINT) == 0
+    assert "SIGINT: finished 1 bag(s)" in rec.log()
+    bag = tmp / "bags" / f"episode_{eid:06d}"
+    assert not list((tmp / "bags").glob(f"*{PARTIAL}"))
+    msgs = by_topic(bag)
+    assert sorted(m.step for m in msgs["observation"]) == [0, 1, 2, 3]
+    assert sorted(m.step for m in msgs["action"]) == [0, 1, 2]
+    assert "episode_result" not in msgs and len(msgs["episode_goal"]) == 1
+    r = subprocess.run([ros2(), "bag", "info", str(bag)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0 and "Topic: /observation | Type: case_msgs/msg/Observation | " \
+                                 "Count: 4 |" in r.stdout, r.stdout + r.stderr
+
+    run_rec = system["run_rec"]
+    assert run_rec.stop(signal.SIGTERM) == 0
+    assert "SIGTERM: finished 1 bag(s)" in run_rec.log()
+    (run_bag,) = find_bags([tmp / "run"])
+    assert not list((tmp / "run").glob(f"*{PARTIAL}"))
+    assert (run_bag / f"{run_bag.name}.db3").is_file()
+    msgs = by_topic(run_bag)
+    assert [g.episode_id for g in msgs["episode_goal"]] == \
+        [e["episode_id"] for e in recorded[0]] + [eid]
+    assert len([o for o in msgs["observation"] if o.episode_id == eid]) == 4
+    # The run's bag converts to the same pairs as the per-episode bags.
+    out = tmp / "data_run"
+    r = subprocess.run([sys.executable, str(TO_DATASET), str(run_bag), "--out", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"{N_EPISODES // 2} pairs" in r.stdout and "1 skipped" in r.stdout
+    a, b = PairData(out, split_of(TASKS)), PairData(tmp / "data", split_of(TASKS))
+    assert np.array_equal(a.codes, b.codes) and np.array_equal(a.actions, b.actions)
+
+
+def test_a_bad_parameter_is_refused(tmp):
+    r = subprocess.run([ros2(), "run", "craft_sim", "bag_recorder", "--ros-args", "-p",
+                        "storage:=zip", "-p", f"out_dir:={tmp / 'x'}"], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2
+    assert "bag_recorder: refused: parameter storage must be one of ['mcap', 'sqlite3']" \
+        in r.stderr
