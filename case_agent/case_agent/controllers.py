@@ -65,14 +65,22 @@ class ExpertController:
 class NetworkController:
     """The trained CASE agent (case_agent.agent.Agent) behind the policy node."""
 
-    def __init__(self, checkpoint: str | Path, k: int, progress: str, greedy: bool) -> None:
+    def __init__(self, checkpoint: str | Path, k: int, progress: str, greedy: bool,
+                 threads: int = 1) -> None:
+        """threads: torch intra-op threads (0: torch's default, one per core). One is the
+        default: a batch of one gains nothing from more, and on a busy machine more threads
+        make each step much slower (they wait for each other)."""
         path = Path(checkpoint)
         if not path.is_file():
             raise FileNotFoundError(
                 f"network mode needs a checkpoint, and {path} does not exist (train one with "
                 "scripts/train.py, or pass -p checkpoint:=PATH, or use -p mode:=expert)")
-        from case_agent.agent import Agent  # torch and the model only in this mode
+        import torch  # torch and the model only in this mode
 
+        from case_agent.agent import Agent
+
+        if threads > 0:
+            torch.set_num_threads(threads)
         self.agent = Agent.from_checkpoint(path, k=k, progress=progress, greedy=greedy)
         self.k = self.agent.k
 

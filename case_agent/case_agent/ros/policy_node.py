@@ -53,6 +53,8 @@ class PolicyNodeConfig:
     progress_mode: str = param("latent", "network mode: how the agent finds its progress "
                                          "('latent', 'reference' or 'oracle' = PRIVILEGED N)")
     greedy: bool = param(True, "network mode: argmax actions (else sampled)")
+    torch_threads: int = param(1, "network mode: torch intra-op threads (0: torch's "
+                                  "default, one per core)")
     reference_seed: int = param(0, "the reference map of episode e has seed "
                                    "reference_seed + e")
     service_timeout: float = param(2.0, "seconds to wait for a service answer")
@@ -64,6 +66,8 @@ class PolicyNodeConfig:
             raise ValueError(f"parameter mode must be one of {list(MODES)}, got {self.mode!r}")
         if self.k < 0:
             raise ValueError(f"parameter k must be >= 0, got {self.k}")
+        if self.torch_threads < 0:
+            raise ValueError(f"parameter torch_threads must be >= 0, got {self.torch_threads}")
         if self.reference_seed < 0:
             raise ValueError(f"parameter reference_seed must be >= 0, got "
                              f"{self.reference_seed}")
@@ -102,7 +106,7 @@ class PolicyNode(Node):
         if c.mode == "network":
             try:
                 self.controller: Any = NetworkController(c.checkpoint, c.k, c.progress_mode,
-                                                         c.greedy)
+                                                         c.greedy, c.torch_threads)
             except (FileNotFoundError, ValueError, ImportError) as e:
                 raise ConfigError(f"mode network: {e}") from None
         else:

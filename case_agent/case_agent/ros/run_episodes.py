@@ -35,7 +35,8 @@ from rclpy.node import Node
 from rclpy.parameter import parameter_value_to_python
 from rclpy.utilities import remove_ros_args
 
-POLICY_PARAMS = ("mode", "progress_mode", "k", "greedy", "checkpoint", "reference_seed")
+POLICY_PARAMS = ("mode", "progress_mode", "k", "greedy", "checkpoint", "reference_seed",
+                 "torch_threads")
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:

@@ -1,0 +1,269 @@
+"""The ROS loop and the in-process evaluation play the same episodes the same way.
+
+Three `ros2 run` processes per progress mode (sim_node and policy_node mode:=network,
+greedy, in their own namespace; one reference_server for both) play three episodes driven
+by run_episodes with fixed seeds. The test process records what went over the wire (the
+goals, the first observation and state of each episode, the references the policy got,
+every action, the results) and replays the same episodes in-process, twice: a CraftEnv
+with case_agent.agent.Agent (one episode at a time, as the node does), and
+case_agent.evaluate.run_episodes with a BatchPolicy (the evaluation harness, all three
+episodes in one batch). The action sequences and the success of every episode must be
+identical. It also checks that the core's SimSession and make_reference reproduce the
+simulator's seeded episodes and the served references.
+
+The checkpoint is a fixed-seed random model whose policy layers are rescaled on a few
+expert frames (each unit centred and of unit spread there), so that its greedy actions
+depend on the input instead of being one action everywhere.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from case_agent.agent import Agent
+from case_agent.checkpoint import load_model, save_checkpoint
+from case_agent.evaluate import Episode, policy_actor, run_episodes
+from case_agent.model import CaseModel, ModelConfig, to_input
+from case_agent.policy import BatchPolicy
+from case_msgs.msg import Action, EpisodeGoal, EpisodeResult, Observation, ReferenceTrajectory
+from craft_sim.env import CraftConfig, CraftEnv
+from craft_sim.expert import solve
+from craft_sim.ros import convert
+from craft_sim.ros.interface import SERVICES
+from craft_sim.session import EpisodeSettings, SimSession, make_reference
+from craft_sim.world import World
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+
+from ros_helpers import NodeProcess, Probe, ros2
+
+MODES = ("latent", "reference")
+K = 4
+SEEDS = (316, 317, 318)  # with this checkpoint: one success (seed 317) and two failures
+REFERENCE_SEED = 316  # episode e (1, 2, 3 in a fresh simulator) gets reference seed 316 + e
+SIM_PARAMS = ("-p", "min_tasks:=1", "-p", "max_tasks:=2")  # sampled lists, limit 90 steps
+TO_ROOT = tuple(a for name in ("get_reference", "get_waypoint")
+                for a in ("-r", f"{name}:=/{name}"))
+# The probe keeps everything: a deep volatile history, compatible with every publisher.
+KEEP_ALL = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def varied_random_model(seed: int = 0, gain: float = 10.0) -> CaseModel:
+    torch.manual_seed(seed)
+    model = CaseModel(ModelConfig(variant="case_ci_l", embed_dim=16, hidden=16)).eval()
+    lists = [("ChopTree",), ("EatBread", "MakeBread"), ("BuildHouse", "ChopRock")]
+    frames = np.concatenate([make_reference(t, 100 + i, 0).frames for i, t in enumerate(lists)])
+    with torch.no_grad():
+        x = to_input(torch.from_numpy(frames))
+        goal = x[-1:].expand_as(x)
+        plan = model.encode_pairs(x, goal) - model.encode_pairs(x.roll(3, 0), goal)
+        h = torch.cat([model.f(x), plan], 1)
+        layers = [m for m in model.policy if isinstance(m, torch.nn.Linear)]
+        for i, layer in enumerate(layers):
+            layer.weight.div_((h @ layer.weight.T).std(0)[:, None] + 1e-8)
+            layer.bias.copy_(-(h @ layer.weight.T).mean(0))
+            if i == len(layers) - 1:
+                layer.weight.mul_(gain)
+                layer.bias.mul_(gain)
+            h = layer(h)
+            if i < len(layers) - 1:
+                h = torch.relu(h)
+    return model
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("equivalence") / "varied.pt"
+    save_checkpoint(path, varied_random_model(), train_config={"k": K})
+    return path
+
+
+@pytest.fixture(scope="module")
+def probe() -> Iterator[Probe]:
+    p = Probe("equivalence_probe")
+    yield p
+    p.close()
+
+
+@pytest.fixture(scope="module")
+def stacks(tmp_path_factory, checkpoint, probe) -> Iterator[dict[str, NodeProcess]]:
+    logs = tmp_path_factory.mktemp("equivalence_logs")
+    procs: dict[str, NodeProcess] = {}
+    try:
+        procs["ref"] = NodeProcess(logs, "eq_reference_server", "craft_sim",
+                                   "reference_server")
+        for mode in MODES:
+            ns = ("-r", f"__ns:=/eq_{mode}", *TO_ROOT)
+            procs[f"sim_{mode}"] = NodeProcess(logs, f"eq_sim_{mode}", "craft_sim", "sim_node",
+                                               "--ros-args", *ns, *SIM_PARAMS)
+            procs[f"policy_{mode}"] = NodeProcess(
+                logs, f"eq_policy_{mode}", "case_agent", "policy_node", "--ros-args", *ns,
+                "-p", "mode:=network", "-p", f"checkpoint:={checkpoint}",
+                "-p", f"progress_mode:={mode}", "-p", "greedy:=true", "-p", f"k:={K}",
+                "-p", f"reference_seed:={REFERENCE_SEED}", "-p", "torch_threads:=1")
+        for name in ("get_reference", "get_waypoint"):
+            probe.client(SERVICES[name][0], name, 30)
+        yield procs
+    finally:
+        codes = {name: p.stop() for name, p in procs.items()}
+    assert codes == {name: 0 for name in procs}, codes
+
+
+@pytest.fixture
+def one_thread() -> Iterator[None]:
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the policy node (torch_threads:=1)
+    yield
+    torch.set_num_threads(before)
+
+
+def record_ros_run(probe: Probe, mode: str, tmp_path: Path) -> tuple[dict, dict[int, dict]]:
+    """Run the episodes through ROS; (summary, {episode_id: what went over the wire})."""
+    ns = f"/eq_{mode}"
+    goals = probe.collect(EpisodeGoal, f"{ns}/episode_goal", KEEP_ALL)
+    results = probe.collect(EpisodeResult, f"{ns}/episode_result", KEEP_ALL)
+    refs = probe.collect(ReferenceTrajectory, f"{ns}/reference_trajectory", KEEP_ALL)
+    actions = probe.collect(Action, f"{ns}/action", KEEP_ALL)
+    first_obs: list[Observation] = []
+    first_state: list[dict] = []
+    probe.node.create_subscription(
+        Observation, f"{ns}/observation",
+        lambda m: first_obs.append(m) if m.step == 0 else None, KEEP_ALL)
+
+    def on_state(msg: String) -> None:
+        state = convert.state_from_msg(msg)
+        if state["step"] == 0:
+            first_state.append(state)
+
+    probe.node.create_subscription(String, f"{ns}/state_layout", on_state, KEEP_ALL)
+    probe.spin_until(lambda: probe.node.count_publishers(f"{ns}/action") >= 1
+                     and probe.node.count_publishers(f"{ns}/state_layout") >= 1, 30,
+                     f"the nodes in {ns}")
+    probe.spin_for(0.5)  # let the publishers match the probe's new subscriptions
+    summary_path = tmp_path / "summary.json"
+    log = tmp_path / "run_episodes.log"
+    with open(log, "w") as out:
+        runner = subprocess.Popen(
+            [ros2(), "run", "case_agent", "run_episodes", "--episodes", str(len(SEEDS)),
+             "--seed", str(SEEDS[0]), "--summary", str(summary_path), "--timeout", "60",
+             "--ros-args", "-r", f"__ns:={ns}"], stdout=out, stderr=subprocess.STDOUT)
+    try:
+        probe.spin_until(lambda: runner.poll() is not None, 120, "run_episodes to finish")
+    finally:
+        if runner.poll() is None:
+            runner.kill()
+    assert runner.returncode == 0, log.read_text()
+    summary = json.loads(summary_path.read_text())
+    probe.spin_until(lambda: len(results) >= len(SEEDS), 10, "every episode_result")
+    probe.spin_for(0.2)
+
+    by_seed = {int(r.seed): convert.reference_from_msg(r) for r in refs}
+    episodes = {}
+    for goal in goals:
+        eid, tasks, goal_image, n = convert.goal_from_msg(goal)
+        obs = [m for m in first_obs if m.episode_id == eid]
+        state = [s for s in first_state if s["episode_id"] == eid]
+        assert len(obs) == 1 and len(state) == 1, (eid, len(obs), len(state))
+        acts = sorted((int(a.step), int(a.action)) for a in actions if a.episode_id == eid)
+        (result,) = [convert.result_to_dict(r) for r in results if r.episode_id == eid]
+        assert [t for t, _ in acts] == list(range(result["steps"])), (
+            f"episode {eid}: the probe got actions for steps {[t for t, _ in acts]}, the "
+            f"episode took {result['steps']}")
+        episodes[eid] = {"tasks": tasks, "goal": goal_image, "expert_length": n,
+                         "first_obs": convert.image_to_obs(obs[0].image),
+                         "layout": state[0]["layout"], "tasks_state": state[0]["tasks"],
+                         "reference": by_seed[REFERENCE_SEED + eid],
+                         "actions": [a for _, a in acts], "result": result}
+    return summary, episodes
+
+
+def rollout_agent(checkpoint: Path, mode: str, ep: dict) -> tuple[list[int], bool, int]:
+    """One episode in-process: CraftEnv from the sim's layout, the Agent of the node."""
+    env = CraftEnv(CraftConfig())
+    obs, _ = env.reset(options={"tasks": list(ep["tasks"]), "layout": ep["layout"]})
+    np.testing.assert_array_equal(obs, ep["first_obs"])
+    agent = Agent.from_checkpoint(checkpoint, k=K, progress=mode, greedy=True)
+    agent.begin_episode(obs, ep["goal"], ep["reference"].frames,
+                        expert_length=ep["expert_length"])
+    actions, done, t = [], False, 0
+    while not done:
+        a = agent.act(obs, t)
+        actions.append(a)
+        obs, _, terminated, truncated, _ = env.step(a)
+        done, t = terminated or truncated, t + 1
+    return actions, bool(env.success), env.steps
+
+
+def rollout_evaluation(checkpoint: Path, mode: str, eps: list[dict]
+                       ) -> tuple[list[list[int]], dict[str, np.ndarray]]:
+    """The same episodes through case_agent.evaluate (one batch, BatchPolicy)."""
+    episodes = [Episode(ep["tasks"], ep["layout"], ep["goal"],
+                        np.asarray(solve(World.from_layout(ep["layout"]), ep["tasks"]).actions,
+                                   dtype=np.int64),
+                        ep["reference"].frames, ep["reference"].actions.astype(np.int64))
+                for ep in eps]
+    policy = BatchPolicy(load_model(checkpoint), k=K, progress=mode, greedy=True)
+    taken: list[list[int]] = [[] for _ in eps]
+    make = policy_actor(policy)
+
+    def make_recording(batch, first_obs):
+        act = make(batch, first_obs)
+
+        def recording(obs, t, rows):
+            out = act(obs, t, rows)
+            for r, a in zip(rows, out):
+                taken[r].append(int(a))
+            return out
+        return recording
+
+    result = run_episodes(episodes, make_recording, batch=len(episodes))
+    return taken, result
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_ros_and_in_process_give_the_same_episodes(mode, stacks, probe, checkpoint,
+                                                   tmp_path, one_thread):
+    summary, episodes = record_ros_run(probe, mode, tmp_path)
+    assert summary["policy"]["mode"] == "network"
+    assert summary["policy"]["progress_mode"] == mode and summary["policy"]["greedy"] is True
+    assert summary["privileged"] is False
+    assert [e["seed"] for e in summary["episodes"]] == list(SEEDS)
+    assert sorted(episodes) == [e["episode_id"] for e in summary["episodes"]]
+
+    # The core reproduces the simulator's seeded episodes and the served references.
+    session = SimSession(EpisodeSettings(min_tasks=1, max_tasks=2))
+    for seed, (eid, ep) in zip(SEEDS, sorted(episodes.items())):
+        start = session.reset(seed=seed)
+        assert start.tasks == ep["tasks"] == ep["tasks_state"]
+        assert start.expert_length == ep["expert_length"]
+        assert session.env.layout() == ep["layout"]
+        np.testing.assert_array_equal(start.goal_image, ep["goal"])
+        served = ep["reference"]
+        again = make_reference(ep["tasks"], REFERENCE_SEED + eid, 0)
+        np.testing.assert_array_equal(again.frames, served.frames)
+        np.testing.assert_array_equal(again.actions, served.actions)
+
+    eps = [ep for _, ep in sorted(episodes.items())]
+    batch_actions, batch = rollout_evaluation(checkpoint, mode, eps)
+    for i, ep in enumerate(eps):
+        ros = ep["result"]
+        actions, success, steps = rollout_agent(checkpoint, mode, ep)
+        where = f"{mode}, seed {SEEDS[i]}, tasks {list(ep['tasks'])}"
+        assert ep["actions"] == actions, f"{where}: ROS {ep['actions']} vs agent {actions}"
+        assert batch_actions[i] == actions, f"{where}: evaluation {batch_actions[i]}"
+        assert (ros["success"], ros["steps"]) == (success, steps), where
+        assert (bool(batch["success"][i]), int(batch["steps"][i])) == (success, steps), where
+        assert summary["episodes"][i]["success"] == success, where
+        assert ros["reason"] == ("success" if success else "step_limit"), where
+    # The seeds cover both endings and more than one action (else pick other seeds).
+    outcomes = [ep["result"]["success"] for ep in eps]
+    assert True in outcomes and False in outcomes, outcomes
+    assert len({a for ep in eps for a in ep["actions"]}) >= 3
