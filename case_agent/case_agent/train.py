@@ -32,6 +32,7 @@ class TrainConfig:
     samples: int = 200_000  # the sample budget: steps = ceil(samples / batch_size)
     batch_size: int = 256
     lr: float = 1e-3
+    lr_schedule: str = "constant"  # or "cosine": decays to 0 over the budget
     embed_dim: int = 256
     name: str = ""  # default: <variant>_k<k>_s<seed>
     runs_dir: str = "runs"
@@ -49,6 +50,9 @@ class TrainConfig:
             raise ValueError(f"k must be >= 0, got {self.k}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got "
+                             f"{self.lr_schedule!r}")
         if not self.name:
             object.__setattr__(self, "name", f"{self.variant}_k{self.k}_s{self.seed}")
 
@@ -97,12 +101,15 @@ def train(config: TrainConfig) -> dict[str, Any]:
     ckpt_path = run_dir / "checkpoint.pt"
     if ckpt_path.exists():
         payload = load_checkpoint(ckpt_path)
-        saved = payload.get("train_config", {})
+        # Fields added to TrainConfig after a checkpoint was made take their defaults.
+        saved = {**{f.name: f.default for f in fields(TrainConfig)},
+                 **payload.get("train_config", {})}
         changed = {k for k in set(saved) | set(asdict(config))
                    if saved.get(k) != asdict(config).get(k)} - _RESUMABLE_DIFFERENCES
-        # A larger sample budget extends a run: the data stream and the steps are the same
-        # as a run made with that budget from the start (no schedule depends on it).
-        if "samples" in changed and int(saved.get("samples", 0)) <= config.samples:
+        # A larger sample budget extends a constant-rate run: the data stream and the steps
+        # are the same as a run made with that budget from the start.
+        if ("samples" in changed and int(saved.get("samples", 0)) <= config.samples
+                and config.lr_schedule == "constant"):
             changed.discard("samples")
         if changed:
             raise ValueError(f"{ckpt_path}: belongs to a run with another config "
@@ -130,6 +137,9 @@ def train(config: TrainConfig) -> dict[str, Any]:
     step = start
     try:
         for step in range(start, config.steps):
+            if config.lr_schedule == "cosine":
+                for group in optimizer.param_groups:
+                    group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * step / config.steps))
             batch = to_torch(data.sample(rng, config.batch_size, config.k))
             loss, parts = model.loss(batch)
             optimizer.zero_grad(set_to_none=True)
