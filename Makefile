@@ -8,7 +8,7 @@ VENV := .venv
 # Run a command in the venv with the ROS 2 environment sourced.
 ROS_ENV := source scripts/ros_env.sh &&
 
-.PHONY: all setup test lint pytest demo lock clean distclean
+.PHONY: all setup test lint pytest demo sim-demo lock clean distclean
 
 all: test
 
@@ -25,7 +25,12 @@ lint: setup
 pytest: setup
 	$(ROS_ENV) python -m pytest -q tests
 
+# The main job: the whole ROS 2 system (scripts/main_job.py).
 demo: setup
+	$(ROS_ENV) python scripts/main_job.py
+
+# The simulator alone, the expert acting (scripts/demo.py).
+sim-demo: setup
 	$(ROS_ENV) python scripts/demo.py
 
 # Regenerate requirements-lock.txt (every distribution in the venv, pinned) after changing

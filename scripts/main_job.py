@@ -1,0 +1,153 @@
+#!/usr/bin/env python3
+"""The main job: the whole ROS 2 system on a handful of unseen-task episodes.
+
+Starts, as separate processes over DDS (`ros2 run`), the simulator (craft_sim sim_node),
+the reference server, the policy node with the shipped checkpoint (network mode) and a bag
+recorder (one rosbag2 bag per episode), then drives the episodes with
+`ros2 run case_agent run_episodes`, stops everything with SIGINT, and prints a summary:
+success per episode and overall, where the bags are, and a GIF of one episode.
+
+    python scripts/main_job.py [--episodes 6] [--seed 0] [--out runs/main_job]
+                               [--checkpoint case_agent/checkpoints/default.pt]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_CHECKPOINT = ROOT / "case_agent" / "checkpoints" / "default.pt"
+
+
+def start(cmd: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen:
+    f = open(log, "w")
+    return subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env, cwd=ROOT,
+                            start_new_session=True)
+
+
+def stop(proc: subprocess.Popen, name: str, timeout: float = 10.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            print(f"warning: {name} did not stop on SIGINT; killing it", file=sys.stderr)
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    return proc.returncode
+
+
+def episode_gif(bag: Path, path: Path, fps: float = 6.0) -> int:
+    """Render one recorded episode's observations as the human view, into a GIF."""
+    from craft_sim.bags import read_bag
+    from craft_sim.decode import decode_frames, frame_world
+    from craft_sim.human_view import draw_world
+
+    images, tasks = [], ()
+    for m in read_bag(bag, ["/observation", "/episode_goal"]):
+        if m.topic == "/episode_goal":
+            tasks = tuple(m.msg.tasks)
+            continue
+        img = m.msg.image
+        images.append(np.asarray(img.data, dtype=np.uint8).reshape(img.height, img.width, 3))
+    if not images:
+        raise ValueError(f"{bag}: no observations recorded")
+    coded = decode_frames(np.stack(images))
+    frames = [draw_world(frame_world(coded["codes"][i], coded["agent"][i],
+                                     coded["holding"][i], coded["hunger"][i]), tasks, i)
+              for i in range(len(images))]
+    tmp = path.with_name(f".{path.name}.tmp.gif")
+    iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0)
+    os.replace(tmp, path)
+    return len(frames)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--episodes", type=int, default=6)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=ROOT / "runs" / "main_job")
+    p.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
+    p.add_argument("--greedy", action="store_true", help="argmax actions (default: sampled)")
+    p.add_argument("--timeout", type=float, default=150.0, help="seconds for all episodes")
+    a = p.parse_args(argv)
+    if a.episodes < 1:
+        p.error(f"--episodes must be >= 1, got {a.episodes}")
+    if not a.checkpoint.is_file():
+        print(f"error: checkpoint {a.checkpoint} not found (see case_agent/checkpoints/)",
+              file=sys.stderr)
+        return 2
+    if shutil.which("ros2") is None:
+        print("error: no ros2 command: run `make setup` and `source scripts/ros_env.sh`",
+              file=sys.stderr)
+        return 2
+    t0 = time.monotonic()
+    out = a.out
+    bags = out / "bags"
+    logs = out / "logs"
+    if bags.exists():
+        shutil.rmtree(bags)  # one run's bags: the summary below names exactly these
+    logs.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    env.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))  # away from others' runs
+    nodes = {
+        "sim_node": ["ros2", "run", "craft_sim", "sim_node", "--ros-args",
+                     "-p", f"seed:={a.seed}"],
+        "reference_server": ["ros2", "run", "craft_sim", "reference_server"],
+        "policy_node": ["ros2", "run", "case_agent", "policy_node", "--ros-args",
+                        "-p", "mode:=network", "-p", f"checkpoint:={a.checkpoint}",
+                        "-p", f"greedy:={'true' if a.greedy else 'false'}"],
+        "bag_recorder": ["ros2", "run", "craft_sim", "bag_recorder", "--ros-args",
+                         "-p", f"out_dir:={bags}"],
+    }
+    procs = {name: start(cmd, logs / f"{name}.log", env) for name, cmd in nodes.items()}
+    summary_path = out / "summary.json"
+    rc = 1
+    try:
+        runner = subprocess.run(
+            ["ros2", "run", "case_agent", "run_episodes", "--episodes", str(a.episodes),
+             "--split", "test", "--seed", str(a.seed), "--summary", str(summary_path),
+             "--timeout", str(a.timeout)], env=env, cwd=ROOT)
+        rc = runner.returncode
+    finally:
+        time.sleep(1.0)  # let the recorder close the last episode's bag
+        codes = {name: stop(proc, name) for name, proc in reversed(list(procs.items()))}
+    dead = {n: c for n, c in codes.items() if c not in (0, -signal.SIGINT, 130)}
+    if dead:
+        print(f"warning: nodes exited with {dead}; logs in {logs}", file=sys.stderr)
+    if rc != 0 or not summary_path.exists():
+        print(f"error: run_episodes failed (exit {rc}); logs in {logs}", file=sys.stderr)
+        return 1
+    summary = json.loads(summary_path.read_text())
+    bag_dirs = sorted(b for b in bags.iterdir() if b.is_dir() and not b.name.endswith(
+        ".partial")) if bags.exists() else []
+    print(f"\n{len(bag_dirs)} bags in {bags}:")
+    for b in bag_dirs:
+        print(f"  {b}")
+    gif = out / "episode.gif"
+    if bag_dirs:
+        # Show a successful episode when there is one.
+        won = [e["episode_id"] for e in summary["episodes"] if e.get("success")]
+        shown = next((b for b in bag_dirs for i in won if b.name.endswith(f"_{i:06d}")),
+                     bag_dirs[0])
+        n = episode_gif(shown, gif)
+        print(f"GIF of {shown.name} ({n} frames): {gif}")
+    print(f"summary: {summary_path}")
+    print(f"overall success: {summary['n_success']}/{summary['n_episodes']} unseen-task "
+          f"episodes; {time.monotonic() - t0:.0f} s in all")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
