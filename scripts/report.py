@@ -16,10 +16,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -61,7 +64,8 @@ def protocol(seeds: list[int], k_seeds: list[int], ks: list[int]) -> tuple[list[
             job = Job("case_ci_l", k, seed)
             if job not in jobs:
                 jobs.append(job)
-            evals.append((job, "case_ci_l", "latent", None))
+            if (job, "case_ci_l", "latent", None) not in evals:
+                evals.append((job, "case_ci_l", "latent", None))
     return jobs, evals
 
 
@@ -70,9 +74,9 @@ def eval_path(run: Path, progress: str, plan_source: str | None) -> Path:
     return run / f"eval_{progress}{suffix}.json"
 
 
-def run(cmd: list[str]) -> None:
+def run(cmd: list[str], env: dict[str, str] | None = None) -> None:
     print("$", " ".join(cmd), flush=True)
-    subprocess.run(cmd, check=True, cwd=ROOT)
+    subprocess.run(cmd, check=True, cwd=ROOT, env=env, stdout=subprocess.DEVNULL)
 
 
 def mean_std(xs: list[float]) -> tuple[float, float, float]:
@@ -91,7 +95,8 @@ def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Pat
     complete = n_jobs == len(jobs) and n_evals == len(evals)
 
     train_cmd = (f"python scripts/train.py --data {args.data} --variant VARIANT --k K --seed S "
-                 f"--samples {args.samples} --runs-dir {args.runs}")
+                 f"--samples {args.samples} --lr-schedule {args.lr_schedule} --threads 1 "
+                 f"--runs-dir {args.runs}")
     eval_cmd = (f"python scripts/evaluate.py --checkpoint {args.runs}/NAME/model.pt "
                 f"--episodes {args.episodes} --seed {args.eval_seed} --progress MODE "
                 f"[--plan-source reference|goal] --out {args.runs}/NAME/eval_MODE.json")
@@ -114,7 +119,8 @@ def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Pat
         "",
         f"- Data: `{args.data}`: {data_line}; made by "
         "`python scripts/generate_data.py --out data/paper --n-train 150000 --n-test 15000`.",
-        f"- Budget: {args.samples:,} training samples per run (batch 256, Adam 1e-3), "
+        f"- Budget: {args.samples:,} training samples per run (batch 256, Adam 1e-3, "
+        f"{args.lr_schedule} rate, one thread per run, {args.jobs} runs side by side), "
         f"seeds {args.seeds} for the table, {args.k_seeds} for the k ablation.",
         f"- Evaluation: {args.episodes} unseen-task episodes per run ({args.episodes // 7} per "
         f"size 2..8; the same episodes for every run, seed {args.eval_seed}), actions sampled "
@@ -237,7 +243,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default="data/paper")
     p.add_argument("--runs", default="runs/report")
-    p.add_argument("--samples", type=int, default=600_000)
+    p.add_argument("--samples", type=int, default=2_000_000)
+    p.add_argument("--lr-schedule", default="constant", choices=("constant", "cosine"))
+    p.add_argument("--jobs", type=int, default=2, help="runs side by side (1 thread each)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--k-seeds", type=int, nargs="+", default=[0])
     p.add_argument("--ks", type=int, nargs="+", default=[1, 2, 3, 4, 6, 8])
@@ -259,14 +267,19 @@ def main(argv: list[str] | None = None) -> int:
         return args.max_minutes is not None and time.monotonic() - t0 > 60 * args.max_minutes
 
     if not args.write_only:
-        for job in jobs:
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+        lock = threading.Lock()
+
+        def pipeline(job: Job) -> None:
+            """Train one run (resuming if interrupted), then its evaluations."""
             run_dir = Path(args.runs) / job.name
             if out_of_time():
-                break
+                return
             if not (run_dir / "model.pt").exists():
                 run([PY, "scripts/train.py", "--data", args.data, "--variant", job.variant,
                      "--k", str(job.k), "--seed", str(job.seed), "--samples", str(args.samples),
-                     "--runs-dir", args.runs, "--no-progress-bar"])
+                     "--lr-schedule", args.lr_schedule, "--runs-dir", args.runs,
+                     "--threads", "1", "--no-progress-bar"], env)
             for ejob, _, progress, plan in evals:
                 if ejob != job or out_of_time():
                     continue
@@ -275,11 +288,18 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 cmd = [PY, "scripts/evaluate.py", "--checkpoint", str(run_dir / "model.pt"),
                        "--episodes", str(args.episodes), "--seed", str(args.eval_seed),
-                       "--progress", progress, "--out", str(path)]
+                       "--progress", progress, "--threads", "1", "--out", str(path)]
                 if plan:
                     cmd += ["--plan-source", plan]
-                run(cmd)
-            write_results(args, jobs, evals)
+                run(cmd, env)
+            with lock:
+                write_results(args, jobs, evals)
+
+        # Independent single-threaded runs side by side use 2 cores better than one run
+        # with 2 threads (measured: docs/benchmarks.md, training section).
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            for future in [pool.submit(pipeline, job) for job in jobs]:
+                future.result()
     write_results(args, jobs, evals)
     return 0
 

@@ -20,9 +20,8 @@ from case_agent.train import TrainConfig, train
 
 def parse_args(argv: list[str] | None) -> TrainConfig:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    defaults = TrainConfig()
     for f in fields(TrainConfig):
-        value = getattr(defaults, f.name)
+        value = f.default  # the field's own default (the instance fills in `name`)
         flag = "--" + f.name.replace("_", "-")
         if isinstance(value, bool):
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=value)

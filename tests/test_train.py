@@ -354,3 +354,12 @@ def test_a_larger_budget_extends_a_run_to_the_same_weights(data_dir: Path,
                         weights(tmp_path / "grown" / "model.pt"))
     with pytest.raises(ValueError, match="samples"):
         train(replace(short, samples=2 * BATCH))
+
+
+def test_train_script_names_the_run_after_its_config(data_dir: Path, tmp_path: Path) -> None:
+    """Without --name, the run folder is <variant>_k<k>_s<seed> of the given flags."""
+    proc = run_script("--data", str(data_dir), "--variant", "case", "--k", "2", "--seed", "3",
+                      "--samples", str(BATCH), "--batch-size", str(BATCH), "--embed-dim", "8",
+                      "--threads", "1", "--runs-dir", str(tmp_path), "--no-progress-bar")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert (tmp_path / "case_k2_s3" / "model.pt").exists()
