@@ -30,8 +30,11 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=15, help="steps per timed block")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--k", type=int, default=4)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--out", default=None)
     a = p.parse_args()
+    if a.threads:
+        torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     data = PairData(a.data, "train")
     model = CaseModel(ModelConfig(variant=a.variant))
