@@ -23,17 +23,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import rclpy
 from case_msgs.msg import Action, EpisodeGoal, Observation, ReferenceTrajectory, Waypoint
 from case_msgs.srv import GetReference, GetWaypoint
 from craft_sim.ros import convert
 from craft_sim.ros.calls import ServiceCaller
 from craft_sim.ros.diagnostics import CounterBoard
 from craft_sim.ros.interface import EVENTS, qos_of
+from craft_sim.ros.spin import spin_node
 from craft_sim.ros.params import ConfigError, ConfigUpdater, declare_config, param
 from craft_sim.session import Reference
 from rclpy.callback_groups import ReentrantCallbackGroup
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import String
 
@@ -322,17 +321,7 @@ class PolicyNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    try:
-        with rclpy.init(args=args):
-            try:
-                node = PolicyNode()
-            except ConfigError as e:
-                print(f"policy_node: refused: {e}", file=sys.stderr)
-                return 2
-            rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    return 0
+    return spin_node(PolicyNode, "policy_node", args)
 
 
 if __name__ == "__main__":

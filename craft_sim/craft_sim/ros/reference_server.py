@@ -13,15 +13,14 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 
-import rclpy
 from case_msgs.srv import GetReference, GetWaypoint
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from ..expert import ExpertFailure
 from . import convert
 from .diagnostics import CounterBoard
-from .params import ConfigError, ConfigUpdater, declare_config, param
+from .spin import spin_node
+from .params import ConfigUpdater, declare_config, param
 from ..session import Reference, ReferenceStore
 
 
@@ -105,17 +104,7 @@ class ReferenceServer(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    try:
-        with rclpy.init(args=args):
-            try:
-                node = ReferenceServer()
-            except ConfigError as e:
-                print(f"reference_server: refused: {e}", file=sys.stderr)
-                return 2
-            rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    return 0
+    return spin_node(ReferenceServer, "reference_server", args)
 
 
 if __name__ == "__main__":

@@ -13,10 +13,8 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 
-import rclpy
 from case_msgs.msg import Action, EpisodeGoal, EpisodeResult, Observation
 from case_msgs.srv import ResetEpisode
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
@@ -26,7 +24,8 @@ from ..tasks import parse_tasks
 from . import convert
 from .diagnostics import CounterBoard
 from .interface import EVENTS, qos_of
-from .params import ConfigError, ConfigUpdater, declare_config, param
+from .spin import spin_node
+from .params import ConfigUpdater, declare_config, param
 from ..session import EpisodeSettings, Rejected, SimSession
 
 REJECTIONS = ("invalid_action", "no_episode", "wrong_episode", "stale_step", "future_step")
@@ -205,17 +204,7 @@ class SimNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    try:
-        with rclpy.init(args=args):
-            try:
-                node = SimNode()
-            except ConfigError as e:
-                print(f"sim_node: refused: {e}", file=sys.stderr)
-                return 2
-            rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    return 0
+    return spin_node(SimNode, "sim_node", args)
 
 
 if __name__ == "__main__":
