@@ -23,7 +23,6 @@ import os
 import platform
 import statistics
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from typing import Any
@@ -32,6 +31,7 @@ import gymnasium as gym
 import numpy as np
 
 import craft_sim
+from craft_sim.files import atomic_write_bytes
 from craft_sim import CraftEnv, VecConfig, VecCraftEnv
 
 TARGETS = {"single": 50_000.0, "single_gym_make": 50_000.0, "vec": 500_000.0}
@@ -127,19 +127,6 @@ def _table(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _write_atomic(path: str, text: str) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".bench_sim.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=5.0, help="length of one timed run")
@@ -158,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     print(_table(report), file=sys.stderr)
     print(text)
     if args.out:
-        _write_atomic(args.out, text + "\n")
+        atomic_write_bytes(args.out, (text + "\n").encode())
     return 0
 
 

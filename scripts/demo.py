@@ -17,7 +17,6 @@ import argparse
 import os
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -26,6 +25,7 @@ import numpy as np
 
 from craft_sim import CraftEnv
 from craft_sim.expert import Unsolvable, solve
+from craft_sim.files import atomic_path
 
 
 @dataclass
@@ -68,26 +68,9 @@ def run_episode(index: int, seed: int, keep_frames: bool, actor: str = "expert"
                          dict(info["events"]), frames)
 
 
-def write_atomic(path: str, write: Callable[[str], None]) -> None:
-    """Call write(tmp) on a temporary name in the same folder, then rename it to path."""
-    folder = os.path.dirname(os.path.abspath(path))
-    suffix = os.path.splitext(path)[1]  # writers pick the format from the extension
-    # Not mkstemp: its files are private (0600); this one gets the usual permissions.
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.tmp{suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save_gif(path: str, frames: list[np.ndarray], fps: float) -> None:
-    def write(tmp: str) -> None:
+    with atomic_path(path) as tmp:
         iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0)
-
-    write_atomic(path, write)
 
 
 def save_first_last(path: str, frames: list[np.ndarray]) -> None:
@@ -96,11 +79,9 @@ def save_first_last(path: str, frames: list[np.ndarray]) -> None:
     side_by_side = np.concatenate([first, gap, last], axis=1)
     bgr = cv2.cvtColor(side_by_side, cv2.COLOR_RGB2BGR)
 
-    def write(tmp: str) -> None:
-        if not cv2.imwrite(tmp, bgr):
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), bgr):
             raise OSError(f"cv2.imwrite could not write {tmp}")
-
-    write_atomic(path, write)
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:

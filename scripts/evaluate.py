@@ -20,7 +20,7 @@ from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.evaluate import (EvalConfig, expert_replay_actor, format_table, make_episodes,
                                  policy_actor, run_episodes, summarize)
 from case_agent.policy import PROGRESS_MODES, BatchPolicy
-from craft_sim.dataset import atomic_write_json
+from craft_sim.files import atomic_write_json
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,8 +21,9 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from craft_sim.dataset import (FORMAT_VERSION, GenerationConfig, atomic_write_json, chunk_name,
-                               code_version, generate_chunk, read_chunk, summarize, write_chunk)
+from craft_sim.dataset import (FORMAT_VERSION, GenerationConfig, chunk_name, code_version,
+                               generate_chunk, read_chunk, summarize, write_chunk)
+from craft_sim.files import atomic_write_json
 
 
 def _job(args: tuple[GenerationConfig, str, str, int, int]) -> tuple[str, int, float]:

@@ -52,6 +52,7 @@ def episode_gif(bag: Path, path: Path, fps: float = 6.0) -> int:
     """Render one recorded episode's observations as the human view, into a GIF."""
     from craft_sim.bags import read_bag
     from craft_sim.decode import decode_frames, frame_world
+    from craft_sim.files import atomic_path
     from craft_sim.human_view import draw_world
 
     images, tasks = [], ()
@@ -67,9 +68,8 @@ def episode_gif(bag: Path, path: Path, fps: float = 6.0) -> int:
     frames = [draw_world(frame_world(coded["codes"][i], coded["agent"][i],
                                      coded["holding"][i], coded["hunger"][i]), tasks, i)
               for i in range(len(images))]
-    tmp = path.with_name(f".{path.name}.tmp.gif")
-    iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0)
     return len(frames)
 
 

@@ -3,12 +3,12 @@ loaded with ``torch.load(weights_only=True)``; a bad file gives a ValueError nam
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from craft_sim.files import atomic_path
 
 from .model import CaseModel, ModelConfig
 
@@ -16,21 +16,10 @@ FORMAT_VERSION = 1
 
 
 def save_checkpoint(path: str | Path, model: CaseModel, **extra: Any) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"format_version": FORMAT_VERSION, "model_config": model.config.to_dict(),
                "model": model.state_dict(), **extra}
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(payload, tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:

@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from craft_sim.dataset import PairData, atomic_write_json
+from craft_sim.dataset import PairData
+from craft_sim.files import atomic_write_json
 
 from .checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
 from .model import FRAMES, CaseModel, ModelConfig

@@ -33,7 +33,8 @@ from typing import Any
 import numpy as np
 
 from .bags import find_bags, read_bag
-from .dataset import (FORMAT_VERSION, Meta, _pack, atomic_write_json, chunk_name, code_version,
+from .files import atomic_write_json
+from .dataset import (FORMAT_VERSION, Meta, _pack, chunk_name, code_version,
                       write_chunk)
 from .decode import decode_frames, frame_world
 from .demos import Demo

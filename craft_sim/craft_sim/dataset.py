@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 import zipfile
 import zlib
 from collections.abc import Sequence
@@ -22,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from .demos import Demo, expert_demo, render_frames
+from .files import atomic_path
 from .rules import RULES_PATH
 from .split import TEST, TRAIN, sample_split_tasks, split_of
 from .tasks import SKILLS
@@ -117,28 +116,9 @@ def _pack(demos: Sequence[Demo], tasks_counts: np.ndarray, sizes: np.ndarray,
 
 
 # --- files -------------------------------------------------------------------------------
-def atomic_write_bytes(path: Path, write: Any) -> None:
-    """Write through `write(fileobj)` to a temporary file beside `path`, then rename."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, lambda f: f.write((json.dumps(obj, indent=2) + "\n").encode()))
-
-
 def write_chunk(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    atomic_write_bytes(path, lambda f: np.savez_compressed(f, **arrays))
+    with atomic_path(path) as tmp:
+        np.savez_compressed(tmp, **arrays)
 
 
 def read_chunk(path: Path) -> dict[str, np.ndarray]:

@@ -16,10 +16,8 @@ refused or timed out or the simulator was not there, 2 for bad arguments.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -27,6 +25,7 @@ from typing import Any
 import rclpy
 from case_msgs.msg import EpisodeResult
 from case_msgs.srv import ResetEpisode
+from craft_sim.files import atomic_write_json
 from craft_sim.ros import convert
 from craft_sim.ros.interface import EVENTS
 from rcl_interfaces.srv import GetParameters
@@ -191,22 +190,6 @@ class Runner:
         return rc, summary
 
 
-def write_json_atomic(path: Path, data: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv if argv is None else argv
     args = parse_args(remove_ros_args(argv)[1:])
@@ -216,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
             node = rclpy.create_node(f"run_episodes_{os.getpid()}")
             rc, summary = Runner(node, args).run()
             if args.summary is not None:
-                write_json_atomic(args.summary, summary)
+                atomic_write_json(args.summary, summary)
                 print(f"summary: {args.summary}", flush=True)
     except (KeyboardInterrupt, ExternalShutdownException):
         return 130
