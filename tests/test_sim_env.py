@@ -263,3 +263,10 @@ def test_unknown_reset_option() -> None:
 def test_config_and_overrides_are_exclusive() -> None:
     with pytest.raises(ValueError, match="config"):
         CraftEnv(CraftConfig(), max_steps=3)
+
+
+@pytest.mark.parametrize("field,value", [("max_steps", 2.5), ("max_steps", True),
+                                         ("min_tasks", "2"), ("max_tasks", 3.0)])
+def test_config_integers_must_be_integers(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=f"config.{field} must be an integer"):
+        CraftConfig(**{field: value})

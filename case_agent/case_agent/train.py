@@ -87,9 +87,9 @@ def train(config: TrainConfig) -> dict[str, Any]:
     """Train (or resume) a run; returns a summary. Same config, same result."""
     if config.threads:
         torch.set_num_threads(config.threads)
+    data = PairData(config.data, "train")  # first: bad data leaves no empty run folder
     run_dir = config.run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
-    data = PairData(config.data, "train")
 
     # Seeding: the model's initial weights from torch's generator, the data stream from
     # a numpy Generator; both restored on resume.

@@ -28,11 +28,16 @@ class CraftConfig:
     def __post_init__(self) -> None:
         if self.tasks is not None:
             object.__setattr__(self, "tasks", parse_tasks(self.tasks, "config.tasks"))
+        for name in ("min_tasks", "max_tasks") + (("max_steps",) if self.max_steps is not None
+                                                   else ()):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"config.{name} must be an integer, got {value!r}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"config.max_steps must be >= 1, got {self.max_steps}")
         if not (1 <= self.min_tasks <= self.max_tasks):
             raise ValueError(f"config: need 1 <= min_tasks <= max_tasks, got "
                              f"{self.min_tasks}, {self.max_tasks}")
-        if self.max_steps is not None and self.max_steps < 1:
-            raise ValueError(f"config.max_steps must be >= 1, got {self.max_steps}")
 
     def step_limit(self, n_tasks: int) -> int:
         return self.max_steps if self.max_steps is not None else RULES.step_limit(n_tasks)
