@@ -26,26 +26,10 @@ from pathlib import Path
 import imageio.v3 as iio
 import numpy as np
 
+from craft_sim.ros.processes import NodeProcess
+
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CHECKPOINT = ROOT / "case_agent" / "checkpoints" / "default.pt"
-
-
-def start(cmd: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen:
-    f = open(log, "w")
-    return subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env, cwd=ROOT,
-                            start_new_session=True)
-
-
-def stop(proc: subprocess.Popen, name: str, timeout: float = 10.0) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            print(f"warning: {name} did not stop on SIGINT; killing it", file=sys.stderr)
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    return proc.returncode
 
 
 def episode_gif(bag: Path, path: Path, fps: float = 6.0) -> int:
@@ -102,16 +86,14 @@ def main(argv: list[str] | None = None) -> int:
     env = dict(os.environ)
     env.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))  # away from others' runs
     nodes = {
-        "sim_node": ["ros2", "run", "craft_sim", "sim_node", "--ros-args",
-                     "-p", f"seed:={a.seed}"],
-        "reference_server": ["ros2", "run", "craft_sim", "reference_server"],
-        "policy_node": ["ros2", "run", "case_agent", "policy_node", "--ros-args",
-                        "-p", "mode:=network", "-p", f"checkpoint:={a.checkpoint}",
-                        "-p", f"greedy:={'true' if a.greedy else 'false'}"],
-        "bag_recorder": ["ros2", "run", "craft_sim", "bag_recorder", "--ros-args",
-                         "-p", f"out_dir:={bags}"],
+        "sim_node": ("craft_sim", "sim_node", "--ros-args", "-p", f"seed:={a.seed}"),
+        "reference_server": ("craft_sim", "reference_server"),
+        "policy_node": ("case_agent", "policy_node", "--ros-args", "-p", "mode:=network",
+                        "-p", f"checkpoint:={a.checkpoint}",
+                        "-p", f"greedy:={'true' if a.greedy else 'false'}"),
+        "bag_recorder": ("craft_sim", "bag_recorder", "--ros-args", "-p", f"out_dir:={bags}"),
     }
-    procs = {name: start(cmd, logs / f"{name}.log", env) for name, cmd in nodes.items()}
+    procs = {name: NodeProcess(logs, name, *cmd, env=env) for name, cmd in nodes.items()}
     summary_path = out / "summary.json"
     rc = 1
     try:
@@ -122,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         rc = runner.returncode
     finally:
         time.sleep(1.0)  # let the recorder close the last episode's bag
-        codes = {name: stop(proc, name) for name, proc in reversed(list(procs.items()))}
+        codes = {name: proc.stop() for name, proc in reversed(list(procs.items()))}
     dead = {n: c for n, c in codes.items() if c not in (0, -signal.SIGINT, 130)}
     if dead:
         print(f"warning: nodes exited with {dead}; logs in {logs}", file=sys.stderr)

@@ -7,10 +7,6 @@ skips when ROS is missing: the tests then fail, as a broken setup should.
 
 from __future__ import annotations
 
-import os
-import shutil
-import signal
-import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -19,72 +15,9 @@ from typing import Any
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 
+from craft_sim.ros.processes import NodeProcess, ros2, wait_for  # noqa: F401 (for the tests)
+
 REPO = Path(__file__).resolve().parent.parent
-
-
-def ros2() -> str:
-    path = shutil.which("ros2")
-    assert path, "no ros2 on PATH: run `make setup` and `source scripts/ros_env.sh`"
-    return path
-
-
-def wait_for(cond: Callable[[], Any], timeout: float, what: str, interval: float = 0.05) -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        value = cond()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
-        time.sleep(interval)
-
-
-class NodeProcess:
-    """`ros2 run PKG EXE ARGS` in the background, its output in a log file."""
-
-    def __init__(self, log_dir: Path, name: str, pkg: str, exe: str, *args: str) -> None:
-        self.name = name
-        self.log_path = Path(log_dir) / f"{name}.log"
-        self._log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen([ros2(), "run", pkg, exe, *args], stdout=self._log,
-                                     stderr=subprocess.STDOUT, env=dict(os.environ))
-
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace")
-
-    def wait_log(self, text: str, timeout: float = 10.0) -> None:
-        wait_for(lambda: text in self.log(), timeout, f"{text!r} in the log of {self.name}")
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def children(self) -> list[int]:
-        """The pids of the stand-in's child (the node process)."""
-        try:
-            text = Path(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children").read_text()
-        except OSError:
-            return []
-        return [int(p) for p in text.split()]
-
-    def kill_node(self) -> None:
-        """SIGKILL the node itself (as a crash would): no clean shutdown at all."""
-        for pid in self.children():
-            os.kill(pid, signal.SIGKILL)
-        self.proc.wait(timeout=10)
-        self._log.close()
-
-    def stop(self, sig: int = signal.SIGINT, timeout: float = 10.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                for pid in self.children():
-                    os.kill(pid, signal.SIGKILL)
-                self.proc.kill()
-                self.proc.wait(timeout=5)
-        self._log.close()
-        return self.proc.returncode
 
 
 class Probe:
