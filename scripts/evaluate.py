@@ -37,6 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--k", type=int, default=None, help="lookahead (default: the run's k)")
     p.add_argument("--plan-source", choices=("reference", "goal"), default=None,
                    help="CPV models: plan from the reference (CPV-FULL) or the own goal")
+    p.add_argument("--mask-noop", action="store_true",
+                   help="never pick an action that changes nothing (this project's option)")
     p.add_argument("--batch", type=int, default=EvalConfig.batch)
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--out", type=Path, default=None)
@@ -63,10 +65,11 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         k = a.k if a.k is not None else int(payload.get("train_config", {}).get("k", 4))
         policy = BatchPolicy(model, k=k, progress=a.progress, greedy=a.greedy, seed=a.seed,
-                             plan_source=a.plan_source)
+                             plan_source=a.plan_source, mask_noop=a.mask_noop)
         make_actor = policy_actor(policy)
         extra.update(checkpoint=str(a.checkpoint), variant=model.config.variant, k=k,
-                     plan_source=policy.plan_source if model.config.is_cpv else None)
+                     plan_source=policy.plan_source if model.config.is_cpv else None,
+                     mask_noop=a.mask_noop)
     t0 = time.perf_counter()
     episodes = make_episodes(config)
     t1 = time.perf_counter()

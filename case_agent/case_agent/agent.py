@@ -25,9 +25,10 @@ _ROW = np.zeros(1, dtype=np.int64)
 
 class Agent:
     def __init__(self, model: CaseModel, k: int = 4, progress: str = "latent",
-                 greedy: bool = True, seed: int = 0, plan_source: str | None = None) -> None:
+                 greedy: bool = True, seed: int = 0, plan_source: str | None = None,
+                 mask_noop: bool = False) -> None:
         self.policy = BatchPolicy(model, k=k, progress=progress, greedy=greedy, seed=seed,
-                                  plan_source=plan_source)
+                                  plan_source=plan_source, mask_noop=mask_noop)
         self.started = False
 
     @classmethod
@@ -91,7 +92,4 @@ class Agent:
         x = to_input(torch.from_numpy(np.ascontiguousarray(obs[None])))
         w = waypoint_embedding(g(x, p.goal), g(to_input(torch.from_numpy(r_i[None].copy())),
                                                to_input(torch.from_numpy(r_t[None].copy()))))
-        logits = p.model.logits(w, x)
-        if p.greedy:
-            return int(logits.argmax(dim=1)[0])
-        return int(torch.multinomial(torch.softmax(logits, 1), 1, generator=p.generator)[0, 0])
+        return int(p.choose(p.model.logits(w, x), obs[None])[0])

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from craft_sim.affordance import noop_mask
 from craft_sim.waypoint import waypoint_index
 
 from .model import CaseModel, cpv_todo, to_input, waypoint_embedding
@@ -26,7 +27,8 @@ PRIVILEGED_MODES = ("oracle",)
 
 class BatchPolicy:
     def __init__(self, model: CaseModel, k: int, progress: str = "latent",
-                 greedy: bool = False, seed: int = 0, plan_source: str | None = None) -> None:
+                 greedy: bool = False, seed: int = 0, plan_source: str | None = None,
+                 mask_noop: bool = False) -> None:
         if progress not in PROGRESS_MODES:
             raise ValueError(f"progress must be one of {PROGRESS_MODES}, got {progress!r}")
         if k < 0:
@@ -35,6 +37,7 @@ class BatchPolicy:
         self.k = int(k)
         self.progress = progress
         self.greedy = greedy
+        self.mask_noop = mask_noop  # this project's option: see craft_sim.affordance
         self.cpv = model.config.is_cpv
         # CPV plans from the reference (cpv_full) or from the episode's own goal (cpv_goal).
         if plan_source is None:
@@ -118,6 +121,15 @@ class BatchPolicy:
     def act(self, obs: np.ndarray, t: np.ndarray | int, rows: np.ndarray | None = None
             ) -> np.ndarray:
         logits, _ = self.logits(obs, t, rows)
+        return self.choose(logits, obs)
+
+    def choose(self, logits: torch.Tensor, obs: np.ndarray) -> np.ndarray:
+        """Actions from logits: argmax or a sample; with mask_noop, never an action that
+        would leave the world unchanged (unless every action would)."""
+        if self.mask_noop:
+            mask = torch.from_numpy(noop_mask(obs))
+            mask[mask.all(dim=1)] = False
+            logits = logits.masked_fill(mask, float("-inf"))
         if self.greedy:
             return logits.argmax(dim=1).numpy()
         probs = torch.softmax(logits, dim=1)
