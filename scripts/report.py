@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -79,6 +80,20 @@ def run(cmd: list[str], env: dict[str, str] | None = None) -> None:
     subprocess.run(cmd, check=True, cwd=ROOT, env=env, stdout=subprocess.DEVNULL)
 
 
+def finished(run_dir: Path, samples: int) -> bool:
+    """Trained to this budget (batch 256). A run made with a smaller --samples is extended
+    by training it again: at a constant rate that equals a run made with this budget."""
+    summary = run_dir / "train_summary.json"
+    if not (run_dir / "model.pt").exists() or not summary.exists():
+        return False
+    return json.loads(summary.read_text())["steps"] >= math.ceil(samples / 256)
+
+
+def fresh(evaluation: Path, run_dir: Path) -> bool:
+    """An evaluation made after its model was last written (else it is redone)."""
+    return evaluation.stat().st_mtime >= (run_dir / "model.pt").stat().st_mtime
+
+
 def mean_std(xs: list[float]) -> tuple[float, float, float]:
     return max(xs), statistics.mean(xs), statistics.stdev(xs) if len(xs) > 1 else 0.0
 
@@ -88,10 +103,13 @@ def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Pat
     rows: dict[tuple[str, str, int], list[dict]] = {}
     for job, label, progress, plan in evals:
         path = eval_path(root / job.name, progress, plan)
-        if path.exists():
+        if (path.exists() and finished(root / job.name, args.samples)
+                and fresh(path, root / job.name)):
             rows.setdefault((label, progress, job.k), []).append(json.loads(path.read_text()))
-    n_jobs = sum((root / j.name / "model.pt").exists() for j in jobs)
-    n_evals = sum(eval_path(root / j.name, p, s).exists() for j, _, p, s in evals)
+    n_jobs = sum(finished(root / j.name, args.samples) for j in jobs)
+    n_evals = sum(finished(root / j.name, args.samples) and eval_path(root / j.name, p, s).exists()
+                  and fresh(eval_path(root / j.name, p, s), root / j.name)
+                  for j, _, p, s in evals)
     complete = n_jobs == len(jobs) and n_evals == len(evals)
 
     train_cmd = (f"python scripts/train.py --data {args.data} --variant VARIANT --k K --seed S "
@@ -130,12 +148,23 @@ def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Pat
         "reference, as in CPV), evaluated with the reference plan and with the episode's own "
         "goal respectively (the paper's 'at test time').",
         f"- Commands: `{train_cmd}`; `{eval_cmd}`.",
-        "",
-        "## Unseen-task success, 2-8 tasks (best / average / std over seeds)",
-        "",
-        "| model | best | average | std | seeds | paper (best / average) |",
-        "|---|---|---|---|---|---|",
     ]
+    times = []
+    for j in jobs:
+        summary_path = root / j.name / "train_summary.json"
+        if summary_path.exists():
+            ts = json.loads(summary_path.read_text())
+            if ts.get("samples_per_s") and not ts.get("resumed_from"):
+                times.append(args.samples / ts["samples_per_s"])
+    if times:
+        per_run = statistics.mean(times)
+        out.append(f"- Time: the {len(times)} runs trained in one go took {per_run / 60:.0f} "
+                   f"min each on average ({args.jobs} side by side), so the {len(jobs)} "
+                   f"training runs take about {per_run * len(jobs) / args.jobs / 3600:.1f} h "
+                   "of wall time, plus about a minute per evaluation.")
+    out += ["", "## Unseen-task success, 2-8 tasks (best / average / std over seeds)", "",
+            "| model | best | average | std | seeds | paper (best / average) |",
+            "|---|---|---|---|---|---|"]
     paper = {"cpv_full": "0.432 / 0.392", "cpv_goal": "0.670 / 0.647", "case": "0.689 / 0.641",
              "case_ci": "0.701 / 0.676", "case_ci_l": "0.712 / 0.687"}
     table: dict[str, tuple[float, float, float]] = {}
@@ -243,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default="data/paper")
     p.add_argument("--runs", default="runs/report")
-    p.add_argument("--samples", type=int, default=2_000_000)
+    p.add_argument("--samples", type=int, default=3_000_000)
     p.add_argument("--lr-schedule", default="constant", choices=("constant", "cosine"))
     p.add_argument("--jobs", type=int, default=2, help="runs side by side (1 thread each)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -275,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
             run_dir = Path(args.runs) / job.name
             if out_of_time():
                 return
-            if not (run_dir / "model.pt").exists():
+            if not finished(run_dir, args.samples):
                 run([PY, "scripts/train.py", "--data", args.data, "--variant", job.variant,
                      "--k", str(job.k), "--seed", str(job.seed), "--samples", str(args.samples),
                      "--lr-schedule", args.lr_schedule, "--runs-dir", args.runs,
@@ -284,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
                 if ejob != job or out_of_time():
                     continue
                 path = eval_path(run_dir, progress, plan)
-                if path.exists():
+                if path.exists() and fresh(path, run_dir):
                     continue
                 cmd = [PY, "scripts/evaluate.py", "--checkpoint", str(run_dir / "model.pt"),
                        "--episodes", str(args.episodes), "--seed", str(args.eval_seed),
