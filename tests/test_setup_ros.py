@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -82,8 +83,24 @@ BLOCK_ROS = textwrap.dedent('''
 
 
 # The cores, and the ROS-free logic behind the nodes that lives in them.
-CORE_MODULES = ['craft_sim', 'craft_sim.session', 'case_agent', 'case_agent.controllers',
-                'case_agent.agent', 'case_agent.evaluate']
+def _core_modules() -> list[str]:
+    """Every module of the two packages outside their ros/ adapters, found on disk, so a
+    new core module is checked without anyone listing it."""
+    out = []
+    for pkg in ('craft_sim', 'case_agent'):
+        base = Path(REPO) / pkg / pkg
+        for path in sorted(base.rglob('*.py')):
+            rel = path.relative_to(base).with_suffix('')
+            if rel.parts[0] == 'ros':
+                continue
+            parts = [pkg, *rel.parts]
+            if parts[-1] == '__init__':
+                parts = parts[:-1]
+            out.append('.'.join(parts))
+    return out
+
+
+CORE_MODULES = _core_modules()
 
 
 @pytest.mark.parametrize('module', CORE_MODULES)
