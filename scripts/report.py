@@ -154,14 +154,15 @@ def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Pat
         summary_path = root / j.name / "train_summary.json"
         if summary_path.exists():
             ts = json.loads(summary_path.read_text())
-            if ts.get("samples_per_s") and not ts.get("resumed_from"):
+            if ts.get("samples_per_s"):  # of its last sitting: the rate, resumed or not
                 times.append(args.samples / ts["samples_per_s"])
     if times:
         per_run = statistics.mean(times)
-        out.append(f"- Time: the {len(times)} runs trained in one go took {per_run / 60:.0f} "
-                   f"min each on average ({args.jobs} side by side), so the {len(jobs)} "
-                   f"training runs take about {per_run * len(jobs) / args.jobs / 3600:.1f} h "
-                   "of wall time, plus about a minute per evaluation.")
+        out.append(f"- Time: at the training rates measured so far ({len(times)} runs), a "
+                   f"run takes {per_run / 60:.0f} min on average ({args.jobs} side by side), "
+                   f"so the {len(jobs)} training runs take about "
+                   f"{per_run * len(jobs) / args.jobs / 3600:.1f} h of wall time, plus about "
+                   "a minute per evaluation.")
     out += ["", "## Unseen-task success, 2-8 tasks (best / average / std over seeds)", "",
             "| model | best | average | std | seeds | paper (best / average) |",
             "|---|---|---|---|---|---|"]
