@@ -5,11 +5,13 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 spec = importlib.util.spec_from_file_location("report", ROOT / "scripts" / "report.py")
 report = importlib.util.module_from_spec(spec)
+sys.modules["report"] = report  # its dataclasses look their module up there
 spec.loader.exec_module(report)
 
 
