@@ -39,6 +39,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="CPV models: plan from the reference (CPV-FULL) or the own goal")
     p.add_argument("--mask-noop", action="store_true",
                    help="never pick an action that changes nothing (this project's option)")
+    p.add_argument("--reference", choices=("other_map", "own_map"), default="other_map",
+                   help="own_map: a PRIVILEGED diagnostic, the reference is the episode's "
+                   "own expert solution")
     p.add_argument("--batch", type=int, default=EvalConfig.batch)
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--out", type=Path, default=None)
@@ -49,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(a.threads)
     try:
         config = EvalConfig(episodes=a.episodes, sizes=tuple(a.sizes), split=a.split,
-                            seed=a.seed, progress=a.progress, greedy=a.greedy, batch=a.batch)
+                            seed=a.seed, progress=a.progress, greedy=a.greedy, batch=a.batch,
+                            reference=a.reference)
     except ValueError as e:
         p.error(str(e))
     extra = {}

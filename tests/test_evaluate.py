@@ -386,3 +386,22 @@ def test_evaluate_script_errors(tmp_path: Path) -> None:
                  ("--expert-replay", "--episodes", "0")):
         proc = run_script(*args)
         assert proc.returncode == 2 and "error" in proc.stderr, (args, proc.stderr)
+
+
+def test_own_map_reference_is_the_episodes_own_solution_and_privileged() -> None:
+    from case_agent.evaluate import make_episodes, summarize
+
+    cfg = EvalConfig(episodes=4, reference="own_map")
+    for e in make_episodes(cfg):
+        env = CraftEnv()
+        obs, _ = env.reset(options={"tasks": list(e.tasks), "layout": e.layout})
+        frames = [obs]
+        for a in e.expert_actions:
+            frames.append(env.step(int(a))[0])
+        assert np.array_equal(np.stack(frames), e.reference)
+        assert np.array_equal(e.reference[-1], e.goal)
+    result = {"success": np.array([True]), "steps": np.array([3]), "size": np.array([2])}
+    assert summarize(result, cfg)["privileged"]
+    assert not summarize(result, EvalConfig(episodes=4))["privileged"]
+    with pytest.raises(ValueError, match="reference"):
+        EvalConfig(reference="nope")

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from craft_sim import CraftConfig, VecConfig, VecCraftEnv, render_observation
-from craft_sim.demos import expert_demo, render_frames
+from craft_sim.demos import expert_demo, record, render_frames
 from craft_sim.expert import Unsolvable, solve
 from craft_sim.split import TEST, sample_split_tasks
 from craft_sim.world import sample_world
@@ -34,10 +34,17 @@ class EvalConfig:
     progress: str = "latent"
     greedy: bool = False
     batch: int = 1000  # episodes stepped together
+    # "other_map": the protocol (the reference solves the same multiset in another map);
+    # "own_map": a diagnostic, PRIVILEGED: the reference is the episode's own expert
+    # solution, so its order and timing match the agent's map exactly.
+    reference: str = "other_map"
 
     def __post_init__(self) -> None:
         if self.progress not in PROGRESS_MODES:
             raise ValueError(f"progress must be one of {PROGRESS_MODES}, got {self.progress!r}")
+        if self.reference not in ("other_map", "own_map"):
+            raise ValueError(f"reference must be 'other_map' or 'own_map', got "
+                             f"{self.reference!r}")
         if self.episodes < 1 or self.batch < 1:
             raise ValueError("episodes and batch must be >= 1")
         object.__setattr__(self, "sizes", tuple(int(s) for s in self.sizes))
@@ -72,6 +79,8 @@ def make_episodes(config: EvalConfig) -> list[Episode]:
             except Unsolvable:
                 continue
         ref, _ = expert_demo(rng, tasks)
+        if config.reference == "own_map":
+            ref = record(world, tasks, plan.actions)
         out.append(Episode(tasks, world.to_layout(), render_observation(plan.world),
                            np.asarray(plan.actions, dtype=np.int64),
                            render_frames(ref.codes, ref.agent, ref.holding, ref.hunger),
@@ -133,7 +142,7 @@ def summarize(result: dict[str, np.ndarray], config: EvalConfig,
                             if (m & ok).any() else None}
     return {
         "config": {**asdict(config), "sizes": list(config.sizes)},
-        "privileged": config.progress in PRIVILEGED_MODES,
+        "privileged": config.progress in PRIVILEGED_MODES or config.reference == "own_map",
         "episodes": int(len(ok)),
         "success": float(ok.mean()),
         "mean_success_length": float(steps[ok].mean()) if ok.any() else None,
@@ -144,7 +153,11 @@ def summarize(result: dict[str, np.ndarray], config: EvalConfig,
 
 def format_table(summary: dict[str, Any]) -> str:
     mode = summary["config"]["progress"]
-    label = f"{mode} (PRIVILEGED: uses the expert length N)" if summary["privileged"] else mode
+    label = mode
+    if mode in PRIVILEGED_MODES:
+        label += " (PRIVILEGED: uses the expert length N)"
+    if summary["config"].get("reference") == "own_map":
+        label += "; reference = own-map expert solution (PRIVILEGED diagnostic)"
     lines = [f"progress mode: {label}; greedy: {summary['config']['greedy']}",
              "| tasks | episodes | success | mean length (successes) |",
              "|---|---|---|---|"]
