@@ -94,6 +94,19 @@ def fresh(evaluation: Path, run_dir: Path) -> bool:
     return evaluation.stat().st_mtime >= (run_dir / "model.pt").stat().st_mtime
 
 
+def protocol_command() -> str:
+    """The command line of the protocol, without the flags that only pace or print it."""
+    argv, skip = [], False
+    for arg in sys.argv[1:]:
+        if skip:
+            skip = False
+        elif arg == "--max-minutes":
+            skip = True
+        elif arg != "--write-only" and not arg.startswith("--max-minutes="):
+            argv.append(arg)
+    return " ".join(["python scripts/report.py", *argv])
+
+
 def mean_std(xs: list[float]) -> tuple[float, float, float]:
     return max(xs), statistics.mean(xs), statistics.stdev(xs) if len(xs) > 1 else 0.0
 
@@ -130,7 +143,7 @@ def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Pat
     out = [
         "# Results: the paper's table, reproduced on this machine",
         "",
-        f"Made by `python scripts/report.py` (`{' '.join(sys.argv[1:]) or 'defaults'}`). "
+        f"Made by `{protocol_command()}`. "
         + ("All runs finished." if complete else
            f"**Incomplete: {n_jobs}/{len(jobs)} training runs and {n_evals}/{len(evals)} "
            "evaluations finished so far; rerun the command to continue.**"),

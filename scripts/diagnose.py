@@ -1,0 +1,82 @@
+#!/usr/bin/env python3
+"""Why do episodes fail? Rolls a checkpoint out on unseen-task episodes (as
+scripts/evaluate.py does) and reports, for the failed ones: the share of the required
+events done, how many end stuck (one cell for their last 50 steps) or oscillating (two
+cells), the missing events, and the action distribution.
+
+    python scripts/diagnose.py --checkpoint runs/report/case_ci_k4_s0/model.pt --episodes 140
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
+from case_agent.evaluate import EvalConfig, make_episodes, policy_actor
+from case_agent.policy import PROGRESS_MODES, BatchPolicy
+from craft_sim import CraftConfig, VecConfig, VecCraftEnv
+from craft_sim.rules import RULES
+from craft_sim.tasks import required_events
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--episodes", type=int, default=140)
+    p.add_argument("--seed", type=int, default=EvalConfig.seed)
+    p.add_argument("--progress", default="latent", choices=PROGRESS_MODES)
+    p.add_argument("--threads", type=int, default=1)
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    try:
+        payload = load_checkpoint(a.checkpoint)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    model = model_from_checkpoint(payload, a.checkpoint)
+    k = int(payload.get("train_config", {}).get("k", 4))
+    eps = make_episodes(EvalConfig(episodes=a.episodes, seed=a.seed, progress=a.progress))
+    policy = BatchPolicy(model, k=k, progress=a.progress, seed=a.seed)
+    env = VecCraftEnv(VecConfig(num_envs=len(eps), env=CraftConfig()))
+    obs, _ = env.reset(options=[{"tasks": list(e.tasks), "layout": e.layout} for e in eps])
+    act = policy_actor(policy)(eps, obs)
+    t, actions, cells = 0, [], []
+    while not env.done.all():
+        rows = np.flatnonzero(~env.done)
+        step = np.full(len(eps), -1)
+        step[rows] = act(obs[rows], t, rows)
+        actions.append(step)
+        cells.append(env.agent.copy())
+        obs, _, _, _, _ = env.step(np.maximum(step, 0))
+        t += 1
+    acts, cells = np.array(actions), np.array(cells)
+    failed = np.flatnonzero(~env.success)
+    req = np.array([required_events(e.tasks) for e in eps])
+    done_share = np.minimum(env.events, req).sum(1) / req.sum(1)
+    last = [len(set(cells[-50:, i].tolist())) for i in failed]
+    taken = acts[acts >= 0]
+    report = {
+        "checkpoint": str(a.checkpoint), "episodes": len(eps), "progress": a.progress,
+        "success": float(env.success.mean()), "failed": int(len(failed)),
+        "failed_share_of_required_events_done": float(done_share[failed].mean())
+        if len(failed) else None,
+        "failed_stuck_in_one_cell_last_50_steps": int(sum(n == 1 for n in last)),
+        "failed_oscillating_between_two_cells": int(sum(n == 2 for n in last)),
+        "failed_moving_around": int(sum(n > 2 for n in last)),
+        "missing_events": dict(zip(RULES.events, np.maximum(req - env.events, 0)[failed]
+                                   .sum(0).tolist())),
+        "action_distribution": dict(zip(RULES.actions, np.round(
+            np.bincount(taken, minlength=len(RULES.actions)) / len(taken), 3).tolist())),
+    }
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
