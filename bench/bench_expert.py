@@ -111,7 +111,7 @@ def engine(pairs: int, workers: int, chunk_pairs: int, project: int) -> dict[str
         seconds = time.perf_counter() - start
         if proc.returncode != 0:
             raise RuntimeError(f"generate_data.py failed:\n{proc.stderr[-2000:]}")
-        chunk_bytes = sum(p.stat().st_size for p in out.glob("*.npz"))
+        chunk_bytes = sum(p.stat().st_size for p in out.glob("[!.]*.npz"))
         total_bytes = sum(p.stat().st_size for p in out.iterdir())
     rate = pairs / seconds
     return {

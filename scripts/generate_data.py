@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
 
     meta = summarize(out, config)
     atomic_write_json(out / "meta.json", asdict(meta))
-    size_mb = sum(p.stat().st_size for p in out.glob("*.npz")) / 1e6
+    size_mb = sum(p.stat().st_size for p in out.glob("[!.]*.npz")) / 1e6  # not temporaries
     print(f"wrote {out}: {config.n_train} train + {config.n_test} test pairs, "
           f"{size_mb:.1f} MB, {elapsed:.1f} s for {len(todo)} new chunks")
     for split, per_size in meta.counts.items():

@@ -50,8 +50,8 @@ def load_arrays(path: Path) -> dict[str, np.ndarray]:
 
 def assert_same_data(a: Path, b: Path) -> None:
     """Same chunk files with identical arrays (values, dtypes, shapes) and the same meta."""
-    names = sorted(p.name for p in a.glob("*.npz"))
-    assert names == sorted(p.name for p in b.glob("*.npz")) and names
+    names = sorted(p.name for p in a.glob("[!.]*.npz"))
+    assert names == sorted(p.name for p in b.glob("[!.]*.npz")) and names
     for name in names:
         x, y = load_arrays(a / name), load_arrays(b / name)
         assert sorted(x) == sorted(y) == sorted(CHUNK_KEYS)
@@ -328,7 +328,7 @@ def test_resume_after_kill_equals_a_clean_run(tmp_path: Path) -> None:
             os.killpg(proc.pid, signal.SIGKILL)  # the pool's workers too
         proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL, "the run finished before it was killed"
-    finished = list(out.glob("*.npz"))
+    finished = list(out.glob("[!.]*.npz"))  # chunk files, not a killed write's temporary
     assert 1 <= len(finished) < 32 and not (out / "meta.json").exists()
 
     again = generate(out, *RESUME)

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -20,7 +19,9 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     removed when it fails. The file gets the usual permissions (not mkstemp's 0600)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp{path.suffix}")
+    # One name per target: what a killed writer left is replaced by the next write. (So
+    # one writer per path at a time, which is how the project writes.)
+    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
     try:
         yield tmp
         with open(tmp, "rb") as f:
