@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 import craft_sim
+from craft_sim.files import atomic_write_bytes
 from craft_sim.demos import expert_demo
 from craft_sim.expert import ExpertFailure, Unsolvable, solve
 from craft_sim.tasks import sample_tasks
@@ -179,8 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+        atomic_write_bytes(args.out, (text + "\n").encode())
     return 0
 
 

@@ -58,6 +58,7 @@ from typing import Any
 
 import numpy as np
 
+from craft_sim.files import atomic_write_bytes
 from ros_procs import ROOT, NodeProcess, SpinningNode, load_average, own_domain_id, ros2
 
 DEFAULT_CHECKPOINT = ROOT / "case_agent" / "checkpoints" / "default.pt"
@@ -287,8 +288,7 @@ def main() -> int:
     text = json.dumps(report, indent=2)
     print(text)
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+        atomic_write_bytes(args.out, (text + "\n").encode())
     return 0
 
 

@@ -44,6 +44,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from craft_sim.files import atomic_write_bytes
 from ros_procs import NodeProcess, SpinningNode, load_average, own_domain_id, ros2, wait_for
 
 EPISODE_LINE = re.compile(r"^episode (\d+)/(\d+) ")
@@ -242,8 +243,7 @@ def main() -> int:
     text = json.dumps(report, indent=2)
     print(text)
     if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(text + "\n")
+        atomic_write_bytes(a.out, (text + "\n").encode())
     return 0 if all(checks.values()) else 1
 
 

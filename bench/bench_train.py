@@ -20,6 +20,7 @@ from case_agent.model import FRAMES, CaseModel, ModelConfig
 from case_agent.train import to_torch
 from craft_sim import N_ACTIONS, OBS_SHAPE
 from craft_sim.dataset import PairData
+from craft_sim.files import atomic_write_bytes
 
 
 def main() -> None:
@@ -80,8 +81,7 @@ def main() -> None:
               "sampling_only_samples_per_s": sampling}
     print(json.dumps(result, indent=2))
     if a.out:
-        with open(a.out, "w") as f:
-            json.dump(result, f, indent=2)
+        atomic_write_bytes(a.out, (json.dumps(result, indent=2) + "\n").encode())
 
 
 if __name__ == "__main__":
