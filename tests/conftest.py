@@ -31,3 +31,15 @@ def pytest_configure(config: pytest.Config) -> None:
 def ros_domain_id() -> int:
     """The ROS_DOMAIN_ID of this test run."""
     return int(os.environ["ROS_DOMAIN_ID"])
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """Torch on one thread for a test module: small convolutions on busy cores are much
+    faster (and reproducible) on one thread, and the policy node uses one too."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -4,7 +4,6 @@ and that every variant can fit one batch. Pure PyTorch on random frames, no data
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 
 import pytest
 import torch
@@ -18,13 +17,7 @@ WITH_F = ("case_ci", "case_ci_l", "cpv_full", "cpv_goal")
 ASSISTIVE = ("case_ci_l", "cpv_full", "cpv_goal")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread() -> Iterator[None]:
-    """Small convolutions on busy cores are much faster (and reproducible) on one thread."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")  # see tests/conftest.py
 
 
 def make_model(variant: str, seed: int = 0, **kwargs: float) -> CaseModel:

@@ -117,13 +117,6 @@ def stacks(tmp_path_factory, checkpoint, probe) -> Iterator[dict[str, NodeProces
     assert codes == {name: 0 for name in procs}, codes
 
 
-@pytest.fixture
-def one_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)  # as the policy node (torch_threads:=1)
-    yield
-    torch.set_num_threads(before)
-
 
 def record_ros_run(probe: Probe, mode: str, tmp_path: Path) -> tuple[dict, dict[int, dict]]:
     """Run the episodes through ROS; (summary, {episode_id: what went over the wire})."""
