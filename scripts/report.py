@@ -27,6 +27,8 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+from craft_sim.files import atomic_path, atomic_write_bytes
+
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
 
@@ -94,10 +96,10 @@ def fresh(evaluation: Path, run_dir: Path) -> bool:
     return evaluation.stat().st_mtime >= (run_dir / "model.pt").stat().st_mtime
 
 
-def protocol_command() -> str:
+def protocol_command(given: list[str]) -> str:
     """The command line of the protocol, without the flags that only pace or print it."""
     argv, skip = [], False
-    for arg in sys.argv[1:]:
+    for arg in given:
         if skip:
             skip = False
         elif arg == "--max-minutes":
@@ -111,79 +113,124 @@ def mean_std(xs: list[float]) -> tuple[float, float, float]:
     return max(xs), statistics.mean(xs), statistics.stdev(xs) if len(xs) > 1 else 0.0
 
 
+def data_description(data: str) -> tuple[str, str]:
+    """(what the dataset is, the command that makes it), both read from its meta.json."""
+    meta_path = Path(data) / "meta.json"
+    if not meta_path.exists():
+        return "not found", "python scripts/generate_data.py --out " + data
+    meta = json.loads(meta_path.read_text())
+    cfg = meta["config"]
+    n_train = sum(meta["counts"]["train"].values())
+    n_test = sum(meta["counts"]["test"].values())
+    what = (f"{n_train} training pairs, {n_test} test pairs (unused for training), sizes "
+            f"{cfg['sizes']}, test fraction {cfg['test_fraction']}, seed {cfg['seed']}")
+    command = (f"python scripts/generate_data.py --out {data} --n-train {cfg['n_train']} "
+               f"--n-test {cfg['n_test']} --sizes {' '.join(str(s) for s in cfg['sizes'])} "
+               f"--test-fraction {cfg['test_fraction']} --seed {cfg['seed']}")
+    return what, command
+
+
+def _read_json(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def train_accuracy(run_dir: Path, last: int = 25) -> float | None:
+    """Mean training accuracy over the last `last` logged batches (TensorBoard
+    `train/accuracy`, one batch every log_every steps; resumed runs' files merged)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    if "train/accuracy" not in acc.Tags()["scalars"]:
+        return None
+    by_step = {e.step: e.value for e in acc.Scalars("train/accuracy")}  # a resume rewrites
+    values = [by_step[s] for s in sorted(by_step)[-last:]]
+    return statistics.mean(values) if values else None
+
+
 def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Path:
+    """docs/results.md and its plots, from the run folders only (every figure is read from a
+    run's config, training summary or evaluation file)."""
+    from craft_sim.rules import RULES
+
     root = Path(args.runs)
-    rows: dict[tuple[str, str, int], list[dict]] = {}
+    # (label, progress, k) -> [(seed, evaluation)], only from runs at this budget whose
+    # evaluation is newer than their model.
+    rows: dict[tuple[str, str, int], list[tuple[int, dict]]] = {}
+    done_evals: dict[Job, list[tuple[str, str, dict]]] = {}
     for job, label, progress, plan in evals:
-        path = eval_path(root / job.name, progress, plan)
-        if (path.exists() and finished(root / job.name, args.samples)
-                and fresh(path, root / job.name)):
-            rows.setdefault((label, progress, job.k), []).append(json.loads(path.read_text()))
+        run_dir = root / job.name
+        path = eval_path(run_dir, progress, plan)
+        if path.exists() and finished(run_dir, args.samples) and fresh(path, run_dir):
+            result = json.loads(path.read_text())
+            rows.setdefault((label, progress, job.k), []).append((job.seed, result))
+            done_evals.setdefault(job, []).append((label, progress, result))
     n_jobs = sum(finished(root / j.name, args.samples) for j in jobs)
-    n_evals = sum(finished(root / j.name, args.samples) and eval_path(root / j.name, p, s).exists()
-                  and fresh(eval_path(root / j.name, p, s), root / j.name)
-                  for j, _, p, s in evals)
+    n_evals = sum(len(v) for v in done_evals.values())
     complete = n_jobs == len(jobs) and n_evals == len(evals)
 
+    configs = [c for c in (_read_json(root / j.name / "config.json") for j in jobs) if c]
+    run_cfg = configs[0] if configs else {}
     train_cmd = (f"python scripts/train.py --data {args.data} --variant VARIANT --k K --seed S "
                  f"--samples {args.samples} --lr-schedule {args.lr_schedule} --threads 1 "
                  f"--runs-dir {args.runs}")
     eval_cmd = (f"python scripts/evaluate.py --checkpoint {args.runs}/NAME/model.pt "
                 f"--episodes {args.episodes} --seed {args.eval_seed} --progress MODE "
-                f"[--plan-source reference|goal] --out {args.runs}/NAME/eval_MODE.json")
-    meta_path = Path(args.data) / "meta.json"
-    data_line = "?"
-    if meta_path.exists():
-        meta = json.loads(meta_path.read_text())
-        n_train = sum(meta["counts"]["train"].values())
-        n_test = sum(meta["counts"]["test"].values())
-        data_line = (f"{n_train} training pairs, {n_test} test pairs (unused for training), "
-                     f"sizes {meta['config']['sizes']}, test fraction "
-                     f"{meta['config']['test_fraction']}")
+                f"[--plan-source reference|goal] --threads 1 "
+                f"--out {args.runs}/NAME/eval_MODE[_reference|_goal].json")
+    data_what, data_cmd = data_description(args.data)
+    limits = ", ".join(f"{steps} for up to {n} tasks" for n, steps in RULES.step_limits)
     out = [
         "# Results: the paper's table, reproduced on this machine",
         "",
-        f"Made by `{protocol_command()}`. "
+        f"Made by `{protocol_command(getattr(args, 'argv', []))}`. "
         + ("All runs finished." if complete else
            f"**Incomplete: {n_jobs}/{len(jobs)} training runs and {n_evals}/{len(evals)} "
            "evaluations finished so far; rerun the command to continue.**"),
         "",
-        f"- Data: `{args.data}`: {data_line}; made by "
-        "`python scripts/generate_data.py --out data/paper --n-train 150000 --n-test 15000`.",
-        f"- Budget: {args.samples:,} training samples per run (batch 256, Adam 1e-3, "
+        f"- Data: `{args.data}`: {data_what}; made by `{data_cmd}`. Training draws a pair "
+        "uniformly, then a step t of it uniformly (so a frame of an 8-task pair is drawn "
+        "less often than one of a 2-task pair).",
+        f"- Budget: {args.samples:,} training samples per run (batch "
+        f"{run_cfg.get('batch_size', '?')}, Adam {run_cfg.get('lr', '?')}, "
         f"{args.lr_schedule} rate, one thread per run, {args.jobs} runs side by side), "
         f"seeds {args.seeds} for the table, {args.k_seeds} for the k ablation.",
         f"- Evaluation: {args.episodes} unseen-task episodes per run ({args.episodes // 7} per "
         f"size 2..8; the same episodes for every run, seed {args.eval_seed}), actions sampled "
-        "from the softmax as in CPV's evaluation, step limits 90/160/280.",
+        f"from the softmax as in CPV's evaluation, step limits {limits}.",
         "- Waypoint progress mode of the table: `latent` (no privileged information). "
         "CPV-FULL and CPV + goal guidance are the same trained CPV models (trained with the "
         "reference, as in CPV), evaluated with the reference plan and with the episode's own "
         "goal respectively (the paper's 'at test time').",
         f"- Commands: `{train_cmd}`; `{eval_cmd}`.",
     ]
-    times = []
+    times: dict[str, list[float]] = {}  # variant -> minutes per run at its measured rate
     for j in jobs:
-        summary_path = root / j.name / "train_summary.json"
-        if summary_path.exists():
-            ts = json.loads(summary_path.read_text())
-            if ts.get("samples_per_s"):  # of its last sitting: the rate, resumed or not
-                times.append(args.samples / ts["samples_per_s"])
+        ts = _read_json(root / j.name / "train_summary.json")
+        if ts and ts.get("samples_per_s"):  # of its last sitting: the rate, resumed or not
+            times.setdefault(j.variant, []).append(args.samples / ts["samples_per_s"] / 60)
     if times:
-        per_run = statistics.mean(times)
-        out.append(f"- Time: at the training rates measured so far ({len(times)} runs), a "
-                   f"run takes {per_run / 60:.0f} min on average ({args.jobs} side by side), "
-                   f"so the {len(jobs)} training runs take about "
-                   f"{per_run * len(jobs) / args.jobs / 3600:.1f} h of wall time, plus about "
-                   "a minute per evaluation.")
+        overall = statistics.mean(t for ts in times.values() for t in ts)
+        per_variant = {v: statistics.mean(ts) for v, ts in times.items()}
+        total = sum(per_variant.get(j.variant, overall) for j in jobs)
+        out.append("- Time: at the training rates measured so far ("
+                   + ", ".join(f"{v} {m:.0f} min per run" for v, m in per_variant.items())
+                   + f"; {args.jobs} runs side by side), the {len(jobs)} training runs take "
+                   f"about {total / args.jobs / 60:.1f} h of wall time, plus about a minute "
+                   "per evaluation.")
     out += ["", "## Unseen-task success, 2-8 tasks (best / average / std over seeds)", "",
             "| model | best | average | std | seeds | paper (best / average) |",
             "|---|---|---|---|---|---|"]
     paper = {"cpv_full": "0.432 / 0.392", "cpv_goal": "0.670 / 0.647", "case": "0.689 / 0.641",
              "case_ci": "0.701 / 0.676", "case_ci_l": "0.712 / 0.687"}
+    table_seeds = set(args.seeds)
+
+    def results(label: str, progress: str, k: int, seeds: set[int]) -> list[dict]:
+        return [r for s, r in rows.get((label, progress, k), []) if s in seeds]
+
     table: dict[str, tuple[float, float, float]] = {}
     for label in ("cpv_full", "cpv_goal", "case", "case_ci", "case_ci_l"):
-        res = rows.get((label, "latent", 4), [])
+        res = results(label, "latent", 4, table_seeds)
         if not res:
             out.append(f"| {VARIANT_LABEL[label]} | - | - | - | 0 | {paper[label]} |")
             continue
@@ -193,32 +240,35 @@ def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Pat
                    f"{len(res)} | {paper[label]} |")
 
     out += ["", "## Success against the number of tasks (average over seeds)", "",
-            "| model | " + " | ".join(str(s) for s in range(2, 9)) + " |",
-            "|---|" + "---|" * 7]
+            "| model | " + " | ".join(str(s) for s in range(2, 9)) + " | seeds |",
+            "|---|" + "---|" * 8]
     per_size_series = {}
-    for label in ("cpv_full", "cpv_goal", "case_ci_l"):
-        res = rows.get((label, "latent", 4), [])
+    for label in ("cpv_full", "cpv_goal", "case", "case_ci", "case_ci_l"):
+        res = results(label, "latent", 4, table_seeds)
         if not res:
             continue
         vals = [statistics.mean(r["per_size"][str(s)]["success"] for r in res)
                 for s in range(2, 9)]
-        per_size_series[VARIANT_LABEL[label]] = vals
-        out.append(f"| {VARIANT_LABEL[label]} | " + " | ".join(f"{v:.3f}" for v in vals) + " |")
+        if label in ("cpv_full", "cpv_goal", "case_ci_l"):  # the paper's figure
+            per_size_series[VARIANT_LABEL[label]] = vals
+        out.append(f"| {VARIANT_LABEL[label]} | " + " | ".join(f"{v:.3f}" for v in vals)
+                   + f" | {len(res)} |")
 
     out += ["", "## Waypoint progress modes, CASE+CI+L, k = 4", "",
-            "| mode | privileged | average success | seeds |", "|---|---|---|---|"]
+            "| mode | privileged | best | average | std | seeds |", "|---|---|---|---|---|---|"]
     for progress in ("oracle", "reference", "latent"):
-        res = rows.get(("case_ci_l", progress, 4), [])
+        res = results("case_ci_l", progress, 4, table_seeds)
         if res:
             privileged = "yes (expert length N)" if progress == "oracle" else "no"
-            out.append(f"| {progress} | {privileged} | "
-                       f"{statistics.mean(r['success'] for r in res):.3f} | {len(res)} |")
+            best, avg, std = mean_std([r["success"] for r in res])
+            out.append(f"| {progress} | {privileged} | {best:.3f} | {avg:.3f} | {std:.3f} | "
+                       f"{len(res)} |")
 
-    out += ["", "## Lookahead k, CASE+CI+L, latent mode", "",
+    out += ["", f"## Lookahead k, CASE+CI+L, latent mode (seeds {args.k_seeds})", "",
             "| k | average success | std | seeds |", "|---|---|---|---|"]
     k_series = []
     for k in args.ks:
-        res = rows.get(("case_ci_l", "latent", k), [])
+        res = results("case_ci_l", "latent", k, set(args.k_seeds))
         if res:
             _, avg, std = mean_std([r["success"] for r in res])
             k_series.append((k, avg, std))
@@ -238,14 +288,26 @@ def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Pat
     else:
         out.append("- No CASE+CI+L evaluation yet.")
 
+    out += ["", "## Every run", "",
+            "| run | steps | samples/s (last sitting) | train accuracy (last 25 logged batches)"
+            " | evaluations |",
+            "|---|---:|---:|---:|---|"]
+    for j in jobs:
+        ts = _read_json(root / j.name / "train_summary.json")
+        if not ts or not finished(root / j.name, args.samples):
+            continue
+        acc = train_accuracy(root / j.name)
+        shown = "; ".join(f"{label} {progress} {r['success']:.3f}"
+                          for label, progress, r in done_evals.get(j, []))
+        out.append(f"| `{j.name}` | {ts['steps']} | {ts.get('samples_per_s', 0):,.0f} | "
+                   f"{'-' if acc is None else f'{acc:.3f}'} | {shown or '-'} |")
+
+    path = ROOT / args.results
+    path.parent.mkdir(parents=True, exist_ok=True)
     _plots(args, per_size_series, k_series)
     out += ["", "Plots: `results_per_size.png` (success against the number of tasks), "
             "`results_k.png` (the k ablation), next to this file.", ""]
-    path = ROOT / args.results
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".md.tmp")
-    tmp.write_text("\n".join(out))
-    tmp.replace(path)
+    atomic_write_bytes(path, "\n".join(out).encode())
     print(f"wrote {path} ({'complete' if complete else 'incomplete'})")
     return path
 
@@ -268,7 +330,8 @@ def _plots(args: argparse.Namespace, per_size: dict[str, list[float]],
         ax.grid(alpha=0.3)
         ax.legend()
         fig.tight_layout()
-        fig.savefig(folder / "results_per_size.png", dpi=120)
+        with atomic_path(folder / "results_per_size.png") as tmp:
+            fig.savefig(tmp, dpi=120)
         plt.close(fig)
     if k_series:
         fig, ax = plt.subplots(figsize=(5, 3.5))
@@ -278,7 +341,8 @@ def _plots(args: argparse.Namespace, per_size: dict[str, list[float]],
         ax.set_ylabel("unseen-task success (CASE+CI+L)")
         ax.grid(alpha=0.3)
         fig.tight_layout()
-        fig.savefig(folder / "results_k.png", dpi=120)
+        with atomic_path(folder / "results_k.png") as tmp:
+            fig.savefig(tmp, dpi=120)
         plt.close(fig)
 
 
@@ -299,6 +363,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="start no new job after this many minutes")
     p.add_argument("--write-only", action="store_true")
     args = p.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     if not (Path(args.data) / "meta.json").exists() and not args.write_only:
         print(f"error: no dataset at {args.data} (make it with scripts/generate_data.py)",
               file=sys.stderr)

@@ -41,3 +41,61 @@ def test_a_run_is_finished_only_at_the_budget_and_evaluations_go_stale(tmp_path:
     assert not report.fresh(evaluation, run)
     os.utime(evaluation, None)
     assert report.fresh(evaluation, run)
+
+
+def _fake_run(root: Path, name: str, steps: int, evals: dict[str, float]) -> None:
+    """A finished run folder: a model, its summary and config, and evaluation files whose
+    per-size success equals the overall one."""
+    run = root / name
+    run.mkdir(parents=True)
+    (run / "model.pt").write_bytes(b"weights")
+    (run / "train_summary.json").write_text(json.dumps({"steps": steps, "samples_per_s": 512}))
+    (run / "config.json").write_text(json.dumps({"batch_size": 256, "lr": 0.001}))
+    for file, success in evals.items():
+        per_size = {str(s): {"success": success} for s in range(2, 9)}
+        (run / file).write_text(json.dumps({"success": success, "per_size": per_size}))
+
+
+def test_results_are_read_from_the_runs(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    samples, steps = 2560, 10
+    for seed, base in ((0, 0.2), (1, 0.4)):
+        _fake_run(runs, f"case_k4_s{seed}", steps, {"eval_latent.json": base + 0.1})
+        _fake_run(runs, f"case_ci_k4_s{seed}", steps, {"eval_latent.json": base + 0.2})
+        _fake_run(runs, f"case_ci_l_k4_s{seed}", steps,
+                  {"eval_latent.json": base + 0.3, "eval_oracle.json": base + 0.35,
+                   "eval_reference.json": base + 0.25})
+        _fake_run(runs, f"cpv_full_k4_s{seed}", steps,
+                  {"eval_latent_reference.json": base, "eval_latent_goal.json": base + 0.05})
+    _fake_run(runs, "case_ci_l_k2_s0", steps, {"eval_latent.json": 0.9})
+    _fake_run(runs, "case_ci_l_k8_s0", steps // 2, {"eval_latent.json": 0.95})  # unfinished
+    stale = runs / "case_k4_s1" / "eval_latent.json"
+    os.utime(stale, (1, 1))  # older than its model: not counted
+    args = report.argparse.Namespace(
+        data=str(tmp_path / "no_data"), runs=str(runs), samples=samples,
+        lr_schedule="constant", jobs=2, seeds=[0, 1], k_seeds=[0], ks=[2, 4, 8],
+        episodes=700, eval_seed=10_000, results=str(tmp_path / "docs" / "results.md"),
+        argv=["--seeds", "0", "1", "--max-minutes", "5"])
+    jobs, evals = report.protocol(args.seeds, args.k_seeds, args.ks)
+    text = report.write_results(args, jobs, evals).read_text()
+
+    def row(prefix: str) -> str:
+        return next(line for line in text.splitlines() if line.startswith(prefix))
+
+    assert "Incomplete: 9/10 training runs and 14/16 evaluations" in text
+    assert row("| CASE |") == "| CASE | 0.300 | 0.300 | 0.000 | 1 | 0.689 / 0.641 |"
+    assert row("| CASE+CI |").startswith("| CASE+CI | 0.600 | 0.500 | 0.141 | 2 |")
+    assert row("| CASE+CI+L |").startswith("| CASE+CI+L | 0.700 | 0.600 | 0.141 | 2 |")
+    assert row("| CPV-FULL |").startswith("| CPV-FULL | 0.400 | 0.300 | 0.141 | 2 |")
+    assert row("| CPV + goal guidance |").startswith("| CPV + goal guidance | 0.450 | 0.350 |")
+    assert row("| oracle |") == "| oracle | yes (expert length N) | 0.750 | 0.650 | 0.141 | 2 |"
+    # The k ablation uses the k seeds only (seed 0's k = 4 run, not both seeds), and skips
+    # the unfinished k = 8 run.
+    assert row("| 2 |") == "| 2 | 0.900 | 0.000 | 1 |"
+    assert row("| 4 |") == "| 4 | 0.500 | 0.000 | 1 |"
+    assert not any(line.startswith("| 8 |") for line in text.splitlines())
+    assert "CASE+CI+L at least 0.20 above CPV-FULL: measured 0.300: **met**" in text
+    assert "CASE+CI+L average success >= 0.85: measured 0.600: **NOT met**" in text
+    assert "batch 256, Adam 0.001" in text
+    assert "Made by `python scripts/report.py --seeds 0 1`" in text  # pacing flags left out
+    assert (tmp_path / "docs" / "results_per_size.png").stat().st_size > 0
