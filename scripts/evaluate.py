@@ -18,7 +18,8 @@ import torch
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.evaluate import (EvalConfig, expert_replay_actor, format_table, make_episodes,
-                                 policy_actor, run_episodes, summarize)
+                                 policy_actor, run_episodes, summarize,
+                                 training_test_fraction)
 from case_agent.policy import PROGRESS_MODES, BatchPolicy
 from craft_sim.files import atomic_write_json
 
@@ -31,6 +32,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=EvalConfig.episodes)
     p.add_argument("--sizes", type=int, nargs="+", default=list(EvalConfig.sizes))
     p.add_argument("--split", default=EvalConfig.split, choices=("train", "test"))
+    p.add_argument("--test-fraction", type=float, default=None,
+                   help="the split's held-out fraction (default: the checkpoint's training "
+                   f"split, else {EvalConfig.test_fraction})")
     p.add_argument("--seed", type=int, default=EvalConfig.seed)
     p.add_argument("--progress", default=EvalConfig.progress, choices=PROGRESS_MODES)
     p.add_argument("--greedy", action="store_true", help="argmax instead of sampling")
@@ -50,10 +54,27 @@ def main(argv: list[str] | None = None) -> int:
         p.error("give --checkpoint or --expert-replay (one of them)")
     if a.threads:
         torch.set_num_threads(a.threads)
+    payload = None
+    if not a.expert_replay:
+        try:
+            payload = load_checkpoint(a.checkpoint)
+            model = model_from_checkpoint(payload, a.checkpoint)
+        except ValueError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    trained_fraction = training_test_fraction(payload) if payload else None
+    if (a.test_fraction is not None and trained_fraction is not None
+            and a.test_fraction != trained_fraction):
+        # Another split would put training multisets among the "unseen" ones.
+        print(f"error: --test-fraction {a.test_fraction} differs from the split "
+              f"{a.checkpoint} was trained on ({trained_fraction})", file=sys.stderr)
+        return 2
+    fraction = next(f for f in (a.test_fraction, trained_fraction, EvalConfig.test_fraction)
+                    if f is not None)
     try:
         config = EvalConfig(episodes=a.episodes, sizes=tuple(a.sizes), split=a.split,
-                            seed=a.seed, progress=a.progress, greedy=a.greedy, batch=a.batch,
-                            reference=a.reference)
+                            test_fraction=fraction, seed=a.seed, progress=a.progress,
+                            greedy=a.greedy, batch=a.batch, reference=a.reference)
     except ValueError as e:
         p.error(str(e))
     extra = {}
@@ -61,12 +82,6 @@ def main(argv: list[str] | None = None) -> int:
         make_actor = expert_replay_actor
         extra["actor"] = "expert replay"
     else:
-        try:
-            payload = load_checkpoint(a.checkpoint)
-            model = model_from_checkpoint(payload, a.checkpoint)
-        except ValueError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
         k = a.k if a.k is not None else int(payload.get("train_config", {}).get("k", 4))
         policy = BatchPolicy(model, k=k, progress=a.progress, greedy=a.greedy, seed=a.seed,
                              plan_source=a.plan_source, mask_noop=a.mask_noop)

@@ -400,3 +400,26 @@ def test_own_map_reference_is_the_episodes_own_solution_and_privileged() -> None
     assert not summarize(result, EvalConfig(episodes=4))["privileged"]
     with pytest.raises(ValueError, match="reference"):
         EvalConfig(reference="nope")
+
+
+def test_evaluation_uses_the_split_the_checkpoint_was_trained_on(tmp_path: Path) -> None:
+    from case_agent.evaluate import training_test_fraction
+
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, lively_model("case"), train_config={"k": 3},
+                    data_split={"test_fraction": 0.3})
+    out = tmp_path / "eval.json"
+    proc = run_script("--checkpoint", str(path), "--episodes", "2", "--sizes", "2",
+                      "--out", str(out))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads(out.read_text())["config"]["test_fraction"] == 0.3
+    # Another split would count training multisets as unseen: refused, naming both.
+    proc = run_script("--checkpoint", str(path), "--episodes", "2", "--test-fraction", "0.2")
+    assert proc.returncode == 2 and "0.2" in proc.stderr and "0.3" in proc.stderr, proc.stderr
+    # Older checkpoints: read from the training data's meta.json when it is at hand.
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "meta.json").write_text(json.dumps({"config": {"test_fraction": 0.25}}))
+    assert training_test_fraction({"train_config": {"data": str(data)}}) == 0.25
+    assert training_test_fraction({"train_config": {"data": str(tmp_path / "gone")}}) is None
+    assert training_test_fraction({}) is None

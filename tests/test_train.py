@@ -131,6 +131,8 @@ def test_tiny_run_lowers_the_loss(data_dir: Path, tmp_path: Path,
     final = load_model(run / "model.pt")
     assert not final.training and final.config == cfg.model_config()
     assert_same_tensors(final.state_dict(), ckpt["model"])
+    test_fraction = json.loads((data_dir / "meta.json").read_text())["config"]["test_fraction"]
+    assert load_checkpoint(run / "model.pt")["data_split"] == {"test_fraction": test_fraction}
     assert not list(run.glob(".*.tmp"))  # no temporary files left behind
     # TensorBoard logs, every log_every steps, on a samples axis.
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator

@@ -9,8 +9,10 @@ forward pass per step.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -48,6 +50,19 @@ class EvalConfig:
         if self.episodes < 1 or self.batch < 1:
             raise ValueError("episodes and batch must be >= 1")
         object.__setattr__(self, "sizes", tuple(int(s) for s in self.sizes))
+
+
+def training_test_fraction(payload: dict[str, Any]) -> float | None:
+    """The test fraction of the split a checkpoint was trained on: recorded in it, or read
+    from its training data's meta.json when that is at hand; None when neither is."""
+    split = payload.get("data_split")
+    if isinstance(split, dict) and "test_fraction" in split:
+        return float(split["test_fraction"])
+    data = payload.get("train_config", {}).get("data")
+    meta = Path(data) / "meta.json" if data else None
+    if meta is not None and meta.is_file():
+        return float(json.loads(meta.read_text())["config"]["test_fraction"])
+    return None
 
 
 @dataclass

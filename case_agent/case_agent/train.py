@@ -163,7 +163,9 @@ def train(config: TrainConfig) -> dict[str, Any]:
         bar.close()
         writer.close()
     elapsed = time.perf_counter() - t0
-    save_checkpoint(run_dir / "model.pt", model, train_config=asdict(config))
+    # The split it was trained on, so that evaluation can check it tests unseen tasks.
+    save_checkpoint(run_dir / "model.pt", model, train_config=asdict(config),
+                    data_split={"test_fraction": float(data.meta.config["test_fraction"])})
     ran = config.steps - start
     summary = {"name": config.name, "steps": config.steps, "resumed_from": start,
                "samples_per_s": ran * config.batch_size / elapsed if ran else None,
