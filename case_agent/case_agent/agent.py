@@ -25,7 +25,7 @@ _ROW = np.zeros(1, dtype=np.int64)
 
 class Agent:
     def __init__(self, model: CaseModel, k: int = 4, progress: str = "latent",
-                 greedy: bool = True, seed: int = 0, plan_source: str | None = None,
+                 greedy: bool = False, seed: int = 0, plan_source: str | None = None,
                  mask_noop: bool = False) -> None:
         self.policy = BatchPolicy(model, k=k, progress=progress, greedy=greedy, seed=seed,
                                   plan_source=plan_source, mask_noop=mask_noop)

@@ -51,7 +51,9 @@ class PolicyNodeConfig:
     k: int = param(4, "waypoint lookahead: I = min(p + k, T)")
     progress_mode: str = param("latent", "network mode: how the agent finds its progress "
                                          "('latent', 'reference' or 'oracle' = PRIVILEGED N)")
-    greedy: bool = param(True, "network mode: argmax actions (else sampled)")
+    # Sampled by default, as in every reported evaluation: argmax repeats a mistake in the
+    # same state, and the shipped checkpoint drops from 0.396 to 0.176 (docs/diagnostics.md).
+    greedy: bool = param(False, "network mode: argmax actions (else sampled)")
     torch_threads: int = param(1, "network mode: torch intra-op threads (0: torch's "
                                   "default, one per core)")
     reference_seed: int = param(0, "the reference map of episode e has seed "
