@@ -223,3 +223,23 @@ def test_fits_one_batch(variant: str) -> None:
     assert parts["loss_a"] < 0.1 * first["loss_a"]
     assert parts["accuracy"] == 1.0
     assert parts["loss"] < first["loss"]
+
+
+@pytest.mark.parametrize("variant", ("case", "case_ci_l"))
+def test_w_in_loss_has_the_papers_pairs_and_sign(variant: str) -> None:
+    """With g(a, b) = phi(b) - phi(a), the plan loss() feeds the policy must be
+    (phi(UN) - phi(Ut)) - (phi(RT) - phi(RI)): a swapped pair or sign would differ."""
+    model = make_model(variant)
+    batch = random_batch(seed=7)
+    enc = additive_encoder(scale=1.0)
+    model.encode_pairs = enc
+    x = {k: to_input(batch[k]) for k in FRAMES}
+    zero = torch.zeros_like(x["Ut"])
+    phi = {k: enc(zero, v) for k, v in x.items()}
+    seen = []
+    logits = model.logits
+    model.logits = lambda plan, current: seen.append(plan.detach()) or logits(plan, current)
+    model.loss(batch)
+    want = (phi["UN"] - phi["Ut"]) - (phi["RT"] - phi["RI"])
+    torch.testing.assert_close(seen[0], want, rtol=1e-4, atol=1e-2)
+    assert not torch.allclose(seen[0], -want, atol=1e-2)
