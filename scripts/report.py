@@ -136,14 +136,10 @@ def _read_json(path: Path) -> dict | None:
 
 def train_accuracy(run_dir: Path, last: int = 25) -> float | None:
     """Mean training accuracy over the last `last` logged batches (TensorBoard
-    `train/accuracy`, one batch every log_every steps; resumed runs' files merged)."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    `train/accuracy`, one batch every log_every steps)."""
+    from case_agent.train import logged_scalars
 
-    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
-    acc.Reload()
-    if "train/accuracy" not in acc.Tags()["scalars"]:
-        return None
-    by_step = {e.step: e.value for e in acc.Scalars("train/accuracy")}  # a resume rewrites
+    by_step = logged_scalars(run_dir, "train/accuracy")
     values = [by_step[s] for s in sorted(by_step)[-last:]]
     return statistics.mean(values) if values else None
 

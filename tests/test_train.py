@@ -20,7 +20,7 @@ import case_agent.train as train_mod
 from case_agent.checkpoint import (FORMAT_VERSION, load_checkpoint, load_model,
                                    model_from_checkpoint, save_checkpoint)
 from case_agent.model import CaseModel, ModelConfig
-from case_agent.train import TrainConfig, train
+from case_agent.train import TrainConfig, logged_scalars, train
 
 ROOT = Path(__file__).resolve().parents[1]
 BATCH = 16
@@ -146,6 +146,15 @@ def test_tiny_run_lowers_the_loss(data_dir: Path, tmp_path: Path,
     logged = events.Scalars("train/loss")
     assert [e.step for e in logged] == [32 * s for s in range(10, 101, 10)]
     assert logged[-1].value == pytest.approx(seen[-1]["loss"])
+    assert logged_scalars(run, "train/loss") == {e.step: e.value for e in logged}
+    # scripts/train_curve.py: window means of the logged accuracy (5 logs per window).
+    acc = [p["accuracy"] for p in seen[9::10]]
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "train_curve.py"), str(run),
+                           "--window", "1600"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    row = next(line for line in proc.stdout.splitlines() if line.startswith("| `tiny`"))
+    cells = [float(c) for c in row.split("|")[2:-1]]
+    assert cells == pytest.approx([np.mean(acc[:5]), np.mean(acc[5:])], abs=6e-4)
 
 
 # --- checkpoints -----------------------------------------------------------------------

@@ -180,3 +180,15 @@ def _save(path: Path, model: CaseModel, optimizer: torch.optim.Optimizer,
     save_checkpoint(path, model, optimizer=optimizer.state_dict(), step=step,
                     data_rng=json.dumps(rng.bit_generator.state), train_config=asdict(config),
                     last_parts=json.dumps(parts))
+
+
+def logged_scalars(run_dir: str | Path, tag: str) -> dict[int, float]:
+    """A scalar train() logged to TensorBoard, by sample count (the files of every sitting
+    of a resumed run merged; a step logged twice keeps its last value)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    if tag not in acc.Tags()["scalars"]:
+        return {}
+    return {e.step: e.value for e in acc.Scalars(tag)}
