@@ -128,7 +128,17 @@ def test_state_json_round_trip_and_errors():
     for data, problem in [("{", "not JSON"), ("[]", "JSON object"),
                           ('{"episode_id": 1}', "missing the field 'step'"),
                           (json.dumps({**json.loads(msg.data), "step": -1}), "step must be"),
-                          (json.dumps({**json.loads(msg.data), "events": {}}), "events must")]:
+                          (json.dumps({**json.loads(msg.data), "events": {}}), "events must"),
+                          (json.dumps({**json.loads(msg.data),
+                                       "events": {**events, "bread_made": -1}}), "events must"),
+                          (json.dumps({**json.loads(msg.data), "tasks": 3}), "list of skill"),
+                          (json.dumps({**json.loads(msg.data), "tasks": [["EatBread"]]}),
+                           "unknown skill"),
+                          (json.dumps({**json.loads(msg.data), "layout": {"agent": [0, 0]}}),
+                           "layout is missing the field 'objects'"),
+                          (json.dumps({**json.loads(msg.data),
+                                       "layout": {**env.layout(), "agent": [12, 0]}}),
+                           "layout.agent")]:
         with pytest.raises(ValueError, match=problem):
             convert.state_from_msg(String(data=data))
 

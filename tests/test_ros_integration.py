@@ -20,11 +20,13 @@ from case_msgs.msg import Action, EpisodeGoal, EpisodeResult, Observation
 from case_msgs.srv import GetReference, GetWaypoint, ResetEpisode
 from craft_sim.ros import convert
 from craft_sim.ros.interface import EVENTS, LATCHED, STREAM, qos_of
+from craft_sim.rules import RULES
 from craft_sim.waypoint import waypoint_index
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
+from std_msgs.msg import String
 
 from ros_helpers import NodeProcess, Probe, ros2, wait_for
 
@@ -121,6 +123,28 @@ def test_bad_observation_images_are_counted_and_the_policy_keeps_serving(stack, 
         probe.node.destroy_publisher(pub)
     stack["policy"].wait_log("size must be 33x30 (height x width), got 10x10")
     stack["policy"].wait_log("encoding must be 'rgb8', got 'bgr8'")
+    assert play_one(probe, results)["success"]
+
+
+def test_bad_states_are_counted_and_the_policy_keeps_serving(stack, probe, results):
+    """Garbage on state_layout (the privileged state the expert mode plans from) is refused
+    on arrival, named in the log, and never reaches the planner."""
+    counters = probe.counters("/policy_node")
+    before = counters().get("bad_state", 0)
+    pub = probe.publisher(String, "state_layout", STREAM)
+    good = {"episode_id": 999, "step": 0, "tasks": ["EatBread"], "layout": {},
+            "events": {name: 0 for name in RULES.events}}
+    try:
+        pub.publish(String(data="{not json"))
+        pub.publish(String(data=json.dumps({**good, "layout": {"agent": [0, 0]}})))
+        pub.publish(String(data=json.dumps({**good, "tasks": [["EatBread"]],
+                                            "layout": {"agent": [0, 0], "objects": []}})))
+        probe.spin_until(lambda: counters().get("bad_state", 0) >= before + 3, 10,
+                         "three more bad_state counts")
+    finally:
+        probe.node.destroy_publisher(pub)
+    stack["policy"].wait_log("layout is missing the field 'objects'")
+    stack["policy"].wait_log("unknown skill ['EatBread']")
     assert play_one(probe, results)["success"]
 
 

@@ -16,9 +16,11 @@ def parse_tasks(tasks: Iterable[str], field: str = "tasks") -> tuple[str, ...]:
     """Validate a task list and return it as a sorted tuple (its canonical multiset form)."""
     if isinstance(tasks, str):
         raise ValueError(f"{field} must be a list of skill names, got the string {tasks!r}")
+    if not isinstance(tasks, Iterable):
+        raise ValueError(f"{field} must be a list of skill names, got {tasks!r}")
     out = []
     for name in tasks:
-        if name not in RULES.skills:
+        if not isinstance(name, str) or name not in RULES.skills:
             raise ValueError(f"unknown skill {name!r} in {field}; expected one of {list(SKILLS)}")
         out.append(name)
     return tuple(sorted(out))

@@ -307,12 +307,18 @@ class PolicyNode(Node):
             self.counters.warn("waypoint_failures", str(e))
             self._retry_later()
             return
-        if self.config.mode == "expert":
-            action, problem = self.controller.act(self.states[(ep.episode_id, t)])
-            if problem:
-                self.counters.warn("expert_fallbacks", problem)
-        else:
-            action = self.controller.act(obs.image, t, r_i, r_t)
+        try:
+            if self.config.mode == "expert":
+                action, problem = self.controller.act(self.states[(ep.episode_id, t)])
+                if problem:
+                    self.counters.warn("expert_fallbacks", problem)
+            else:
+                action = self.controller.act(obs.image, t, r_i, r_t)
+        except Exception as e:  # noqa: BLE001 - a node logs and carries on
+            # Inputs are checked on arrival, so this is a bug: keep the episode moving.
+            action = ExpertController.FALLBACK_ACTION
+            self.counters.warn("controller_failures", f"episode {ep.episode_id} step {t}: "
+                                                      f"{type(e).__name__}: {e}")
         stamp, fid = self.get_clock().now().to_msg(), self.config.frame_id
         self.pub_waypoint.publish(convert.waypoint_msg(
             ep.episode_id, ep.reference.reference_id, t, n, self.config.k,

@@ -24,6 +24,7 @@ from ..env import check_action
 from ..render import OBS_SHAPE
 from ..rules import RULES
 from ..tasks import parse_tasks
+from ..world import World
 from ..session import Reference
 
 ENCODING = "rgb8"
@@ -88,7 +89,7 @@ def image_to_obs(msg: Image, what: str = "observation image") -> np.ndarray:
 # --- tasks ---------------------------------------------------------------------------------
 def tasks_from_msg(tasks: Iterable[str], field: str = "tasks") -> tuple[str, ...]:
     """A task list field as the canonical sorted tuple (ValueError on an unknown skill)."""
-    return parse_tasks(list(tasks), field)
+    return parse_tasks(tasks, field)
 
 
 # --- observation, action -------------------------------------------------------------------
@@ -185,8 +186,8 @@ def state_msg(episode_id: int, step: int, tasks: Sequence[str], events: Mapping[
 
 def state_from_msg(msg: String) -> dict[str, Any]:
     """The state JSON as a dict with episode_id, step, tasks (canonical), events, layout;
-    ValueError naming what is missing or wrong (the layout itself is checked by
-    World.from_layout)."""
+    ValueError naming what is missing or wrong (the layout as World.from_layout checks
+    it)."""
     try:
         state = json.loads(msg.data)
     except json.JSONDecodeError as e:
@@ -202,9 +203,12 @@ def state_from_msg(msg: String) -> dict[str, Any]:
                              f"got {state[key]!r}")
     state["tasks"] = tasks_from_msg(state["tasks"], "state_layout.tasks")
     events = state["events"]
-    if not isinstance(events, dict) or set(events) != set(RULES.events):
+    if (not isinstance(events, dict) or set(events) != set(RULES.events)
+            or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0
+                       for v in events.values())):
         raise ValueError(f"state_layout.events must map each of {list(RULES.events)} to a "
-                         f"count, got {events!r}")
+                         f"non-negative count, got {events!r}")
+    World.from_layout(state["layout"])  # ValueError naming what is wrong in the layout
     return state
 
 
