@@ -167,6 +167,12 @@ def test_sampled_tasks_stay_in_their_split() -> None:
             assert sample_split_tasks(rng, size, TRAIN) not in held
     with pytest.raises(ValueError, match="split"):
         sample_split_tasks(rng, 2, "val")
+    # A split side with nothing in it is refused instead of redrawn forever: at 0.95 all 5
+    # one-skill lists are held out (round(4.75) = 5), at 0 none is.
+    with pytest.raises(ValueError, match="no training multisets of size 1"):
+        sample_split_tasks(rng, 1, TRAIN, 0.95)
+    with pytest.raises(ValueError, match="no test multisets of size 1"):
+        sample_split_tasks(rng, 1, TEST, 0.0)
 
 
 # --- waypoints ---------------------------------------------------------------------------

@@ -41,6 +41,10 @@ def test_reset_split_tasks_and_refusals():
         with pytest.raises(ValueError, match=problem):
             s.reset(**kwargs)
     assert s.episode_id == 1 and s.active  # a refused reset changes nothing
+    # A split with no multiset of the drawn size is refused, not redrawn forever.
+    small = SimSession(EpisodeSettings(min_tasks=1, max_tasks=1, test_fraction=0.95))
+    with pytest.raises(ValueError, match="no training multisets of size 1"):
+        small.reset(seed=0, split="train")
     train = ("ChopTree",) * 2 if split_of(("ChopTree",) * 2) == "train" else None
     if train:
         with pytest.raises(ValueError, match="belong to the 'train' split"):

@@ -50,6 +50,9 @@ def sample_split_tasks(rng: np.random.Generator, size: int, split: str,
     held_out = test_multisets(size, test_fraction)
     if split == TEST and not held_out:
         raise ValueError(f"no test multisets of size {size} at test_fraction {test_fraction}")
+    if split == TRAIN and len(held_out) == len(multisets(size)):
+        raise ValueError(f"no training multisets of size {size} at test_fraction "
+                         f"{test_fraction}: all {len(held_out)} are held out")
     while True:
         idx = rng.integers(0, len(SKILLS), size=size)
         tasks = tuple(sorted(SKILLS[i] for i in idx))
