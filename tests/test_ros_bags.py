@@ -240,3 +240,35 @@ def test_a_bad_parameter_is_refused(tmp):
     assert r.returncode == 2
     assert "bag_recorder: refused: parameter storage must be one of ['mcap', 'sqlite3']" \
         in r.stderr
+
+
+def test_a_failed_bag_write_is_logged_and_the_recorder_carries_on(tmp_path):
+    """Disk full (any OSError) while writing loses that message only: the callback neither
+    raises into the executor nor stops the next write."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from craft_sim.recording import Message
+    from craft_sim.ros.recorder import Recorder
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = None
+    try:
+        node = Recorder(context=context, parameter_overrides=[
+            Parameter("out_dir", value=str(tmp_path / "bags"))])
+        taken = []
+
+        def disk_full(m):
+            raise OSError(28, "No space left on device")
+
+        m = Message("/observation", "case_msgs/msg/Observation", b"", 1, None)
+        node._write("observation", disk_full, m)
+        node._write("observation", disk_full, m)
+        node._write("observation", taken.append, m)
+        assert node.write_failures == 2 and taken == [m]
+    finally:
+        if node is not None:
+            node.finish()
+            node.destroy_node()
+        rclpy.shutdown(context=context)

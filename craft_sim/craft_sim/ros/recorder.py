@@ -125,7 +125,8 @@ class Recorder(Node):
                 raw=True)
             self.subscriptions_by_topic[topic] = (sub.topic_name, type_name(msg_type),
                                                   topic_qos(qos))
-        self.create_timer(0.1, self.bags.tick)
+        self.write_failures = 0
+        self.create_timer(0.1, self._tick)
         self.get_logger().info(
             f"recording {sorted(self.subscriptions_by_topic)} to {out} ({c.storage}, "
             + ("one bag per episode)" if c.per_episode else f"one bag: {self.bags.path})"))
@@ -135,7 +136,7 @@ class Recorder(Node):
         stamp = int(info.get("received_timestamp") or 0) if isinstance(info, dict) else 0
         m = Message(name, msgtype, bytes(data), stamp or time.time_ns(), qos)
         if isinstance(self.bags, RunBag):
-            self.bags.data(m)
+            self._write(topic, self.bags.data, m)
             return
         try:
             route = self._read(topic, m)
@@ -143,7 +144,24 @@ class Recorder(Node):
             self.get_logger().warning(f"{topic}: cannot read the message ({e}); not recorded",
                                       throttle_duration_sec=2.0)
             return
-        route(m)
+        self._write(topic, route, m)
+
+    def _write(self, topic: str, take: Any, m: Message) -> None:
+        """A failed write (disk full, a bag removed under us) loses that message, logged;
+        the recorder carries on with the next one."""
+        try:
+            take(m)
+        except OSError as e:
+            self.write_failures += 1
+            self.get_logger().error(f"{topic}: cannot write to the bag ({e}); "
+                                    f"{self.write_failures} messages lost so far",
+                                    throttle_duration_sec=2.0)
+
+    def _tick(self) -> None:
+        try:
+            self.bags.tick()
+        except OSError as e:
+            self.get_logger().error(f"cannot finish a bag ({e})", throttle_duration_sec=2.0)
 
     def _read(self, topic: str, m: Message):
         """Fill in what routing needs (episode id, link, stamp); the EpisodeBags method that

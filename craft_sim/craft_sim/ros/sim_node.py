@@ -156,11 +156,14 @@ class SimNode(Node):
         self.pub_image.publish(msg.image)
         self.pub_obs.publish(msg)
         if self.config.publish_human_view and self.pub_human is not None:
-            from ..human_view import draw_world  # OpenCV only when asked for
+            try:
+                from ..human_view import draw_world  # OpenCV only when asked for
 
-            env = s.env
-            self.pub_human.publish(convert.numpy_to_image(
-                draw_world(env.world, env.tasks, env.steps, env.success), stamp, fid))
+                env = s.env
+                self.pub_human.publish(convert.numpy_to_image(
+                    draw_world(env.world, env.tasks, env.steps, env.success), stamp, fid))
+            except Exception as e:  # noqa: BLE001 - the view is an extra; the episode goes on
+                self.counters.warn("human_view_failures", f"{type(e).__name__}: {e}")
 
     def _publish_result(self, end) -> None:
         self.counters.inc("episodes_finished")
