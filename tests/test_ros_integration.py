@@ -271,6 +271,9 @@ def test_step_limit_parameter_and_a_bad_value_refused_at_run_time(stack, probe, 
         in bad.reason
     stack["probe_sim"].wait_log("refused parameter change: parameter max_steps must be >= 0")
     assert not set_param("max_steps", 2.5).successful  # wrong type
+    # A start-up-only parameter is read-only: refused, not accepted and ignored.
+    seed = set_param("seed", 5)
+    assert not seed.successful and "read-only" in seed.reason.lower(), seed.reason
     assert set_param("max_steps", 4).successful
     eid = reset(seed=10)
     for t in range(4):

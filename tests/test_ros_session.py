@@ -94,6 +94,12 @@ def test_reference_store_caches_evicts_and_serves_waypoints():
         store.waypoint(10, 0, 0, 4)
     with pytest.raises(ValueError, match="unknown skill"):
         store.get(["Fly"], 0)
+    # A smaller capacity drops the least recently used at once.
+    r3, _ = store.get(["ChopRock"], 1)  # the most recently used
+    store.resize(1)
+    assert len(store) == 1 and r3.reference_id in store and 10 not in store
+    with pytest.raises(ValueError, match="capacity must be >= 1"):
+        store.resize(0)
     # A reference's map differs from the episode map of the same seed.
     sim = SimSession(EpisodeSettings())
     sim.reset(tasks=["ChopTree", "EatBread"], seed=3)

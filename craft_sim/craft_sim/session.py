@@ -291,11 +291,21 @@ class ReferenceStore:
         self._by_key[key] = ref
         self._by_id[ref.reference_id] = key
         self.created += 1
+        self._evict()
+        return ref, False
+
+    def resize(self, capacity: int) -> None:
+        """A new capacity; a smaller one drops the least recently used at once."""
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        self.capacity = capacity
+        self._evict()
+
+    def _evict(self) -> None:
         while len(self._by_key) > self.capacity:
             _, old = self._by_key.popitem(last=False)
             del self._by_id[old.reference_id]
             self.evicted += 1
-        return ref, False
 
     def __contains__(self, reference_id: int) -> bool:
         return reference_id in self._by_id

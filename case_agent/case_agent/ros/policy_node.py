@@ -45,17 +45,19 @@ MODES = ("expert", "network")
 
 @dataclass(frozen=True)
 class PolicyNodeConfig:
+    # The controller is built from these at start-up: read-only at run time.
     mode: str = param("expert", "'expert' (privileged planner on state_layout) or 'network' "
-                                "(the CASE agent of `checkpoint`)")
-    checkpoint: str = param(DEFAULT_CHECKPOINT, "checkpoint of network mode")
-    k: int = param(4, "waypoint lookahead: I = min(p + k, T)")
+                                "(the CASE agent of `checkpoint`)", read_only=True)
+    checkpoint: str = param(DEFAULT_CHECKPOINT, "checkpoint of network mode", read_only=True)
+    k: int = param(4, "waypoint lookahead: I = min(p + k, T)", read_only=True)
     progress_mode: str = param("latent", "network mode: how the agent finds its progress "
-                                         "('latent', 'reference' or 'oracle' = PRIVILEGED N)")
+                                         "('latent', 'reference' or 'oracle' = PRIVILEGED N)",
+                               read_only=True)
     # Sampled by default, as in every reported evaluation: argmax repeats a mistake in the
     # same state, and the shipped checkpoint drops from 0.396 to 0.176 (docs/diagnostics.md).
-    greedy: bool = param(False, "network mode: argmax actions (else sampled)")
+    greedy: bool = param(False, "network mode: argmax actions (else sampled)", read_only=True)
     torch_threads: int = param(1, "network mode: torch intra-op threads (0: torch's "
-                                  "default, one per core)")
+                                  "default, one per core)", read_only=True)
     reference_seed: int = param(0, "the reference map of episode e has seed "
                                    "reference_seed + e")
     service_timeout: float = param(2.0, "seconds to wait for a service answer")
@@ -143,8 +145,6 @@ class PolicyNode(Node):
                                + (f", checkpoint {c.checkpoint}" if c.mode == "network" else ""))
 
     def _apply_config(self, config: PolicyNodeConfig) -> None:
-        if config.mode != self.config.mode or config.checkpoint != self.config.checkpoint:
-            self.get_logger().warning("mode and checkpoint changes take effect at restart")
         self.config = config
         self.get_reference.timeout = self.get_waypoint.timeout = config.service_timeout
 

@@ -63,9 +63,3 @@ class ServiceCaller:
                 self.client.remove_pending_request(future)
                 future.cancel()
                 on_fail(f"no answer from {self.name} within {self.timeout:g} s")
-
-    def cancel_all(self) -> None:
-        for key, (future, *_rest) in list(self._pending.items()):
-            del self._pending[key]
-            self.client.remove_pending_request(future)
-            future.cancel()

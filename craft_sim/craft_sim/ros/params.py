@@ -3,9 +3,10 @@
 A config dataclass lists each parameter once: its type (int, float, bool, str or
 tuple[str, ...]), its default, ``metadata={"description": ...}`` and, in
 ``__post_init__``, its checks (ValueError naming the parameter). ``declare_config``
-declares them on a node (with descriptions, so that ``ros2 param describe`` shows them)
-and builds the config from their values; ``ConfigUpdater`` is an on-set-parameters callback
-that refuses a change the dataclass refuses, with its message as the reason.
+declares them on a node (with descriptions, so that ``ros2 param describe`` shows them;
+start-up-only ones read-only) and builds the config from their values; ``ConfigUpdater``
+is an on-set-parameters callback that refuses a change the dataclass refuses, with its
+message as the reason.
 """
 
 from __future__ import annotations
@@ -35,9 +36,20 @@ class ConfigError(ValueError):
     """A parameter value the node refuses (the message names the parameter)."""
 
 
-def param(default: Any, description: str) -> Any:
-    """A config dataclass field that is a ROS parameter."""
-    return dataclasses.field(default=default, metadata={"description": description})
+def param(default: Any, description: str, read_only: bool = False) -> Any:
+    """A config dataclass field that is a ROS parameter. read_only: used at start-up only,
+    so a change at run time is refused (instead of accepted and ignored)."""
+    return dataclasses.field(default=default, metadata={"description": description,
+                                                        "read_only": read_only})
+
+
+def startup_param(default: Any, description: str) -> Any:
+    """A parameter used at start-up only (read-only at run time)."""
+    return param(default, description, read_only=True)
+
+
+def _read_only(f: dataclasses.Field) -> bool:
+    return bool(f.metadata.get("read_only", False))
 
 
 def _field_types(cls: type) -> dict[str, Parameter.Type]:
@@ -65,8 +77,11 @@ def declare_config(node: Node, cls: type[C]) -> C:
     for f in dataclasses.fields(cls):
         ptype = types[f.name]
         default = f.default
+        # Start-up-only ones are refused at run time by ConfigUpdater (a read-only
+        # descriptor would also refuse setting an empty string array's default here).
         desc = ParameterDescriptor(name=f.name, type=int(ptype),
-                                   description=f.metadata.get("description", ""))
+                                   description=f.metadata.get("description", "")
+                                   + (" (start-up only)" if _read_only(f) else ""))
         try:
             if ptype == Parameter.Type.STRING_ARRAY:
                 # An empty list has no element type: declare the type, then set the default.
@@ -88,12 +103,6 @@ def declare_config(node: Node, cls: type[C]) -> C:
         raise ConfigError(str(e)) from None
 
 
-def config_from_params(node: Node, cls: type[C]) -> C:
-    types = _field_types(cls)
-    return cls(**{name: _to_field(node.get_parameter(name).value, t)
-                  for name, t in types.items()})
-
-
 class ConfigUpdater:
     """An on-set-parameters callback: builds the config the new values would give; refuses
     (successful=False, the dataclass's message as the reason) or accepts and calls
@@ -103,6 +112,7 @@ class ConfigUpdater:
                  apply: Callable[[C], None]) -> None:
         self.node, self.cls, self.get, self.apply = node, cls, get, apply
         self.types = _field_types(cls)
+        self.read_only = {f.name for f in dataclasses.fields(cls) if _read_only(f)}
         node.add_on_set_parameters_callback(self._on_set)
         node.add_post_set_parameters_callback(self._post_set)
         self._pending: C | None = None
@@ -117,7 +127,13 @@ class ConfigUpdater:
                 return SetParametersResult(successful=False, reason=(
                     f"parameter {p.name} must be of type {self.types[p.name].name}, "
                     f"got {p.type_.name}"))
-            changes[p.name] = _to_field(p.value, self.types[p.name])
+            value = _to_field(p.value, self.types[p.name])
+            if p.name in self.read_only and value != current[p.name]:
+                reason = (f"parameter {p.name} is read-only at run time (used at start-up "
+                          "only): restart the node to change it")
+                self.node.get_logger().warning(f"refused parameter change: {reason}")
+                return SetParametersResult(successful=False, reason=reason)
+            changes[p.name] = value
         if not changes:
             return SetParametersResult(successful=True)
         try:

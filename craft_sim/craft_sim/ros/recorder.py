@@ -38,7 +38,7 @@ from ..bags import STORAGES, TopicQos
 from ..recording import (EpisodeBags, Message, RunBag, cdr_episode_id, cdr_stamp,
                          state_episode_id, unique_bag_path)
 from .interface import TOPICS
-from .params import ConfigError, declare_config, param
+from .params import ConfigError, ConfigUpdater, declare_config, startup_param
 
 # Messages whose CDR bytes have a std_msgs/Header and then the uint32 episode_id.
 WITH_EPISODE_ID = ("observation", "action", "waypoint", "episode_result")
@@ -50,16 +50,19 @@ EPISODE_TOPICS = ("episode_goal", "observation", "observation_image", "state_lay
 
 @dataclass(frozen=True)
 class RecorderConfig:
-    out_dir: str = param("runs/bags", "folder of the bags (created if missing)")
-    storage: str = param("mcap", "bag storage: 'mcap' or 'sqlite3'")
-    per_episode: bool = param(True, "one bag per episode (else one bag for the whole run)")
-    topics: tuple[str, ...] = param((), "topics to record (names of interface.TOPICS); "
-                                        "empty: the episode topics")
-    prefix: str = param("episode", "per-episode bag names: <prefix>_<episode id>")
-    close_delay: float = param(0.5, "seconds between an episode's result and the closing "
-                                    "of its bag (messages still on their way)")
-    pending_timeout: float = param(5.0, "seconds a message waits for its episode's goal "
-                                        "(or its observation) before it is dropped")
+    # The bags and subscriptions are made at start-up: every parameter is read-only.
+    out_dir: str = startup_param("runs/bags", "folder of the bags (created if missing)")
+    storage: str = startup_param("mcap", "bag storage: 'mcap' or 'sqlite3'")
+    per_episode: bool = startup_param(True, "one bag per episode (else one bag for the "
+                                            "whole run)")
+    topics: tuple[str, ...] = startup_param((), "topics to record (names of "
+                                                "interface.TOPICS); empty: the episode topics")
+    prefix: str = startup_param("episode", "per-episode bag names: <prefix>_<episode id>")
+    close_delay: float = startup_param(0.5, "seconds between an episode's result and the "
+                                            "closing of its bag (messages still on their way)")
+    pending_timeout: float = startup_param(5.0, "seconds a message waits for its episode's "
+                                                "goal (or its observation) before it is "
+                                                "dropped")
 
     def __post_init__(self) -> None:
         if self.storage not in STORAGES:
@@ -126,6 +129,8 @@ class Recorder(Node):
             self.subscriptions_by_topic[topic] = (sub.topic_name, type_name(msg_type),
                                                   topic_qos(qos))
         self.write_failures = 0
+        # Every parameter is start-up only: the updater refuses each change, naming it.
+        ConfigUpdater(self, RecorderConfig, lambda: self.config, lambda config: None)
         self.create_timer(0.1, self._tick)
         self.get_logger().info(
             f"recording {sorted(self.subscriptions_by_topic)} to {out} ({c.storage}, "

@@ -27,7 +27,8 @@ from ..session import Reference, ReferenceStore
 @dataclass(frozen=True)
 class ReferenceServerConfig:
     cache_size: int = param(64, "references kept (least recently used dropped first)")
-    seed: int = param(0, "seed of the server's own seed sequence (requests with seed -1)")
+    seed: int = param(0, "seed of the server's own seed sequence (requests with seed -1)",
+                      read_only=True)
     frame_id: str = param("craft_world", "frame_id of the headers")
 
     def __post_init__(self) -> None:
@@ -52,7 +53,7 @@ class ReferenceServer(Node):
 
     def _apply_config(self, config: ReferenceServerConfig) -> None:
         self.config = config
-        self.store.capacity = config.cache_size
+        self.store.resize(config.cache_size)
 
     def _frames(self, ref: Reference) -> list:
         """The reference's frames as Image messages, built once per reference."""

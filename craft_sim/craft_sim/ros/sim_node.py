@@ -34,7 +34,7 @@ REJECTIONS = ("invalid_action", "no_episode", "wrong_episode", "stale_step", "fu
 @dataclass(frozen=True)
 class SimNodeConfig:
     seed: int = param(0, "seed of the first episode reset with seed -1; each such reset "
-                         "uses the next one")
+                         "uses the next one", read_only=True)
     max_steps: int = param(0, "step limit of every episode; 0: the per-size limits of the "
                               "rules (90 for 1-2 skills, 160 for 4, 280 for 8, 550 for 16)")
     publish_human_view: bool = param(False, "also publish a large picture on human_view")
@@ -46,7 +46,7 @@ class SimNodeConfig:
     test_fraction: float = param(0.2, "fraction of the multisets of each size held out as "
                                       "the test split (craft_sim.split)")
     auto_reset: bool = param(False, "start an episode at startup and a new one after each "
-                                    "episode ends")
+                                    "episode ends", read_only=True)
     max_map_tries: int = param(1000, "unsolvable maps resampled before a reset is refused")
     frame_id: str = param("craft_world", "frame_id of the headers")
 
