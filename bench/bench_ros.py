@@ -90,9 +90,11 @@ def make_checkpoint(given: str | None, tmp: Path) -> tuple[Path, str]:
     from case_agent.checkpoint import save_checkpoint
     from case_agent.model import CaseModel, ModelConfig
 
-    torch.manual_seed(0)
     path = tmp / "random_default_size.pt"
-    save_checkpoint(path, CaseModel(ModelConfig()), train_config={"k": K})
+    with torch.random.fork_rng(devices=[]):  # seeded weights, the global state untouched
+        torch.manual_seed(0)
+        model = CaseModel(ModelConfig())
+    save_checkpoint(path, model, train_config={"k": K})
     return path, ("random weights, ModelConfig() (case_ci_l, embed 256, hidden 256), torch "
                   "seed 0: case_agent/checkpoints/default.pt does not exist")
 

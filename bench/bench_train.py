@@ -36,9 +36,10 @@ def main() -> None:
     a = p.parse_args()
     if a.threads:
         torch.set_num_threads(a.threads)
-    torch.manual_seed(0)
     data = PairData(a.data, "train")
-    model = CaseModel(ModelConfig(variant=a.variant))
+    with torch.random.fork_rng(devices=[]):  # seeded weights, the global state untouched
+        torch.manual_seed(0)
+        model = CaseModel(ModelConfig(variant=a.variant))
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     rng = np.random.default_rng(0)
     b = a.batch_size

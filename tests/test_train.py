@@ -113,7 +113,9 @@ def test_tiny_run_lowers_the_loss(data_dir: Path, tmp_path: Path,
     monkeypatch.setattr(CaseModel, "loss", loss)
     cfg = config(data_dir, tmp_path, "tiny", steps=100, batch_size=32, samples=3200, lr=3e-3,
                  log_every=10, checkpoint_every=40)
+    global_state = torch.random.get_rng_state()
     summary = train(cfg)
+    assert torch.equal(torch.random.get_rng_state(), global_state)  # seeds its own
     assert len(seen) == cfg.steps == 100
     first, last = seen[:10], seen[-10:]
     mean = lambda parts, key: float(np.mean([p[key] for p in parts]))  # noqa: E731

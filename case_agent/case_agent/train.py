@@ -91,10 +91,12 @@ def train(config: TrainConfig) -> dict[str, Any]:
     run_dir = config.run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
 
-    # Seeding: the model's initial weights from torch's generator, the data stream from
-    # a numpy Generator; both restored on resume.
-    torch.manual_seed(config.seed)
-    model = CaseModel(config.model_config())
+    # Seeding: the model's initial weights from torch's generator (layers initialise from
+    # the global one: seeded inside fork_rng, so the caller's random state is left as it
+    # was), the data stream from a numpy Generator; both restored on resume.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(config.seed)
+        model = CaseModel(config.model_config())
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     rng = np.random.default_rng(np.random.SeedSequence(config.seed))
     start = 0
