@@ -1,0 +1,88 @@
+#!/usr/bin/env python3
+"""Latency of one `Agent.act` (a batch of one, what the policy node does per step) with 1
+thread against torch's default number of threads, in the same run, blocks interleaved.
+
+    python bench/bench_agent.py --checkpoint case_agent/checkpoints/default.pt --steps 300
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from case_agent.agent import DEFAULT_CHECKPOINT, Agent
+from case_agent.evaluate import EvalConfig, make_episodes
+from craft_sim import CraftEnv
+from craft_sim.files import atomic_write_json
+
+
+def time_block(agent: Agent, episodes: list, steps: int) -> list[float]:
+    """Seconds per act over `steps` steps of the agent playing the episodes in turn."""
+    out: list[float] = []
+    env = CraftEnv()
+    i = 0
+    while len(out) < steps:
+        e = episodes[i % len(episodes)]
+        i += 1
+        obs, _ = env.reset(options={"tasks": list(e.tasks), "layout": e.layout})
+        agent.begin_episode(obs, e.goal, e.reference)
+        for t in range(60):
+            t0 = time.perf_counter()
+            action = agent.act(obs, t)
+            out.append(time.perf_counter() - t0)
+            obs, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated or len(out) >= steps:
+                break
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
+    p.add_argument("--steps", type=int, default=300, help="acts per timed block")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out", type=Path, default=None)
+    a = p.parse_args(argv)
+    if a.steps < 1 or a.repeats < 1:
+        p.error("--steps and --repeats must be >= 1")
+    try:
+        agent = Agent.from_checkpoint(a.checkpoint, progress="latent", seed=0)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    episodes = make_episodes(EvalConfig(episodes=14))
+    default_threads = torch.get_num_threads()
+    settings = sorted({1, default_threads})
+    times: dict[int, list[float]] = {n: [] for n in settings}
+    time_block(agent, episodes, 20)  # warm-up
+    for _ in range(a.repeats):
+        for n in settings:
+            torch.set_num_threads(n)
+            times[n] += time_block(agent, episodes, a.steps)
+    torch.set_num_threads(default_threads)
+    result = {"checkpoint": str(a.checkpoint), "default_threads": default_threads,
+              "steps_per_setting": a.steps * a.repeats, "settings": {}}
+    for n, ts in times.items():
+        ms = np.array(ts) * 1e3
+        result["settings"][str(n)] = {"p50_ms": round(float(np.percentile(ms, 50)), 3),
+                                      "p99_ms": round(float(np.percentile(ms, 99)), 3),
+                                      "max_ms": round(float(ms.max()), 3)}
+        print(f"{n} thread(s): p50 {result['settings'][str(n)]['p50_ms']:.2f} ms, "
+              f"p99 {result['settings'][str(n)]['p99_ms']:.2f} ms over {len(ts)} acts")
+    if len(settings) == 2:
+        one, many = (result["settings"][str(n)]["p50_ms"] for n in settings)
+        result["p50_ratio_default_over_1"] = round(many / one, 2)
+        print(f"p50 ratio, {default_threads} threads / 1 thread: "
+              f"{result['p50_ratio_default_over_1']:.2f}")
+    if a.out:
+        atomic_write_json(a.out, result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
