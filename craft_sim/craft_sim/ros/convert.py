@@ -142,11 +142,14 @@ def result_to_dict(msg: EpisodeResult) -> dict[str, Any]:
 
 
 # --- references and waypoints --------------------------------------------------------------
-def reference_msg(ref: Reference, stamp: Time | None = None,
-                  frame_id: str = FRAME_ID) -> ReferenceTrajectory:
+def reference_msg(ref: Reference, stamp: Time | None = None, frame_id: str = FRAME_ID,
+                  frames: list[Image] | None = None) -> ReferenceTrajectory:
+    """frames: the reference's frames already as Image messages (a server's cache), else
+    converted here."""
     msg = ReferenceTrajectory(header=header(stamp, frame_id), reference_id=ref.reference_id,
                               seed=ref.seed, tasks=list(ref.tasks))
-    msg.frames = [obs_to_image(f, stamp, frame_id) for f in ref.frames]
+    msg.frames = (frames if frames is not None
+                  else [obs_to_image(f, stamp, frame_id) for f in ref.frames])
     msg.actions = np.asarray(ref.actions, dtype=np.uint8).tobytes()
     return msg
 

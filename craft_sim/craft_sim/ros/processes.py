@@ -55,10 +55,14 @@ class NodeProcess:
         self.name = name
         self.log_path = Path(log_dir) / f"{name}.log"
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        command = [ros2(), "run", pkg, exe, *args]  # first: it raises when there is no ros2
         self._log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen([ros2(), "run", pkg, exe, *args], stdout=self._log,
-                                     stderr=subprocess.STDOUT,
-                                     env=dict(os.environ) if env is None else env)
+        try:
+            self.proc = subprocess.Popen(command, stdout=self._log, stderr=subprocess.STDOUT,
+                                         env=dict(os.environ) if env is None else env)
+        except BaseException:
+            self._log.close()
+            raise
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")

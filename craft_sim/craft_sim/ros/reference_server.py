@@ -74,8 +74,8 @@ class ReferenceServer(Node):
             self.counters.warn("bad_reference_request", str(e))
             return response
         self.counters.inc("references_cached" if cached else "references_created")
-        msg = convert.reference_msg(ref, self.get_clock().now().to_msg(), self.config.frame_id)
-        msg.frames = self._frames(ref)
+        msg = convert.reference_msg(ref, self.get_clock().now().to_msg(), self.config.frame_id,
+                                    frames=self._frames(ref))
         response.ok = True
         response.message = (f"reference {ref.reference_id}: tasks {list(ref.tasks)}, seed "
                             f"{ref.seed}, T {ref.T}" + (" (cached)" if cached else ""))
