@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from builtin_interfaces.msg import Time
 from case_msgs.msg import Action, EpisodeGoal, Observation, ReferenceTrajectory
 from craft_sim import OBS_SHAPE, CraftEnv
 from craft_sim.ros import convert
@@ -125,6 +126,12 @@ def test_state_json_round_trip_and_errors():
     state = convert.state_from_msg(msg)
     assert state["episode_id"] == 4 and state["tasks"] == ("EatBread",)
     assert state["layout"] == json.loads(json.dumps(env.layout()))
+    assert "stamp" not in state
+    stamped = convert.state_from_msg(convert.state_msg(4, 0, ["EatBread"], events, env.layout(),
+                                                       Time(sec=5, nanosec=7)))
+    assert stamped["stamp"] == (5, 7)
+    with pytest.raises(ValueError, match=r"stamp must be \[sec, nanosec\]"):
+        convert.state_from_msg(String(data=json.dumps({**json.loads(msg.data), "stamp": 3})))
     for data, problem in [("{", "not JSON"), ("[]", "JSON object"),
                           ('{"episode_id": 1}', "missing the field 'step'"),
                           (json.dumps({**json.loads(msg.data), "step": -1}), "step must be"),

@@ -99,6 +99,7 @@ class Step:
     step: int
     done: bool
     image: np.ndarray
+    stamp: tuple[int, int]  # of the observation's header
 
 
 class PolicyNode(Node):
@@ -177,7 +178,8 @@ class PolicyNode(Node):
                                                   f"{e}")
             return
         self.counters.inc("observations")
-        self.obs = Step(episode_id, step, done, image)
+        stamp = (int(msg.header.stamp.sec), int(msg.header.stamp.nanosec))
+        self.obs = Step(episode_id, step, done, image, stamp)
         self._advance()
 
     def _on_state(self, msg: String) -> None:
@@ -209,8 +211,12 @@ class PolicyNode(Node):
         if (obs is None or obs.episode_id != ep.episode_id or obs.done
                 or obs.step <= ep.last_acted or self.waypoint_inflight is not None):
             return
-        if self.config.mode == "expert" and (ep.episode_id, obs.step) not in self.states:
-            return  # the privileged state of this step has not arrived yet
+        if self.config.mode == "expert":
+            state = self.states.get((ep.episode_id, obs.step))
+            if state is None or state.get("stamp", obs.stamp) != obs.stamp:
+                # Not arrived yet, or one of a previous simulator run with the same episode
+                # id and step (it is replaced when this run's state arrives).
+                return
         if self.config.mode == "network":
             if not ep.begun:
                 self.controller.begin(obs.image, ep.goal_image, ep.reference.frames,

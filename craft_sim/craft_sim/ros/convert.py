@@ -180,11 +180,15 @@ def waypoint_msg(episode_id: int, reference_id: int, t: int, n_estimate: int, k:
 
 # --- privileged state (expert / teacher mode, recording) -----------------------------------
 def state_msg(episode_id: int, step: int, tasks: Sequence[str], events: Mapping[str, int],
-              layout: Mapping[str, Any]) -> String:
-    """The simulator's full state as JSON on a std_msgs/String (PRIVILEGED)."""
-    return String(data=json.dumps({"episode_id": episode_id, "step": step,
-                                   "tasks": list(tasks), "events": dict(events),
-                                   "layout": layout}, separators=(",", ":")))
+              layout: Mapping[str, Any], stamp: Time | None = None) -> String:
+    """The simulator's full state as JSON on a std_msgs/String (PRIVILEGED). stamp: that of
+    the step's observation, so that a reader can pair the two exactly (a restarted
+    simulator reuses episode ids and steps)."""
+    state = {"episode_id": episode_id, "step": step, "tasks": list(tasks),
+             "events": dict(events), "layout": layout}
+    if stamp is not None:
+        state["stamp"] = [int(stamp.sec), int(stamp.nanosec)]
+    return String(data=json.dumps(state, separators=(",", ":")))
 
 
 def state_from_msg(msg: String) -> dict[str, Any]:
@@ -212,6 +216,12 @@ def state_from_msg(msg: String) -> dict[str, Any]:
         raise ValueError(f"state_layout.events must map each of {list(RULES.events)} to a "
                          f"non-negative count, got {events!r}")
     World.from_layout(state["layout"])  # ValueError naming what is wrong in the layout
+    if "stamp" in state:
+        stamp = state["stamp"]
+        if (not isinstance(stamp, list) or len(stamp) != 2
+                or not all(isinstance(v, int) and v >= 0 for v in stamp)):
+            raise ValueError(f"state_layout.stamp must be [sec, nanosec], got {stamp!r}")
+        state["stamp"] = (stamp[0], stamp[1])
     return state
 
 

@@ -151,7 +151,7 @@ class SimNode(Node):
         s, stamp, fid = self.session, self._stamp(), self.config.frame_id
         st = s.state()
         self.pub_state.publish(convert.state_msg(st["episode_id"], st["step"], st["tasks"],
-                                                 st["events"], st["layout"]))
+                                                 st["events"], st["layout"], stamp))
         msg = convert.observation_msg(s.episode_id, step, obs, done, stamp, fid)
         self.pub_image.publish(msg.image)
         self.pub_obs.publish(msg)
