@@ -66,7 +66,7 @@ def _typestore(msg_dir: str):
     return store
 
 
-def typestore(msg_dir: str | Path | None = None):
+def typestore(msg_dir: str | Path | None = None) -> Any:
     """rosbags' Kilted typestore with the case_msgs types registered (cached)."""
     return _typestore(str(Path(msg_dir) if msg_dir is not None else case_msgs_dir()))
 
@@ -96,7 +96,7 @@ class TopicQos:
     transient_local: bool = False
     keep_all: bool = False
 
-    def to_rosbags(self):
+    def to_rosbags(self) -> Any:
         from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
                                         QosReliability, QosTime)
 

@@ -20,6 +20,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import rclpy
@@ -82,7 +83,7 @@ class Runner:
     def log(self, text: str) -> None:
         print(text, flush=True)
 
-    def spin_until(self, done, timeout: float) -> bool:
+    def spin_until(self, done: Callable[[], bool], timeout: float) -> bool:
         deadline = time.monotonic() + timeout
         while not done():
             left = deadline - time.monotonic()
@@ -105,7 +106,7 @@ class Runner:
                     f"{a.wait:g} s (is policy_node running?)")
         return None
 
-    def call(self, client, request, timeout: float):
+    def call(self, client: Any, request: Any, timeout: float) -> Any:
         future = client.call_async(request)
         if not self.spin_until(future.done, timeout):
             client.remove_pending_request(future)

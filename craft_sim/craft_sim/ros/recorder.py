@@ -24,6 +24,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import rclpy
@@ -168,7 +169,7 @@ class Recorder(Node):
         except OSError as e:
             self.get_logger().error(f"cannot finish a bag ({e})", throttle_duration_sec=2.0)
 
-    def _read(self, topic: str, m: Message):
+    def _read(self, topic: str, m: Message) -> Callable[[Message], None]:
         """Fill in what routing needs (episode id, link, stamp); the EpisodeBags method that
         takes the message. Per step only the header stamp and the episode id are read, from
         the CDR bytes; the rare goal and reference are deserialized."""
