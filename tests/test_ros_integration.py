@@ -106,46 +106,49 @@ def test_run_episodes_all_succeed_with_the_expert_policy(tmp_path, stack, probe)
           f"through ROS; run_episodes took {time.monotonic() - t0:.1f} s")
 
 
-def test_bad_observation_images_are_counted_and_the_policy_keeps_serving(stack, probe,
-                                                                         results):
+def refused_and_still_serving(stack, probe, results, msg_type, topic: str, messages: list,
+                              counter: str, logs: list[str]) -> None:
+    """Publish bad messages to the policy node: each is counted under `counter` and named
+    in its log, and the node then still plays an episode to success."""
     counters = probe.counters("/policy_node")
-    pub = probe.publisher(Observation, "observation", STREAM)
+    before = counters().get(counter, 0)
+    pub = probe.publisher(msg_type, topic, STREAM)
     try:
-        bad_size = Observation(episode_id=0, step=0)
-        bad_size.image = convert.numpy_to_image(np.zeros((10, 10, 3), np.uint8))
-        bad_encoding = convert.observation_msg(0, 0, np.zeros((33, 30, 3), np.uint8))
-        bad_encoding.image.encoding = "bgr8"
-        pub.publish(bad_size)
-        pub.publish(bad_encoding)
-        probe.spin_until(lambda: counters().get("bad_observation", 0) >= 2, 10,
-                         "two bad_observation counts")
+        for m in messages:
+            pub.publish(m)
+        probe.spin_until(lambda: counters().get(counter, 0) >= before + len(messages), 10,
+                         f"{len(messages)} more {counter} counts")
     finally:
         probe.node.destroy_publisher(pub)
-    stack["policy"].wait_log("size must be 33x30 (height x width), got 10x10")
-    stack["policy"].wait_log("encoding must be 'rgb8', got 'bgr8'")
+    for line in logs:
+        stack["policy"].wait_log(line)
     assert play_one(probe, results)["success"]
+
+
+def test_bad_observation_images_are_counted_and_the_policy_keeps_serving(stack, probe,
+                                                                         results):
+    bad_size = Observation(episode_id=0, step=0)
+    bad_size.image = convert.numpy_to_image(np.zeros((10, 10, 3), np.uint8))
+    bad_encoding = convert.observation_msg(0, 0, np.zeros((33, 30, 3), np.uint8))
+    bad_encoding.image.encoding = "bgr8"
+    refused_and_still_serving(stack, probe, results, Observation, "observation",
+                              [bad_size, bad_encoding], "bad_observation",
+                              ["size must be 33x30 (height x width), got 10x10",
+                               "encoding must be 'rgb8', got 'bgr8'"])
 
 
 def test_bad_states_are_counted_and_the_policy_keeps_serving(stack, probe, results):
     """Garbage on state_layout (the privileged state the expert mode plans from) is refused
     on arrival, named in the log, and never reaches the planner."""
-    counters = probe.counters("/policy_node")
-    before = counters().get("bad_state", 0)
-    pub = probe.publisher(String, "state_layout", STREAM)
     good = {"episode_id": 999, "step": 0, "tasks": ["EatBread"], "layout": {},
             "events": {name: 0 for name in RULES.events}}
-    try:
-        pub.publish(String(data="{not json"))
-        pub.publish(String(data=json.dumps({**good, "layout": {"agent": [0, 0]}})))
-        pub.publish(String(data=json.dumps({**good, "tasks": [["EatBread"]],
-                                            "layout": {"agent": [0, 0], "objects": []}})))
-        probe.spin_until(lambda: counters().get("bad_state", 0) >= before + 3, 10,
-                         "three more bad_state counts")
-    finally:
-        probe.node.destroy_publisher(pub)
-    stack["policy"].wait_log("layout is missing the field 'objects'")
-    stack["policy"].wait_log("unknown skill ['EatBread']")
-    assert play_one(probe, results)["success"]
+    bad = [String(data="{not json"),
+           String(data=json.dumps({**good, "layout": {"agent": [0, 0]}})),
+           String(data=json.dumps({**good, "tasks": [["EatBread"]],
+                                   "layout": {"agent": [0, 0], "objects": []}}))]
+    refused_and_still_serving(stack, probe, results, String, "state_layout", bad, "bad_state",
+                              ["layout is missing the field 'objects'",
+                               "unknown skill ['EatBread']"])
 
 
 def test_reset_with_an_unknown_task_is_refused(stack, probe, results):
