@@ -2,7 +2,8 @@
 """Why do episodes fail? Rolls a checkpoint out on unseen-task episodes (as
 scripts/evaluate.py does) and reports, for the failed ones: the share of the required
 events done, how many end stuck (one cell for their last 50 steps) or oscillating (two
-cells), the missing events, and the action distribution.
+cells), the missing events, the action distribution, and how often the waypoint is
+already the reference's end R_T.
 
     python scripts/diagnose.py --checkpoint runs/report/case_ci_k4_s0/model.pt --episodes 140
 """
@@ -45,18 +46,23 @@ def main(argv: list[str] | None = None) -> int:
     policy = BatchPolicy(model, k=k, progress=a.progress, seed=a.seed)
     env = VecCraftEnv(VecConfig(num_envs=len(eps), env=CraftConfig()))
     obs, _ = env.reset(options=[{"tasks": list(e.tasks), "layout": e.layout} for e in eps])
-    act = policy_actor(policy)(eps, obs)
-    t, actions, cells = 0, [], []
+    policy_actor(policy)(eps, obs)  # begins the episodes
+    t, actions, cells, at_end = 0, [], [], np.zeros(len(eps))
     while not env.done.all():
         rows = np.flatnonzero(~env.done)
         step = np.full(len(eps), -1)
-        step[rows] = act(obs[rows], t, rows)
+        logits, idx = policy.logits(obs[rows], t, rows)
+        step[rows] = policy.choose(logits, obs[rows])
+        if idx is not None:  # CASE: count the steps whose waypoint is the reference's end
+            at_end[rows] += idx == policy.T[rows]
         actions.append(step)
         cells.append(env.agent.copy())
         obs, _, _, _, _ = env.step(np.maximum(step, 0))
         t += 1
     acts, cells = np.array(actions), np.array(cells)
     failed = np.flatnonzero(~env.success)
+    n_steps = (acts >= 0).sum(0)
+    end_share = at_end / np.maximum(n_steps, 1)
     req = np.array([required_events(e.tasks) for e in eps])
     done_share = np.minimum(env.events, req).sum(1) / req.sum(1)
     last = [len(set(cells[-50:, i].tolist())) for i in failed]
@@ -71,6 +77,11 @@ def main(argv: list[str] | None = None) -> int:
         "failed_moving_around": int(sum(n > 2 for n in last)),
         "missing_events": dict(zip(RULES.events, np.maximum(req - env.events, 0)[failed]
                                    .sum(0).tolist())),
+        # A waypoint that follows time (oracle, reference) reaches R_T while a slow agent
+        # still has subtasks to do; the latent one follows the agent's own progress.
+        "share_of_steps_with_waypoint_at_the_reference_end": {
+            "succeeded": float(end_share[env.success].mean()) if env.success.any() else None,
+            "failed": float(end_share[failed].mean()) if len(failed) else None},
         "action_distribution": dict(zip(RULES.actions, np.round(
             np.bincount(taken, minlength=len(RULES.actions)) / len(taken), 3).tolist())),
     }

@@ -423,3 +423,26 @@ def test_evaluation_uses_the_split_the_checkpoint_was_trained_on(tmp_path: Path)
     assert training_test_fraction({"train_config": {"data": str(data)}}) == 0.25
     assert training_test_fraction({"train_config": {"data": str(tmp_path / "gone")}}) is None
     assert training_test_fraction({}) is None
+
+
+def test_diagnose_script_reports_the_failures(tmp_path: Path) -> None:
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, lively_model("case_ci"), train_config={"k": 2})
+    for progress in ("reference", "latent"):
+        proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "diagnose.py"),
+                               "--checkpoint", str(path), "--episodes", "7",
+                               "--progress", progress], capture_output=True, text=True,
+                              timeout=180)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        d = json.loads(proc.stdout)
+        assert d["episodes"] == 7 and d["failed"] == round(7 * (1 - d["success"]))
+        if d["failed"]:
+            n = d["failed"]
+            assert (d["failed_stuck_in_one_cell_last_50_steps"]
+                    + d["failed_oscillating_between_two_cells"] + d["failed_moving_around"]) == n
+            assert 0.0 <= d["share_of_steps_with_waypoint_at_the_reference_end"]["failed"] <= 1
+        assert sum(d["action_distribution"].values()) == pytest.approx(1.0, abs=0.01)
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "diagnose.py"),
+                           "--checkpoint", str(tmp_path / "missing.pt")],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "missing.pt" in proc.stderr
