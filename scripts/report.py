@@ -283,6 +283,8 @@ def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Pat
             out.append(f"- {text}: measured {shown}: **{'met' if ok else 'NOT met'}**")
     else:
         out.append("- No CASE+CI+L evaluation yet.")
+    out += ["", "Where the targets are not met, `docs/diagnostics.md` measures what limits the "
+            "success (each figure with its command)."]
 
     out += ["", "## Every run", "",
             "| run | steps | samples/s (last sitting) | train accuracy (last 25 logged batches)"
