@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import subprocess
 import sys
 from dataclasses import replace
@@ -356,11 +357,17 @@ def test_a_larger_budget_extends_a_run_to_the_same_weights(data_dir: Path,
     train(direct)
     short = config(data_dir, tmp_path, "grown", 4)
     train(short)
+    moved = tmp_path / "elsewhere"  # a copy of the 4-step run in another runs dir
+    shutil.copytree(tmp_path / "grown", moved / "grown")
     train(replace(short, samples=8 * BATCH))
     assert_same_tensors(weights(tmp_path / "direct" / "model.pt"),
                         weights(tmp_path / "grown" / "model.pt"))
     with pytest.raises(ValueError, match="samples"):
         train(replace(short, samples=2 * BATCH))
+    # A run folder moved to another runs dir resumes there, to the same weights.
+    train(replace(short, samples=8 * BATCH, runs_dir=str(moved)))
+    assert_same_tensors(weights(tmp_path / "direct" / "model.pt"),
+                        weights(moved / "grown" / "model.pt"))
 
 
 def test_train_script_names_the_run_after_its_config(data_dir: Path, tmp_path: Path) -> None:

@@ -74,7 +74,9 @@ class TrainConfig:
 
 
 # Fields that may differ between a run and its resumption without changing its result.
-_RESUMABLE_DIFFERENCES = {"checkpoint_every", "log_every", "threads", "progress_bar"}
+# Settings that do not change what is computed (runs_dir: a run folder may be moved).
+_RESUMABLE_DIFFERENCES = {"checkpoint_every", "log_every", "threads", "progress_bar",
+                          "runs_dir"}
 
 
 def to_torch(batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
