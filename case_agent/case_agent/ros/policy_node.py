@@ -54,7 +54,7 @@ class PolicyNodeConfig:
                                          "('latent', 'reference' or 'oracle' = PRIVILEGED N)",
                                read_only=True)
     # Sampled by default, as in every reported evaluation: argmax repeats a mistake in the
-    # same state, and the shipped checkpoint drops from 0.396 to 0.176 (docs/diagnostics.md).
+    # same state: the shipped checkpoint drops from 0.529 to 0.331 (docs/diagnostics.md).
     greedy: bool = param(False, "network mode: argmax actions (else sampled)", read_only=True)
     torch_threads: int = param(1, "network mode: torch intra-op threads (0: torch's "
                                   "default, one per core)", read_only=True)
