@@ -3,10 +3,10 @@
 A config dataclass lists each parameter once: its type (int, float, bool, str or
 tuple[str, ...]), its default, ``metadata={"description": ...}`` and, in
 ``__post_init__``, its checks (ValueError naming the parameter). ``declare_config``
-declares them on a node (with descriptions, so that ``ros2 param describe`` shows them;
-start-up-only ones read-only) and builds the config from their values; ``ConfigUpdater``
-is an on-set-parameters callback that refuses a change the dataclass refuses, with its
-message as the reason.
+declares them on a node (with descriptions, so that ``ros2 param describe`` shows them)
+and builds the config from their values; ``ConfigUpdater`` is an on-set-parameters
+callback that refuses a change the dataclass refuses, or a change to a start-up-only field
+(``param(..., read_only=True)``, or ``startup_param``), with its message as the reason.
 """
 
 from __future__ import annotations
