@@ -4,7 +4,10 @@
         --summary runs/x.json
 
 For each episode it calls ``reset_episode`` (seed ``--seed`` + i, or the simulator's next
-seed when ``--seed`` is -1), waits for that episode's ``episode_result``, and prints one
+seed when ``--seed`` is -1), waits for that episode's ``episode_result`` (by default for
+``--base-timeout`` + ``--step-timeout`` x the episode's step limit), checks it against the
+simulator's own record (``get_episode_result``: a result message from anyone else, e.g. a
+replayed bag or a hand-written publisher, is counted, named and ignored), and prints one
 line; then the overall success rate. ``--summary`` gets a JSON summary, written atomically
 (a temporary file in the same folder, then a rename). The policy node's mode and progress
 parameters go into the summary, so that a run that used the privileged N says so.
@@ -25,7 +28,7 @@ from typing import Any
 
 import rclpy
 from case_msgs.msg import EpisodeResult
-from case_msgs.srv import ResetEpisode
+from case_msgs.srv import GetEpisodeResult, ResetEpisode
 from craft_sim.files import atomic_write_json
 from craft_sim.ros import convert
 from craft_sim.ros.interface import EVENTS
@@ -37,6 +40,9 @@ from rclpy.utilities import remove_ros_args
 
 POLICY_PARAMS = ("mode", "progress_mode", "k", "greedy", "checkpoint", "reference_seed",
                  "torch_threads")
+BASE_TIMEOUT = 10.0  # seconds: reset, goal, reference
+STEP_TIMEOUT = 0.25  # seconds per step of the limit (the ROS loop runs 200+ steps/s here)
+RESULT_FIELDS = ("episode_id", "success", "steps", "tasks", "reason")
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
@@ -51,8 +57,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=-1,
                    help="episode i gets seed SEED + i; -1: sim_node's next seeds (default)")
     p.add_argument("--summary", type=Path, help="write a JSON summary here (atomically)")
-    p.add_argument("--timeout", type=float, default=300.0,
-                   help="seconds to wait for one episode's result (default 300)")
+    p.add_argument("--timeout", type=float, default=None,
+                   help="seconds to wait for one episode's result (default: --base-timeout "
+                        "+ --step-timeout x the episode's step limit)")
+    p.add_argument("--base-timeout", type=float, default=BASE_TIMEOUT,
+                   help=f"see --timeout (default {BASE_TIMEOUT:g})")
+    p.add_argument("--step-timeout", type=float, default=STEP_TIMEOUT,
+                   help=f"see --timeout (default {STEP_TIMEOUT:g})")
     p.add_argument("--wait", type=float, default=30.0,
                    help="seconds to wait for sim_node and a policy to be up (default 30)")
     p.add_argument("--no-wait-for-agent", dest="wait_agent", action="store_false",
@@ -65,20 +76,58 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         p.error("--episodes must be >= 1")
     if args.seed < -1:
         p.error("--seed must be >= 0, or -1")
-    if args.timeout <= 0 or args.wait < 0:
+    if (args.timeout is not None and args.timeout <= 0) or args.wait < 0:
         p.error("--timeout must be > 0 and --wait >= 0")
+    if args.base_timeout <= 0 or args.step_timeout <= 0:
+        p.error("--base-timeout and --step-timeout must be > 0")
     return args
+
+
+def episode_timeout(args: argparse.Namespace, step_limit: int) -> float:
+    """Seconds to wait for an episode's result: --timeout, else base + per step x limit (a
+    simulator that does not say its limit: 300 s, the old default)."""
+    if args.timeout is not None:
+        return float(args.timeout)
+    if step_limit <= 0:
+        return 300.0
+    return args.base_timeout + args.step_timeout * step_limit
 
 
 class Runner:
     def __init__(self, node: Node, args: argparse.Namespace) -> None:
         self.node, self.args = node, args
         self.results: dict[int, EpisodeResult] = {}
+        self.forged = 0  # episode_result messages that the simulator's record contradicts
         node.create_subscription(EpisodeResult, "episode_result", self._on_result, EVENTS)
         self.reset = node.create_client(ResetEpisode, "reset_episode")
+        self.record = node.create_client(GetEpisodeResult, "get_episode_result")
 
     def _on_result(self, msg: EpisodeResult) -> None:
         self.results[int(msg.episode_id)] = msg
+
+    def verified(self, eid: int, msg: EpisodeResult) -> dict[str, Any] | None:
+        """The result of episode `eid` from the simulator's own record when `msg` (an
+        episode_result message) agrees with it; None (counted, logged) when the simulator
+        has no result of that episode yet: the message was not its."""
+        claimed = convert.result_to_dict(msg)
+        res = self.call(self.record, GetEpisodeResult.Request(episode_id=eid), 10.0)
+        if res is None:
+            self.log(f"run_episodes: no answer from get_episode_result for episode {eid}: "
+                     "taking the episode_result message unchecked")
+            return claimed
+        if not res.found:
+            self.forged += 1
+            self.log(f"run_episodes: ignored an episode_result for episode {eid} "
+                     f"({_describe(claimed)}) that the simulator did not send: "
+                     f"{res.message}")
+            return None
+        record = convert.result_to_dict(res.result)
+        if any(record[k] != claimed[k] for k in RESULT_FIELDS):
+            self.forged += 1
+            self.log(f"run_episodes: an episode_result for episode {eid} said "
+                     f"{_describe(claimed)}, the simulator's record says {_describe(record)}: "
+                     "taking the record")
+        return record
 
     def log(self, text: str) -> None:
         print(text, flush=True)
@@ -140,11 +189,15 @@ class Runner:
                     "reason": f"reset refused: {res.message}"}
         eid = int(res.episode_id)
         record.update(episode_id=eid, started=res.message)
-        if not self.spin_until(lambda: eid in self.results, a.timeout):
-            return {**record, "ok": False, "success": False,
-                    "reason": f"no result within {a.timeout:g} s",
-                    "wall_s": round(time.monotonic() - t0, 3)}
-        result = convert.result_to_dict(self.results.pop(eid))
+        timeout = episode_timeout(a, int(res.step_limit))
+        deadline = time.monotonic() + timeout
+        result = None
+        while result is None:
+            if not self.spin_until(lambda: eid in self.results, deadline - time.monotonic()):
+                return {**record, "ok": False, "success": False,
+                        "reason": f"no result within {timeout:g} s",
+                        "wall_s": round(time.monotonic() - t0, 3)}
+            result = self.verified(eid, self.results.pop(eid))
         wall = time.monotonic() - t0
         return {**record, "ok": result["reason"] in ("success", "step_limit"),
                 "success": result["success"], "steps": result["steps"],
@@ -180,6 +233,7 @@ class Runner:
             "steps_per_s": round(steps / wall, 1) if wall > 0 else None,
             "split": self.args.split, "tasks": list(self.args.tasks), "seed": self.args.seed,
             "policy": policy,
+            "forged_results": self.forged,
             # Expert mode, and network mode with progress 'oracle', use the PRIVILEGED N.
             "privileged": policy.get("mode") == "expert"
                           or policy.get("progress_mode") == "oracle",
@@ -189,6 +243,11 @@ class Runner:
                  + (f", policy {policy}" if policy else ""))
         rc = 0 if all(e["ok"] for e in episodes) else 1
         return rc, summary
+
+
+def _describe(result: dict[str, Any]) -> str:
+    return (f"{'SUCCESS' if result['success'] else 'failure'} ({result['reason']}) in "
+            f"{result['steps']} steps, tasks {result['tasks']}")
 
 
 def main(argv: list[str] | None = None) -> int:

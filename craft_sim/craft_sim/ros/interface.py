@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from case_msgs.msg import (Action, Counters, EpisodeGoal, EpisodeResult, Observation,
                            ReferenceTrajectory, Waypoint)
-from case_msgs.srv import GetReference, GetWaypoint, ResetEpisode
+from case_msgs.srv import GetEpisodeResult, GetReference, GetWaypoint, ResetEpisode
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
@@ -57,6 +57,8 @@ TOPICS: dict[str, tuple[type, QoSProfile, str, str]] = {
 # Services: name -> (type, server, what it does).
 SERVICES: dict[str, tuple[type, str, str]] = {
     "reset_episode": (ResetEpisode, "sim_node", "end the running episode, start a new one"),
+    "get_episode_result": (GetEpisodeResult, "sim_node",
+                           "the simulator's own record of a finished episode's result"),
     "get_reference": (GetReference, "reference_server",
                       "an expert reference of a task list in a seeded map (cached)"),
     "get_waypoint": (GetWaypoint, "reference_server",

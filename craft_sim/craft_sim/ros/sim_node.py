@@ -5,16 +5,19 @@ step, ``observation`` (case_msgs/Observation), ``observation_image`` (sensor_msg
 ``state_layout`` (PRIVILEGED state JSON, for an expert policy and recording) and, with
 ``publish_human_view``, ``human_view``; per episode the latched ``episode_goal`` and
 ``episode_result``; its counters on ``~/counters``. Takes ``action`` (case_msgs/Action)
-and serves ``reset_episode`` (case_msgs/ResetEpisode). See docs/ros.md.
+and serves ``reset_episode`` (case_msgs/ResetEpisode) and ``get_episode_result``
+(case_msgs/GetEpisodeResult: its own record of a finished episode, which a runner checks
+an ``episode_result`` message against). See docs/ros.md.
 """
 
 from __future__ import annotations
 
 import sys
+from collections import OrderedDict
 from dataclasses import dataclass
 
 from case_msgs.msg import Action, EpisodeGoal, EpisodeResult, Observation
-from case_msgs.srv import ResetEpisode
+from case_msgs.srv import GetEpisodeResult, ResetEpisode
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
@@ -29,6 +32,7 @@ from .params import ConfigUpdater, declare_config, param
 from ..session import EpisodeSettings, Rejected, SimSession
 
 REJECTIONS = ("invalid_action", "no_episode", "wrong_episode", "stale_step", "future_step")
+RESULT_RECORDS = 1000  # finished episodes whose results get_episode_result can answer for
 
 
 @dataclass(frozen=True)
@@ -95,6 +99,8 @@ class SimNode(Node):
         self.pub_human = None
         self.create_subscription(Action, "action", self._on_action, EVENTS)
         self.create_service(ResetEpisode, "reset_episode", self._on_reset)
+        self.records: OrderedDict[int, EpisodeResult] = OrderedDict()
+        self.create_service(GetEpisodeResult, "get_episode_result", self._on_get_result)
         ConfigUpdater(self, SimNodeConfig, lambda: self.config, self._apply_config)
         self._apply_config(self.config)
         self._auto_timer = None
@@ -120,14 +126,31 @@ class SimNode(Node):
                   response: ResetEpisode.Response) -> ResetEpisode.Response:
         try:
             tasks = convert.tasks_from_msg(request.tasks, "ResetEpisode.tasks")
-            ok, message, episode_id = self._reset(tasks, int(request.seed), request.split)
+            ok, message, episode_id, limit = self._reset(tasks, int(request.seed),
+                                                         request.split)
         except ValueError as e:
-            ok, message, episode_id = False, str(e), self.session.episode_id
+            ok, message, episode_id, limit = False, str(e), self.session.episode_id, 0
             self.counters.warn("resets_refused", message)
         response.accepted, response.message, response.episode_id = ok, message, episode_id
+        response.step_limit = limit
         return response
 
-    def _reset(self, tasks: tuple[str, ...], seed: int, split: str) -> tuple[bool, str, int]:
+    def _on_get_result(self, request: GetEpisodeResult.Request,
+                       response: GetEpisodeResult.Response) -> GetEpisodeResult.Response:
+        eid = int(request.episode_id)
+        record = self.records.get(eid)
+        response.found = record is not None
+        if record is not None:
+            response.result, response.message = record, f"episode {eid}: {record.reason}"
+        elif self.session.active and self.session.episode_id == eid:
+            response.message = f"episode {eid} is still running"
+        else:
+            response.message = (f"no result of episode {eid} (never started here, or older "
+                                f"than the last {RESULT_RECORDS} results)")
+        return response
+
+    def _reset(self, tasks: tuple[str, ...], seed: int,
+               split: str) -> tuple[bool, str, int, int]:
         # A refused reset changes nothing (SimSession.reset raises before it changes
         # anything): the running episode goes on. Else that episode ends as "reset".
         previous = self.session.result("reset") if self.session.active else None
@@ -145,7 +168,7 @@ class SimNode(Node):
                    f"seed {start.seed}, expert length {start.expert_length}, step limit "
                    f"{start.step_limit}")
         self.get_logger().info(message)
-        return True, message, start.episode_id
+        return True, message, start.episode_id, start.step_limit
 
     def _publish_step(self, obs, step: int, done: bool) -> None:
         s, stamp, fid = self.session, self._stamp(), self.config.frame_id
@@ -169,9 +192,13 @@ class SimNode(Node):
         self.counters.inc("episodes_finished")
         if end.success:
             self.counters.inc("episodes_succeeded")
-        self.pub_result.publish(convert.result_msg(end.episode_id, end.success, end.steps,
-                                                   end.tasks, end.reason, self._stamp(),
-                                                   self.config.frame_id))
+        msg = convert.result_msg(end.episode_id, end.success, end.steps, end.tasks,
+                                 end.reason, self._stamp(), self.config.frame_id)
+        self.records[end.episode_id] = msg  # a restarted episode id replaces its record
+        self.records.move_to_end(end.episode_id)
+        while len(self.records) > RESULT_RECORDS:
+            self.records.popitem(last=False)
+        self.pub_result.publish(msg)
         self.get_logger().info(f"episode {end.episode_id} ended: {end.reason}, "
                                f"{end.steps} steps, tasks {list(end.tasks)}")
         self.counters.flush()
