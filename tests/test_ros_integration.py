@@ -366,7 +366,7 @@ def test_run_goes_on_when_the_reference_server_is_killed_and_restarted(tmp_path,
     assert data["n_success"] == 25, data
     probe.spin_for(0.6)  # the counters are published twice a second
     c = counters()
-    assert c["waypoint_failures"] + c["reference_failures"] + c["unknown_reference"] >= 1, c
+    assert c["reference_failures"] >= 1, c
     stack["policy"].wait_log("retrying every 0.2 s")
     stack["ref"].wait_log("reference ")
 

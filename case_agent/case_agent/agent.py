@@ -5,6 +5,7 @@ batch of one, so that both give the same actions for the same inputs.
     agent.begin_episode(first_obs, goal_image, reference_frames)   # R_0..R_T
     i = agent.waypoint_index(t, obs)        # I, from the agent's own progress estimate
     a = agent.act(obs, t)                   # uses g(R_I, R_T) from the reference frames
+    a, i = agent.act_and_waypoint(obs, t)   # the action and the I it used (None for CPV)
     a = agent.act_with_waypoint(obs, r_i, r_t)   # or with frames served from elsewhere
 """
 
@@ -80,6 +81,16 @@ class Agent:
     def act(self, obs: np.ndarray, t: int) -> int:
         self._check()
         return int(self.policy.act(obs[None], t, _ROW)[0])
+
+    def act_and_waypoint(self, obs: np.ndarray, t: int) -> tuple[int, int | None]:
+        """(action, I): the action of `act` and the waypoint index it used (from the same
+        BatchPolicy.logits call, so it is the one the action came from); None for a CPV
+        model, which uses no waypoint."""
+        self._check()
+        p = self.policy
+        logits, idx = p.logits(obs[None], t, _ROW)
+        action = int(p.choose(logits, obs[None])[0])
+        return action, None if idx is None else int(idx[0])
 
     @torch.no_grad()
     def act_with_waypoint(self, obs: np.ndarray, r_i: np.ndarray, r_t: np.ndarray) -> int:

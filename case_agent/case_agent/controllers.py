@@ -3,7 +3,9 @@
 ``ExpertController`` (expert / teacher mode) plans with craft_sim.expert from the
 PRIVILEGED state the simulator publishes on ``state_layout``; it keeps its plan while the
 state is the one the plan predicted and plans again when it is not. ``NetworkController``
-(network mode) wraps ``case_agent.agent.Agent``, imported only when that mode is used.
+(network mode) wraps ``case_agent.agent.Agent``, imported only when that mode is used; it
+computes its waypoint itself, from the reference frames it was given at the start of the
+episode, and returns the index it used with the action.
 """
 
 from __future__ import annotations
@@ -90,10 +92,17 @@ class NetworkController:
         self.agent.begin_episode(first_obs, goal_image, reference_frames,
                                  expert_length=expert_length)
 
-    def n_estimate(self, t: int, obs: np.ndarray) -> int:
+    @property
+    def progress(self) -> str:
+        return self.agent.progress
+
+    def n_estimate(self, t: int) -> int:
+        """The N of the waypoint rule p = round(t * T / N): the PRIVILEGED expert length in
+        'oracle' mode, T in 'reference' mode; 0 in 'latent' mode, which uses no N."""
+        if self.agent.progress == "latent":
+            return 0
         return max(int(self.agent.n_estimate(t)), 1)
 
-    def act(self, obs: np.ndarray, t: int, r_i: np.ndarray, r_t: np.ndarray) -> int:
-        if getattr(self.agent, "progress", None) == "latent":
-            return int(self.agent.act(obs, t))  # its own waypoint from the latent progress
-        return int(self.agent.act_with_waypoint(obs, r_i, r_t))
+    def act(self, obs: np.ndarray, t: int) -> tuple[int, int | None]:
+        """(action, waypoint index I it used; None for a CPV model, which has none)."""
+        return self.agent.act_and_waypoint(obs, t)

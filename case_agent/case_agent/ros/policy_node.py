@@ -3,11 +3,21 @@
 Subscribes to ``episode_goal`` (latched), ``observation`` and, in expert mode,
 ``state_layout`` (PRIVILEGED). At the start of an episode it asks ``get_reference`` for an
 expert reference of the episode's task list in another map (seed ``reference_seed`` +
-episode id); at each step it asks ``get_waypoint`` for R_I, R_T and then publishes the
-``action`` answering the observation (and, for recording, the ``waypoint`` it used and the
-episode's ``reference_trajectory``). Service calls are asynchronous with a deadline and
-retried every ``retry_period`` while a server is down or restarting; a reference the
-server no longer knows (it restarted) is asked for again. Counters on ``~/counters``.
+episode id); at each step it computes its waypoint itself from that reference (network
+mode: the agent's progress mode; expert mode: the PRIVILEGED N) and publishes the
+``action`` answering the observation and, for recording, the ``waypoint`` it used and the
+episode's ``reference_trajectory``. No service call per step. ``get_reference`` calls are
+asynchronous with a deadline and retried every ``retry_period`` while the server is down;
+a refusal (``ok=false``) is retried a few times, then the episode is given up.
+
+Which episode it plays: the simulator's current one. A goal is followed once an observation
+of it arrives (an observation belongs to the goal of its episode id with the latest stamp
+not after its own; a restarted simulator reuses ids with new stamps), and only a goal newer
+than the one followed can take over. An observation of an episode without a goal, or of
+an older one, and a goal no observation followed, are counted (``other_episode``,
+``ignored_goals``) and ignored: one stray message (a second simulator, a replayed bag)
+does not stall the running episode. Every input is decoded inside a try; a bad one is
+counted and logged (throttled) and the node carries on. Counters on ``~/counters``.
 
 Modes: ``expert`` plans with craft_sim.expert from ``state_layout`` (a privileged teacher,
 for tests and data); ``network`` runs case_agent.agent.Agent from ``checkpoint``.
@@ -15,16 +25,18 @@ for tests and data); ``network`` runs case_agent.agent.Agent from ``checkpoint``
 
 from __future__ import annotations
 
+import functools
 import sys
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from case_msgs.msg import Action, EpisodeGoal, Observation, ReferenceTrajectory, Waypoint
-from case_msgs.srv import GetReference, GetWaypoint
+from case_msgs.srv import GetReference
 from craft_sim.ros import convert
 from craft_sim.ros.calls import ServiceCaller
 from craft_sim.ros.diagnostics import CounterBoard
@@ -32,6 +44,7 @@ from craft_sim.ros.interface import EVENTS, qos_of
 from craft_sim.ros.spin import spin_node
 from craft_sim.ros.params import ConfigError, ConfigUpdater, declare_config, param
 from craft_sim.session import Reference
+from craft_sim.waypoint import waypoint_index
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 from std_msgs.msg import String
@@ -41,6 +54,11 @@ from ..controllers import ExpertController, NetworkController
 # The shipped default checkpoint (it may not exist yet: network mode then refuses to start).
 DEFAULT_CHECKPOINT = str(Path(__file__).resolve().parents[2] / "checkpoints" / "default.pt")
 MODES = ("expert", "network")
+# case_agent.policy.PROGRESS_MODES (not imported: it pulls in torch, which expert mode needs
+# not load; tests/test_ros_policy_params.py checks that the two agree).
+PROGRESS_MODES = ("oracle", "reference", "latent")
+REFERENCE_REFUSALS = 3  # get_reference answers ok=false this often: the episode is given up
+GOALS_KEPT = 8  # goals remembered (the followed one, newer ones not followed yet)
 
 
 @dataclass(frozen=True)
@@ -51,8 +69,8 @@ class PolicyNodeConfig:
     checkpoint: str = param(DEFAULT_CHECKPOINT, "checkpoint of network mode", read_only=True)
     k: int = param(4, "waypoint lookahead: I = min(p + k, T)", read_only=True)
     progress_mode: str = param("latent", "network mode: how the agent finds its progress "
-                                         "('latent', 'reference' or 'oracle' = PRIVILEGED N)",
-                               read_only=True)
+                                         "('latent', 'reference' or 'oracle' = PRIVILEGED N;"
+                                         " checked in expert mode too)", read_only=True)
     # Sampled by default, as in every reported evaluation: argmax repeats a mistake in the
     # same state: the shipped checkpoint drops from 0.529 to 0.331 (docs/diagnostics.md).
     greedy: bool = param(False, "network mode: argmax actions (else sampled)", read_only=True)
@@ -67,6 +85,9 @@ class PolicyNodeConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"parameter mode must be one of {list(MODES)}, got {self.mode!r}")
+        if self.progress_mode not in PROGRESS_MODES:
+            raise ValueError(f"parameter progress_mode must be one of {list(PROGRESS_MODES)}, "
+                             f"got {self.progress_mode!r}")
         if self.k < 0:
             raise ValueError(f"parameter k must be >= 0, got {self.k}")
         if self.torch_threads < 0:
@@ -79,20 +100,6 @@ class PolicyNodeConfig:
                 raise ValueError(f"parameter {name} must be > 0, got {getattr(self, name)}")
 
 
-@dataclass(eq=False)
-class Episode:
-    episode_id: int
-    key: tuple[int, int, int]  # (episode_id, stamp): a restarted simulator reuses ids
-    tasks: tuple[str, ...]
-    goal_image: np.ndarray
-    expert_length: int  # PRIVILEGED N
-    reference: Reference | None = None
-    reference_pending: bool = False
-    reference_tries: int = 0
-    last_acted: int = -1
-    begun: bool = False
-
-
 @dataclass
 class Step:
     episode_id: int
@@ -100,6 +107,50 @@ class Step:
     done: bool
     image: np.ndarray
     stamp: tuple[int, int]  # of the observation's header
+
+
+@dataclass(eq=False)
+class Episode:
+    episode_id: int
+    stamp: tuple[int, int]  # of its goal: a restarted simulator reuses ids, not stamps
+    order: int  # arrival order of its goal
+    tasks: tuple[str, ...]
+    goal_image: np.ndarray
+    expert_length: int  # PRIVILEGED N
+    reference: Reference | None = None
+    reference_images: list = field(default_factory=list)  # R_0..R_T as Image messages
+    reference_msg: ReferenceTrajectory | None = None  # published once it is followed
+    reference_pending: bool = False
+    reference_tries: int = 0
+    refusals: int = 0
+    given_up: bool = False
+    retry_at: float = 0.0
+    followed: bool = False
+    pending: dict[int, Step] = field(default_factory=dict)  # unanswered, by step
+    last_acted: int = -1
+    last_stamp: tuple[int, int] = (0, 0)  # of the last observation answered
+    begun: bool = False
+
+    @property
+    def key(self) -> tuple[int, int, int]:
+        return (self.episode_id, *self.stamp)
+
+
+def _stamp(msg: Any) -> tuple[int, int]:
+    return (int(msg.header.stamp.sec), int(msg.header.stamp.nanosec))
+
+
+def guarded(method: Callable[..., None]) -> Callable[..., None]:
+    """A callback that no input can end: an exception is counted (callback_errors) and
+    logged (throttled), and the node carries on."""
+    @functools.wraps(method)
+    def run(self: PolicyNode, *args: Any) -> None:
+        try:
+            method(self, *args)
+        except Exception as e:  # noqa: BLE001 - a node logs and carries on
+            self.counters.warn("callback_errors", f"{method.__name__}: {type(e).__name__}: "
+                                                  f"{e}")
+    return run
 
 
 class PolicyNode(Node):
@@ -118,7 +169,8 @@ class PolicyNode(Node):
         self.counters = CounterBoard(self, (
             "observations", "actions", "episodes", "references", "bad_observation",
             "bad_goal", "bad_state", "bad_reference", "reference_failures",
-            "waypoint_failures", "unknown_reference", "stale_answers", "expert_fallbacks"))
+            "reference_refused", "stale_answers", "expert_fallbacks", "controller_failures",
+            "other_episode", "ignored_goals", "callback_errors"))
         group = ReentrantCallbackGroup()
         self.create_subscription(EpisodeGoal, "episode_goal", self._on_goal,
                                  qos_of("episode_goal"), callback_group=group)
@@ -133,43 +185,49 @@ class PolicyNode(Node):
                                                    qos_of("reference_trajectory"))
         self.get_reference = ServiceCaller(self, GetReference, "get_reference",
                                            c.service_timeout, group)
-        self.get_waypoint = ServiceCaller(self, GetWaypoint, "get_waypoint", c.service_timeout,
-                                          group)
         ConfigUpdater(self, PolicyNodeConfig, lambda: self.config, self._apply_config)
-        self.episode: Episode | None = None
-        self.obs: Step | None = None
+        self.goals: OrderedDict[tuple[int, int, int], Episode] = OrderedDict()
+        self.episode: Episode | None = None  # the one followed
+        self.orphans: OrderedDict[int, Step] = OrderedDict()  # observations before goals
         self.states: OrderedDict[tuple[int, int], dict] = OrderedDict()
-        self.waypoint_inflight: tuple[int, int] | None = None  # (id(episode), t)
-        self.retry_at = 0.0
+        self._order = 0
         self.create_timer(0.05, self._tick, callback_group=group)
         self.get_logger().info(f"ready: mode {c.mode}, k {c.k}"
-                               + (f", checkpoint {c.checkpoint}" if c.mode == "network" else ""))
+                               + (f", progress {c.progress_mode}, checkpoint {c.checkpoint}"
+                                  if c.mode == "network" else ""))
 
     def _apply_config(self, config: PolicyNodeConfig) -> None:
         self.config = config
-        self.get_reference.timeout = self.get_waypoint.timeout = config.service_timeout
+        self.get_reference.timeout = config.service_timeout
 
     # --- inputs --------------------------------------------------------------------------
+    @guarded
     def _on_goal(self, msg: EpisodeGoal) -> None:
-        key = (int(msg.episode_id), int(msg.header.stamp.sec), int(msg.header.stamp.nanosec))
-        if self.episode is not None and self.episode.key == key:
+        key = (int(msg.episode_id), *_stamp(msg))
+        if key in self.goals:
             return  # the latched goal again
         try:
             episode_id, tasks, goal, n = convert.goal_from_msg(msg)
         except ValueError as e:
-            self.counters.warn("bad_goal", str(e))
+            self.counters.warn("bad_goal", f"episode {int(msg.episode_id)}: {e}")
             return
-        self.episode = Episode(episode_id, key, tasks, goal, n)
-        self.waypoint_inflight = None
-        self.retry_at = 0.0
-        if isinstance(self.controller, ExpertController):
-            self.controller.reset()
-        for k in [k for k in self.states if k[0] != episode_id]:
-            del self.states[k]
-        self.counters.inc("episodes")
-        self.get_logger().info(f"episode {episode_id}: tasks {list(tasks)}")
+        self._order += 1
+        ep = Episode(episode_id, _stamp(msg), self._order, tasks, goal, n)
+        self.goals[key] = ep
+        for old in [k for k, g in self.goals.items() if g is not self.episode]:
+            if len(self.goals) <= GOALS_KEPT:
+                break
+            self._forget(self.goals[old])
+        if self.episode is None:
+            self._follow(ep)
+        orphan = self.orphans.get(episode_id)
+        if orphan is not None and orphan.stamp >= ep.stamp:
+            # Its first observation came before it (another topic, another delivery).
+            del self.orphans[episode_id]
+            self._take(orphan)
         self._advance()
 
+    @guarded
     def _on_observation(self, msg: Observation) -> None:
         try:
             episode_id, step, done, image = convert.observation_from_msg(msg)
@@ -178,10 +236,10 @@ class PolicyNode(Node):
                                                   f"{e}")
             return
         self.counters.inc("observations")
-        stamp = (int(msg.header.stamp.sec), int(msg.header.stamp.nanosec))
-        self.obs = Step(episode_id, step, done, image, stamp)
+        self._take(Step(episode_id, step, done, image, _stamp(msg)))
         self._advance()
 
+    @guarded
     def _on_state(self, msg: String) -> None:
         try:
             state = convert.state_from_msg(msg)
@@ -193,48 +251,133 @@ class PolicyNode(Node):
             self.states.popitem(last=False)
         self._advance()
 
+    @guarded
     def _tick(self) -> None:
         self.get_reference.check_deadlines()
-        self.get_waypoint.check_deadlines()
         self._advance()
+
+    # --- which episode -------------------------------------------------------------------
+    def _goal_of(self, obs: Step) -> Episode | None:
+        """The goal an observation belongs to: of its episode id, the latest stamp not
+        after the observation's own."""
+        mine = [g for g in self.goals.values()
+                if g.episode_id == obs.episode_id and g.stamp <= obs.stamp]
+        return max(mine, key=lambda g: g.stamp) if mine else None
+
+    def _take(self, obs: Step) -> None:
+        ep = self._goal_of(obs)
+        current = self.episode
+        if ep is None or (ep is not current and current is not None
+                          and ep.order < current.order):
+            if ep is None:
+                self.orphans[obs.episode_id] = obs
+                self.orphans.move_to_end(obs.episode_id)
+                while len(self.orphans) > 4:
+                    self.orphans.popitem(last=False)
+            followed = f"episode {current.episode_id}" if current is not None else "none yet"
+            self.counters.warn("other_episode", (
+                f"ignored the observation of episode {obs.episode_id} step {obs.step}: "
+                + ("no goal of that episode" if ep is None else "an older episode")
+                + f" (following {followed})"))
+            return
+        if ep is not current:
+            self._follow(ep)
+        if obs.done:
+            ep.pending = {t: o for t, o in ep.pending.items() if t > obs.step}
+            ep.last_acted = max(ep.last_acted, obs.step)
+            return
+        if obs.step <= ep.last_acted or obs.stamp < ep.last_stamp:
+            self.counters.inc("stale_answers")
+            return
+        ep.pending[obs.step] = obs
+        while len(ep.pending) > 16:
+            del ep.pending[max(ep.pending)]
+
+    def _follow(self, ep: Episode) -> None:
+        """Follow `ep` (the simulator's current episode): the goals before it that were never
+        followed are counted as ignored and forgotten."""
+        for old in [g for g in self.goals.values() if g is not ep and g.order < ep.order]:
+            if not old.followed:
+                self.counters.warn("ignored_goals", (
+                    f"episode {old.episode_id} (tasks {list(old.tasks)}): no observation of "
+                    f"it came before episode {ep.episode_id} started"))
+            self._forget(old)
+        self.episode, ep.followed = ep, True
+        if isinstance(self.controller, ExpertController):
+            self.controller.reset()
+        for k in [k for k in self.states if k[0] != ep.episode_id]:
+            del self.states[k]
+        self.counters.inc("episodes")
+        self.get_logger().info(f"episode {ep.episode_id}: tasks {list(ep.tasks)}")
+        self._publish_reference(ep)  # when it came before the episode was followed
+
+    def _forget(self, ep: Episode) -> None:
+        self.goals.pop(ep.key, None)
+        if self.episode is ep:
+            self.episode = None
 
     # --- the step machine ----------------------------------------------------------------
     def _advance(self) -> None:
-        ep, now = self.episode, time.monotonic()
-        if ep is None or now < self.retry_at:
+        now = time.monotonic()
+        ep = self.episode
+        newest = next(reversed(self.goals.values()), None)
+        for e in (ep, newest):  # the newest goal's reference in advance: it may be next
+            if (e is not None and e.reference is None and not e.reference_pending
+                    and not e.given_up and now >= e.retry_at
+                    and (e is ep or ep is None or e.order > ep.order)):
+                self._request_reference(e)
+        if ep is None or ep.reference is None:
             return
-        if ep.reference is None:
-            if not ep.reference_pending:
-                self._request_reference(ep)
+        live = [o for t, o in ep.pending.items() if t > ep.last_acted]
+        if not live:
             return
-        obs = self.obs
-        if (obs is None or obs.episode_id != ep.episode_id or obs.done
-                or obs.step <= ep.last_acted or self.waypoint_inflight is not None):
-            return
+        # The first answer of an episode goes to its latest observation (a node started
+        # late gets a few of the stream's past ones); then step by step.
+        obs = (max(live, key=lambda o: (o.stamp, o.step)) if ep.last_acted < 0
+               else min(live, key=lambda o: o.step))
         if self.config.mode == "expert":
             state = self.states.get((ep.episode_id, obs.step))
             if state is None or state.get("stamp", obs.stamp) != obs.stamp:
                 # Not arrived yet, or one of a previous simulator run with the same episode
                 # id and step (it is replaced when this run's state arrives).
                 return
-        if self.config.mode == "network":
-            if not ep.begun:
-                self.controller.begin(obs.image, ep.goal_image, ep.reference.frames,
-                                      ep.expert_length)
-                ep.begun = True
-            n = self.controller.n_estimate(obs.step, obs.image)
-        else:
-            n = ep.expert_length  # the expert is a privileged teacher: it uses N
-        req = GetWaypoint.Request(reference_id=ep.reference.reference_id, t=obs.step,
-                                  n_estimate=max(n, 1), k=self.config.k)
-        self.waypoint_inflight = (id(ep), obs.step)
-        self.get_waypoint.call(
-            req, lambda r, ep=ep, t=obs.step, n=req.n_estimate: self._on_waypoint(ep, t, n, r),
-            lambda why, ep=ep, t=obs.step: self._waypoint_failed(ep, t, why))
+        self._act(ep, obs)
 
-    def _retry_later(self) -> None:
-        self.retry_at = time.monotonic() + self.config.retry_period
+    def _act(self, ep: Episode, obs: Step) -> None:
+        ref, t, k = ep.reference, obs.step, self.config.k
+        index: int | None
+        try:
+            if self.config.mode == "expert":
+                # The expert is a privileged teacher: its waypoint (for recording) uses N.
+                n = max(ep.expert_length, 1)
+                index = int(waypoint_index(t, n, ref.T, k))
+                action, problem = self.controller.act(self.states[(ep.episode_id, t)])
+                if problem:
+                    self.counters.warn("expert_fallbacks", problem)
+            else:
+                if not ep.begun:
+                    self.controller.begin(obs.image, ep.goal_image, ref.frames,
+                                          ep.expert_length)
+                    ep.begun = True
+                n = self.controller.n_estimate(t)
+                action, index = self.controller.act(obs.image, t)
+        except Exception as e:  # noqa: BLE001 - a node logs and carries on
+            # Inputs are checked on arrival, so this is a bug: keep the episode moving.
+            action, index, n = ExpertController.FALLBACK_ACTION, None, 0
+            self.counters.warn("controller_failures", f"episode {ep.episode_id} step {t}: "
+                                                      f"{type(e).__name__}: {e}")
+        stamp, fid = self.get_clock().now().to_msg(), self.config.frame_id
+        if index is not None:
+            images = ep.reference_images
+            self.pub_waypoint.publish(convert.waypoint_msg(
+                ep.episode_id, ref.reference_id, t, n, k, index, images[index],
+                images[ref.T], stamp, fid))
+        self.pub_action.publish(convert.action_msg(ep.episode_id, t, action, stamp, fid))
+        ep.last_acted, ep.last_stamp = t, obs.stamp
+        ep.pending = {s: o for s, o in ep.pending.items() if s > t}
+        self.counters.inc("actions")
 
+    # --- the reference -------------------------------------------------------------------
     def _request_reference(self, ep: Episode) -> None:
         seed = self.config.reference_seed + ep.episode_id
         ep.reference_pending = True
@@ -245,93 +388,61 @@ class PolicyNode(Node):
 
     def _reference_failed(self, ep: Episode, why: str) -> None:
         ep.reference_pending = False
-        if ep is not self.episode:
+        if ep.key not in self.goals:
             return
         self.counters.inc("reference_failures")
         self.get_logger().warning(f"episode {ep.episode_id}: no reference yet ({why}); "
                                   f"retrying every {self.config.retry_period:g} s",
                                   throttle_duration_sec=2.0)
-        self._retry_later()
+        ep.retry_at = time.monotonic() + self.config.retry_period
 
+    @guarded
     def _on_reference(self, ep: Episode, response: GetReference.Response) -> None:
         ep.reference_pending = False
-        if ep is not self.episode:
+        if ep.key not in self.goals:
             self.counters.inc("stale_answers")
             return
+        problem = None
         if not response.ok:
-            self.counters.warn("bad_reference", f"get_reference refused: {response.message}")
-            self._retry_later()
+            problem = f"get_reference refused: {response.message}"
+        else:
+            try:
+                ref = convert.reference_from_msg(response.reference)
+                if ref.tasks != ep.tasks:
+                    problem = (f"get_reference answered tasks {list(ref.tasks)} for "
+                               f"{list(ep.tasks)}")
+                elif ref.T < 1:
+                    problem = "get_reference answered a reference of one frame"
+            except ValueError as e:
+                problem = str(e)
+        if problem is not None:
+            # Deterministic in (tasks, seed): asked again a few times (the server may have
+            # been restarting), then given up, instead of asked forever.
+            ep.refusals += 1
+            self.counters.warn("reference_refused", f"episode {ep.episode_id} (try "
+                                                    f"{ep.refusals} of {REFERENCE_REFUSALS}): "
+                                                    f"{problem}")
+            if ep.refusals >= REFERENCE_REFUSALS:
+                ep.given_up = True
+                self.get_logger().error(f"episode {ep.episode_id}: no usable reference after "
+                                        f"{ep.refusals} tries: this episode is not played")
+            ep.retry_at = time.monotonic() + self.config.retry_period * 2 ** ep.refusals
             return
-        try:
-            ep.reference = convert.reference_from_msg(response.reference)
-        except ValueError as e:
-            self.counters.warn("bad_reference", str(e))
-            self._retry_later()
-            return
+        ep.reference, ep.reference_images = ref, list(response.reference.frames)
+        ep.reference_msg = response.reference
         self.counters.inc("references")
-        self.pub_reference.publish(response.reference)
+        if ep is self.episode:
+            self._publish_reference(ep)
         if ep.reference_tries > 1:
             self.get_logger().info(f"episode {ep.episode_id}: got reference "
-                                   f"{ep.reference.reference_id} after {ep.reference_tries} "
-                                   "tries")
+                                   f"{ref.reference_id} after {ep.reference_tries} tries")
         self._advance()
 
-    def _done_inflight(self, ep: Episode, t: int) -> None:
-        if self.waypoint_inflight == (id(ep), t):
-            self.waypoint_inflight = None
-
-    def _waypoint_failed(self, ep: Episode, t: int, why: str) -> None:
-        self._done_inflight(ep, t)
-        if ep is not self.episode:
-            return
-        self.counters.inc("waypoint_failures")
-        self.get_logger().warning(f"episode {ep.episode_id}: no waypoint ({why}); retrying "
-                                  f"every {self.config.retry_period:g} s",
-                                  throttle_duration_sec=2.0)
-        self._retry_later()
-
-    def _on_waypoint(self, ep: Episode, t: int, n: int, response: GetWaypoint.Response) -> None:
-        self._done_inflight(ep, t)
-        obs = self.obs
-        if ep is not self.episode or obs is None or obs.episode_id != ep.episode_id \
-                or obs.step != t or t <= ep.last_acted:
-            self.counters.inc("stale_answers")
-            self._advance()
-            return
-        if not response.ok:
-            # The server no longer knows the reference (restarted, or dropped from its
-            # cache): ask for it again.
-            self.counters.warn("unknown_reference", f"episode {ep.episode_id}: "
-                                                    f"{response.message}")
-            ep.reference = None
-            self._advance()
-            return
-        try:
-            r_i = convert.image_to_obs(response.waypoint, "GetWaypoint.waypoint")
-            r_t = convert.image_to_obs(response.reference_goal, "GetWaypoint.reference_goal")
-        except ValueError as e:
-            self.counters.warn("waypoint_failures", str(e))
-            self._retry_later()
-            return
-        try:
-            if self.config.mode == "expert":
-                action, problem = self.controller.act(self.states[(ep.episode_id, t)])
-                if problem:
-                    self.counters.warn("expert_fallbacks", problem)
-            else:
-                action = self.controller.act(obs.image, t, r_i, r_t)
-        except Exception as e:  # noqa: BLE001 - a node logs and carries on
-            # Inputs are checked on arrival, so this is a bug: keep the episode moving.
-            action = ExpertController.FALLBACK_ACTION
-            self.counters.warn("controller_failures", f"episode {ep.episode_id} step {t}: "
-                                                      f"{type(e).__name__}: {e}")
-        stamp, fid = self.get_clock().now().to_msg(), self.config.frame_id
-        self.pub_waypoint.publish(convert.waypoint_msg(
-            ep.episode_id, ep.reference.reference_id, t, n, self.config.k,
-            int(response.index), response.waypoint, response.reference_goal, stamp, fid))
-        self.pub_action.publish(convert.action_msg(ep.episode_id, t, action, stamp, fid))
-        ep.last_acted = t
-        self.counters.inc("actions")
+    def _publish_reference(self, ep: Episode) -> None:
+        """The followed episode's reference on reference_trajectory (once)."""
+        if ep.reference_msg is not None:
+            self.pub_reference.publish(ep.reference_msg)
+            ep.reference_msg = None
 
 
 def main(args: list[str] | None = None) -> int:
