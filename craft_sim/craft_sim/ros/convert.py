@@ -125,9 +125,17 @@ def goal_msg(episode_id: int, tasks: Sequence[str], goal_image: np.ndarray,
 
 
 def goal_from_msg(msg: EpisodeGoal) -> tuple[int, tuple[str, ...], np.ndarray, int]:
-    """(episode_id, tasks, goal image, expert_length). expert_length is PRIVILEGED."""
-    return (int(msg.episode_id), tasks_from_msg(msg.tasks, "EpisodeGoal.tasks"),
-            image_to_obs(msg.goal_image, "EpisodeGoal.goal_image"), int(msg.expert_length))
+    """(episode_id, tasks, goal image, expert_length). expert_length is PRIVILEGED.
+    ValueError for an unknown skill, an empty task list (no episode has one: there would be
+    nothing to do and no reference to ask for) or an expert_length of 0."""
+    tasks = tasks_from_msg(msg.tasks, "EpisodeGoal.tasks")
+    if not tasks:
+        raise ValueError("EpisodeGoal.tasks is empty: an episode needs at least one skill")
+    if int(msg.expert_length) < 1:
+        raise ValueError(f"EpisodeGoal.expert_length must be >= 1 (the length of an expert "
+                         f"solution of {list(tasks)}), got {int(msg.expert_length)}")
+    return (int(msg.episode_id), tasks, image_to_obs(msg.goal_image, "EpisodeGoal.goal_image"),
+            int(msg.expert_length))
 
 
 def result_msg(episode_id: int, success: bool, steps: int, tasks: Sequence[str], reason: str,
@@ -199,6 +207,11 @@ def state_from_msg(msg: String) -> dict[str, Any]:
         state = json.loads(msg.data)
     except json.JSONDecodeError as e:
         raise ValueError(f"state_layout: not JSON ({e})") from None
+    except RecursionError:
+        # json's decoder recurses once per nested array/object: a short string nested a
+        # thousand deep must not end the reader.
+        raise ValueError(f"state_layout: JSON nested too deep ({len(msg.data)} characters)"
+                         ) from None
     if not isinstance(state, dict):
         raise ValueError("state_layout: must be a JSON object")
     for key in ("episode_id", "step", "tasks", "events", "layout"):
@@ -215,7 +228,13 @@ def state_from_msg(msg: String) -> dict[str, Any]:
                        for v in events.values())):
         raise ValueError(f"state_layout.events must map each of {list(RULES.events)} to a "
                          f"non-negative count, got {events!r}")
-    World.from_layout(state["layout"])  # ValueError naming what is wrong in the layout
+    try:
+        World.from_layout(state["layout"])  # ValueError naming what is wrong in the layout
+    except ValueError:
+        raise
+    except Exception as e:  # noqa: BLE001 - any malformed layout is a ValueError here
+        raise ValueError(f"state_layout.layout: cannot be read ({type(e).__name__}: {e})"
+                         ) from None
     if "stamp" in state:
         stamp = state["stamp"]
         if (not isinstance(stamp, list) or len(stamp) != 2

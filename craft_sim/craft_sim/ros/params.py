@@ -7,6 +7,17 @@ declares them on a node (with descriptions, so that ``ros2 param describe`` show
 and builds the config from their values; ``ConfigUpdater`` is an on-set-parameters
 callback that refuses a change the dataclass refuses, or a change to a start-up-only field
 (``param(..., read_only=True)``, or ``startup_param``), with its message as the reason.
+
+An integer for a float field is taken as that float, on the command line
+(``-p service_timeout:=3``) and at run time (a pre-set callback turns it into a DOUBLE before
+rclpy checks the type), as ``ros2 param set NODE service_timeout 3`` users expect.
+
+Run-time changes follow rclpy's two services: ``set_parameters`` sets the parameters of a
+request one at a time, in order, each checked against the config as the ones before it
+left it, with one result each (the standard ROS 2 semantics: a refused one does not undo
+the others); ``set_parameters_atomically`` checks them all together, as one new config,
+and sets all or none (use it for values that are only valid together, e.g. min_tasks and
+max_tasks).
 """
 
 from __future__ import annotations
@@ -69,13 +80,24 @@ def _to_field(value: Any, ptype: Parameter.Type) -> Any:
     return value
 
 
+def _as_double(p: Parameter) -> Parameter:
+    return Parameter(p.name, Parameter.Type.DOUBLE, float(p.value))
+
+
 def declare_config(node: Node, cls: type[C]) -> C:
     """Declare one parameter per field of `cls` and return the config they give.
     ConfigError when a value has the wrong type or the dataclass refuses it."""
     types = _field_types(cls)
     values = {}
+    # The command line's values (rclpy keeps them in this dict until a parameter is
+    # declared): an integer given for a float field is that float.
+    overrides = getattr(node, "_parameter_overrides", None)
     for f in dataclasses.fields(cls):
         ptype = types[f.name]
+        if (ptype == Parameter.Type.DOUBLE and isinstance(overrides, dict)
+                and f.name in overrides
+                and overrides[f.name].type_ == Parameter.Type.INTEGER):
+            overrides[f.name] = _as_double(overrides[f.name])
         default = f.default
         # Start-up-only ones are refused at run time by ConfigUpdater (a read-only
         # descriptor would also refuse setting an empty string array's default here).
@@ -113,9 +135,15 @@ class ConfigUpdater:
         self.node, self.cls, self.get, self.apply = node, cls, get, apply
         self.types = _field_types(cls)
         self.read_only = {f.name for f in dataclasses.fields(cls) if _read_only(f)}
+        node.add_pre_set_parameters_callback(self._pre_set)
         node.add_on_set_parameters_callback(self._on_set)
         node.add_post_set_parameters_callback(self._post_set)
         self._pending: C | None = None
+
+    def _pre_set(self, params: list[Parameter]) -> list[Parameter]:
+        """An integer for a float field becomes that float (before rclpy checks types)."""
+        return [_as_double(p) if self.types.get(p.name) == Parameter.Type.DOUBLE
+                and p.type_ == Parameter.Type.INTEGER else p for p in params]
 
     def _on_set(self, params: list[Parameter]) -> SetParametersResult:
         current = dataclasses.asdict(self.get())
