@@ -5,13 +5,17 @@
         --samples 1000000
 
 The run lives in runs/<name>/ (config, TensorBoard logs, checkpoint.pt, model.pt).
-Killing it and rerunning the same command resumes from the last checkpoint.
+Killing it and rerunning the same command resumes from the last checkpoint. Both cores
+(or several machines) in one run, DDP over gloo, each process one thread:
+
+    torchrun --nproc-per-node 2 scripts/train.py --data data/paper --threads 1 ...
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from dataclasses import fields
 
@@ -25,6 +29,9 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
         flag = "--" + f.name.replace("_", "-")
         if isinstance(value, bool):
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=value)
+        elif isinstance(value, tuple):
+            parser.add_argument(flag, type=int, nargs=len(value), default=value,
+                                metavar="N")
         else:
             parser.add_argument(flag, type=type(value), default=value)
     args = parser.parse_args(argv)
@@ -42,8 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(json.dumps(summary, indent=2))
-    print(f"model: {config.run_dir / 'model.pt'}")
+    if os.environ.get("RANK", "0") == "0":  # torchrun: one report, from rank 0
+        print(json.dumps(summary, indent=2))
+        print(f"model: {config.run_dir / 'model.pt'}")
     return 0
 
 

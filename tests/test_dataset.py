@@ -290,6 +290,38 @@ def test_sample_shapes_and_contents(tiny: Path) -> None:
             assert np.array_equal(got[key][j], frame), (key, j)
 
 
+def test_grouped_samples_share_their_pairs_frames(tiny: Path) -> None:
+    """steps_per_pair m: batch / m pairs, m steps each; the per-pair frames once per pair,
+    each sample's frames the same as when sampled one by one; m = 1 is the old stream."""
+    data = PairData(tiny, TRAIN)
+    k, m = 4, 4
+    idx = data.sample_indices(np.random.default_rng(6), 64, k, steps_per_pair=m)
+    assert len(idx["pairs"]) == 16 and np.array_equal(idx["group"], np.repeat(np.arange(16), m))
+    assert np.array_equal(idx["pair"], idx["pairs"][idx["group"]])
+    assert ((0 <= idx["t"]) & (idx["t"] < idx["N"])).all()
+    got = data.batch(idx)
+    for key in ("U0", "UN", "R0", "RT"):
+        assert got[key].shape == (16, 33, 30, 3)
+    for key in ("Ut", "RI", "action"):
+        assert len(got[key]) == 64
+    plain = data.batch({key: idx[key] for key in ("pair", "t", "N", "T", "I")})
+    for key in OBS_KEYS:
+        frames = got[key] if key in ("Ut", "RI") else got[key][got["group"]]
+        assert np.array_equal(frames, plain[key]), key
+    assert np.array_equal(got["action"], plain["action"])
+    one = data.sample_indices(np.random.default_rng(7), 64, k, steps_per_pair=1)
+    rng = np.random.default_rng(7)
+    pair = rng.integers(0, len(data), size=64)
+    assert "group" not in one and np.array_equal(one["pair"], pair)
+    assert np.array_equal(one["t"], np.floor(rng.random(64) * data.demo_length[2 * pair]))
+    # Every step of a pair is drawn: the marginal of t is uniform over 0..N-1 as before.
+    big = data.sample_indices(np.random.default_rng(8), 4000 * m, k, steps_per_pair=m)
+    frac = big["t"] / big["N"]
+    assert abs(float(frac.mean()) - 0.5) < 0.03
+    with pytest.raises(ValueError, match="steps_per_pair"):
+        data.sample_indices(np.random.default_rng(0), 64, k, steps_per_pair=3)
+
+
 def test_reader_waypoints_at_start_middle_end(tiny: Path) -> None:
     data = PairData(tiny, TRAIN)
     k = 4

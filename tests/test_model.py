@@ -169,6 +169,12 @@ def test_loss_parts_per_variant(variant: str) -> None:
         assert any(bool(p.grad.abs().sum() > 0) for p in module.parameters()), name
 
 
+def use_encoder(model: CaseModel, enc) -> None:
+    """Replace g by `enc(first, second)` wherever the model encodes pairs."""
+    model.encode_pairs = enc
+    model.encode_frame_pairs = lambda frames, first, second: enc(frames[first], frames[second])
+
+
 def additive_encoder(scale: float, seed: int = 0):
     """g(a, b) = phi(b) - phi(a) for a fixed linear phi: g(U0, Ut) + g(Ut, UN) == g(U0, UN)
     up to rounding, the relation L_H asks for."""
@@ -184,7 +190,7 @@ def additive_encoder(scale: float, seed: int = 0):
 def test_loss_h_is_zero_for_an_additive_encoder(variant: str) -> None:
     model = make_model(variant, margin=1.0)
     batch = random_batch(seed=3)
-    model.encode_pairs = additive_encoder(scale=1.0)
+    use_encoder(model, additive_encoder(scale=1.0))
     # The negatives (other samples' g(U0, UN)) are far: the random frames differ a lot.
     x = {k: to_input(batch[k]) for k in FRAMES}
     whole = model.encode_pairs(x["U0"], x["UN"])
@@ -192,7 +198,7 @@ def test_loss_h_is_zero_for_an_additive_encoder(variant: str) -> None:
     _, parts = model.loss(batch)
     assert parts["loss_h"] == 0.0
     # Not vacuous: with every distance below the margin, L_H is positive.
-    model.encode_pairs = additive_encoder(scale=1e-4)
+    use_encoder(model, additive_encoder(scale=1e-4))
     _, parts = model.loss(batch)
     assert parts["loss_h"] > 0.5
 
@@ -203,7 +209,7 @@ def test_loss_p_is_zero_when_u_and_r_embed_alike() -> None:
     model = make_model("case_ci_l")
     batch = random_batch(seed=4)
     batch["R0"], batch["RT"] = batch["U0"].clone(), batch["UN"].clone()
-    model.encode_pairs = additive_encoder(scale=1.0)
+    use_encoder(model, additive_encoder(scale=1.0))
     _, parts = model.loss(batch)
     assert parts["loss_p"] == 0.0 and parts["loss_h"] == 0.0
 
@@ -232,7 +238,7 @@ def test_w_in_loss_has_the_papers_pairs_and_sign(variant: str) -> None:
     model = make_model(variant)
     batch = random_batch(seed=7)
     enc = additive_encoder(scale=1.0)
-    model.encode_pairs = enc
+    use_encoder(model, enc)
     x = {k: to_input(batch[k]) for k in FRAMES}
     zero = torch.zeros_like(x["Ut"])
     phi = {k: enc(zero, v) for k, v in x.items()}
@@ -243,3 +249,72 @@ def test_w_in_loss_has_the_papers_pairs_and_sign(variant: str) -> None:
     want = (phi["UN"] - phi["Ut"]) - (phi["RT"] - phi["RI"])
     torch.testing.assert_close(seen[0], want, rtol=1e-4, atol=1e-2)
     assert not torch.allclose(seen[0], -want, atol=1e-2)
+
+
+# --- the training forward pass: each frame once, samples grouped by pair ----------------
+@pytest.mark.parametrize("channels", ((16, 32, 64), (8, 12, 20)))
+def test_encode_frame_pairs_equals_the_stacked_conv(channels: tuple[int, int, int]) -> None:
+    torch.manual_seed(0)
+    model = CaseModel(ModelConfig(variant="case_ci_l", embed_dim=EMBED, channels=channels))
+    x = to_input(random_frames(7, 11))
+    first, second = torch.tensor([0, 1, 2, 6, 6, 3]), torch.tensor([5, 5, 4, 0, 6, 3])
+    want = model.encode_pairs(x[first], x[second])
+    got = model.encode_frame_pairs(x, first, second)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    # Not the same as the pairs swapped: the slots have their own weights.
+    assert not torch.allclose(got, model.encode_pairs(x[second], x[first]), atol=1e-3)
+
+
+def grouped_batch(pairs: int, per_pair: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    batch = {name: random_frames(pairs, seed * 10 + i)
+             for i, name in enumerate(("U0", "UN", "R0", "RT"))}
+    n = pairs * per_pair
+    batch.update(Ut=random_frames(n, seed * 10 + 5), RI=random_frames(n, seed * 10 + 6))
+    batch["action"] = torch.randint(0, N_ACTIONS, (n,),
+                                    generator=torch.Generator().manual_seed(seed))
+    batch["group"] = torch.arange(pairs).repeat_interleave(per_pair)
+    return batch
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_grouped_loss_is_the_loss_of_the_samples_listed_one_by_one(variant: str) -> None:
+    """Sharing a pair's frames between its samples changes nothing but the negatives of
+    the assistive losses (another pair instead of another sample): L_a and accuracy are
+    those of the expanded batch; L_H and L_P are the per-pair means computed by hand."""
+    model = make_model(variant, margin=1.0)
+    batch = grouped_batch(pairs=4, per_pair=3, seed=2)
+    group = batch["group"]
+    expanded = {k: (v[group] if k in ("U0", "UN", "R0", "RT") else v)
+                for k, v in batch.items() if k != "group"}
+    _, grouped = model.loss(batch)
+    _, one_by_one = model.loss(expanded)
+    assert grouped["loss_a"] == pytest.approx(one_by_one["loss_a"], rel=1e-5)
+    assert grouped["accuracy"] == one_by_one["accuracy"]
+    if variant not in ASSISTIVE:
+        return
+    x = {k: to_input(v) for k, v in batch.items() if k in FRAMES}
+    g = model.encode_pairs
+    whole_u, whole_r = g(x["U0"], x["UN"]), g(x["R0"], x["RT"])
+    parts = g(x["U0"][group], x["Ut"]) + g(x["Ut"], x["UN"][group])
+    h = torch.nn.functional.triplet_margin_loss(parts, whole_u[group],
+                                                whole_u.roll(1, 0)[group], reduction="none")
+    want_h = h.view(4, 3).mean(1).mean()
+    want_p = torch.nn.functional.triplet_margin_loss(whole_u, whole_r, whole_r.roll(1, 0))
+    assert grouped["loss_h"] == pytest.approx(float(want_h), rel=1e-4)
+    assert grouped["loss_p"] == pytest.approx(float(want_p), rel=1e-4)
+
+
+def test_channels_are_part_of_the_config() -> None:
+    config = ModelConfig(variant="case_ci", channels=[32, 64, 128])
+    assert config.channels == (32, 64, 128)
+    assert ModelConfig(**config.to_dict()) == config
+    model = CaseModel(config)
+    assert model.g.convs[0].out_channels == 32 and model.f.convs[4].out_channels == 128
+    assert model.g.fc.in_features == 128 * 3 * 3
+    for bad in ((32, 64), (32, 0, 64)):
+        with pytest.raises(ValueError, match="channels"):
+            ModelConfig(channels=bad)
+    # A checkpoint written before the field existed loads as CPV's sizes.
+    old = ModelConfig().to_dict()
+    del old["channels"]
+    assert ModelConfig(**old).channels == (16, 32, 64)

@@ -95,10 +95,20 @@ def stop_after(monkeypatch: pytest.MonkeyPatch, n_batches: int) -> None:
 def test_train_config_checks() -> None:
     assert TrainConfig(samples=1000, batch_size=256).steps == 4
     assert TrainConfig(variant="case", k=2, seed=3).name == "case_k2_s3"
-    for bad in ({"variant": "nope"}, {"samples": 0}, {"batch_size": 0}, {"k": -1},
-                {"lr": 0.0}, {"checkpoint_every": 0}, {"log_every": 0}, {"embed_dim": 0}):
-        with pytest.raises(ValueError):
+    for bad, message in (({"variant": "nope"}, "variant"), ({"samples": 0}, "samples"),
+                         ({"batch_size": 0}, "batch_size"), ({"k": -1}, "k must"),
+                         ({"lr": 0.0}, "lr must"), ({"checkpoint_every": 0}, "checkpoint"),
+                         ({"log_every": 0}, "log_every"), ({"embed_dim": 0}, "embed_dim"),
+                         ({"channels": (8, 8)}, "channels"), ({"channels": (8, 0, 8)},
+                                                               "channels"),
+                         ({"steps_per_pair": 3}, "divide"), ({"steps_per_pair": 0}, ">= 1"),
+                         ({"precision": "fp16"}, "precision"),
+                         ({"heldout_every": -1}, "heldout_every")):
+        with pytest.raises(ValueError, match=message):
             TrainConfig(**bad)
+    wide = TrainConfig(channels=[32, 64, 128])
+    assert wide.channels == (32, 64, 128) and wide.model_config().channels == (32, 64, 128)
+    assert wide.to_dict()["channels"] == [32, 64, 128]
 
 
 # --- a tiny run ------------------------------------------------------------------------
@@ -240,10 +250,13 @@ def test_bad_checkpoint_files(tmp_path: Path) -> None:
 
 
 # --- resume and determinism -----------------------------------------------------------
+@pytest.mark.parametrize("fast", ({}, {"steps_per_pair": 4, "precision": "bf16"}),
+                         ids=("plain", "grouped_bf16"))
 def test_resume_after_a_kill_gives_identical_weights(data_dir: Path, tmp_path: Path,
-                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+                                                     monkeypatch: pytest.MonkeyPatch,
+                                                     fast: dict[str, Any]) -> None:
     steps = 8
-    whole = config(data_dir, tmp_path, "whole", steps, checkpoint_every=3)
+    whole = config(data_dir, tmp_path, "whole", steps, checkpoint_every=3, **fast)
     train(whole)
     # Killed during step 6: the last checkpoint is at step 3, steps 4-5 are lost.
     broken = replace(whole, name="broken")
@@ -272,7 +285,8 @@ def test_resume_after_a_kill_gives_identical_weights(data_dir: Path, tmp_path: P
 
 def test_same_seed_same_run(data_dir: Path, tmp_path: Path) -> None:
     for variant in ("case", "cpv_full"):
-        runs = [config(data_dir, tmp_path, f"{variant}_{i}", 4, variant=variant, seed=seed)
+        runs = [config(data_dir, tmp_path, f"{variant}_{i}", 4, variant=variant, seed=seed,
+                       steps_per_pair=2, precision="bf16")
                 for i, seed in enumerate((5, 5, 6))]
         out = []
         for run in runs:
@@ -293,7 +307,9 @@ def test_resume_with_another_config_is_refused(data_dir: Path, tmp_path: Path,
     before = ckpt.read_bytes()
     for change, field in (({"lr": 3e-3}, "lr"), ({"seed": 1}, "seed"), ({"k": 2}, "k"),
                           ({"variant": "case"}, "variant"), ({"batch_size": 8}, "batch_size"),
-                          ({"embed_dim": 8}, "embed_dim")):
+                          ({"embed_dim": 8}, "embed_dim"), ({"channels": (8, 8, 8)}, "channels"),
+                          ({"steps_per_pair": 2}, "steps_per_pair"),
+                          ({"precision": "bf16"}, "precision")):
         with pytest.raises(ValueError, match=rf"checkpoint.pt.*'{field}'"):
             train(replace(cfg, **change))
     assert ckpt.read_bytes() == before  # a refused resume leaves the run as it was
@@ -377,3 +393,104 @@ def test_train_script_names_the_run_after_its_config(data_dir: Path, tmp_path: P
                       "--threads", "1", "--runs-dir", str(tmp_path), "--no-progress-bar")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert (tmp_path / "case_k2_s3" / "model.pt").exists()
+
+
+# --- the fast loop: grouped samples, bf16, held-out accuracy, DDP -----------------------
+def test_a_checkpoint_of_before_the_new_fields_resumes_as_the_old_loop(
+        data_dir: Path, tmp_path: Path) -> None:
+    """A resume point written before channels / steps_per_pair / precision existed resumes
+    as the loop of then (CPV sizes, one step per pair, fp32), and is refused otherwise."""
+    cfg = config(data_dir, tmp_path, "old", 2)
+    train(cfg)
+    ckpt = tmp_path / "old" / "checkpoint.pt"
+    payload = load_checkpoint(ckpt)
+    for key in ("channels", "steps_per_pair", "precision", "heldout_every",
+                "heldout_states", "world_size", "precision_used"):
+        del payload["train_config"][key]
+    torch.save(payload, ckpt)
+    assert train(replace(cfg, samples=4 * BATCH))["resumed_from"] == 2
+    torch.save(payload, ckpt)
+    with pytest.raises(ValueError, match="precision"):
+        train(replace(cfg, samples=4 * BATCH, precision="bf16"))
+
+
+def test_heldout_accuracy_is_logged_and_matches_the_model(data_dir: Path,
+                                                          tmp_path: Path) -> None:
+    from case_agent.heldout import HeldOutStates
+
+    cfg = config(data_dir, tmp_path, "held", 6, heldout_every=3, heldout_states=64,
+                 log_every=1)
+    summary = train(cfg)
+    logged = logged_scalars(tmp_path / "held", "heldout/accuracy")
+    assert sorted(logged) == [3 * BATCH, 6 * BATCH]
+    # The last figure is the final model's accuracy on those states, recomputed here.
+    again = HeldOutStates(str(data_dir), 64, cfg.k).evaluate(load_model(tmp_path / "held" /
+                                                                        "model.pt"))
+    assert summary["heldout"]["accuracy"] == pytest.approx(again["accuracy"])
+    assert logged[6 * BATCH] == pytest.approx(again["accuracy"])
+    # The states are of the test split only, the same ones each time.
+    a, b = HeldOutStates(str(data_dir), 64, 4), HeldOutStates(str(data_dir), 64, 4)
+    assert_same_tensors(a.batch, b.batch)
+    # Measuring it does not change the run.
+    train(replace(cfg, name="quiet", heldout_every=0))
+    assert_same_tensors(weights(tmp_path / "held" / "model.pt"),
+                        weights(tmp_path / "quiet" / "model.pt"))
+    assert logged_scalars(tmp_path / "quiet", "heldout/accuracy") == {}
+
+
+def test_bf16_loss_agrees_with_fp32(data_dir: Path) -> None:
+    from craft_sim.dataset import PairData
+
+    data = PairData(data_dir, "train")
+    batch = train_mod.to_torch(data.sample(np.random.default_rng(0), 64, 4, 4))
+    torch.manual_seed(0)
+    model = CaseModel(ModelConfig(variant="case_ci_l", embed_dim=32))
+    _, fp32 = model.loss(batch)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        total, bf16 = model.loss(batch)
+    assert total.dtype == torch.float32
+    for key in ("loss_a", "loss_h", "loss_p", "loss"):
+        assert bf16[key] == pytest.approx(fp32[key], rel=0.03, abs=0.01), key
+    assert fp32["loss_a"] != bf16["loss_a"]  # it did compute in bf16
+
+
+def test_auto_precision_follows_the_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(train_mod, "bf16_supported", lambda: False)
+    assert train_mod.resolve_precision("auto") == "fp32"
+    assert train_mod.resolve_precision("bf16") == "bf16"
+    monkeypatch.setattr(train_mod, "bf16_supported", lambda: True)
+    assert train_mod.resolve_precision("auto") == "bf16"
+    assert train_mod.resolve_precision("fp32") == "fp32"
+
+
+def run_torchrun(nproc: int, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
+                           f"--nproc-per-node={nproc}", str(ROOT / "scripts" / "train.py"),
+                           *args], capture_output=True, text=True, timeout=300)
+
+
+def test_ddp_two_processes_deterministic_and_resumable(data_dir: Path,
+                                                       tmp_path: Path) -> None:
+    """torchrun with 2 processes: the same weights twice, a run extended to a larger budget
+    equals one made with it, and the world size is part of a run's identity."""
+    common = ("--data", str(data_dir), "--runs-dir", str(tmp_path), "--batch-size", "16",
+              "--embed-dim", "8", "--threads", "1", "--no-progress-bar",
+              "--steps-per-pair", "2", "--precision", "bf16", "--checkpoint-every", "2")
+    for name, samples in (("a", 96), ("b", 96), ("c", 48)):
+        proc = run_torchrun(2, *common, "--name", name, "--samples", str(samples))
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.count('"world_size": 2') == 1  # one report, from rank 0
+    proc = run_torchrun(2, *common, "--name", "c", "--samples", "96")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    a, b, c = (weights(tmp_path / n / "model.pt") for n in "abc")
+    assert_same_tensors(a, b)
+    assert_same_tensors(a, c)
+    ckpt = load_checkpoint(tmp_path / "a" / "checkpoint.pt")
+    assert ckpt["train_config"]["world_size"] == 2 and len(json.loads(ckpt["data_rng"])) == 2
+    # The same config in one process is another run (another data stream per process).
+    proc = run_script(*common, "--name", "single", "--samples", "96")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert differs(a, weights(tmp_path / "single" / "model.pt"))
+    # ... and may not resume a 2-process run.
+    proc = run_script(*common, "--name", "a", "--samples", "128")
+    assert proc.returncode == 2 and "nproc-per-node" in proc.stderr, proc.stderr[-2000:]

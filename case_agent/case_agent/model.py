@@ -1,9 +1,16 @@
 """The CASE model and its baselines (pure PyTorch).
 
-g (PairEncoder): a 4-layer CNN over two 33x30x3 frames stacked on channels, shared by the
-current and the reference trajectory (CPV's sizes: conv 3x3/3 -> 16, conv 5x5/2 -> 32,
-conv 3x3/2 -> 64, linear 576 -> embed). f (FrameEncoder): the same CNN over one frame,
-the "current image" branch. pi: an MLP over [f(U_t), plan] (or plan alone) -> 6 logits.
+g (pair encoder): a 4-layer CNN over two 33x30x3 frames stacked on channels, shared by the
+current and the reference trajectory (by default CPV's sizes: conv 3x3/3 -> 16, conv 5x5/2
+-> 32, conv 3x3/2 -> 64, linear 576 -> embed; ``ModelConfig.channels`` sets the widths).
+f (frame encoder): the same CNN over one frame, the "current image" branch. pi: an MLP
+over [f(U_t), plan] (or plan alone) -> 6 logits.
+
+Training encodes each distinct frame once: the first conv (3x3, stride 3) sees each 3x3
+cell of the two stacked frames, so it is the sum of one conv per frame; ``loss`` computes
+that per distinct frame of the batch and adds the two halves for each pair (the same
+function as the stacked conv, to rounding). A batch may also share its per-pair frames
+(U_0, U_N, R_0, R_T) between several steps t of one pair (``group``).
 
 Variants (``ModelConfig.variant``):
   case       plan = W = g(U_t, U_N) - g(R_I, R_T); no f; loss L_a
@@ -26,6 +33,8 @@ from craft_sim import N_ACTIONS, OBS_SHAPE
 
 VARIANTS = ("case", "case_ci", "case_ci_l", "cpv_full", "cpv_goal")
 FRAMES = ("U0", "Ut", "UN", "R0", "RI", "RT")
+STEP_FRAMES = ("Ut", "RI")  # one per sample; the others are one per pair of demos
+CPV_CHANNELS = (16, 32, 64)
 
 
 @dataclass(frozen=True)
@@ -36,12 +45,17 @@ class ModelConfig:
     margin: float = 1.0
     lambda_h: float = 1.0
     lambda_p: float = 1.0
+    channels: tuple[int, int, int] = CPV_CHANNELS  # the three convs' widths (g and f)
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"model variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.embed_dim < 1 or self.hidden < 1:
             raise ValueError("embed_dim and hidden must be >= 1")
+        channels = tuple(int(c) for c in self.channels)
+        if len(channels) != 3 or min(channels) < 1:
+            raise ValueError(f"channels must be three widths >= 1, got {self.channels!r}")
+        object.__setattr__(self, "channels", channels)
 
     @property
     def uses_current_image(self) -> bool:
@@ -56,26 +70,47 @@ class ModelConfig:
         return self.variant in ("cpv_full", "cpv_goal")
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        d["channels"] = list(self.channels)
+        return d
 
 
 class FrameCNN(nn.Module):
     """CPV's encoder: one output per cell, then two strided convs and a linear layer."""
 
-    def __init__(self, in_frames: int, embed_dim: int) -> None:
+    def __init__(self, in_frames: int, embed_dim: int,
+                 channels: tuple[int, int, int] = CPV_CHANNELS) -> None:
         super().__init__()
         h, w, c = OBS_SHAPE
+        c1, c2, c3 = channels
+        self.in_frames = in_frames
         self.convs = nn.Sequential(
-            nn.Conv2d(c * in_frames, 16, kernel_size=3, stride=3), nn.ReLU(),
-            nn.Conv2d(16, 32, kernel_size=5, stride=2, padding=2), nn.ReLU(),
-            nn.Conv2d(32, 64, kernel_size=3, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(c * in_frames, c1, kernel_size=3, stride=3), nn.ReLU(),
+            nn.Conv2d(c1, c2, kernel_size=5, stride=2, padding=2), nn.ReLU(),
+            nn.Conv2d(c2, c3, kernel_size=3, stride=2, padding=1), nn.ReLU(),
         )
         with torch.no_grad():
             n_flat = self.convs(torch.zeros(1, c * in_frames, h, w)).numel()
-        self.fc = nn.Linear(n_flat, embed_dim)  # 576 for 33x30 inputs
+        self.fc = nn.Linear(n_flat, embed_dim)  # 576 for 33x30 inputs and CPV's sizes
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.fc(self.convs(x).flatten(1))
+
+    def slot_features(self, frames: torch.Tensor) -> torch.Tensor:
+        """The first conv's share of each frame in each input slot, without the bias:
+        (F, 3, 33, 30) -> (F, in_frames, c1, 11, 10). The first conv of frames stacked on
+        channels is the sum over slots (its stride equals its kernel: no overlap)."""
+        conv = self.convs[0]
+        c1, c = conv.out_channels, frames.shape[1]
+        weight = conv.weight.view(c1, self.in_frames, c, *conv.kernel_size)
+        weight = weight.transpose(0, 1).reshape(self.in_frames * c1, c, *conv.kernel_size)
+        out = F.conv2d(frames, weight, stride=conv.stride)
+        return out.view(len(frames), self.in_frames, c1, *out.shape[2:])
+
+    def from_first_conv(self, pre_bias: torch.Tensor) -> torch.Tensor:
+        """The rest of the network from the first conv's output before its bias."""
+        h = torch.relu(pre_bias + self.convs[0].bias[:, None, None])
+        return self.fc(self.convs[2:](h).flatten(1))
 
 
 def to_input(frames: torch.Tensor) -> torch.Tensor:
@@ -87,8 +122,9 @@ class CaseModel(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
-        self.g = FrameCNN(2, config.embed_dim)
-        self.f = FrameCNN(1, config.embed_dim) if config.uses_current_image else None
+        self.g = FrameCNN(2, config.embed_dim, config.channels)
+        self.f = (FrameCNN(1, config.embed_dim, config.channels)
+                  if config.uses_current_image else None)
         n_in = config.embed_dim * (2 if config.uses_current_image else 1)
         self.policy = nn.Sequential(
             nn.Linear(n_in, config.hidden), nn.ReLU(),
@@ -101,6 +137,14 @@ class CaseModel(nn.Module):
         """g over pairs of frames given as (B, 3, 33, 30) floats."""
         return self.g(torch.cat([first, second], dim=1))
 
+    def encode_frame_pairs(self, frames: torch.Tensor, first: torch.Tensor,
+                           second: torch.Tensor) -> torch.Tensor:
+        """g over the pairs (frames[first[i]], frames[second[i]]) of (F, 3, 33, 30) distinct
+        frames: each frame's first-conv share is computed once, however many pairs use
+        it. Equal to encode_pairs(frames[first], frames[second]) up to rounding."""
+        share = self.g.slot_features(frames)
+        return self.g.from_first_conv(share[first, 0] + share[second, 1])
+
     def logits(self, plan: torch.Tensor, current: torch.Tensor | None) -> torch.Tensor:
         if self.f is not None:
             if current is None:
@@ -110,10 +154,36 @@ class CaseModel(nn.Module):
 
     # --- training ----------------------------------------------------------------------
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
-        """Total loss and its parts for a batch of uint8 frames (FRAMES) and `action`."""
-        x = {k: to_input(batch[k]) for k in FRAMES if k in batch}
+        """Total loss and its parts for a batch of uint8 frames (FRAMES) and `action`.
+
+        Ut, RI and action have one entry per sample (B); U0, UN, R0, RT one per pair of
+        demos (P), sample i belonging to pair ``group[i]``. Without ``group`` every frame
+        has one entry per sample (P = B). The assistive losses are means over pairs
+        (each pair weighs the same as when its samples are listed one by one), with the
+        next pair of the batch (a roll by one) as negative."""
         cfg = self.config
-        # Every g this variant needs, in one forward pass.
+        n_step = batch["action"].shape[0]
+        group = batch.get("group")
+        if group is None:
+            group = torch.arange(n_step)
+        n_pair = batch["U0"].shape[0]
+        # Every distinct frame once, in one tensor; `at[kind]` its rows.
+        kinds = [k for k in FRAMES if k in batch]
+        x = to_input(torch.cat([batch[k] for k in kinds]))
+        at, start = {}, 0
+        for k in kinds:
+            n = batch[k].shape[0]
+            at[k] = torch.arange(start, start + n)
+            start += n
+
+        def rows(kind: str, per_step: bool) -> torch.Tensor:
+            """Rows of `kind` for each sample (per_step) or for each pair."""
+            if kind in STEP_FRAMES:
+                return at[kind]
+            return at[kind][group] if per_step else at[kind]
+
+        # Every g this variant needs, in one forward pass. A pair of two per-pair frames is
+        # encoded once per pair, any other once per sample.
         pairs: list[tuple[str, str]] = []
         if cfg.is_cpv:
             pairs += [("R0", "RT"), ("U0", "Ut")]
@@ -123,25 +193,44 @@ class CaseModel(nn.Module):
             for p in (("U0", "Ut"), ("Ut", "UN"), ("U0", "UN"), ("R0", "RT")):
                 if p not in pairs:
                     pairs.append(p)
-        b = batch["action"].shape[0]
-        emb = self.encode_pairs(torch.cat([x[a] for a, _ in pairs]),
-                                torch.cat([x[c] for _, c in pairs]))
-        g = {p: emb[i * b:(i + 1) * b] for i, p in enumerate(pairs)}
+        firsts, seconds, spans = [], [], {}
+        start = 0
+        for a, c in pairs:
+            per_step = a in STEP_FRAMES or c in STEP_FRAMES
+            firsts.append(rows(a, per_step))
+            seconds.append(rows(c, per_step))
+            n = n_step if per_step else n_pair
+            spans[(a, c)] = (start, start + n, per_step)
+            start += n
+        emb = self.encode_frame_pairs(x, torch.cat(firsts), torch.cat(seconds)).float()
+
+        def g(pair: tuple[str, str]) -> torch.Tensor:
+            """The pair's embedding for each sample."""
+            lo, hi, per_step = spans[pair]
+            return emb[lo:hi] if per_step else emb[lo:hi][group]
+
         if cfg.is_cpv:
-            plan = cpv_todo(g[("R0", "RT")], g[("U0", "Ut")])
+            plan = cpv_todo(g(("R0", "RT")), g(("U0", "Ut")))
         else:
-            plan = waypoint_embedding(g[("Ut", "UN")], g[("RI", "RT")])
-        logits = self.logits(plan, x.get("Ut"))
+            plan = waypoint_embedding(g(("Ut", "UN")), g(("RI", "RT")))
+        logits = self.logits(plan, x[at["Ut"]] if "Ut" in at else None).float()
         loss_a = F.cross_entropy(logits, batch["action"])
         parts = {"loss_a": float(loss_a.detach()),
                  "accuracy": float((logits.argmax(1) == batch["action"]).float().mean())}
         total = loss_a
         if cfg.uses_assistive_losses:
-            whole_u = g[("U0", "UN")]
-            whole_r = g[("R0", "RT")]
-            # Negatives: another sample of the batch (a roll by one).
-            loss_h = F.triplet_margin_loss(g[("U0", "Ut")] + g[("Ut", "UN")], whole_u,
-                                           whole_u.roll(1, 0), margin=cfg.margin)
+            lo, hi, _ = spans[("U0", "UN")]
+            whole_u = emb[lo:hi]
+            lo, hi, _ = spans[("R0", "RT")]
+            whole_r = emb[lo:hi]
+            # Negatives: another pair of the batch (a roll by one).
+            negative_u = whole_u.roll(1, 0)[group]
+            loss_h = F.triplet_margin_loss(g(("U0", "Ut")) + g(("Ut", "UN")), whole_u[group],
+                                           negative_u, margin=cfg.margin, reduction="none")
+            # The mean over pairs of each pair's mean over its samples.
+            per_pair = torch.zeros(n_pair).index_add_(0, group, loss_h)
+            count = torch.zeros(n_pair).index_add_(0, group, torch.ones(n_step))
+            loss_h = (per_pair[count > 0] / count[count > 0]).mean()
             loss_p = F.triplet_margin_loss(whole_u, whole_r, whole_r.roll(1, 0),
                                            margin=cfg.margin)
             total = total + cfg.lambda_h * loss_h + cfg.lambda_p * loss_p

@@ -3,25 +3,36 @@
 Everything a run needs is in TrainConfig; the run folder ``runs/<name>/`` holds the
 config, TensorBoard logs, ``checkpoint.pt`` (weights, optimizer, data RNG, step: the
 resume point) and, at the end, ``model.pt`` (weights + model config only).
+
+One process, or several started by ``torchrun`` (DDP over gloo): each of W processes takes
+batch_size / W samples of every step from its own data stream, the gradients are averaged,
+rank 0 logs and saves. A run is deterministic for a given world size and resumes only with
+the world size it was started with.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import time
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
 from craft_sim.dataset import PairData
 from craft_sim.files import atomic_write_json
 
 from .checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
-from .model import FRAMES, CaseModel, ModelConfig
+from .heldout import HeldOutStates
+from .model import CPV_CHANNELS, FRAMES, CaseModel, ModelConfig
+
+PRECISIONS = ("fp32", "bf16", "auto")
 
 
 @dataclass(frozen=True)
@@ -35,18 +46,36 @@ class TrainConfig:
     lr: float = 1e-3
     lr_schedule: str = "constant"  # or "cosine": decays to 0 over the budget
     embed_dim: int = 256
+    channels: tuple[int, int, int] = CPV_CHANNELS  # widths of the convs of g and f
+    # Samples of a batch that share one pair of demos (and its U_0, U_N, R_0, R_T frames,
+    # encoded once): batch_size / steps_per_pair pairs, steps_per_pair steps t of each.
+    steps_per_pair: int = 1
+    # "bf16": autocast to bfloat16 (on a CPU with native bf16, e.g. AMX / AVX512-BF16);
+    # "auto": bf16 where the CPU has it, else fp32. The run records what it used.
+    precision: str = "fp32"
     name: str = ""  # default: <variant>_k<k>_s<seed>
     runs_dir: str = "runs"
     checkpoint_every: int = 100  # steps
     log_every: int = 20  # steps
-    threads: int = 0  # torch intra-op threads; 0 = torch's default
+    # Accuracy on a fixed sample of expert states of the *test* split (unseen task lists),
+    # logged as heldout/* every heldout_every steps and at the end (0: never).
+    heldout_every: int = 0
+    heldout_states: int = 4096
+    threads: int = 0  # torch intra-op threads per process; 0 = torch's default
     progress_bar: bool = True
 
     def __post_init__(self) -> None:
-        ModelConfig(variant=self.variant, embed_dim=self.embed_dim)  # validates
-        for name in ("samples", "batch_size", "checkpoint_every", "log_every"):
+        object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
+        self.model_config()  # validates
+        for name in ("samples", "batch_size", "checkpoint_every", "log_every",
+                     "steps_per_pair", "heldout_states"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.batch_size % self.steps_per_pair:
+            raise ValueError(f"steps_per_pair ({self.steps_per_pair}) must divide "
+                             f"batch_size ({self.batch_size})")
+        if self.heldout_every < 0:
+            raise ValueError(f"heldout_every must be >= 0, got {self.heldout_every}")
         if self.k < 0:
             raise ValueError(f"k must be >= 0, got {self.k}")
         if not self.lr > 0:
@@ -54,6 +83,9 @@ class TrainConfig:
         if self.lr_schedule not in ("constant", "cosine"):
             raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got "
                              f"{self.lr_schedule!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got "
+                             f"{self.precision!r}")
         if not self.name:
             object.__setattr__(self, "name", f"{self.variant}_k{self.k}_s{self.seed}")
 
@@ -66,7 +98,14 @@ class TrainConfig:
         return Path(self.runs_dir) / self.name
 
     def model_config(self) -> ModelConfig:
-        return ModelConfig(variant=self.variant, embed_dim=self.embed_dim)
+        return ModelConfig(variant=self.variant, embed_dim=self.embed_dim,
+                           channels=self.channels)
+
+    def to_dict(self) -> dict[str, Any]:
+        """As written to config.json and checkpoints (tuples as lists)."""
+        d = asdict(self)
+        d["channels"] = list(self.channels)
+        return d
 
     @classmethod
     def field_names(cls) -> list[str]:
@@ -74,116 +113,276 @@ class TrainConfig:
 
 
 # Fields that may differ between a run and its resumption without changing its result.
-# Settings that do not change what is computed (runs_dir: a run folder may be moved).
+# Settings that do not change what is computed (runs_dir: a run folder may be moved; the
+# held-out measurement reads the weights only).
 _RESUMABLE_DIFFERENCES = {"checkpoint_every", "log_every", "threads", "progress_bar",
-                          "runs_dir"}
+                          "runs_dir", "heldout_every", "heldout_states"}
+# Fields added to TrainConfig after checkpoints were made: the value that reproduces what
+# the code did before the field existed.
+_BEFORE_THE_FIELD = {"channels": list(CPV_CHANNELS), "steps_per_pair": 1,
+                     "precision": "fp32", "heldout_every": 0, "heldout_states": 4096}
+
+
+def bf16_supported() -> bool:
+    """Whether this CPU runs bfloat16 natively (oneDNN's own check)."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def resolve_precision(precision: str) -> str:
+    if precision == "auto":
+        return "bf16" if bf16_supported() else "fp32"
+    return precision
 
 
 def to_torch(batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
     out = {k: torch.from_numpy(batch[k]) for k in FRAMES}
     out["action"] = torch.from_numpy(batch["action"])
+    if "group" in batch:
+        out["group"] = torch.from_numpy(batch["group"])
     return out
 
 
+class _Loss(nn.Module):
+    """The model's loss as a forward pass, the shape DistributedDataParallel wraps."""
+
+    def __init__(self, model: CaseModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict]:
+        return self.model.loss(batch)
+
+
+@dataclass(frozen=True)
+class _World:
+    size: int
+    rank: int
+
+    @property
+    def leader(self) -> bool:
+        return self.rank == 0
+
+
+def _join_world() -> _World:
+    """The torchrun process group (gloo), or a world of one without torchrun."""
+    size = int(os.environ.get("WORLD_SIZE", "1"))
+    if size <= 1:
+        return _World(1, 0)
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("gloo")
+    return _World(dist.get_world_size(), dist.get_rank())
+
+
+def _gather(world: _World, value: Any) -> list[Any]:
+    if world.size == 1:
+        return [value]
+    import torch.distributed as dist
+
+    out: list[Any] = [None] * world.size
+    dist.all_gather_object(out, value)
+    return out
+
+
+def _mean_parts(world: _World, parts: dict[str, float]) -> dict[str, float]:
+    """The loss parts averaged over the processes (equal local batches)."""
+    if world.size == 1:
+        return parts
+    import torch.distributed as dist
+
+    keys = sorted(parts)
+    t = torch.tensor([parts[k] for k in keys], dtype=torch.float64)
+    dist.all_reduce(t)
+    return {k: float(v) / world.size for k, v in zip(keys, t.tolist())}
+
+
+def data_seed(seed: int, world: _World) -> np.random.SeedSequence:
+    """A world of one keeps the stream of the original single-process loop."""
+    if world.size == 1:
+        return np.random.SeedSequence(seed)
+    return np.random.SeedSequence(seed, spawn_key=(world.rank,))
+
+
 def train(config: TrainConfig) -> dict[str, Any]:
-    """Train (or resume) a run; returns a summary. Same config, same result."""
+    """Train (or resume) a run; returns a summary. Same config (and world size), same
+    result."""
+    world = _join_world()
+    try:
+        return _train(config, world)
+    finally:
+        if world.size > 1:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+
+
+def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
     if config.threads:
         torch.set_num_threads(config.threads)
+    if config.batch_size % (world.size * config.steps_per_pair):
+        raise ValueError(f"batch_size {config.batch_size} must be a multiple of the world "
+                         f"size ({world.size}) times steps_per_pair ({config.steps_per_pair})")
+    local_batch = config.batch_size // world.size
+    precision = resolve_precision(config.precision)
+    if precision == "bf16" and not bf16_supported():
+        raise ValueError("precision 'bf16' needs a CPU with native bfloat16 (oneDNN says "
+                         "this one has none); use 'fp32' or 'auto'")
     data = PairData(config.data, "train")  # first: bad data leaves no empty run folder
+    heldout = None
+    if world.leader and config.heldout_every:
+        heldout = HeldOutStates(config.data, config.heldout_states, config.k)
     run_dir = config.run_dir
-    run_dir.mkdir(parents=True, exist_ok=True)
+    if world.leader:
+        run_dir.mkdir(parents=True, exist_ok=True)
 
     # Seeding: the model's initial weights from torch's generator (layers initialise from
     # the global one: seeded inside fork_rng, so the caller's random state is left as it
-    # was), the data stream from a numpy Generator; both restored on resume.
+    # was; every process makes the same weights), each process's data stream from its own
+    # numpy Generator; all restored on resume.
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
         model = CaseModel(config.model_config())
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
-    rng = np.random.default_rng(np.random.SeedSequence(config.seed))
+    rng = np.random.default_rng(data_seed(config.seed, world))
     start = 0
     last_saved: dict[str, float] = {}
     ckpt_path = run_dir / "checkpoint.pt"
+    resumed = None
     if ckpt_path.exists():
         payload = load_checkpoint(ckpt_path)
-        # Fields added to TrainConfig after a checkpoint was made take their defaults.
-        saved = {**{f.name: f.default for f in fields(TrainConfig)},
-                 **payload.get("train_config", {})}
-        changed = {k for k in set(saved) | set(asdict(config))
-                   if saved.get(k) != asdict(config).get(k)} - _RESUMABLE_DIFFERENCES
-        # A larger sample budget extends a constant-rate run: the data stream and the steps
-        # are the same as a run made with that budget from the start.
-        if ("samples" in changed and int(saved.get("samples", 0)) <= config.samples
-                and config.lr_schedule == "constant"):
-            changed.discard("samples")
-        if changed:
-            raise ValueError(f"{ckpt_path}: belongs to a run with another config "
-                             f"(differs in {sorted(changed)}); use another --name")
+        _check_resumable(payload, config, world, precision, ckpt_path)
         model = model_from_checkpoint(payload, ckpt_path)
-        optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
-        optimizer.load_state_dict(payload["optimizer"])
-        rng.bit_generator.state = json.loads(payload["data_rng"])
+        resumed = payload
         start = int(payload["step"])
         last_saved = json.loads(payload.get("last_parts", "{}"))
+        states = json.loads(payload["data_rng"])
+        rng.bit_generator.state = states if world.size == 1 else states[world.rank]
         if start > config.steps:
             raise ValueError(f"{ckpt_path}: the run is at step {start}, beyond the "
                              f"{config.steps} steps of --samples {config.samples}")
-    atomic_write_json(run_dir / "config.json", asdict(config))
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    if resumed is not None:
+        optimizer.load_state_dict(resumed["optimizer"])
+    step_module: nn.Module = _Loss(model)
+    if world.size > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        step_module = DistributedDataParallel(step_module)
+    record = {**config.to_dict(), "world_size": world.size, "precision_used": precision}
+    if world.leader:
+        atomic_write_json(run_dir / "config.json", record)
 
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
-    writer = SummaryWriter(str(run_dir))
+    writer = SummaryWriter(str(run_dir)) if world.leader else None
+    autocast = (torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16"
+                else nullcontext())
     model.train()
     t0 = time.perf_counter()
     last: dict[str, float] = last_saved
     bar = tqdm(total=config.steps, initial=start, unit="step", desc=config.name,
-               disable=not config.progress_bar)
+               disable=not (config.progress_bar and world.leader))
     step = start
+    heldout_last: dict[str, float] = {}
+
+    def measure_heldout(done: int) -> None:
+        nonlocal heldout_last
+        if heldout is None or writer is None:
+            return
+        heldout_last = heldout.evaluate(model, autocast)
+        for key, value in heldout_last.items():
+            writer.add_scalar(f"heldout/{key}", value, done * config.batch_size)
+
     try:
         for step in range(start, config.steps):
             if config.lr_schedule == "cosine":
                 for group in optimizer.param_groups:
                     group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * step / config.steps))
-            batch = to_torch(data.sample(rng, config.batch_size, config.k))
-            loss, parts = model.loss(batch)
+            batch = to_torch(data.sample(rng, local_batch, config.k, config.steps_per_pair))
+            with autocast:
+                loss, parts = step_module(batch)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             last = parts
             done = step + 1
             if done % config.log_every == 0 or done == config.steps:
-                for key, value in parts.items():
-                    writer.add_scalar(f"train/{key}", value, done * config.batch_size)
-                elapsed = time.perf_counter() - t0
-                writer.add_scalar("perf/samples_per_s",
-                                  (done - start) * config.batch_size / max(elapsed, 1e-9),
-                                  done * config.batch_size)
+                parts = _mean_parts(world, parts)
+                last = parts
+                if writer is not None:
+                    for key, value in parts.items():
+                        writer.add_scalar(f"train/{key}", value, done * config.batch_size)
+                    elapsed = time.perf_counter() - t0
+                    writer.add_scalar("perf/samples_per_s",
+                                      (done - start) * config.batch_size / max(elapsed, 1e-9),
+                                      done * config.batch_size)
                 bar.set_postfix(loss=f"{parts['loss']:.3f}", acc=f"{parts['accuracy']:.2f}")
+            if config.heldout_every and done % config.heldout_every == 0 and done < config.steps:
+                measure_heldout(done)
             if done % config.checkpoint_every == 0 or done == config.steps:
-                _save(ckpt_path, model, optimizer, rng, done, config, parts)
+                _save(ckpt_path, model, optimizer, rng, done, record, parts, world)
             bar.update(1)
     finally:
         bar.close()
-        writer.close()
     elapsed = time.perf_counter() - t0
-    # The split it was trained on, so that evaluation can check it tests unseen tasks.
-    save_checkpoint(run_dir / "model.pt", model, train_config=asdict(config),
-                    data_split={"test_fraction": float(data.meta.config["test_fraction"])})
     ran = config.steps - start
     summary = {"name": config.name, "steps": config.steps, "resumed_from": start,
+               "world_size": world.size, "precision": precision,
                "samples_per_s": ran * config.batch_size / elapsed if ran else None,
                "final": last}
-    atomic_write_json(run_dir / "train_summary.json", summary)
+    if world.leader:
+        measure_heldout(config.steps)
+        if writer is not None:
+            writer.close()
+        if heldout_last:
+            summary["heldout"] = heldout_last
+        # The split it was trained on, so that evaluation can check it tests unseen tasks.
+        save_checkpoint(run_dir / "model.pt", model, train_config=record,
+                        data_split={"test_fraction": float(data.meta.config["test_fraction"])})
+        atomic_write_json(run_dir / "train_summary.json", summary)
     return summary
 
 
+def _check_resumable(payload: dict[str, Any], config: TrainConfig, world: _World,
+                     precision: str, path: Path) -> None:
+    # Fields added to TrainConfig after a checkpoint was made take the value that
+    # reproduces the old code.
+    defaults = {f.name: f.default for f in fields(TrainConfig)}
+    saved = {**defaults, **_BEFORE_THE_FIELD, **payload.get("train_config", {})}
+    now = config.to_dict()
+    changed = {k for k in set(defaults) if saved.get(k) != now.get(k)}
+    changed -= _RESUMABLE_DIFFERENCES
+    # A larger sample budget extends a constant-rate run: the data stream and the steps
+    # are the same as a run made with that budget from the start.
+    if ("samples" in changed and int(saved.get("samples", 0)) <= config.samples
+            and config.lr_schedule == "constant"):
+        changed.discard("samples")
+    if changed:
+        raise ValueError(f"{path}: belongs to a run with another config "
+                         f"(differs in {sorted(changed)}); use another --name")
+    saved_world = int(payload.get("train_config", {}).get("world_size", 1))
+    if saved_world != world.size:
+        raise ValueError(f"{path}: the run was made by {saved_world} process(es), this is "
+                         f"{world.size}: resume it with the same torchrun --nproc-per-node")
+    saved_precision = payload.get("train_config", {}).get("precision_used", "fp32")
+    if saved_precision != precision:
+        raise ValueError(f"{path}: the run computed in {saved_precision}, this machine "
+                         f"would use {precision}; resume it where {saved_precision} is used")
+
+
 def _save(path: Path, model: CaseModel, optimizer: torch.optim.Optimizer,
-          rng: np.random.Generator, step: int, config: TrainConfig,
-          parts: dict[str, float]) -> None:
+          rng: np.random.Generator, step: int, record: dict[str, Any],
+          parts: dict[str, float], world: _World) -> None:
+    states = _gather(world, rng.bit_generator.state)
+    if not world.leader:
+        return
+    data_rng = json.dumps(states[0] if world.size == 1 else states)
     save_checkpoint(path, model, optimizer=optimizer.state_dict(), step=step,
-                    data_rng=json.dumps(rng.bit_generator.state), train_config=asdict(config),
-                    last_parts=json.dumps(parts))
+                    data_rng=data_rng, train_config=record, last_parts=json.dumps(parts))
 
 
 def logged_scalars(run_dir: str | Path, tag: str) -> dict[int, float]:

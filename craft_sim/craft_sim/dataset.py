@@ -276,26 +276,58 @@ class PairData:
                             self.hunger[flat])
         return obs.reshape(*f.shape, *obs.shape[1:])
 
-    def sample_indices(self, rng: np.random.Generator, batch: int,
-                       k: int) -> dict[str, np.ndarray]:
-        """Random (pair, t) and the waypoint indices: t uniform in 0..N-1."""
-        pair = rng.integers(0, len(self), size=batch)
+    def sample_indices(self, rng: np.random.Generator, batch: int, k: int,
+                       steps_per_pair: int = 1) -> dict[str, np.ndarray]:
+        """Random (pair, t) and the waypoint indices: pairs uniform, t uniform in 0..N-1.
+
+        With steps_per_pair m > 1, batch / m pairs are drawn and m steps t (independent,
+        with replacement) of each: every sample has the same distribution as with m = 1,
+        but the m samples of a pair share its U_0, U_N, R_0, R_T (``group``: the pair's
+        slot among the batch's ``pairs``). m = 1 draws exactly the stream it always has."""
+        if steps_per_pair < 1 or batch % steps_per_pair:
+            raise ValueError(f"steps_per_pair must be >= 1 and divide the batch size "
+                             f"{batch}, got {steps_per_pair}")
+        pairs = rng.integers(0, len(self), size=batch // steps_per_pair)
+        group = np.repeat(np.arange(len(pairs)), steps_per_pair)
+        pair = pairs[group]
         n = self.demo_length[2 * pair]
         T = self.demo_length[2 * pair + 1]
         t = np.floor(rng.random(batch) * n).astype(np.int64)
-        return {"pair": pair, "t": t, "N": n, "T": T, "I": waypoint_index(t, n, T, k)}
+        out = {"pair": pair, "t": t, "N": n, "T": T, "I": waypoint_index(t, n, T, k)}
+        if steps_per_pair > 1:
+            out.update(pairs=pairs, group=group)
+        return out
 
     def batch(self, idx: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """The training sample of each (pair, t): observations U_0, U_t, U_N, R_0, R_I,
-        R_T (B, 33, 30, 3) uint8, the expert action a_t and t, N, T, I."""
+        R_T (B, 33, 30, 3) uint8, the expert action a_t and t, N, T, I. When ``idx`` groups
+        the samples by pair (sample_indices with steps_per_pair > 1), U_0, U_N, R_0, R_T
+        are given once per pair (P, 33, 30, 3) and ``group`` (B,) maps samples to them."""
         pair, t, n, T, i = idx["pair"], idx["t"], idx["N"], idx["T"], idx["I"]
         u0 = self.demo_start[2 * pair]
         r0 = self.demo_start[2 * pair + 1]
-        frames = np.stack([u0, u0 + t, u0 + n, r0, r0 + i, r0 + T])  # (6, B)
-        obs = self.render(frames)  # (6, B, ...): each frame kind is contiguous
-        out = {name: obs[j] for j, name in enumerate(("U0", "Ut", "UN", "R0", "RI", "RT"))}
+        out: dict[str, np.ndarray] = {}
+        if "group" in idx:
+            pairs = idx["pairs"]
+            pu0, pr0 = self.demo_start[2 * pairs], self.demo_start[2 * pairs + 1]
+            per_pair = np.stack([pu0, pu0 + self.demo_length[2 * pairs], pr0,
+                                 pr0 + self.demo_length[2 * pairs + 1]])
+            per_step = np.stack([u0 + t, r0 + i])
+            obs = self.render(np.concatenate([per_pair.reshape(-1), per_step.reshape(-1)]))
+            p, b = len(pairs), len(pair)
+            for j, name in enumerate(("U0", "UN", "R0", "RT")):
+                out[name] = obs[j * p:(j + 1) * p]
+            for j, name in enumerate(("Ut", "RI")):
+                out[name] = obs[4 * p + j * b:4 * p + (j + 1) * b]
+            out["group"] = idx["group"]
+        else:
+            frames = np.stack([u0, u0 + t, u0 + n, r0, r0 + i, r0 + T])  # (6, B)
+            obs = self.render(frames)  # (6, B, ...): each frame kind is contiguous
+            out.update({name: obs[j] for j, name in enumerate(("U0", "Ut", "UN", "R0", "RI",
+                                                                 "RT"))})
         out.update(action=self.actions[u0 + t].astype(np.int64), t=t, N=n, T=T, I=i)
         return out
 
-    def sample(self, rng: np.random.Generator, batch: int, k: int) -> dict[str, np.ndarray]:
-        return self.batch(self.sample_indices(rng, batch, k))
+    def sample(self, rng: np.random.Generator, batch: int, k: int,
+               steps_per_pair: int = 1) -> dict[str, np.ndarray]:
+        return self.batch(self.sample_indices(rng, batch, k, steps_per_pair))
