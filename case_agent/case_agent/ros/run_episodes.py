@@ -143,8 +143,10 @@ class Runner:
 
     def wait_ready(self) -> str | None:
         a = self.args
-        if not self.reset.wait_for_service(timeout_sec=a.wait):
-            return f"reset_episode is not available after {a.wait:g} s (is sim_node running?)"
+        for client in (self.reset, self.record):
+            if not client.wait_for_service(timeout_sec=a.wait):
+                return (f"{client.srv_name} is not available after {a.wait:g} s (is sim_node "
+                        "running?)")
         n = self.node
         if not self.spin_until(lambda: n.count_publishers("episode_result") > 0, a.wait):
             return f"nothing publishes episode_result after {a.wait:g} s"

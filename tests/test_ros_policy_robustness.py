@@ -1,0 +1,254 @@
+"""The policy node (expert mode, `ros2 run`) against inputs that once stalled or ended it.
+
+The test process plays the simulator itself (the core's SimSession, its messages built by
+craft_sim.ros.convert and published by the probe), so it decides exactly what the policy
+gets and in which order: the real episode's goal, observations and states, and in between
+one stray message (a goal or an observation of another episode id, a goal with no tasks, a
+state string nested a thousand deep, a flood of bad states). A reference_server serves the
+references; both nodes run in the namespace /pp. Each test then checks that the policy
+answered the real episode's next step and played it to success, and what it counted.
+It also checks that the waypoint the policy publishes is the one it used, computed from
+the reference it holds, with no get_waypoint call.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from case_msgs.msg import Action, EpisodeGoal, Observation, ReferenceTrajectory, Waypoint
+from case_msgs.srv import GetReference
+from craft_sim.ros import convert
+from craft_sim.ros.interface import LATCHED, STREAM
+from craft_sim.session import EpisodeSettings, EpisodeStart, SimSession
+from craft_sim.waypoint import waypoint_index
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+
+from ros_helpers import NodeProcess, Probe
+
+NS = "/pp"
+K = 4
+KEEP_ALL = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+@pytest.fixture(scope="module")
+def probe() -> Iterator[Probe]:
+    p = Probe("policy_robustness_probe")
+    yield p
+    p.close()
+
+
+@pytest.fixture(scope="module")
+def nodes(tmp_path_factory, probe) -> Iterator[dict[str, NodeProcess]]:
+    logs = tmp_path_factory.mktemp("policy_robustness_logs")
+    ns = ("--ros-args", "-r", f"__ns:={NS}")
+    procs = {"ref": NodeProcess(logs, "pp_reference_server", "craft_sim", "reference_server",
+                                *ns),
+             "policy": NodeProcess(logs, "pp_policy_node", "case_agent", "policy_node", *ns,
+                                   "-p", "service_timeout:=1.0", "-p", "retry_period:=0.2",
+                                   "-p", f"k:={K}")}
+    try:
+        probe.client(GetReference, f"{NS}/get_reference", 30)
+        yield procs
+    finally:
+        codes = {name: p.stop() for name, p in procs.items()}
+    assert codes == {"ref": 0, "policy": 0}, codes
+    for p in procs.values():
+        assert "Traceback" not in p.log(), p.log()
+
+
+class ProbeSim:
+    """The simulator's side of the protocol, published by the probe."""
+
+    def __init__(self, probe: Probe) -> None:
+        self.probe = probe
+        self.session = SimSession(EpisodeSettings(), first_seed=0)
+        self.goal = probe.publisher(EpisodeGoal, f"{NS}/episode_goal", LATCHED)
+        self.obs = probe.publisher(Observation, f"{NS}/observation", STREAM)
+        self.state = probe.publisher(String, f"{NS}/state_layout", STREAM)
+        self.actions = probe.collect(Action, f"{NS}/action", KEEP_ALL)
+        self.waypoints = probe.collect(Waypoint, f"{NS}/waypoint", KEEP_ALL)
+        self.references = probe.collect(ReferenceTrajectory, f"{NS}/reference_trajectory",
+                                        KEEP_ALL)
+        self.policy_counters = probe.counters(f"{NS}/policy_node")
+        self.ref_counters = probe.counters(f"{NS}/reference_server")
+        probe.spin_until(lambda: probe.node.count_publishers(f"{NS}/action") >= 1, 30,
+                         "the policy's action publisher")
+        probe.spin_for(0.3)  # let the collectors match
+        self.start: EpisodeStart | None = None
+
+    def now(self):
+        return self.probe.node.get_clock().now().to_msg()
+
+    def begin(self, tasks: tuple[str, ...] = ("ChopTree", "EatBread"),
+              seed: int = 3) -> EpisodeStart:
+        self.start = self.session.reset(tasks, seed)
+        s = self.start
+        self.goal.publish(convert.goal_msg(s.episode_id, s.tasks, s.goal_image,
+                                           s.expert_length, self.now()))
+        self.publish_step(s.obs, 0)
+        return s
+
+    def state_msg(self, stamp) -> String:
+        st = self.session.state()
+        return convert.state_msg(st["episode_id"], st["step"], st["tasks"], st["events"],
+                                 st["layout"], stamp)
+
+    def publish_step(self, obs: np.ndarray, step: int, done: bool = False,
+                     between: list | None = None) -> None:
+        """state_layout then observation of `step` (as sim_node does); `between`: (publisher,
+        message) pairs sent after the observation and before the state instead."""
+        stamp = self.now()
+        state = self.state_msg(stamp)
+        observation = convert.observation_msg(self.session.episode_id, step, obs, done, stamp)
+        if between is None:
+            self.state.publish(state)
+            self.obs.publish(observation)
+            return
+        self.obs.publish(observation)
+        for pub, msg in between:
+            pub.publish(msg)
+        self.state.publish(state)
+
+    def action_for(self, step: int, timeout: float = 10.0) -> int:
+        eid = self.session.episode_id
+        msg = self.probe.spin_until(
+            lambda: next((a for a in self.actions if a.episode_id == eid and a.step == step),
+                         None), timeout, f"the policy's action for episode {eid} step {step}")
+        return int(msg.action)
+
+    def step(self, between: list | None = None) -> bool:
+        """Take the policy's action for the current step; publish the next. True when done."""
+        t = self.session.step_count
+        out = self.session.step(self.action_for(t))
+        self.publish_step(out.obs, out.step, out.done, between)
+        if out.done:
+            self.session.end(out.reason)
+        return out.done
+
+    def play_out(self, limit: int = 200) -> bool:
+        """Step until the episode ends; whether it succeeded."""
+        for _ in range(limit):
+            if self.step():
+                break
+        return bool(self.session.env.success)
+
+
+@pytest.fixture(scope="module")
+def sim(nodes, probe) -> ProbeSim:
+    return ProbeSim(probe)
+
+
+def counted(sim: ProbeSim, name: str, before: int, n: int = 1, node: str = "policy") -> None:
+    counters = sim.policy_counters if node == "policy" else sim.ref_counters
+    sim.probe.spin_until(lambda: counters().get(name, 0) >= before + n, 10,
+                         f"{n} more {name} counts (from {before})")
+
+
+def test_published_waypoint_is_the_one_computed_from_the_reference_held(sim, nodes):
+    """Expert mode (the PRIVILEGED N): I = waypoint_index(t, N, T, k), R_I and R_T from the
+    reference the policy got and published; no get_waypoint call to the server."""
+    start = sim.begin(("BuildHouse", "EatBread"), seed=11)
+    assert sim.play_out()
+    eid = start.episode_id
+    (ref_msg,) = [r for r in sim.references if tuple(r.tasks) == start.tasks]
+    ref = convert.reference_from_msg(ref_msg)
+    sim.probe.spin_until(lambda: len([w for w in sim.waypoints if w.episode_id == eid])
+                         >= sim.session.step_count, 10, "every waypoint")
+    wps = sorted((w for w in sim.waypoints if w.episode_id == eid), key=lambda w: w.t)
+    assert [w.t for w in wps] == list(range(sim.session.step_count))
+    for w in wps:
+        assert (w.reference_id, w.n_estimate, w.k) == (ref.reference_id, start.expert_length,
+                                                       K)
+        assert w.index == waypoint_index(w.t, start.expert_length, ref.T, K), w.t
+        np.testing.assert_array_equal(convert.image_to_obs(w.waypoint), ref.frames[w.index])
+        np.testing.assert_array_equal(convert.image_to_obs(w.reference_goal), ref.frames[-1])
+    sim.probe.spin_for(0.6)  # counters are published twice a second
+    assert sim.ref_counters().get("waypoints", 0) == 0, sim.ref_counters()
+
+
+def test_a_stray_goal_of_another_episode_does_not_stall_the_running_one(sim, nodes):
+    before = sim.policy_counters().get("ignored_goals", 0)
+    start = sim.begin(("ChopTree", "EatBread"), seed=3)
+    sim.step()  # step 0 answered: the policy follows this episode
+    stray = convert.goal_msg(start.episode_id + 500, ("ChopRock",), start.goal_image, 7,
+                             sim.now())
+    sim.goal.publish(stray)  # e.g. a second simulator's, or a replayed bag's
+    sim.probe.spin_for(0.3)
+    assert sim.play_out(), "the episode did not go on after a stray goal"
+    # The next real episode is followed, and the stray goal counted as ignored.
+    sim.begin(("EatBread",), seed=4)
+    assert sim.play_out()
+    counted(sim, "ignored_goals", before)
+    nodes["policy"].wait_log(f"ignored_goals: episode {start.episode_id + 500} (tasks "
+                             "['ChopRock'])")
+
+
+def test_a_stray_observation_of_another_episode_does_not_stall_the_running_one(sim, nodes):
+    before = sim.policy_counters().get("other_episode", 0)
+    start = sim.begin(("ChopTree", "EatBread"), seed=5)
+    sim.step()
+    stray = convert.observation_msg(start.episode_id + 300, 0, start.obs, False, sim.now())
+    # Between the real observation of step 2 and its state: the policy must still answer
+    # step 2 of its episode when the state comes.
+    assert not sim.step(between=[(sim.obs, stray)])
+    assert sim.play_out(), "the episode did not go on after a stray observation"
+    counted(sim, "other_episode", before)
+    nodes["policy"].wait_log(f"ignored the observation of episode {start.episode_id + 300} "
+                             "step 0: no goal of that episode")
+
+
+def test_a_goal_with_an_empty_task_list_is_refused_and_counted(sim, nodes):
+    before = sim.policy_counters().get("bad_goal", 0)
+    refused_before = sim.ref_counters().get("bad_reference_request", 0)
+    start = sim.begin(("EatBread", "MakeBread"), seed=6)
+    sim.step()
+    empty = convert.goal_msg(start.episode_id + 1, (), start.goal_image, 1, sim.now())
+    sim.goal.publish(empty)
+    counted(sim, "bad_goal", before)
+    nodes["policy"].wait_log("bad_goal: episode "
+                             f"{start.episode_id + 1}: EpisodeGoal.tasks is empty")
+    assert sim.play_out()
+    sim.probe.spin_for(1.0)  # long enough for several retries, had it asked for a reference
+    assert sim.ref_counters().get("bad_reference_request", 0) == refused_before
+    assert sim.policy_counters().get("bad_goal", 0) == before + 1
+
+
+def test_a_state_nested_a_thousand_deep_is_counted_and_the_node_goes_on(sim, nodes):
+    before = sim.policy_counters().get("bad_state", 0)
+    start = sim.begin(("ChopTree",), seed=7)
+    sim.step()
+    deep = String(data="[" * 1000 + "]" * 1000)  # 2 kB
+    sim.state.publish(deep)
+    counted(sim, "bad_state", before)
+    nodes["policy"].wait_log("bad_state: state_layout: JSON nested too deep (2000 characters)")
+    assert nodes["policy"].alive()
+    assert sim.play_out()
+    assert start.episode_id == sim.session.episode_id
+
+
+def test_a_flood_of_bad_states_is_counted_in_full_and_logged_throttled(sim, nodes):
+    before = sim.policy_counters().get("bad_state", 0)
+    sim.probe.spin_for(2.1)  # a fresh log window for bad_state
+    log_before = nodes["policy"].log().count("bad_state: state_layout: not JSON")
+    for i in range(40):  # within the 2 s window, paced so that no history drops any
+        sim.state.publish(String(data=f"{{not json {i}"))
+        sim.probe.spin_for(0.01)
+    counted(sim, "bad_state", before, 40)
+    logged = nodes["policy"].log().count("bad_state: state_layout: not JSON") - log_before
+    assert 1 <= logged <= 5, logged
+    sim.probe.spin_for(2.1)
+    sim.state.publish(String(data="{not json, after the window"))
+    nodes["policy"].wait_log("bad_state: 35 more not logged in 2 s")
+    start = sim.begin(("EatBread",), seed=8)
+    assert sim.play_out() and start.episode_id == sim.session.episode_id
+
+
+def test_the_node_logged_no_traceback(nodes):
+    assert nodes["policy"].alive() and nodes["ref"].alive()
+    for p in nodes.values():
+        assert "Traceback" not in p.log(), p.log()
