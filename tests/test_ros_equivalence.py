@@ -1,15 +1,18 @@
 """The ROS loop and the in-process evaluation play the same episodes the same way.
 
-Three `ros2 run` processes per progress mode (sim_node and policy_node mode:=network,
-greedy, in their own namespace; one reference_server for both) play three episodes driven
-by run_episodes with fixed seeds. The test process records what went over the wire (the
-goals, the first observation and state of each episode, the references the policy got,
-every action, the results) and replays the same episodes in-process, twice: a CraftEnv
+Two `ros2 run` processes per progress mode (sim_node and policy_node mode:=network,
+greedy, in their own namespace; one reference_server for all) play three episodes driven
+by run_episodes with fixed seeds, in each progress mode (oracle, reference, latent). The
+test process records what went over the wire (the goals, the first observation and state
+of each episode, the references the policy got, every action and waypoint, the results)
+and replays the same episodes in-process, twice: a CraftEnv
 with case_agent.agent.Agent (one episode at a time, as the node does), and
 case_agent.evaluate.run_episodes with a BatchPolicy (the evaluation harness, all three
 episodes in one batch). The action sequences and the success of every episode must be
-identical. It also checks that the core's SimSession and make_reference reproduce the
-simulator's seeded episodes and the served references.
+identical, and the waypoint the node published at each step must be the one the agent
+used there (its index, and R_I, R_T from the reference the node got), with no get_waypoint
+call to the server. It also checks that the core's SimSession and make_reference reproduce
+the simulator's seeded episodes and the served references.
 
 The checkpoint is a fixed-seed random model whose policy layers are rescaled on a few
 expert frames (each unit centred and of unit spread there), so that its greedy actions
@@ -31,7 +34,8 @@ from case_agent.checkpoint import load_model, save_checkpoint
 from case_agent.evaluate import Episode, policy_actor, run_episodes
 from case_agent.model import CaseModel, ModelConfig, to_input
 from case_agent.policy import BatchPolicy
-from case_msgs.msg import Action, EpisodeGoal, EpisodeResult, Observation, ReferenceTrajectory
+from case_msgs.msg import (Action, EpisodeGoal, EpisodeResult, Observation, ReferenceTrajectory,
+                           Waypoint)
 from craft_sim.env import CraftConfig, CraftEnv
 from craft_sim.expert import solve
 from craft_sim.ros import convert
@@ -43,7 +47,7 @@ from std_msgs.msg import String
 
 from ros_helpers import NodeProcess, Probe, ros2
 
-MODES = ("latent", "reference")
+MODES = ("latent", "reference", "oracle")
 K = 4
 SEEDS = (316, 317, 318)  # with this checkpoint: one success (seed 317) and two failures
 REFERENCE_SEED = 316  # episode e (1, 2, 3 in a fresh simulator) gets reference seed 316 + e
@@ -125,6 +129,7 @@ def record_ros_run(probe: Probe, mode: str, tmp_path: Path) -> tuple[dict, dict[
     results = probe.collect(EpisodeResult, f"{ns}/episode_result", KEEP_ALL)
     refs = probe.collect(ReferenceTrajectory, f"{ns}/reference_trajectory", KEEP_ALL)
     actions = probe.collect(Action, f"{ns}/action", KEEP_ALL)
+    waypoints = probe.collect(Waypoint, f"{ns}/waypoint", KEEP_ALL)
     first_obs: list[Observation] = []
     first_state: list[dict] = []
     probe.node.create_subscription(
@@ -166,6 +171,7 @@ def record_ros_run(probe: Probe, mode: str, tmp_path: Path) -> tuple[dict, dict[
         state = [s for s in first_state if s["episode_id"] == eid]
         assert len(obs) == 1 and len(state) == 1, (eid, len(obs), len(state))
         acts = sorted((int(a.step), int(a.action)) for a in actions if a.episode_id == eid)
+        wps = sorted((w for w in waypoints if w.episode_id == eid), key=lambda w: w.t)
         (result,) = [convert.result_to_dict(r) for r in results if r.episode_id == eid]
         assert [t for t, _ in acts] == list(range(result["steps"])), (
             f"episode {eid}: the probe got actions for steps {[t for t, _ in acts]}, the "
@@ -174,25 +180,29 @@ def record_ros_run(probe: Probe, mode: str, tmp_path: Path) -> tuple[dict, dict[
                          "first_obs": convert.image_to_obs(obs[0].image),
                          "layout": state[0]["layout"], "tasks_state": state[0]["tasks"],
                          "reference": by_seed[REFERENCE_SEED + eid],
-                         "actions": [a for _, a in acts], "result": result}
+                         "actions": [a for _, a in acts], "result": result,
+                         "waypoints": wps}
     return summary, episodes
 
 
-def rollout_agent(checkpoint: Path, mode: str, ep: dict) -> tuple[list[int], bool, int]:
-    """One episode in-process: CraftEnv from the sim's layout, the Agent of the node."""
+def rollout_agent(checkpoint: Path, mode: str, ep: dict
+                  ) -> tuple[list[int], bool, int, list[int]]:
+    """One episode in-process: CraftEnv from the sim's layout, the Agent of the node; the
+    actions, success, steps and the waypoint index used at each step."""
     env = CraftEnv(CraftConfig())
     obs, _ = env.reset(options={"tasks": list(ep["tasks"]), "layout": ep["layout"]})
     np.testing.assert_array_equal(obs, ep["first_obs"])
     agent = Agent.from_checkpoint(checkpoint, k=K, progress=mode, greedy=True)
     agent.begin_episode(obs, ep["goal"], ep["reference"].frames,
                         expert_length=ep["expert_length"])
-    actions, done, t = [], False, 0
+    actions, indices, done, t = [], [], False, 0
     while not done:
+        indices.append(agent.waypoint_index(t, obs))
         a = agent.act(obs, t)
         actions.append(a)
         obs, _, terminated, truncated, _ = env.step(a)
         done, t = terminated or truncated, t + 1
-    return actions, bool(env.success), env.steps
+    return actions, bool(env.success), env.steps, indices
 
 
 def rollout_evaluation(checkpoint: Path, mode: str, eps: list[dict]
@@ -227,7 +237,7 @@ def test_ros_and_in_process_give_the_same_episodes(mode, stacks, probe, checkpoi
     summary, episodes = record_ros_run(probe, mode, tmp_path)
     assert summary["policy"]["mode"] == "network"
     assert summary["policy"]["progress_mode"] == mode and summary["policy"]["greedy"] is True
-    assert summary["privileged"] is False
+    assert summary["privileged"] is (mode == "oracle")
     assert [e["seed"] for e in summary["episodes"]] == list(SEEDS)
     assert sorted(episodes) == [e["episode_id"] for e in summary["episodes"]]
 
@@ -248,9 +258,21 @@ def test_ros_and_in_process_give_the_same_episodes(mode, stacks, probe, checkpoi
     batch_actions, batch = rollout_evaluation(checkpoint, mode, eps)
     for i, ep in enumerate(eps):
         ros = ep["result"]
-        actions, success, steps = rollout_agent(checkpoint, mode, ep)
+        actions, success, steps, indices = rollout_agent(checkpoint, mode, ep)
         where = f"{mode}, seed {SEEDS[i]}, tasks {list(ep['tasks'])}"
         assert ep["actions"] == actions, f"{where}: ROS {ep['actions']} vs agent {actions}"
+        # The waypoint published is the one used, from the reference the node holds.
+        wps, ref = ep["waypoints"], ep["reference"]
+        assert [w.t for w in wps] == list(range(steps)), where
+        assert [int(w.index) for w in wps] == indices, (
+            f"{where}: published {[int(w.index) for w in wps]} vs used {indices}")
+        n = {"oracle": ep["expert_length"], "reference": ref.T, "latent": 0}[mode]
+        for w in wps:
+            assert (w.reference_id, w.n_estimate, w.k) == (ref.reference_id, n, K), where
+            np.testing.assert_array_equal(convert.image_to_obs(w.waypoint),
+                                          ref.frames[w.index])
+            np.testing.assert_array_equal(convert.image_to_obs(w.reference_goal),
+                                          ref.frames[-1])
         assert batch_actions[i] == actions, f"{where}: evaluation {batch_actions[i]}"
         assert (ros["success"], ros["steps"]) == (success, steps), where
         assert (bool(batch["success"][i]), int(batch["steps"][i])) == (success, steps), where
@@ -259,4 +281,9 @@ def test_ros_and_in_process_give_the_same_episodes(mode, stacks, probe, checkpoi
     # The seeds cover both endings and more than one action (else pick other seeds).
     outcomes = [ep["result"]["success"] for ep in eps]
     assert True in outcomes and False in outcomes, outcomes
+    # The policy asked the server for references only, never for a waypoint.
+    server = probe.counters("/reference_server")
+    probe.spin_until(lambda: server().get("references_created", 0) >= 1, 10,
+                     "the reference server's counters")
+    assert server().get("waypoints", -1) == 0, server()
     assert len({a for ep in eps for a in ep["actions"]}) >= 3
