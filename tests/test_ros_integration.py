@@ -13,6 +13,7 @@ import json
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -287,6 +288,83 @@ def test_step_limit_parameter_and_a_bad_value_refused_at_run_time(stack, probe, 
     done = [o for o in obs if o.episode_id == eid and o.done]
     assert [o.step for o in done] == [4]
     assert set_param("max_steps", 30).successful
+
+
+def set_probe_params(probe, *params: tuple[str, object]) -> list:
+    """SetParameters on the /probe simulator; the results."""
+    client = probe.client(SetParameters, "/probe/sim_node/set_parameters")
+    msgs = [ParameterMsg(name=n, value=Parameter(n, value=v).get_parameter_value())
+            for n, v in params]
+    return probe.call(client, SetParameters.Request(parameters=msgs)).results
+
+
+def start_runner(tmp_path, *args: str) -> tuple[subprocess.Popen, Path, Path]:
+    """run_episodes on the /probe simulator (no policy there: the test acts)."""
+    out, summary = tmp_path / "run.log", tmp_path / "summary.json"
+    with open(out, "w") as f:
+        runner = subprocess.Popen([ros2(), "run", "case_agent", "run_episodes",
+                                   "--no-wait-for-agent", "--summary", str(summary), *args,
+                                   "--ros-args", "-r", "__ns:=/probe"],
+                                  stdout=f, stderr=subprocess.STDOUT)
+    return runner, out, summary
+
+
+def test_run_episodes_ignores_a_forged_result_and_takes_the_simulators(tmp_path, stack, probe,
+                                                                        probe_episode):
+    _, act, obs, res, goals, _ = probe_episode
+    assert all(r.successful for r in set_probe_params(probe, ("max_steps", 3)))
+    seen = len(goals)
+    runner, out, summary = start_runner(tmp_path, "--episodes", "1", "--tasks", "EatBread",
+                                        "--seed", "21")
+    forger = probe.node.create_publisher(EpisodeResult, "/probe/episode_result", EVENTS)
+    try:
+        goal = probe.spin_until(lambda: goals[-1] if len(goals) > seen else None, 30,
+                                "the runner's episode")
+        eid = int(goal.episode_id)
+        probe.spin_until(lambda: forger.get_subscription_count() >= 2, 10,
+                         "the runner's episode_result subscription")
+        forger.publish(convert.result_msg(eid, True, 1, ["EatBread"], "success"))
+        probe.spin_until(lambda: "ignored an episode_result" in out.read_text(), 10,
+                         "the runner to check the forged result")
+        probe.spin_until(lambda: any(o.episode_id == eid for o in obs), 10, "observation 0")
+        for t in range(3):
+            act(eid, t, 4, expect_step=t + 1)  # pickup on nothing: the step limit ends it
+        probe.spin_until(lambda: runner.poll() is not None, 30, "run_episodes to finish")
+    finally:
+        probe.node.destroy_publisher(forger)
+        if runner.poll() is None:
+            runner.kill()
+        set_probe_params(probe, ("max_steps", 30))
+    text = out.read_text()
+    assert runner.returncode == 0, text
+    data = json.loads(summary.read_text())
+    (ep,) = data["episodes"]
+    assert (ep["success"], ep["reason"], ep["steps"]) == (False, "step_limit", 3), ep
+    assert data["n_success"] == 0 and data["forged_results"] == 1, data
+    assert (f"ignored an episode_result for episode {eid} (SUCCESS (success) in 1 steps, "
+            "tasks ['EatBread']) that the simulator did not send") in text, text
+    assert "failure (step_limit) in 3 steps" in text, text
+
+
+def test_run_episodes_waits_about_as_long_as_the_step_limit_takes(tmp_path, stack, probe):
+    """Nobody plays the /probe simulator: the runner gives up after base + per step x the
+    step limit the reset answered (30 here), not after a fixed 300 s."""
+    from case_agent.ros.run_episodes import episode_timeout, parse_args
+
+    assert episode_timeout(parse_args([]), 90) == 10.0 + 0.25 * 90
+    assert episode_timeout(parse_args([]), 550) == 10.0 + 0.25 * 550
+    assert episode_timeout(parse_args(["--timeout", "7"]), 550) == 7.0
+    t0 = time.monotonic()
+    runner, out, summary = start_runner(tmp_path, "--episodes", "1", "--seed", "22",
+                                        "--base-timeout", "0.5", "--step-timeout", "0.05")
+    try:
+        assert runner.wait(timeout=60) == 1, out.read_text()
+    finally:
+        if runner.poll() is None:
+            runner.kill()
+    (ep,) = json.loads(summary.read_text())["episodes"]
+    assert ep["reason"] == "no result within 2 s", ep  # 0.5 + 0.05 x 30
+    assert time.monotonic() - t0 < 30
 
 
 def test_bad_startup_parameters_are_refused_with_a_clear_message(stack):
