@@ -1,0 +1,126 @@
+"""Parameters as a ROS 2 user sets them (`ros2 run` processes, the standard parameter
+services): an integer for a float parameter, a bad progress_mode in expert mode, and the
+semantics of SetParameters (one at a time, in order) vs SetParametersAtomically (all or
+none), documented in docs/ros.md and craft_sim/ros/params.py."""
+
+from __future__ import annotations
+
+import subprocess
+from collections.abc import Iterator
+
+import pytest
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.msg import ParameterType
+from rcl_interfaces.srv import GetParameters, SetParameters, SetParametersAtomically
+from rclpy.parameter import Parameter, parameter_value_to_python
+
+from ros_helpers import NodeProcess, Probe, ros2
+
+NS = "/pparams"
+
+
+@pytest.fixture(scope="module")
+def probe() -> Iterator[Probe]:
+    p = Probe("params_probe")
+    yield p
+    p.close()
+
+
+@pytest.fixture(scope="module")
+def nodes(tmp_path_factory, probe) -> Iterator[dict[str, NodeProcess]]:
+    logs = tmp_path_factory.mktemp("params_logs")
+    ns = ("--ros-args", "-r", f"__ns:={NS}")
+    procs: dict[str, NodeProcess] = {}
+    try:
+        # An integer for the double service_timeout, as `-p service_timeout:=3` gives.
+        procs["policy"] = NodeProcess(logs, "params_policy", "case_agent", "policy_node", *ns,
+                                      "-p", "service_timeout:=3", "-p", "retry_period:=1")
+        procs["sim"] = NodeProcess(logs, "params_sim", "craft_sim", "sim_node", *ns)
+        for node in ("policy_node", "sim_node"):
+            probe.client(GetParameters, f"{NS}/{node}/get_parameters", 30)
+        yield procs
+    finally:
+        codes = {name: p.stop() for name, p in procs.items()}
+    assert codes == {name: 0 for name in procs}, codes
+
+
+def get(probe: Probe, node: str, *names: str) -> dict[str, tuple[int, object]]:
+    """name -> (ParameterType, value)."""
+    res = probe.call(probe.client(GetParameters, f"{NS}/{node}/get_parameters"),
+                     GetParameters.Request(names=list(names)))
+    return {n: (v.type, parameter_value_to_python(v)) for n, v in zip(names, res.values)}
+
+
+def msgs(*params: tuple[str, object]) -> list[ParameterMsg]:
+    return [ParameterMsg(name=n, value=Parameter(n, value=v).get_parameter_value())
+            for n, v in params]
+
+
+def set_each(probe: Probe, node: str, *params: tuple[str, object]) -> list:
+    return probe.call(probe.client(SetParameters, f"{NS}/{node}/set_parameters"),
+                      SetParameters.Request(parameters=msgs(*params))).results
+
+
+def set_all(probe: Probe, node: str, *params: tuple[str, object]):
+    return probe.call(
+        probe.client(SetParametersAtomically, f"{NS}/{node}/set_parameters_atomically"),
+        SetParametersAtomically.Request(parameters=msgs(*params))).result
+
+
+def test_an_integer_for_a_float_parameter_is_taken_as_that_float(nodes, probe):
+    assert get(probe, "policy_node", "service_timeout", "retry_period") == {
+        "service_timeout": (ParameterType.PARAMETER_DOUBLE, 3.0),
+        "retry_period": (ParameterType.PARAMETER_DOUBLE, 1.0)}
+    # At run time too (`ros2 param set /policy_node service_timeout 2` sends an integer).
+    (r,) = set_each(probe, "policy_node", ("service_timeout", 2))
+    assert r.successful, r.reason
+    assert get(probe, "policy_node", "service_timeout") == {
+        "service_timeout": (ParameterType.PARAMETER_DOUBLE, 2.0)}
+    # Still checked as the float it is; a string is still the wrong type.
+    (r,) = set_each(probe, "policy_node", ("service_timeout", 0))
+    assert not r.successful and "parameter service_timeout must be > 0" in r.reason, r.reason
+    (r,) = set_each(probe, "policy_node", ("service_timeout", "fast"))
+    assert not r.successful and "type" in r.reason.lower(), r.reason
+    assert get(probe, "policy_node", "service_timeout")["service_timeout"][1] == 2.0
+
+
+def test_a_bad_progress_mode_is_refused_in_expert_mode_too():
+    proc = subprocess.run([ros2(), "run", "case_agent", "policy_node", "--ros-args",
+                           "-p", "mode:=expert", "-p", "progress_mode:=bogus"],
+                          capture_output=True, text=True, timeout=60)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 2, out
+    assert ("policy_node: refused: parameter progress_mode must be one of ['oracle', "
+            "'reference', 'latent'], got 'bogus'") in out, out
+
+
+def test_progress_modes_agree_with_the_policy():
+    from case_agent.policy import PROGRESS_MODES
+    from case_agent.ros.policy_node import PROGRESS_MODES as NODE_MODES
+
+    assert NODE_MODES == PROGRESS_MODES
+
+
+def test_set_parameters_is_one_at_a_time_and_atomically_is_all_or_none(nodes, probe):
+    sim = "sim_node"
+    assert get(probe, sim, "min_tasks", "max_tasks")["max_tasks"][1] == 8
+    # SetParameters (ROS 2 semantics): each in order, against what the ones before left.
+    first, second = set_each(probe, sim, ("min_tasks", 10), ("max_tasks", 12))
+    assert not first.successful and "1 <= min_tasks <= max_tasks <= 16" in first.reason
+    assert second.successful, second.reason
+    assert {k: v for k, (_, v) in get(probe, sim, "min_tasks", "max_tasks").items()} == {
+        "min_tasks": 2, "max_tasks": 12}
+    # SetParametersAtomically: checked together, so values valid only together are taken...
+    r = set_all(probe, sim, ("min_tasks", 13), ("max_tasks", 14))
+    assert r.successful, r.reason
+    assert {k: v for k, (_, v) in get(probe, sim, "min_tasks", "max_tasks").items()} == {
+        "min_tasks": 13, "max_tasks": 14}
+    # ...and one refused value leaves every other one of the call unset.
+    r = set_all(probe, sim, ("max_steps", 5), ("seed", 3))
+    assert not r.successful and "parameter seed is read-only at run time" in r.reason
+    r = set_all(probe, sim, ("max_steps", 5), ("min_tasks", 15))
+    assert not r.successful and "min_tasks" in r.reason
+    assert {k: v for k, (_, v) in get(probe, sim, "max_steps", "min_tasks", "seed").items()} \
+        == {"max_steps": 0, "min_tasks": 13, "seed": 0}
+    r = set_all(probe, sim, ("min_tasks", 2), ("max_tasks", 8))
+    assert r.successful, r.reason
