@@ -15,7 +15,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from case_msgs.msg import Action, EpisodeGoal, EpisodeResult, Observation
+from case_msgs.msg import Observation, ReferenceTrajectory
 from craft_sim import CraftEnv
 from craft_sim.bag_dataset import check_actions, read_episodes
 from craft_sim.bags import (BagWriter, TopicQos, bag_topics, case_msgs_dir, find_bags,
@@ -24,8 +24,7 @@ from craft_sim.dataset import PairData
 from craft_sim.decode import AmbiguousObservation, decode_frames, decode_observation
 from craft_sim.demos import expert_demo, record, render_frames
 from craft_sim.ros import convert
-from craft_sim.recording import (EpisodeBags, Message, cdr_episode_id, cdr_stamp,
-                                 state_episode_id)
+from craft_sim.recording import EpisodeBags, Message, RunBag, read_routing
 from craft_sim.split import split_of
 from craft_sim.world import World
 from rclpy.serialization import deserialize_message, serialize_message
@@ -170,31 +169,66 @@ def test_ros2_bag_info_reports_the_topics_and_counts(tmp_path):
 
 
 # --- the recorder's routing ----------------------------------------------------------------
-@pytest.mark.parametrize("frame_id", ["", "w", "craft_world", "abcd"])
-def test_the_stamp_and_episode_id_read_from_the_cdr_bytes(frame_id):
+STAMP = (1_700_000_123, 987_654_321)
+
+
+def _time(stamp=STAMP):
     from builtin_interfaces.msg import Time
 
-    stamp = Time(sec=1_700_000_123, nanosec=987_654_321)
+    return Time(sec=stamp[0], nanosec=stamp[1])
+
+
+def raw(kind: str, msg, msgtype: str | None = None) -> Message:
+    """A message as the recorder hands it over: rclpy's serialized bytes, topic, type."""
+    if msgtype is None:
+        module = type(msg).__module__.split(".")
+        msgtype = f"{module[0]}/{module[1]}/{type(msg).__name__}"
+    return Message(f"/{kind}", msgtype, serialize_message(msg), T0, kind=kind)
+
+
+@pytest.mark.parametrize("frame_id", ["", "w", "craft_world", "abcd"])
+def test_rosbags_reads_the_routing_fields_of_rclpy_serialized_messages(frame_id):
+    stamp = _time()
     image = np.zeros((33, 30, 3), np.uint8)
-    for msg in [convert.observation_msg(4_000_000_001, 3, image, False, stamp, frame_id),
-                convert.action_msg(17, 2, 5, stamp, frame_id),
-                convert.result_msg(18, True, 9, ["EatBread"], "success", stamp, frame_id),
-                convert.goal_msg(19, ["EatBread"], image, 4, stamp, frame_id),
-                convert.waypoint_msg(20, 1, 2, 3, 4, 5, convert.numpy_to_image(image),
-                                     convert.numpy_to_image(image), stamp, frame_id)]:
-        data = serialize_message(msg)
-        assert cdr_stamp(data)[0] == (stamp.sec, stamp.nanosec)
-        assert cdr_episode_id(data) == msg.episode_id
-    img = convert.numpy_to_image(image, stamp, frame_id)
-    assert cdr_stamp(serialize_message(img))[0] == (stamp.sec, stamp.nanosec)
-    state = convert.state_msg(21, 0, ["EatBread"], {e: 0 for e in (
-        "tree_chopped", "rock_broken", "house_built", "bread_made", "bread_eaten")},
-        {"agent": [0, 0], "objects": []})
-    assert state_episode_id(serialize_message(state)) == 21
-    with pytest.raises(ValueError, match="without an episode_id"):
-        state_episode_id(serialize_message(String(data="{}")))
-    with pytest.raises(ValueError):
-        cdr_episode_id(b"\x00\x01\x00\x00")
+    cases = [
+        ("observation", convert.observation_msg(4_000_000_001, 3, image, False, stamp,
+                                                frame_id), ("data", 4_000_000_001, 3, STAMP)),
+        ("action", convert.action_msg(17, 2, 5, stamp, frame_id), ("data", 17, 2, None)),
+        ("waypoint", convert.waypoint_msg(20, 1, 2, 3, 4, 5, convert.numpy_to_image(image),
+                                          convert.numpy_to_image(image), stamp, frame_id),
+         ("data", 20, 2, None)),
+        ("observation_image", convert.numpy_to_image(image, stamp, frame_id),
+         ("data", None, None, STAMP)),
+    ]
+    for kind, msg, (route, e, step, link) in cases:
+        m = read_routing(raw(kind, msg))
+        assert (m.route, m.episode_id, m.step, m.link) == (route, e, step, link), kind
+    goal = read_routing(raw("episode_goal", convert.goal_msg(19, ["MakeBread", "EatBread"],
+                                                             image, 4, stamp, frame_id)))
+    assert (goal.route, goal.episode_id, goal.stamp, goal.tasks) == (
+        "goal", 19, STAMP, ("EatBread", "MakeBread"))
+    result = read_routing(raw("episode_result", convert.result_msg(
+        18, True, 9, ["EatBread"], "success", stamp, frame_id)))
+    assert (result.route, result.episode_id, result.result_steps) == ("data", 18, 9)
+    ref = read_routing(raw("reference_trajectory", ReferenceTrajectory(
+        header=convert.header(stamp, frame_id), tasks=["ChopTree", "BuildHouse"])))
+    assert (ref.route, ref.episode_id, ref.tasks, ref.stamp) == (
+        "data", None, ("BuildHouse", "ChopTree"), STAMP)
+    state = read_routing(raw("state_layout", convert.state_msg(21, 4, ["EatBread"], {
+        e: 0 for e in ("tree_chopped", "rock_broken", "house_built", "bread_made",
+                       "bread_eaten")}, {"agent": [0, 0], "objects": []})))
+    assert (state.route, state.episode_id, state.step) == ("data", 21, 4)
+    counters = read_routing(raw("sim_node/counters", convert.counters_msg("/sim_node", {})))
+    assert counters.route == "newest"
+    # What does not deserialize, or is not what the topic needs, is refused with the reason.
+    with pytest.raises(ValueError, match="without an integer episode_id"):
+        read_routing(raw("state_layout", String(data="{}")))
+    truncated = raw("observation", convert.observation_msg(1, 0, image))
+    truncated.data = truncated.data[:-100]
+    with pytest.raises(ValueError, match=r"/observation: not a case_msgs/msg/Observation"):
+        read_routing(truncated)
+    with pytest.raises(ValueError, match="not a case_msgs/msg/Nope"):
+        read_routing(Message("/x", "case_msgs/msg/Nope", b"\x00\x01\x00\x00", 0))
 
 
 class FakeClock:
@@ -205,78 +239,176 @@ class FakeClock:
         return self.t
 
 
-def test_episode_routing_waits_for_the_goal_links_images_and_closes_after_the_result(
-        tmp_path):
+class Sim:
+    """Serialized messages of one episode as sim_node and policy_node publish them."""
+
+    def __init__(self, e: int, tasks=("EatBread",), sec: int = 10) -> None:
+        self.e, self.tasks, self.sec = e, list(tasks), sec
+        self.image = np.zeros((33, 30, 3), np.uint8)
+
+    def stamp(self, t: int):
+        return _time((self.sec, t))
+
+    def goal(self, sec: int | None = None) -> Message:
+        return raw("episode_goal", convert.goal_msg(self.e, self.tasks, self.image, 3,
+                                                    _time((sec or self.sec, 0))))
+
+    def obs(self, t: int, done: bool = False) -> Message:
+        return raw("observation", convert.observation_msg(self.e, t, self.image, done,
+                                                          self.stamp(t)))
+
+    def image_of(self, t: int) -> Message:
+        return raw("observation_image", convert.numpy_to_image(self.image, self.stamp(t)))
+
+    def action(self, t: int) -> Message:
+        return raw("action", convert.action_msg(self.e, t, 1))
+
+    def result(self, steps: int, reason: str = "success") -> Message:
+        return raw("episode_result", convert.result_msg(self.e, reason == "success", steps,
+                                                        self.tasks, reason))
+
+    def reference(self, sec: int | None = None, tasks=None) -> Message:
+        return raw("reference_trajectory", ReferenceTrajectory(
+            header=convert.header(_time((sec or self.sec, 5))),
+            tasks=list(tasks or self.tasks)))
+
+
+def episode_bags(tmp_path, clock, logs, **kw) -> EpisodeBags:
+    kw.setdefault("topics", ("observation", "observation_image", "action"))
+    return EpisodeBags(tmp_path, close_delay=0.5, pending_timeout=2.0, complete_timeout=3.0,
+                       log=logs.append, clock=clock, **kw)
+
+
+def test_episode_routing_waits_for_the_goal_links_images_and_closes_when_complete(tmp_path):
     clock = FakeClock()
     logs: list[str] = []
-    bags = EpisodeBags(tmp_path, close_delay=0.5, pending_timeout=2.0, log=logs.append,
-                       clock=clock)
-
-    def msg(topic, msgtype, data, e=None, link=None, result=False, tasks=None):
-        return Message(topic, msgtype, serialize_message(data), T0 + len(logs), episode_id=e,
-                       link=link, tasks=tasks, is_result=result)
-
-    def obs(e, t):
-        return msg("/observation", "case_msgs/msg/Observation",
-                   convert.observation_msg(e, t, np.zeros((33, 30, 3), np.uint8)), e, (e, t))
-
-    image = msg("/observation_image", "sensor_msgs/msg/Image",
-                convert.numpy_to_image(np.zeros((33, 30, 3), np.uint8)), link=(1, 0))
-    goal = msg("/episode_goal", "case_msgs/msg/EpisodeGoal", EpisodeGoal(episode_id=1), 1)
-    bags.data(image)  # before its observation: waits for the link
-    bags.data(obs(1, 0))  # before the goal: waits for the goal
+    bags = episode_bags(tmp_path, clock, logs)
+    s = Sim(1)
+    bags.add(s.image_of(0))  # before its observation: waits for the link
+    bags.add(s.obs(0))  # before the goal: waits for the goal
     assert not bags.bags and list(tmp_path.iterdir()) == []
-    bags.goal(goal, (10, 0), ("EatBread",))
-    bags.goal(goal, (10, 0), ("EatBread",))  # the latched goal again: ignored
+    bags.add(s.goal())
+    bags.add(s.goal())  # the latched goal again: ignored
     assert bags.counts["duplicate_goals"] == 1
-    bags.data(msg("/action", "case_msgs/msg/Action", Action(episode_id=1, step=0), 1))
-    bags.data(obs(1, 1))
-    bags.data(msg("/episode_result", "case_msgs/msg/EpisodeResult",
-                  EpisodeResult(episode_id=1, steps=1, reason="success"), 1, result=True))
-    clock.t = 0.4
+    bags.add(s.action(0))
+    bags.add(s.result(1))  # the result overtakes the last step (another topic)
+    clock.t = 1.0
     bags.tick()
-    assert 1 in bags.bags  # still open: close_delay
-    bags.data(msg("/action", "case_msgs/msg/Action", Action(episode_id=1, step=1), 1))  # late
-    clock.t = 0.6
+    assert 1 in bags.bags  # not complete: the observation and image of step 1 are missing
+    assert bags.missing(bags.bags[1]) == {"observation": [1], "observation_image": [1]}
+    bags.add(s.obs(1, done=True))
+    bags.add(s.image_of(1))
+    assert bags.bags[1].complete_at == 1.0
+    clock.t = 1.4
+    bags.tick()
+    bags.add(s.action(1))  # an extra (refused) action still on its way: kept
+    assert 1 in bags.bags  # close_delay after completeness
+    clock.t = 1.6
     bags.tick()
     assert not bags.bags and bags.finished == [tmp_path / "episode_000001"]
     assert bag_topics(tmp_path / "episode_000001") == {
         "/episode_goal": ("case_msgs/msg/EpisodeGoal", 1),
-        "/observation_image": ("sensor_msgs/msg/Image", 1),
+        "/observation_image": ("sensor_msgs/msg/Image", 2),
         "/observation": ("case_msgs/msg/Observation", 2),
         "/action": ("case_msgs/msg/Action", 2),
         "/episode_result": ("case_msgs/msg/EpisodeResult", 1)}
-    bags.data(obs(1, 2))  # after its bag was closed: counted, not recorded
-    assert bags.counts["dropped_stale"] == 1
-    # A message whose goal never comes is dropped after pending_timeout; an episode still
-    # open at exit is finished by close_all; a reused id with a new stamp gets a new bag.
-    bags.data(obs(5, 0))
-    clock.t = 3.0
+    assert not any("dropped" in line or "INCOMPLETE" in line for line in logs)
+    bags.add(s.obs(2))  # after its bag was closed: counted and logged, not recorded
     bags.tick()
-    assert bags.counts["dropped_no_goal"] == 1
-    bags.goal(msg("/episode_goal", "case_msgs/msg/EpisodeGoal", EpisodeGoal(episode_id=1), 1),
-              (20, 0), ("EatBread",))
-    bags.data(obs(1, 0))
+    assert bags.counts["dropped_stale"] == 1
+    assert any(line.startswith("dropped_stale: 1 message(s) of episodes whose bag is already "
+                               "closed") and "episodes [1]" in line for line in logs)
+    # A message whose goal never comes is dropped after pending_timeout (logged); a reused id
+    # with a new stamp gets a new bag; an episode still open at exit is finished by close_all.
+    bags.add(Sim(5).obs(0))
+    clock.t = 4.0
+    bags.tick()
+    assert bags.counts["dropped_no_goal"] == 1 and "dropped_no_goal: 1" in logs[-1]
+    bags.add(s.goal(sec=20))
+    bags.add(s.obs(0))
     # A reference is routed by its stamp and tasks, also when it comes after a newer goal.
-    bags.goal(msg("/episode_goal", "case_msgs/msg/EpisodeGoal", EpisodeGoal(episode_id=2), 2),
-              (30, 0), ("EatBread",))
-    bags.goal(msg("/episode_goal", "case_msgs/msg/EpisodeGoal", EpisodeGoal(episode_id=3), 3),
-              (40, 0), ("ChopTree",))
-
-    def reference(stamp, tasks):
-        return Message("/reference_trajectory", "case_msgs/msg/ReferenceTrajectory",
-                       serialize_message(String()), T0, tasks=tasks, stamp=stamp)
-
-    bags.data(reference((25, 5), ("EatBread",)))  # -> episode 1 (second bag)
-    bags.data(reference((41, 0), ("EatBread",)))  # -> episode 2: the latest EatBread goal
-    bags.data(reference((45, 0), ("ChopTree",)))  # -> episode 3
-    bags.data(reference((15, 0), ("EatBread",)))  # the closed first bag of episode 1
+    bags.add(Sim(2, sec=30).goal())
+    bags.add(Sim(3, ("ChopTree",), sec=40).goal())
+    bags.add(s.reference(sec=25))  # -> episode 1 (second bag)
+    bags.add(s.reference(sec=41))  # -> episode 2: the latest EatBread goal
+    bags.add(s.reference(sec=45, tasks=["ChopTree"]))  # -> episode 3
+    bags.add(s.reference(sec=15))  # the closed first bag of episode 1
     assert bags.counts["dropped_stale"] == 2
     assert sorted(bags.close_all()) == [tmp_path / n for n in (
         "episode_000001_1", "episode_000002", "episode_000003")]
-    for name, n in (("episode_000001_1", 1), ("episode_000002", 1), ("episode_000003", 1)):
-        assert bag_topics(tmp_path / name)["/reference_trajectory"][1] == n
+    for name in ("episode_000001_1", "episode_000002", "episode_000003"):
+        assert bag_topics(tmp_path / name)["/reference_trajectory"][1] == 1
     assert bag_topics(tmp_path / "episode_000001_1")["/observation"][1] == 1
+    assert bags.counts["bags_incomplete"] == 3  # closed at exit without their results
+    assert any("episode_000002: episode 2, 2 messages, INCOMPLETE (the recorder stopped): "
+               "missing episode_result" in line for line in logs)
+
+
+def test_an_episode_that_never_completes_closes_after_complete_timeout_naming_what_is_missing(
+        tmp_path):
+    clock = FakeClock()
+    logs: list[str] = []
+    publishing = {"observation", "observation_image", "action", "reference_trajectory"}
+    bags = episode_bags(tmp_path, clock, logs, expect=lambda kind: kind in publishing,
+                        topics=("observation", "observation_image", "action", "waypoint",
+                                "reference_trajectory"))
+    s = Sim(1)
+    bags.add(s.goal())
+    for t in range(6):
+        if t not in (2, 3):
+            bags.add(s.obs(t, done=t == 5))
+        bags.add(s.image_of(t))  # the images of steps 2 and 3 never find their observation
+        if t < 5:
+            bags.add(s.action(t))
+    bags.add(s.result(5))
+    assert bags.missing(bags.bags[1]) == {"observation": [2, 3], "observation_image": [2, 3],
+                                          "reference_trajectory": []}
+    # Nobody publishes waypoints: not waited for. While messages of it keep coming, the
+    # episode waits; complete_timeout after the last one it is closed, with a warning.
+    clock.t = 2.5
+    bags.add(s.action(4))
+    clock.t = 5.0
+    bags.tick()
+    assert 1 in bags.bags
+    # The two images waited pending_timeout for their observations, then went to the newest
+    # open episode (counted).
+    assert bags.counts["unlinked_to_newest"] == 2
+    clock.t = 5.6
+    bags.tick()
+    assert not bags.bags and bags.counts["bags_incomplete"] == 1
+    assert bags.counts["missing_messages"] == 5
+    assert any("episode_000001: episode 1, 18 messages, INCOMPLETE (nothing more of it came "
+               "for 3 s): missing observation steps [2-3]; observation_image steps [2-3]; "
+               "reference_trajectory" in line for line in logs), logs
+    # A publisher that appears counts: the same episode with waypoints expected.
+    publishing.add("waypoint")
+    s2 = Sim(2, sec=50)
+    bags.add(s2.goal())
+    bags.add(s2.result(0))
+    bags.add(s2.obs(0, done=True))
+    bags.add(s2.image_of(0))
+    bags.add(s2.reference())
+    assert bags.missing(bags.bags[2]) == {}  # 0 steps: no action or waypoint needed
+
+
+def test_an_unreadable_message_is_counted_logged_and_left_out(tmp_path):
+    clock = FakeClock()
+    logs: list[str] = []
+    bags = episode_bags(tmp_path, clock, logs)
+    s = Sim(1)
+    bags.add(s.goal())
+    bad = s.obs(0)
+    bad.data = bad.data[:60]
+    bags.add(bad)
+    bags.tick()
+    assert bags.counts["unreadable"] == 1 and bags.counts["messages"] == 1
+    assert any(line.startswith("unreadable: 1 message(s) that do not deserialize") and
+               "/observation: not a case_msgs/msg/Observation" in line for line in logs), logs
+    run = RunBag(tmp_path / "run", log=logs.append)
+    run.add(bad)
+    run.add(s.obs(0))
+    assert run.close_all() == [tmp_path / "run"] and run.counts["unreadable"] == 1
+    assert bag_topics(tmp_path / "run") == {"/observation": ("case_msgs/msg/Observation", 1)}
 
 
 # --- decoding observations -----------------------------------------------------------------

@@ -1,34 +1,46 @@
 """What the bag recorder does, without ROS: which bag each serialized message goes to, and
 when a bag is finished (``EpisodeBags``: one bag per episode; ``RunBag``: one bag for the
-whole run). The node (``ros/recorder.py``) only hands over raw messages with the episode id
-it read from them; this module imports no rclpy and no message package.
+whole run). The node (``ros/recorder.py``) hands over the raw bytes with their topic and
+type; this module imports no rclpy and no message package: ``read_routing`` lets rosbags
+deserialize each message (the typestore of craft_sim.bags, the installed case_msgs) and
+reads what routing needs from the message object (no hand-written CDR parsing). A message
+that does not deserialize is not recorded: it is counted (``unreadable``) and logged.
 
-Per-episode splitting. A bag is opened by the episode's ``episode_goal`` (the simulator
-publishes it before anything else of the episode, latched) and gets every message whose
-episode id is that episode's. Messages can reach the recorder in another order than they
-were published when they travel on different topics, so:
+Per-episode splitting. A bag is opened by the episode's goal (the simulator publishes it
+before anything else of the episode, latched) and gets every message whose episode id is
+that episode's. Messages reach the recorder in another order than they were published:
+they travel on different topics, and a busy recorder's executor hands over one message per
+topic and turn, so a short topic (the next goal, the result) overtakes a long queue of
+per-step messages. So:
 
 - a message of an episode whose goal has not arrived yet waits (``pending_timeout``) for
-  it; the goal then takes it along (a message that is still waiting when the time is up,
-  or whose episode is older than the newest goal, is dropped and counted);
-- messages that carry no episode id are linked to one: ``observation_image`` by the
-  header stamp it shares with its ``observation``; ``reference_trajectory`` by its header
-  stamp and task list: the episode with the same tasks whose goal stamp is the latest one
-  not after it (the policy publishes it after the goal and before the episode's first
-  action; the stamps are the nodes' clocks, one machine's system time). An image that
-  cannot be linked within ``pending_timeout`` goes to the newest open episode, a reference
-  that no goal fits is dropped;
-- a bag is closed ``close_delay`` seconds after its ``episode_result`` (what is still on
-  its way gets in), or when a newer episode's goal has been there that long, or at exit;
+  it; the goal then takes it along;
+- messages that carry no episode id are linked to one: an image (``observation_image``)
+  by the header stamp it shares with its ``observation``; a reference trajectory by its
+  header stamp and task list: the episode with the same tasks whose goal stamp is the
+  latest one not after it. An image that cannot be linked within ``pending_timeout`` goes
+  to the newest open episode, a reference that no goal fits is dropped;
+- a bag closes when its episode is **complete**: its result is in and so is every step the
+  result names (``result.steps`` = N: observation, observation_image and state_layout of
+  steps 0..N, action and waypoint of steps 0..N-1, and the reference trajectory), for each
+  of those topics that is recorded and has a publisher (``expect``) or already brought a
+  message of the episode; ``close_delay`` after that (extra messages still on their way
+  get in). An episode that does not complete (its result never came, a publisher went
+  away) closes when nothing more of it has come for ``complete_timeout`` since its result
+  (or since a newer episode's goal), with a warning naming what is missing; at exit
+  (``close_all``) every open bag is closed, and an incomplete one is named the same way;
 - a goal with the id of an open episode but another stamp is a restarted simulator: the
   old bag is closed and a new one opened (bag names get a suffix ``_1``, ``_2``, ... when
   the name is taken).
+
+Nothing is lost silently: every message that is not written (unreadable, of a closed
+episode, whose goal never came, that no episode fits) is counted by reason in ``counts``
+(``dropped_*``, ``unreadable``) and logged (one line per reason and ``tick``).
 """
 
 from __future__ import annotations
 
 import json
-import struct
 import time
 from collections import Counter
 from collections.abc import Callable, Hashable
@@ -36,69 +48,99 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .bags import PARTIAL, BagWriter, TopicQos
+from .bags import PARTIAL, BagWriter, TopicQos, typestore
 
-# --- reading what routing needs straight from the CDR bytes ----------------------------------
-def cdr_stamp(data: bytes) -> tuple[tuple[int, int], int]:
-    """((sec, nanosec), offset after the header) of a serialized message that starts with a
-    std_msgs/Header (CDR: a 4-byte encapsulation header, then stamp.sec int32,
-    stamp.nanosec uint32, frame_id as uint32 length + bytes with the NUL)."""
-    if len(data) < 16 or data[0] != 0 or data[1] not in (0, 1):
-        raise ValueError("not a CDR message with a header")
-    e = "<" if data[1] == 1 else ">"
-    sec, nanosec, n = struct.unpack_from(e + "iII", data, 4)
-    end = 16 + n
-    if end > len(data):
-        raise ValueError("truncated CDR header")
-    return (sec, nanosec), end
+# Per-step topics of an episode whose result names N steps: topic -> the steps it must
+# hold, 0..N-1+extra (the simulator publishes N+1 observations, the policy answers N).
+STEP_TOPICS: dict[str, int] = {"observation": 1, "observation_image": 1, "state_layout": 1,
+                               "action": 0, "waypoint": 0}
+ONCE_TOPICS = ("reference_trajectory",)  # one message per episode
+GOAL_TYPE = "case_msgs/msg/EpisodeGoal"
+RESULT_TYPE = "case_msgs/msg/EpisodeResult"
+STRING_TYPE = "std_msgs/msg/String"
 
-
-def cdr_episode_id(data: bytes) -> int:
-    """The uint32 right after the header (episode_id of Observation, Action, Waypoint,
-    EpisodeGoal and EpisodeResult)."""
-    _, end = cdr_stamp(data)
-    at = 4 + ((end - 4 + 3) & ~3)  # aligned to 4, counted from after the encapsulation
-    if at + 4 > len(data):
-        raise ValueError("truncated CDR message: no episode_id")
-    return struct.unpack_from("<I" if data[1] == 1 else ">I", data, at)[0]
-
-
-def cdr_string(data: bytes) -> str:
-    """The text of a serialized std_msgs/String."""
-    if len(data) < 8 or data[0] != 0 or data[1] not in (0, 1):
-        raise ValueError("not a CDR std_msgs/String")
-    (n,) = struct.unpack_from("<I" if data[1] == 1 else ">I", data, 4)
-    if 8 + n > len(data) or n == 0:
-        raise ValueError("truncated CDR string")
-    return data[8:8 + n - 1].decode()
-
-
-def state_episode_id(data: bytes) -> int:
-    """episode_id of a serialized state_layout (std_msgs/String with the state JSON)."""
-    try:
-        value = json.loads(cdr_string(data))["episode_id"]
-    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as e:
-        raise ValueError(f"state_layout without an episode_id ({e})") from None
-    if not isinstance(value, int):
-        raise ValueError(f"state_layout episode_id is {value!r}")
-    return value
+DROP_REASONS = {
+    "unreadable": "message(s) that do not deserialize",
+    "dropped_stale": "message(s) of episodes whose bag is already closed",
+    "dropped_no_goal": "message(s) of episodes whose goal never came",
+    "dropped_unlinked": "message(s) that fit no episode",
+}
 
 
 @dataclass
 class Message:
-    topic: str
-    msgtype: str
+    topic: str  # as recorded (absolute name)
+    msgtype: str  # 'pkg/msg/Name'
     data: bytes
     timestamp: int  # ns
     qos: TopicQos | None = None
+    kind: str = ""  # the interface's name of the topic ('observation', ...)
+    # Filled by read_routing:
+    route: str = "newest"  # 'goal', 'data' (an episode's) or 'newest' (whatever runs)
     episode_id: int | None = None
+    step: int | None = None
     link: Hashable | None = None  # e.g. the header stamp an observation shares with its image
     # Routing by time: the message belongs to the episode with these tasks whose goal stamp
-    # is the latest one <= stamp (both (sec, nanosec)).
+    # is the latest one <= stamp (both (sec, nanosec)). For a goal: its stamp and tasks.
     tasks: tuple[str, ...] | None = None
     stamp: tuple[int, int] | None = None
-    is_result: bool = False  # the episode's result: its bag closes close_delay later
+    result_steps: int | None = None  # an episode's result: the steps it names
     arrived: float = 0.0  # monotonic
+
+
+def _state_fields(text: str) -> tuple[int, int | None] | None:
+    """(episode_id, step) of the state JSON on a std_msgs/String; None if it has none."""
+    try:
+        state = json.loads(text)
+    except ValueError:
+        return None
+    if not isinstance(state, dict):
+        return None
+    e, step = state.get("episode_id"), state.get("step")
+    if not isinstance(e, int) or isinstance(e, bool) or e < 0:
+        return None
+    return e, step if isinstance(step, int) and not isinstance(step, bool) else None
+
+
+def read_routing(m: Message, store: Any = None) -> Message:
+    """Deserialize `m` with rosbags and fill in what routing needs: the episode id (the
+    field ``episode_id``; for the state JSON on a std_msgs/String, its ``episode_id``), the
+    step (``step``, or ``t`` of a Waypoint), the header stamp as the link between an
+    observation and its image, the stamp and tasks of a goal and of a message without an
+    episode id (a reference trajectory), the steps a result names. ValueError (naming the
+    topic and type) when the bytes are not a message of the type."""
+    store = store if store is not None else typestore()
+    try:
+        msg = store.deserialize_cdr(m.data, m.msgtype)
+    except Exception as e:  # rosbags' SerdeError, KeyError for an unknown type, ...
+        raise ValueError(f"{m.topic}: not a {m.msgtype} ({type(e).__name__}: {e})") from None
+    header = getattr(msg, "header", None)
+    stamp = ((int(header.stamp.sec), int(header.stamp.nanosec))
+             if header is not None and hasattr(header, "stamp") else None)
+    if m.msgtype == STRING_TYPE:
+        fields = _state_fields(msg.data)
+        if fields is None:
+            if m.kind == "state_layout":
+                raise ValueError(f"{m.topic}: a state without an integer episode_id")
+            return m  # some other text: whatever episode runs
+        m.route, (m.episode_id, m.step) = "data", fields
+        return m
+    if hasattr(msg, "episode_id"):
+        m.route, m.episode_id = "data", int(msg.episode_id)
+        step = getattr(msg, "step", getattr(msg, "t", None))
+        m.step = int(step) if isinstance(step, int) else None
+        if m.msgtype == GOAL_TYPE:
+            m.route, m.stamp, m.tasks = "goal", stamp, tuple(sorted(msg.tasks))
+        elif m.msgtype == RESULT_TYPE:
+            m.result_steps, m.step = int(msg.steps), None
+        elif stamp is not None and m.step is not None and hasattr(msg, "image"):
+            m.link = stamp  # an observation: its image has the same stamp
+        return m
+    if m.msgtype == "sensor_msgs/msg/Image" and stamp is not None:
+        m.route, m.link = "data", stamp  # linked to the observation with the same stamp
+    elif hasattr(msg, "tasks") and stamp is not None:
+        m.route, m.tasks, m.stamp = "data", tuple(sorted(msg.tasks)), stamp
+    return m
 
 
 @dataclass
@@ -109,6 +151,10 @@ class _Open:
     tasks: tuple[str, ...]
     opened: float
     ended: float | None = None  # when its result came (or a newer goal)
+    last: float = 0.0  # when its last message came
+    result_steps: int | None = None
+    complete_at: float | None = None
+    seen: dict[str, set[int]] = field(default_factory=dict)  # topic kind -> steps
 
 
 def unique_bag_path(out_dir: Path, name: str) -> Path:
@@ -120,29 +166,80 @@ def unique_bag_path(out_dir: Path, name: str) -> Path:
     return path
 
 
+class _Drops:
+    """Counting and logging of what is not written (one log line per reason and flush)."""
+
+    counts: Counter
+    log: Callable[[str], None]
+    warn: Callable[[str], None] | None
+
+    def _drop(self, reason: str, m: Message, detail: str = "") -> None:
+        self.counts[reason] += 1
+        box = self._dropped.setdefault(reason, [0, set(), set(), ""])
+        box[0] += 1
+        box[1].add(m.topic)
+        if m.episode_id is not None:
+            box[2].add(m.episode_id)
+        box[3] = detail or box[3]
+
+    def _flush_drops(self) -> None:
+        for reason, (n, topics, episodes, detail) in self._dropped.items():
+            (self.warn or self.log)(
+                f"{reason}: {n} {DROP_REASONS.get(reason, 'message(s)')}, not recorded "
+                f"(topics {sorted(topics)}" + (f", episodes {sorted(episodes)}"
+                                               if episodes else "")
+                + (f"; {detail}" if detail else "") + f"); {self.counts[reason]} so far")
+        self._dropped.clear()
+
+
 @dataclass
-class EpisodeBags:
+class EpisodeBags(_Drops):
     out_dir: Path
     storage: str = "mcap"
     prefix: str = "episode"
     close_delay: float = 0.5
     pending_timeout: float = 5.0
+    complete_timeout: float = 10.0
     log: Callable[[str], None] = print
     clock: Callable[[], float] = time.monotonic
+    # Whether a topic (by its interface name) has a publisher now: a per-step topic that
+    # nobody publishes (e.g. no policy) is not waited for.
+    expect: Callable[[str], bool] = lambda kind: True
+    topics: tuple[str, ...] = tuple(STEP_TOPICS) + ONCE_TOPICS  # the recorded ones
+    warn: Callable[[str], None] | None = None
+    store: Any = None
     bags: dict[int, _Open] = field(default_factory=dict)
     finished: list[Path] = field(default_factory=list)
     counts: Counter = field(default_factory=Counter)
     _pending: list[Message] = field(default_factory=list)  # episode not opened yet
     _unlinked: list[Message] = field(default_factory=list)  # no episode id
-    _links: dict[Hashable, int] = field(default_factory=dict)
+    _links: dict[Hashable, tuple[int, int | None]] = field(default_factory=dict)
     _newest: int | None = None
-    # (goal stamp, tasks, episode id) of the recent episodes, for routing by time.
+    # (goal stamp, tasks, episode) of the recent episodes, for routing by time.
     _goals: list[tuple[tuple[int, int], tuple[str, ...], _Open]] = field(default_factory=list)
+    _dropped: dict[str, list] = field(default_factory=dict)
 
     # --- input ---------------------------------------------------------------------------
+    def add(self, m: Message) -> None:
+        """A message as it came (topic, type, bytes): read what routing needs (rosbags
+        deserializes it) and route it. An unreadable one is counted and logged."""
+        try:
+            read_routing(m, self.store)
+        except ValueError as e:
+            m.arrived = self.clock()
+            self._drop("unreadable", m, str(e))
+            return
+        if m.route == "goal":
+            assert m.stamp is not None and m.tasks is not None
+            self.goal(m, m.stamp, m.tasks)
+        elif m.route == "data":
+            self.data(m)
+        else:
+            self.newest(m)
+
     def goal(self, m: Message, stamp: tuple[int, int], tasks: tuple[str, ...]) -> None:
         """The goal of episode m.episode_id, with its header stamp and task list."""
-        m.arrived = self.clock()
+        m.arrived = now = self.clock()
         e = m.episode_id
         assert e is not None
         current = self.bags.get(e)
@@ -153,24 +250,23 @@ class EpisodeBags:
             self.log(f"episode {e}: a new goal with another stamp (the simulator restarted?);"
                      " closing its old bag")
             self._close(e)
-        now = m.arrived
-        for other in self.bags.values():  # older episodes end when a new one starts
+        for other in self.bags.values():  # an older episode without a result: it ended
             if other.ended is None:
                 other.ended = now
         path = unique_bag_path(self.out_dir, f"{self.prefix}_{e:06d}")
         writer = BagWriter(path, self.storage, custom_data={
             "episode_id": str(e), "tasks": ",".join(tasks), "recorder": "craft_sim bag_recorder"})
-        self.bags[e] = _Open(writer, e, stamp, tuple(tasks), now)
+        entry = self.bags[e] = _Open(writer, e, stamp, tuple(tasks), now, last=now)
         self._newest = e
-        self._goals = self._goals[-63:] + [(stamp, tuple(tasks), self.bags[e])]
+        self._goals = self._goals[-63:] + [(stamp, tuple(tasks), entry)]
         self.counts["bags_opened"] += 1
-        self._write(self.bags[e], m)
+        self._write(entry, m)
         waiting, self._pending = self._pending, []
         for p in waiting:
             if p.episode_id == e:
-                self._write(self.bags[e], p)
+                self._write(entry, p)
             elif p.episode_id is not None and p.episode_id < e:
-                self.counts["dropped_stale"] += 1
+                self._drop("dropped_no_goal", p, "a newer episode started first")
             else:
                 self._pending.append(p)
         self._retry_unlinked()
@@ -179,19 +275,19 @@ class EpisodeBags:
         m.arrived = self.clock()
         if m.episode_id is None:
             if m.link is not None and m.link in self._links:
-                m.episode_id = self._links[m.link]
+                m.episode_id, m.step = self._links[m.link]
             else:
                 target = self._by_stamp(m)
                 if target is None:
                     self._unlinked.append(m)
                 elif target.writer.closed:
-                    self.counts["dropped_stale"] += 1
+                    self._drop("dropped_stale", m)
                 else:
                     self._write(target, m)
                 return
         elif m.link is not None:
-            self._links[m.link] = m.episode_id
-            while len(self._links) > 256:
+            self._links[m.link] = (m.episode_id, m.step)
+            while len(self._links) > 4096:
                 del self._links[next(iter(self._links))]
         entry = self.bags.get(m.episode_id)
         if entry is not None:
@@ -199,7 +295,7 @@ class EpisodeBags:
         elif self._newest is None or m.episode_id > self._newest:
             self._pending.append(m)
         else:
-            self.counts["dropped_stale"] += 1
+            self._drop("dropped_stale", m)
         if m.link is not None and self._unlinked:
             self._retry_unlinked()
 
@@ -209,40 +305,66 @@ class EpisodeBags:
         if self._newest is not None and self._newest in self.bags:
             self._write(self.bags[self._newest], m)
         else:
-            self.counts["dropped_unlinked"] += 1
+            self._drop("dropped_unlinked", m, "no episode is open")
 
     # --- time ----------------------------------------------------------------------------
     def tick(self) -> None:
-        """Close finished bags; give up on messages that waited too long."""
+        """Close complete bags, and those that waited too long; give up on messages that
+        waited too long for their goal; log what was dropped."""
         now = self.clock()
-        for e in [e for e, o in self.bags.items()
-                  if o.ended is not None and now - o.ended >= self.close_delay]:
-            self._close(e)
+        for e, o in list(self.bags.items()):
+            if o.complete_at is not None:
+                if now - o.complete_at >= self.close_delay:
+                    self._close(e)
+            elif o.ended is not None and now - max(o.ended, o.last) >= self.complete_timeout:
+                self._close(e, f"nothing more of it came for {self.complete_timeout:g} s")
         old = [p for p in self._pending if now - p.arrived >= self.pending_timeout]
         if old:
             self._pending = [p for p in self._pending if now - p.arrived < self.pending_timeout]
-            self.counts["dropped_no_goal"] += len(old)
-            self.log(f"dropped {len(old)} message(s) of episodes whose goal never came "
-                     f"(episodes {sorted({p.episode_id for p in old})})")
+            for p in old:
+                self._drop("dropped_no_goal", p, f"waited {self.pending_timeout:g} s")
         late = [m for m in self._unlinked if now - m.arrived >= self.pending_timeout]
         if late:
             self._unlinked = [m for m in self._unlinked
                               if now - m.arrived < self.pending_timeout]
             for m in late:
                 self._fallback(m)
+        self._flush_drops()
 
     def close_all(self) -> list[Path]:
         """Finish every open bag (at exit); returns the bags finished by this call."""
         for m in self._unlinked:
             self._fallback(m)
         self._unlinked = []
-        if self._pending:
-            self.counts["dropped_no_goal"] += len(self._pending)
-            self._pending = []
+        for p in self._pending:
+            self._drop("dropped_no_goal", p, "the recorder stopped first")
+        self._pending = []
         before = len(self.finished)
         for e in list(self.bags):
-            self._close(e)
+            self._close(e, "the recorder stopped")
+        self._flush_drops()
         return self.finished[before:]
+
+    # --- completeness --------------------------------------------------------------------
+    def missing(self, entry: _Open) -> dict[str, list[int]]:
+        """What the episode's bag still lacks: topic -> missing steps ([] for a
+        once-per-episode topic, or when the result itself, and so N, is missing:
+        the key 'episode_result')."""
+        out: dict[str, list[int]] = {}
+        if entry.result_steps is None:
+            out["episode_result"] = []
+            return out
+        for kind, extra in STEP_TOPICS.items():
+            seen = entry.seen.get(kind)
+            if kind not in self.topics or not (seen or self.expect(kind)):
+                continue
+            lack = [t for t in range(entry.result_steps + extra) if not seen or t not in seen]
+            if lack:
+                out[kind] = lack
+        for kind in ONCE_TOPICS:
+            if kind in self.topics and not entry.seen.get(kind) and self.expect(kind):
+                out[kind] = []
+        return out
 
     # --- helpers -------------------------------------------------------------------------
     def _write(self, entry: _Open, m: Message) -> None:
@@ -250,9 +372,16 @@ class EpisodeBags:
         if not w.has_topic(m.topic):
             w.add_topic(m.topic, m.msgtype, m.qos)
         w.write(m.topic, m.data, m.timestamp)
-        if m.is_result and entry.ended is None:
-            entry.ended = self.clock()
         self.counts["messages"] += 1
+        entry.last = m.arrived
+        if m.kind:
+            entry.seen.setdefault(m.kind, set()).add(m.step if m.step is not None else -1)
+        if m.result_steps is not None and entry.result_steps is None:
+            entry.result_steps = m.result_steps
+            entry.ended = entry.ended if entry.ended is not None else m.arrived
+        if entry.result_steps is not None and entry.complete_at is None \
+                and not self.missing(entry):
+            entry.complete_at = m.arrived
 
     def _by_stamp(self, m: Message) -> _Open | None:
         """The episode's bag (open or closed) a message with tasks and a stamp belongs to;
@@ -272,52 +401,79 @@ class EpisodeBags:
 
     def _fallback(self, m: Message) -> None:
         if m.stamp is not None:  # routed by time, and no goal fits: it is not this run's
-            self.counts["dropped_unlinked"] += 1
+            self._drop("dropped_unlinked", m, "no goal with its tasks before its stamp")
         elif self._newest is not None and self._newest in self.bags:
             self.counts["unlinked_to_newest"] += 1
             self._write(self.bags[self._newest], m)
         else:
-            self.counts["dropped_unlinked"] += 1
+            self._drop("dropped_unlinked", m, "no observation with its stamp")
 
-    def _close(self, e: int) -> None:
+    def _close(self, e: int, why: str = "") -> None:
         entry = self.bags.pop(e)
+        lack = self.missing(entry) if entry.complete_at is None else {}
         path = entry.writer.close()
         self.finished.append(path)
         self.counts["bags_closed"] += 1
-        self.log(f"bag {path}: episode {e}, {entry.writer.message_count} messages")
+        text = f"bag {path}: episode {e}, {entry.writer.message_count} messages"
+        if not lack:
+            self.log(text)
+            return
+        self.counts["bags_incomplete"] += 1
+        self.counts["missing_messages"] += sum(len(v) or 1 for v in lack.values())
+        (self.warn or self.log)(
+            f"{text}, INCOMPLETE ({why or 'closed early'}): missing "
+            + "; ".join(f"{k}" + (f" steps {_ranges(v)}" if v else "")
+                        for k, v in lack.items()))
+
+
+def _ranges(steps: list[int]) -> str:
+    """[0, 1, 2, 5] -> '0-2, 5'."""
+    out: list[str] = []
+    for t in steps:
+        if out and t == int(out[-1].rsplit("-", 1)[-1]) + 1:
+            out[-1] = f"{out[-1].split('-')[0]}-{t}"
+        else:
+            out.append(str(t))
+    return "[" + ", ".join(out) + "]"
 
 
 @dataclass
-class RunBag:
-    """Everything of a run in one bag (opened at once, finished at exit)."""
+class RunBag(_Drops):
+    """Everything of a run in one bag (opened at once, finished at exit). Every message is
+    deserialized once (read_routing) so that an unreadable one stays out of the bag."""
 
     path: Path
     storage: str = "mcap"
     log: Callable[[str], None] = print
+    warn: Callable[[str], None] | None = None
+    clock: Callable[[], float] = time.monotonic
+    store: Any = None
     counts: Counter = field(default_factory=Counter)
     finished: list[Path] = field(default_factory=list)
+    _dropped: dict[str, list] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.writer = BagWriter(self.path, self.storage,
                                 custom_data={"recorder": "craft_sim bag_recorder"})
+        self.bags: dict[int, _Open] = {}  # none per episode (same interface as EpisodeBags)
 
-    def goal(self, m: Message, stamp: Any = None, tasks: Any = None) -> None:
-        self.data(m)
-
-    def data(self, m: Message) -> None:
+    def add(self, m: Message) -> None:
+        try:
+            read_routing(m, self.store)
+        except ValueError as e:
+            self._drop("unreadable", m, str(e))
+            return
         w = self.writer
         if not w.has_topic(m.topic):
             w.add_topic(m.topic, m.msgtype, m.qos)
         w.write(m.topic, m.data, m.timestamp)
         self.counts["messages"] += 1
 
-    def newest(self, m: Message) -> None:
-        self.data(m)
-
     def tick(self) -> None:
-        pass
+        self._flush_drops()
 
     def close_all(self) -> list[Path]:
+        self._flush_drops()
         if self.writer.closed:
             return []
         path = self.writer.close()

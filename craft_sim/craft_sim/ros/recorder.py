@@ -10,10 +10,18 @@ re-serialized) to the topics of an episode, with the QoS their publishers offer
 ``reference_trajectory``. Writes one bag per episode, ``<out_dir>/episode_<id>`` (6
 digits), split on the episode id of the messages (``craft_sim.recording.EpisodeBags``), or with
 ``-p per_episode:=false`` one bag for the whole run, ``<out_dir>/run_<date>_<time>``.
-Timestamps are the reception times.
+Timestamps are the reception times. Every message is deserialized by rosbags
+(``craft_sim.recording.read_routing``) for its episode id and step; one that does not
+deserialize is counted and logged, not recorded. A bag is closed when its episode is
+complete (the result and every step it names), or when nothing more of it has come for
+``complete_timeout``, with a warning naming what is missing; every drop is counted and
+logged. Health: a ``diagnostic_msgs/DiagnosticArray`` on ``/diagnostics`` once a second
+(and at once when the level changes): OK, WARN after a drop, an unreadable message or an
+incomplete bag, ERROR after a failed write (each for ``HEALTH_HOLD`` s), with every counter.
 
-SIGINT and SIGTERM finish the bags that are open (closed and renamed into place) before
-the node exits with status 0: a bag folder is always complete; an unfinished one (the
+SIGINT and SIGTERM first take what is still queued (at most ``DRAIN_SECONDS``), then
+finish the bags that are open (closed and renamed into place) before the node exits with
+status 0: a bag folder is always complete; an unfinished one (the
 process was SIGKILLed) is ``<name>.partial``. See docs/ros.md, "Bags".
 """
 
@@ -22,31 +30,36 @@ from __future__ import annotations
 import signal
 import sys
 import time
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from collections.abc import Callable
 from typing import Any
 
 import rclpy
-from case_msgs.msg import EpisodeGoal, ReferenceTrajectory
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
+from std_msgs.msg import Header
 
 from ..bags import STORAGES, TopicQos
-from ..recording import (EpisodeBags, Message, RunBag, cdr_episode_id, cdr_stamp,
-                         state_episode_id, unique_bag_path)
+from ..recording import EpisodeBags, Message, RunBag, unique_bag_path
 from .interface import TOPICS
 from .params import ConfigError, ConfigUpdater, declare_config, startup_param
 
-# Messages whose CDR bytes have a std_msgs/Header and then the uint32 episode_id.
-WITH_EPISODE_ID = ("observation", "action", "waypoint", "episode_result")
 READER_DEPTH = 10_000  # messages each subscription can hold before the recorder takes them
 # The topics of an episode (relative names: a namespace applies).
 EPISODE_TOPICS = ("episode_goal", "observation", "observation_image", "state_layout",
                   "action", "waypoint", "reference_trajectory", "episode_result")
+DIAGNOSTICS = "/diagnostics"  # the standard topic (absolute, as diagnostic_updater's)
+DIAGNOSTICS_PERIOD = 1.0  # s
+HEALTH_HOLD = 10.0  # s a WARN or ERROR stays after the problem that raised it
+DRAIN_SECONDS = 3.0  # at most this long, at a stop, to take what is still queued
+# Counters whose increase means something was lost (WARN), or could not be written (ERROR).
+LOSSES = ("unreadable", "dropped_stale", "dropped_no_goal", "dropped_unlinked",
+          "bags_incomplete")
+FAILURES = ("write_failures",)
 
 
 @dataclass(frozen=True)
@@ -59,8 +72,14 @@ class RecorderConfig:
     topics: tuple[str, ...] = startup_param((), "topics to record (names of "
                                                 "interface.TOPICS); empty: the episode topics")
     prefix: str = startup_param("episode", "per-episode bag names: <prefix>_<episode id>")
-    close_delay: float = startup_param(0.5, "seconds between an episode's result and the "
-                                            "closing of its bag (messages still on their way)")
+    close_delay: float = startup_param(0.5, "seconds between an episode's completeness (its "
+                                            "result and every step it names are in) and the "
+                                            "closing of its bag (extra messages still on "
+                                            "their way)")
+    complete_timeout: float = startup_param(10.0, "seconds without a message of an episode "
+                                                  "that has ended (its result, or a newer "
+                                                  "goal) but is not complete, before its bag "
+                                                  "is closed incomplete (with a warning)")
     pending_timeout: float = startup_param(5.0, "seconds a message waits for its episode's "
                                                 "goal (or its observation) before it is "
                                                 "dropped")
@@ -81,7 +100,7 @@ class RecorderConfig:
         if not self.prefix or "/" in self.prefix:
             raise ValueError(f"parameter prefix must be a non-empty name without '/', got "
                              f"{self.prefix!r}")
-        for name in ("close_delay", "pending_timeout"):
+        for name in ("close_delay", "complete_timeout", "pending_timeout"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"parameter {name} must be >= 0, got {getattr(self, name)}")
 
@@ -107,21 +126,25 @@ def type_name(msg_type: type) -> str:
     return f"{module[0]}/{module[1]}/{msg_type.__name__}"
 
 
+def health_status(name: str, counts: Mapping[str, int], level: int, message: str,
+                  extra: Iterable[tuple[str, str]] = ()) -> DiagnosticStatus:
+    """One DiagnosticStatus: `level` 0 OK, 1 WARN, 2 ERROR; every counter as a KeyValue."""
+    values = [KeyValue(key=k, value=str(int(v))) for k, v in sorted(counts.items())]
+    values += [KeyValue(key=k, value=v) for k, v in extra]
+    return DiagnosticStatus(level=bytes([level]), name=name, message=message,
+                            hardware_id="", values=values)
+
+
 class Recorder(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("bag_recorder", **kwargs)
         self.config = c = declare_config(self, RecorderConfig)
         out = Path(c.out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        log = self.get_logger().info
-        if c.per_episode:
-            self.bags: Any = EpisodeBags(out, c.storage, c.prefix, c.close_delay,
-                                         c.pending_timeout, log=log)
-        else:
-            name = time.strftime("run_%Y%m%d_%H%M%S")
-            self.bags = RunBag(unique_bag_path(out, name), c.storage, log=log)
+        log, warn = self.get_logger().info, self.get_logger().warning
+        topics = c.topics or EPISODE_TOPICS
         self.subscriptions_by_topic: dict[str, tuple[str, str, TopicQos]] = {}
-        for topic in c.topics or EPISODE_TOPICS:
+        for topic in topics:
             msg_type, qos = TOPICS[topic][0], TOPICS[topic][1]
             sub = self.create_subscription(
                 msg_type, topic,
@@ -129,30 +152,39 @@ class Recorder(Node):
                 raw=True)
             self.subscriptions_by_topic[topic] = (sub.topic_name, type_name(msg_type),
                                                   topic_qos(qos))
+        if c.per_episode:
+            self.bags: Any = EpisodeBags(out, c.storage, c.prefix, c.close_delay,
+                                         c.pending_timeout, c.complete_timeout, log=log,
+                                         warn=warn, expect=self._has_publisher,
+                                         topics=tuple(topics))
+        else:
+            name = time.strftime("run_%Y%m%d_%H%M%S")
+            self.bags = RunBag(unique_bag_path(out, name), c.storage, log=log, warn=warn)
         self.write_failures = 0
+        self.received = 0
         # Every parameter is start-up only: the updater refuses each change, naming it.
         ConfigUpdater(self, RecorderConfig, lambda: self.config, lambda config: None)
+        self._health_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS,
+                                                 QoSProfile(depth=10))
+        self._health: dict[str, Any] = {"level": 0, "seen": {}, "since": {}}
         self.create_timer(0.1, self._tick)
+        self.create_timer(DIAGNOSTICS_PERIOD, self.publish_health)
         self.get_logger().info(
             f"recording {sorted(self.subscriptions_by_topic)} to {out} ({c.storage}, "
             + ("one bag per episode)" if c.per_episode else f"one bag: {self.bags.path})"))
 
+    def _has_publisher(self, topic: str) -> bool:
+        sub = self.subscriptions_by_topic.get(topic)
+        return sub is not None and self.count_publishers(sub[0]) > 0
+
     def _on_raw(self, topic: str, data: bytes, info: Any) -> None:
+        self.received += 1
         name, msgtype, qos = self.subscriptions_by_topic[topic]
         stamp = int(info.get("received_timestamp") or 0) if isinstance(info, dict) else 0
-        m = Message(name, msgtype, bytes(data), stamp or time.time_ns(), qos)
-        if isinstance(self.bags, RunBag):
-            self._write(topic, self.bags.data, m)
-            return
-        try:
-            route = self._read(topic, m)
-        except Exception as e:  # an undecodable message: kept out of the bags, logged
-            self.get_logger().warning(f"{topic}: cannot read the message ({e}); not recorded",
-                                      throttle_duration_sec=2.0)
-            return
-        self._write(topic, route, m)
+        m = Message(name, msgtype, bytes(data), stamp or time.time_ns(), qos, kind=topic)
+        self._write(topic, self.bags.add, m)
 
-    def _write(self, topic: str, take: Any, m: Message) -> None:
+    def _write(self, topic: str, take: Callable[[Message], None], m: Message) -> None:
         """A failed write (disk full, a bag removed under us) loses that message, logged;
         the recorder carries on with the next one."""
         try:
@@ -167,41 +199,68 @@ class Recorder(Node):
         try:
             self.bags.tick()
         except OSError as e:
+            self.write_failures += 1
             self.get_logger().error(f"cannot finish a bag ({e})", throttle_duration_sec=2.0)
+        if self.health()[0] != self._health["level"]:
+            self.publish_health()
 
-    def _read(self, topic: str, m: Message) -> Callable[[Message], None]:
-        """Fill in what routing needs (episode id, link, stamp); the EpisodeBags method that
-        takes the message. Per step only the header stamp and the episode id are read, from
-        the CDR bytes; the rare goal and reference are deserialized."""
-        if topic == "episode_goal":
-            g = deserialize_message(m.data, EpisodeGoal)
-            m.episode_id = int(g.episode_id)
-            stamp = (int(g.header.stamp.sec), int(g.header.stamp.nanosec))
-            tasks = tuple(sorted(g.tasks))
-            return lambda m: self.bags.goal(m, stamp, tasks)
-        if topic in ("observation_image", "human_view"):  # the observation's stamp
-            m.link = cdr_stamp(m.data)[0]
-        elif topic == "state_layout":
-            m.episode_id = state_episode_id(m.data)
-        elif topic == "reference_trajectory":
-            m.tasks = tuple(sorted(deserialize_message(m.data, ReferenceTrajectory).tasks))
-            m.stamp = cdr_stamp(m.data)[0]
-        elif topic in WITH_EPISODE_ID:  # a header, then the episode_id
-            m.episode_id = cdr_episode_id(m.data)
-            if topic == "observation":
-                m.link = cdr_stamp(m.data)[0]
-            m.is_result = topic == "episode_result"
-        else:  # e.g. the counters: whatever episode is running
-            return self.bags.newest
-        return self.bags.data
+    # --- health ----------------------------------------------------------------------
+    def counts(self) -> dict[str, int]:
+        out = {k: int(v) for k, v in self.bags.counts.items()}
+        for k in ("messages", *LOSSES):
+            out.setdefault(k, 0)
+        out["write_failures"] = self.write_failures
+        out["received"] = self.received
+        out["open_bags"] = len(self.bags.bags)
+        return out
+
+    def health(self) -> tuple[int, str]:
+        """(level, message): ERROR for HEALTH_HOLD s after a failed write, WARN for as long
+        after a loss (a drop, an unreadable message, an incomplete bag), else OK."""
+        counts, now, h = self.counts(), time.monotonic(), self._health
+        for k in (*LOSSES, *FAILURES):
+            if counts[k] > h["seen"].get(k, 0):
+                h["since"][k] = now
+            h["seen"][k] = counts[k]
+        recent = [k for k, t in h["since"].items() if now - t < HEALTH_HOLD]
+        if any(k in FAILURES for k in recent):
+            level = 2
+        else:
+            level = 1 if recent else 0
+        what = ", ".join(f"{k} {counts[k]}" for k in recent)
+        message = (f"{what} (in the last {HEALTH_HOLD:g} s)" if recent else
+                   f"recording: {counts['open_bags']} open bag(s), "
+                   f"{len(self.bags.finished)} finished, {counts['messages']} messages")
+        return level, message
+
+    def publish_health(self) -> None:
+        level, message = self.health()
+        self._health["level"] = level
+        status = health_status(f"{self.get_name()}: bags", self.counts(), level, message,
+                               [("out_dir", self.config.out_dir)])
+        header = Header(stamp=self.get_clock().now().to_msg(), frame_id="")
+        self._health_pub.publish(DiagnosticArray(header=header, status=[status]))
+
+    def drain(self, executor: Any, limit: float = DRAIN_SECONDS) -> int:
+        """Take what is still queued for the recorder (at a stop) until nothing has come
+        for 0.15 s or `limit` s have passed; the number of messages taken."""
+        start, quiet = self.received, 0
+        deadline = time.monotonic() + limit
+        while quiet < 3 and time.monotonic() < deadline:
+            before = self.received
+            executor.spin_once(timeout_sec=0.05)
+            quiet = quiet + 1 if self.received == before else 0
+        return self.received - start
 
     def finish(self) -> list[Path]:
-        return self.bags.close_all()
+        bags = self.bags.close_all()
+        self.publish_health()
+        return bags
 
 
 def main(args: list[str] | None = None) -> int:
-    # Our own SIGINT/SIGTERM handlers: they only ask the loop to stop, so that the open bags
-    # are finished; a second signal while finishing changes nothing.
+    # Our own SIGINT/SIGTERM handlers: they only ask the loop to stop, so that what is
+    # queued is taken and the open bags are finished; a second signal changes nothing.
     stop = {"signal": None}
 
     def on_signal(signum, _frame):
@@ -209,6 +268,7 @@ def main(args: list[str] | None = None) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     node = None
+    executor = None
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         try:
@@ -221,6 +281,8 @@ def main(args: list[str] | None = None) -> int:
         try:
             while stop["signal"] is None and rclpy.ok():
                 executor.spin_once(timeout_sec=0.1)
+            if rclpy.ok():
+                node.drain(executor)
         except ExternalShutdownException:
             pass
         return 0
