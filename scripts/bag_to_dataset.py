@@ -12,7 +12,15 @@ actions aligned by step and checked against the frames. Successful episodes with
 multisets are paired (U, R) in recording order; an odd one out is left unpaired, not
 written, and listed in ``<out>/bags.json`` with every skipped episode and why.
 ``--pairing reference`` pairs each episode with the reference trajectory its policy used.
+What cannot be read does not stop the rest: a bag that cannot be opened or read is skipped,
+a message that does not deserialize (e.g. truncated) is left out (its episode then misses
+it and is skipped with the reason); each is printed ("unreadable bag: ..." / "unreadable
+message: ...") and listed in ``bags.json`` under ``unreadable``.
 Runs without ROS (the rosbags library reads the bags). See docs/ros.md, "Bags".
+
+Exit status: 0 every bag was read (episodes that are not demonstrations are skipped and
+listed, which is no error); 3 the dataset was written, but a bag or a message could not be
+read and was skipped; 1 nothing was written (no bags, no pairs); 2 bad arguments.
 """
 
 from __future__ import annotations
@@ -23,6 +31,8 @@ import time
 from pathlib import Path
 
 from craft_sim.bag_dataset import PAIRINGS, convert_bags
+
+EXIT_UNREADABLE = 3  # written, but something could not be read and was skipped
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -57,10 +67,17 @@ def main(argv: list[str] | None = None) -> int:
         if row["used"] in ("skipped", "unpaired"):
             print(f"{row['used']}: {row['bag']} episode {row['episode_id']} "
                   f"{row['tasks']}" + (f": {row['problem']}" if "problem" in row else ""))
+    for u in report["unreadable"]:
+        print(f"unreadable {u['skipped']}: {u['problem']}", file=sys.stderr)
     n = {split: sum(c.values()) for split, c in meta.counts.items()}
     print(f"{report['n_pairs']} pairs (train {n.get('train', 0)}, test {n.get('test', 0)}) "
           f"from {len(report['episodes'])} episodes; {report['n_unpaired']} unpaired, "
-          f"{report['n_skipped']} skipped; {args.out} in {time.perf_counter() - t0:.2f} s")
+          f"{report['n_skipped']} skipped, {report['n_unreadable']} unreadable; {args.out} in "
+          f"{time.perf_counter() - t0:.2f} s")
+    if report["n_unreadable"]:
+        print(f"bag_to_dataset: {report['n_unreadable']} unreadable bag(s) or message(s) "
+              f"skipped (exit status {EXIT_UNREADABLE})", file=sys.stderr)
+        return EXIT_UNREADABLE
     return 0
 
 

@@ -18,8 +18,9 @@ import pytest
 from case_msgs.msg import Observation, ReferenceTrajectory
 from craft_sim import CraftEnv
 from craft_sim.bag_dataset import check_actions, read_episodes
-from craft_sim.bags import (BagWriter, TopicQos, bag_topics, case_msgs_dir, find_bags,
-                            partial_path, read_bag, type_hash, typestore)
+from craft_sim.bags import (BagReadError, BagWriter, TopicQos, bag_topics, case_msgs_dir,
+                            find_bags, partial_path, read_bag, ros_distro, type_hash,
+                            typestore)
 from craft_sim.dataset import PairData
 from craft_sim.decode import AmbiguousObservation, decode_frames, decode_observation
 from craft_sim.demos import expert_demo, record, render_frames
@@ -98,6 +99,42 @@ def test_bag_writer_and_reader_round_trip(tmp_path, storage):
     assert qos["/observation"][0].depth == 10
     assert qos["/observation"][0].durability.name == "TRANSIENT_LOCAL"
     assert qos["/action"] == []
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_the_bag_metadata_names_the_ros_distribution(tmp_path, monkeypatch, storage):
+    """ros_distro: ROS_DISTRO when set, else the installed wheels' distribution (Kilted: the
+    rclpy 9 wheel), not 'rosbags'; in metadata.yaml and in the storage file's copy."""
+    import sqlite3
+
+    from rosbags.rosbag2 import Reader
+
+    monkeypatch.delenv("ROS_DISTRO", raising=False)
+    ros_distro.cache_clear()
+    assert ros_distro() == "kilted"
+    monkeypatch.setenv("ROS_DISTRO", "jazzy")
+    ros_distro.cache_clear()
+    try:
+        assert ros_distro() == "jazzy"
+    finally:
+        monkeypatch.delenv("ROS_DISTRO")
+        ros_distro.cache_clear()
+    with BagWriter(tmp_path / "b", storage) as w:
+        w.add_topic("/s", "std_msgs/msg/String")
+        w.write("/s", serialize_message(String(data="x")), T0)
+    with Reader(tmp_path / "b") as r:
+        assert r.ros_distro == "kilted"
+    assert "  ros_distro: kilted\n" in (tmp_path / "b" / "metadata.yaml").read_text()
+    (storage_file,) = [p for p in (tmp_path / "b").iterdir() if p.name != "metadata.yaml"]
+    if storage == "sqlite3":
+        db = sqlite3.connect(storage_file)
+        assert db.execute("SELECT ros_distro FROM schema").fetchall() == [("kilted",)]
+        (meta,) = db.execute("SELECT metadata FROM metadata").fetchone()
+        db.close()
+        assert "ros_distro: kilted" in meta
+    else:
+        data = storage_file.read_bytes()
+        assert b"ros_distro: kilted" in data and b"ros_distro: rosbags" not in data
 
 
 def test_type_hashes_equal_rosidl_and_the_msg_files_are_found():
@@ -580,6 +617,66 @@ def test_bags_to_dataset_pairs_equal_multisets_and_reports_the_rest(tmp_path):
                         str(tmp_path / "x")], capture_output=True, text=True, timeout=120,
                        env=dict(os.environ))
     assert r.returncode == 1 and "no bags found" in r.stderr
+
+
+def test_unreadable_bags_and_messages_are_skipped_and_the_rest_converted(tmp_path):
+    """A truncated message recorded into a bag, and a bag whose storage file is damaged, do
+    not stop the conversion: both are named, the rest is converted, the exit status is 3."""
+    rng = np.random.default_rng(4)
+    tasks = ("ChopTree", "EatBread")
+    demos = [expert_demo(rng, tasks)[0] for _ in range(4)]
+    bags = tmp_path / "bags"
+    bags.mkdir()
+    for i, d in enumerate(demos[:2]):
+        write_episode_bag(bags / f"episode_{i + 1:06d}", i + 1, d)
+    # Episode 3: one observation truncated on its way into the bag.
+    d = demos[2]
+    images = render_frames(d.codes, d.agent, d.holding, d.hunger)
+    with BagWriter(bags / "episode_000003") as w:
+        for topic, t in [("/episode_goal", "EpisodeGoal"), ("/observation", "Observation"),
+                         ("/action", "Action"), ("/episode_result", "EpisodeResult")]:
+            w.add_topic(topic, f"case_msgs/msg/{t}")
+        w.write("/episode_goal", serialize_message(convert.goal_msg(
+            3, d.tasks, images[-1], d.length)), T0)
+        for t in range(d.length + 1):
+            data = serialize_message(convert.observation_msg(3, t, images[t], t == d.length))
+            w.write("/observation", data[:-700] if t == 2 else data, T0 + 10 * t + 2)
+            if t < d.length:
+                w.write("/action", serialize_message(convert.action_msg(
+                    3, t, int(d.actions[t]))), T0 + 10 * t + 1)
+        w.write("/episode_result", serialize_message(convert.result_msg(
+            3, True, d.length, d.tasks, "success")), T0 + 10 * d.length + 5)
+    # Episode 4: its storage file damaged after it was finished.
+    write_episode_bag(bags / "episode_000004", 4, demos[3])
+    storage = bags / "episode_000004" / "episode_000004.mcap"
+    storage.write_bytes(storage.read_bytes()[:200] + b"\x00" * 64)
+
+    with pytest.raises(BagReadError, match=r"episode_000003: a message on /observation .* is "
+                                           r"not a case_msgs/msg/Observation"):
+        read_episodes(bags / "episode_000003")
+    problems: list = []
+    (ep3,) = read_episodes(bags / "episode_000003", on_error=problems.append)
+    assert len(problems) == 1 and not ep3.usable and "missing observations of steps [2]" \
+        in ep3.problem
+    with pytest.raises(BagReadError, match="episode_000004: cannot read the bag"):
+        read_episodes(bags / "episode_000004")
+
+    out = tmp_path / "data"
+    r = subprocess.run([sys.executable, str(TO_DATASET), str(bags), "--out", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 3, r.stdout + r.stderr
+    assert "1 pairs" in r.stdout and "0 unpaired, 1 skipped, 2 unreadable" in r.stdout
+    assert "unreadable message: " in r.stderr and "episode_000003: a message on /observation"\
+        in r.stderr
+    assert "unreadable bag: " in r.stderr and "episode_000004: cannot read the bag" in r.stderr
+    assert "2 unreadable bag(s) or message(s) skipped (exit status 3)" in r.stderr
+    report = json.loads((out / "bags.json").read_text())
+    assert [(Path(u["bag"]).name, u["skipped"]) for u in report["unreadable"]] == [
+        ("episode_000003", "message"), ("episode_000004", "bag")]
+    assert {row["episode_id"]: row["used"] for row in report["episodes"]} == {
+        1: "U", 2: "R", 3: "skipped"}
+    data = PairData(out, split_of(tasks))
+    assert len(data) == 1 and np.array_equal(data.demo_actions(0), demos[0].actions)
 
 
 def test_a_bag_with_a_bad_observation_image_is_reported(tmp_path):

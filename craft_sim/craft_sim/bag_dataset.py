@@ -25,14 +25,14 @@ PairData's check that no test multiset is read as training data holds.
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .bags import find_bags, read_bag
+from .bags import BagReadError, find_bags, read_bag
 from .files import atomic_write_json
 from .dataset import (FORMAT_VERSION, Meta, _pack, chunk_name, code_version,
                       write_chunk)
@@ -110,16 +110,20 @@ class _Collect:
     references: list[Any] = field(default_factory=list)
 
 
-def read_episodes(bag: str | Path, namespace: str = "/") -> list[Episode]:
+def read_episodes(bag: str | Path, namespace: str = "/",
+                  on_error: Callable[[BagReadError], None] | None = None) -> list[Episode]:
     """The episodes of one bag (any number), in episode-id order. Topics are looked for
-    under `namespace` ('/': /episode_goal, /observation, ...)."""
+    under `namespace` ('/': /episode_goal, /observation, ...). A bag that cannot be read
+    raises BagReadError; so does a message that does not deserialize, unless `on_error` is
+    given (read_bag: it is called and the message left out, so its episode misses it). An
+    observation with a bad image makes its episode unusable, with the reason."""
     ns = "/" + namespace.strip("/")
     ns = "" if ns == "/" else ns
     topics = {f"{ns}/{t}": t for t in ("episode_goal", "episode_result", "observation",
                                          "action", "reference_trajectory")}
     eps: dict[int, _Collect] = defaultdict(_Collect)
     refs: list[tuple[int, Any]] = []
-    for m in read_bag(bag, topics):
+    for m in read_bag(bag, topics, on_error):
         kind = topics[m.topic]
         msg = m.msg
         if kind == "reference_trajectory":
@@ -133,7 +137,11 @@ def read_episodes(bag: str | Path, namespace: str = "/") -> list[Episode]:
             c.result = c.result or msg
         elif kind == "observation":
             step = int(msg.step)
-            img = _image(msg.image, f"observation step {step}")
+            try:
+                img = _image(msg.image, f"observation step {step}")
+            except ValueError as err:
+                c.conflicts.append(str(err))
+                continue
             if step in c.obs and not np.array_equal(c.obs[step], img):
                 c.conflicts.append(f"two different observations of step {step}")
             c.obs.setdefault(step, img)
@@ -284,17 +292,40 @@ def write_dataset(out: str | Path, conversion: Conversion, test_fraction: float 
 def convert_bags(paths: Iterable[str | Path], out: str | Path, pairing: str = "episodes",
                  test_fraction: float = 0.2, chunk_pairs: int = 1000,
                  namespace: str = "/") -> tuple[Meta, dict[str, Any]]:
-    """Everything: find the bags under `paths`, read their episodes, pair, write `out`."""
+    """Everything: find the bags under `paths`, read their episodes, pair, write `out`.
+
+    What cannot be read does not stop the rest: a bag that cannot be opened or read is
+    skipped, a message that does not deserialize is left out (its episode then misses it
+    and is skipped with the reason); each is listed in the report's ``unreadable`` (bag,
+    problem, ``skipped``: the whole bag or one message) and ``n_unreadable``."""
+    paths = list(paths)
     bags = find_bags(paths)
     if not bags:
         raise ValueError(f"no bags found in {[str(p) for p in paths]}")
-    episodes = [ep for b in bags for ep in read_episodes(b, namespace)]
+    episodes: list[Episode] = []
+    unreadable: list[dict[str, Any]] = []
+    read: list[Path] = []
+    for b in bags:
+        def message_error(err: BagReadError, b: Path = b) -> None:
+            unreadable.append({"bag": str(b), "skipped": "message", "problem": str(err)})
+
+        try:
+            episodes.extend(read_episodes(b, namespace, message_error))
+        except BagReadError as err:
+            unreadable.append({"bag": str(b), "skipped": "bag", "problem": str(err)})
+            continue
+        read.append(b)
     conversion = pair_episodes(episodes, pairing)
+    conversion.report["unreadable"] = unreadable
+    conversion.report["n_unreadable"] = len(unreadable)
     if not conversion.pairs:
         raise ValueError(f"no pairs: {conversion.report['n_skipped']} episode(s) skipped, "
-                         f"{conversion.report['n_unpaired']} unpaired (see the report)\n"
-                         + "\n".join(f"  {r['bag']} episode {r['episode_id']}: "
-                                     f"{r.get('problem', r['used'])}"
-                                     for r in conversion.report["episodes"]))
-    meta = write_dataset(out, conversion, test_fraction, chunk_pairs, [str(b) for b in bags])
+                         f"{conversion.report['n_unpaired']} unpaired, {len(unreadable)} "
+                         "unreadable (see the report)\n"
+                         + "\n".join([f"  {r['bag']} episode {r['episode_id']}: "
+                                      f"{r.get('problem', r['used'])}"
+                                      for r in conversion.report["episodes"]]
+                                     + [f"  unreadable {u['skipped']}: {u['problem']}"
+                                        for u in unreadable]))
+    meta = write_dataset(out, conversion, test_fraction, chunk_pairs, [str(b) for b in read])
     return meta, conversion.report

@@ -25,14 +25,17 @@ This module is core: it imports no rclpy and no message package.
 from __future__ import annotations
 
 import os
+import re
 import shutil
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, NamedTuple
 
 STORAGES = ("mcap", "sqlite3")
+# rclpy's major version in each ROS 2 distribution (its wheels name no distribution).
+RCLPY_DISTROS = {3: "humble", 4: "iron", 7: "jazzy", 9: "kilted"}
 PARTIAL = ".partial"
 BAG_VERSION = 9  # rosbag2 metadata version of Jazzy/Kilted
 CASE_MSGS = "case_msgs"
@@ -109,6 +112,67 @@ class TopicQos:
                    zero, zero, QosLiveliness.AUTOMATIC, zero, False)
 
 
+# --- the ROS distribution ------------------------------------------------------------------
+@lru_cache(maxsize=1)
+def ros_distro() -> str:
+    """The ROS 2 distribution these bags are recorded with, for their metadata: ROS_DISTRO
+    (set by a ROS install's setup), else the distribution named by an installed
+    ``ros-<distro>-*`` meta-package, else the one of the installed rclpy wheel's version
+    (``RCLPY_DISTROS``: ros-rclpy 9.x is Kilted), else 'unknown'. Read without importing
+    ROS."""
+    from importlib import metadata
+
+    env = os.environ.get("ROS_DISTRO", "").strip().lower()
+    if re.fullmatch(r"[a-z][a-z0-9_]*", env):
+        return env
+    names = {(d.metadata["Name"] or "").lower() for d in metadata.distributions()}
+    for distro in RCLPY_DISTROS.values():
+        if any(n.startswith(f"ros-{distro}-") for n in names):
+            return distro
+    for dist in ("ros-rclpy", "rclpy"):
+        try:
+            major = int(metadata.version(dist).split(".")[0])
+        except (metadata.PackageNotFoundError, ValueError):
+            continue
+        if major in RCLPY_DISTROS:
+            return RCLPY_DISTROS[major]
+    return "unknown"
+
+
+@lru_cache(maxsize=4)
+def _writer_class(distro: str) -> type:
+    """rosbags' Writer, with `distro` instead of 'rosbags' as the metadata's ros_distro (in
+    metadata.yaml, in the copy inside the storage file and in the sqlite3 schema table)."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2.storage_mcap import McapWriter
+    from rosbags.rosbag2.storage_sqlite3 import Sqlite3Writer
+
+    def named(text: str) -> str:
+        return re.sub(r"^(\s*)ros_distro: rosbags$", rf"\g<1>ros_distro: {distro}", text,
+                      flags=re.M)
+
+    class Mcap(McapWriter):
+        def close(self, version: int, metadata: str) -> None:
+            super().close(version, named(metadata))
+
+    class Sqlite3(Sqlite3Writer):
+        SQLITE_SCHEMA = Sqlite3Writer.SQLITE_SCHEMA.replace("'rosbags'", f"'{distro}'")
+
+        def close(self, version: int, metadata: str) -> None:
+            super().close(version, named(metadata))
+
+    class DistroWriter(Writer):
+        STORAGE_PLUGINS = {StoragePlugin.MCAP: Mcap, StoragePlugin.SQLITE3: Sqlite3}
+
+        def close(self) -> None:
+            super().close()
+            tmp = self.metapath.with_suffix(".yaml.tmp")
+            tmp.write_text(named(self.metapath.read_text("utf8")), "utf8")
+            tmp.replace(self.metapath)
+
+    return DistroWriter
+
+
 # --- writing -------------------------------------------------------------------------------
 def partial_path(path: str | Path) -> Path:
     """Where the bag of `path` is written until it is closed."""
@@ -130,7 +194,7 @@ class BagWriter:
 
     def __init__(self, path: str | Path, storage: str = "mcap", store: Any = None,
                  custom_data: Mapping[str, str] | None = None) -> None:
-        from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.rosbag2 import StoragePlugin
 
         if storage not in STORAGES:
             raise ValueError(f"storage must be one of {list(STORAGES)}, got {storage!r}")
@@ -147,8 +211,9 @@ class BagWriter:
         self.store = store if store is not None else typestore()
         self.partial.mkdir(parents=True)
         plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-        self._writer = Writer(self.partial / self.path.name, version=BAG_VERSION,
-                              storage_plugin=plugin)
+        self.ros_distro = ros_distro()
+        self._writer = _writer_class(self.ros_distro)(
+            self.partial / self.path.name, version=BAG_VERSION, storage_plugin=plugin)
         for key, value in (custom_data or {}).items():
             self._writer.set_custom_data(str(key), str(value))
         self._writer.open()
@@ -239,34 +304,59 @@ class BagMessage(NamedTuple):
     msg: Any  # a rosbags message object (fields as in the .msg; arrays as numpy)
 
 
-def read_bag(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
+class BagReadError(ValueError):
+    """A bag, or one message in it, that cannot be read (the message names the bag)."""
+
+
+def read_bag(path: str | Path, topics: Iterable[str] | None = None,
+             on_error: Callable[[BagReadError], None] | None = None) -> Iterator[BagMessage]:
     """Every message of a bag (a folder, or one .mcap / .db3 file) in timestamp order,
-    deserialized with the type definitions stored in the bag. `topics`: only these."""
+    deserialized with the type definitions stored in the bag. `topics`: only these.
+
+    A bag that cannot be opened or read raises BagReadError. A message that does not
+    deserialize (e.g. truncated) raises BagReadError too, unless `on_error` is given: it is
+    then called with the error and the message is left out."""
     from rosbags.highlevel import AnyReader
 
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"bag {path} does not exist")
     wanted = set(topics) if topics is not None else None
-    with AnyReader([path], default_typestore=typestore()) as reader:
-        conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
-        if not conns:
-            return
-        for conn, timestamp, raw in reader.messages(connections=conns):
-            yield BagMessage(conn.topic, conn.msgtype, timestamp,
-                             reader.deserialize(raw, conn.msgtype))
+    try:
+        with AnyReader([path], default_typestore=typestore()) as reader:
+            conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
+            if not conns:
+                return
+            for conn, timestamp, raw in reader.messages(connections=conns):
+                try:
+                    msg = reader.deserialize(raw, conn.msgtype)
+                except Exception as e:  # rosbags' SerdeError and what its parsers raise
+                    err = BagReadError(f"{path}: a message on {conn.topic} at {timestamp} ns "
+                                       f"is not a {conn.msgtype} ({e})")
+                    if on_error is None:
+                        raise err from None
+                    on_error(err)
+                    continue
+                yield BagMessage(conn.topic, conn.msgtype, timestamp, msg)
+    except BagReadError:
+        raise
+    except Exception as e:  # a bad metadata.yaml, a damaged storage file, ...
+        raise BagReadError(f"{path}: cannot read the bag ({type(e).__name__}: {e})") from e
 
 
 def bag_topics(path: str | Path) -> dict[str, tuple[str, int]]:
     """topic -> (type, message count) of a bag."""
     from rosbags.highlevel import AnyReader
 
-    with AnyReader([Path(path)], default_typestore=typestore()) as reader:
-        out: dict[str, tuple[str, int]] = {}
-        for c in reader.connections:
-            _, n = out.get(c.topic, (c.msgtype, 0))
-            out[c.topic] = (c.msgtype, n + c.msgcount)
-        return out
+    try:
+        with AnyReader([Path(path)], default_typestore=typestore()) as reader:
+            out: dict[str, tuple[str, int]] = {}
+            for c in reader.connections:
+                _, n = out.get(c.topic, (c.msgtype, 0))
+                out[c.topic] = (c.msgtype, n + c.msgcount)
+            return out
+    except Exception as e:
+        raise BagReadError(f"{path}: cannot read the bag ({type(e).__name__}: {e})") from e
 
 
 def find_bags(paths: Iterable[str | Path]) -> list[Path]:
