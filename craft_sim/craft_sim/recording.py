@@ -22,13 +22,14 @@ per-step messages. So:
   to the newest open episode, a reference that no goal fits is dropped;
 - a bag closes when its episode is **complete**: its result is in and so is every step the
   result names (``result.steps`` = N: observation, observation_image and state_layout of
-  steps 0..N, action and waypoint of steps 0..N-1, and the reference trajectory), for each
-  of those topics that is recorded and has a publisher (``expect``) or already brought a
-  message of the episode; ``close_delay`` after that (extra messages still on their way
-  get in). An episode that does not complete (its result never came, a publisher went
-  away) closes when nothing more of it has come for ``complete_timeout`` since its result
-  (or since a newer episode's goal), with a warning naming what is missing; at exit
-  (``close_all``) every open bag is closed, and an incomplete one is named the same way;
+  steps 0..N, action and waypoint of steps 0..N-1, and, when N > 0, the reference
+  trajectory), for each of those topics that is recorded and has a publisher (``expect``)
+  or already brought a message of the episode; ``close_delay`` after that (extra messages
+  still on their way get in). An episode that does not complete (its result never came,
+  a publisher went away) closes when nothing more of it has come for ``complete_timeout``
+  since its result (or since a newer episode's goal), with a warning naming what is
+  missing; at exit (``close_all``) every open bag is closed, and an incomplete one is
+  named the same way;
 - a goal with the id of an open episode but another stamp is a restarted simulator: the
   old bag is closed and a new one opened (bag names get a suffix ``_1``, ``_2``, ... when
   the name is taken).
@@ -361,8 +362,9 @@ class EpisodeBags(_Drops):
             lack = [t for t in range(entry.result_steps + extra) if not seen or t not in seen]
             if lack:
                 out[kind] = lack
-        for kind in ONCE_TOPICS:
-            if kind in self.topics and not entry.seen.get(kind) and self.expect(kind):
+        for kind in ONCE_TOPICS:  # the policy publishes it before its first action
+            if (entry.result_steps > 0 and kind in self.topics and not entry.seen.get(kind)
+                    and self.expect(kind)):
                 out[kind] = []
         return out
 
