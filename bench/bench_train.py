@@ -8,12 +8,14 @@ is not counted).
 
     python bench/bench_train.py --data data/paper --out runs/bench_train.json
 
-Settings (CASE+CI+L, CPV's sizes, batch 256, k 4):
-  today             BASELINE_COMMIT's loop, 1 process, torch's default threads
-  1x2 m1 fp32       this loop, 1 process x 2 threads, one step per pair, fp32
-  1x2 m8 fp32       ... 8 steps t per pair (the pair's U_0, U_N, R_0, R_T encoded once)
-  1x2 m8 bf16       ... and bf16 autocast
-  2x1 m8 bf16       2 processes x 1 thread (torchrun, DDP over gloo)
+Settings (CASE+CI+L, CPV's sizes, batch 256, k 4, one step t per pair unless m8):
+  today        BASELINE_COMMIT's loop, 1 process, torch's default threads (2 here)
+  1x2 fp32     this loop (each distinct frame's first conv once), 1 process x 2 threads
+  1x2 bf16     ... with bf16 autocast
+  2x1 fp32     2 processes x 1 thread (torchrun, DDP over gloo)
+  2x1 bf16     ... with bf16 autocast
+  2x1 bf16 m8  ... 8 steps t per pair sharing its U_0, U_N, R_0, R_T (faster per sample,
+               slower to learn per sample: docs/benchmarks.md)
 """
 
 from __future__ import annotations
@@ -39,14 +41,12 @@ BASELINE_COMMIT = "4356719"  # main before the fast loop (issue 9)
 
 SETTINGS = {
     "today": {"tree": "baseline", "nproc": 1, "args": []},
-    "1x2 m1 fp32": {"tree": "this", "nproc": 1,
-                    "args": ["--threads", "2", "--steps-per-pair", "1", "--precision", "fp32"]},
-    "1x2 m8 fp32": {"tree": "this", "nproc": 1,
-                    "args": ["--threads", "2", "--steps-per-pair", "8", "--precision", "fp32"]},
-    "1x2 m8 bf16": {"tree": "this", "nproc": 1,
-                    "args": ["--threads", "2", "--steps-per-pair", "8", "--precision", "bf16"]},
-    "2x1 m8 bf16": {"tree": "this", "nproc": 2,
-                    "args": ["--threads", "1", "--steps-per-pair", "8", "--precision", "bf16"]},
+    "1x2 fp32": {"tree": "this", "nproc": 1, "args": ["--threads", "2", "--precision", "fp32"]},
+    "1x2 bf16": {"tree": "this", "nproc": 1, "args": ["--threads", "2", "--precision", "bf16"]},
+    "2x1 fp32": {"tree": "this", "nproc": 2, "args": ["--threads", "1", "--precision", "fp32"]},
+    "2x1 bf16": {"tree": "this", "nproc": 2, "args": ["--threads", "1", "--precision", "bf16"]},
+    "2x1 bf16 m8": {"tree": "this", "nproc": 2,
+                    "args": ["--threads", "1", "--precision", "bf16", "--steps-per-pair", "8"]},
 }
 
 

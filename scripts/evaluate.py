@@ -20,7 +20,7 @@ from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.evaluate import (EvalConfig, expert_replay_actor, format_table, make_episodes,
                                  policy_actor, run_episodes, summarize,
                                  training_test_fraction)
-from case_agent.policy import PROGRESS_MODES, BatchPolicy
+from case_agent.policy import LOOKAHEADS, PROGRESS_MODES, BatchPolicy
 from craft_sim.files import atomic_write_json
 
 
@@ -39,6 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--progress", default=EvalConfig.progress, choices=PROGRESS_MODES)
     p.add_argument("--greedy", action="store_true", help="argmax instead of sampling")
     p.add_argument("--k", type=int, default=None, help="lookahead (default: the run's k)")
+    p.add_argument("--lookahead", choices=LOOKAHEADS, default="fixed",
+                   help="fixed: I = p + k; latent: k chosen per step (case_agent/policy.py)")
     p.add_argument("--plan-source", choices=("reference", "goal"), default=None,
                    help="CPV models: plan from the reference (CPV-FULL) or the own goal")
     p.add_argument("--mask-noop", action="store_true",
@@ -84,11 +86,12 @@ def main(argv: list[str] | None = None) -> int:
     else:
         k = a.k if a.k is not None else int(payload.get("train_config", {}).get("k", 4))
         policy = BatchPolicy(model, k=k, progress=a.progress, greedy=a.greedy, seed=a.seed,
-                             plan_source=a.plan_source, mask_noop=a.mask_noop)
+                             plan_source=a.plan_source, mask_noop=a.mask_noop,
+                             lookahead=a.lookahead)
         make_actor = policy_actor(policy)
         extra.update(checkpoint=str(a.checkpoint), variant=model.config.variant, k=k,
                      plan_source=policy.plan_source if model.config.is_cpv else None,
-                     mask_noop=a.mask_noop)
+                     mask_noop=a.mask_noop, lookahead=a.lookahead)
     t0 = time.perf_counter()
     episodes = make_episodes(config)
     t1 = time.perf_counter()

@@ -91,3 +91,23 @@ def test_cpv_goal_variant_defaults_to_the_goal() -> None:
     assert policy.plan_source == "goal"
     policy, _, _ = policy_with_plans("cpv_full", k=4)
     assert policy.plan_source == "reference"
+
+
+def test_latent_lookahead_skips_reference_frames_where_nothing_moves() -> None:
+    """A reference that stands still for its first 4 frames: the fixed rule's waypoint
+    (k = 2) is a frame the agent is already at (W = 0); the latent lookahead takes the first
+    frame whose embedding has moved as far as the reference's k-step moves do on average."""
+    distinct = frames(6, 11)
+    ref = np.concatenate([np.repeat(distinct[:1], 4, axis=0), distinct[1:]])  # A A A A B ..
+    fixed, _, _ = policy_with_plans("case", k=2, progress="latent")
+    latent, _, _ = policy_with_plans("case", k=2, progress="latent", lookahead="latent")
+    for policy in (fixed, latent):
+        policy.begin(ref[:1], ref[-1:], [ref])
+    assert fixed.logits(ref[:1], 0)[1].tolist() == [2]
+    assert latent.logits(ref[:1], 0)[1].tolist() == [4]
+    # Where every frame differs, it stays ahead of p and within the reference.
+    for t in range(4, len(ref)):
+        i = int(latent.logits(ref[t:t + 1], 0)[1][0])
+        assert t < i <= len(ref) - 1 or i == t == len(ref) - 1, (t, i)
+    with pytest.raises(ValueError, match="lookahead"):
+        policy_with_plans("case", k=2, lookahead="adaptive")

@@ -7,6 +7,14 @@ Waypoint progress modes (how p in I = min(p + k, T) is found at test time):
   reference  the same with N = T (assumes the agent is as fast as the reference);
   latent     p = argmin_j || g(U_t, U_N) - g(R_j, R_T) ||: the reference frame whose
              "what is left" embedding matches the agent's; uses nothing privileged.
+
+Lookahead (how far ahead of p the waypoint is):
+  fixed      I = min(p + k, T), the paper's rule;
+  latent     k chosen per step (the paper's open question): I = the first j > p with
+             d_j >= d_p + delta, d_j = || g(U_t, U_N) - g(R_j, R_T) || and delta the mean
+             distance of the reference's own k-step moves || g(R_j, R_T) - g(R_j+k, R_T) ||
+             (T when there is none): a waypoint as far ahead in the embedding as k
+             reference steps are on average, however fast the reference moves there.
 """
 
 from __future__ import annotations
@@ -22,13 +30,16 @@ from craft_sim.waypoint import waypoint_index
 from .model import CaseModel, cpv_todo, to_input, waypoint_embedding
 
 PROGRESS_MODES = ("oracle", "reference", "latent")
+LOOKAHEADS = ("fixed", "latent")
 PRIVILEGED_MODES = ("oracle",)
 
 
 class BatchPolicy:
     def __init__(self, model: CaseModel, k: int, progress: str = "latent",
                  greedy: bool = False, seed: int = 0, plan_source: str | None = None,
-                 mask_noop: bool = False) -> None:
+                 mask_noop: bool = False, lookahead: str = "fixed") -> None:
+        if lookahead not in LOOKAHEADS:
+            raise ValueError(f"lookahead must be one of {LOOKAHEADS}, got {lookahead!r}")
         if progress not in PROGRESS_MODES:
             raise ValueError(f"progress must be one of {PROGRESS_MODES}, got {progress!r}")
         if k < 0:
@@ -36,6 +47,7 @@ class BatchPolicy:
         self.model = model.eval()
         self.k = int(k)
         self.progress = progress
+        self.lookahead = lookahead
         self.greedy = greedy
         self.mask_noop = mask_noop  # this project's option: see craft_sim.affordance
         self.cpv = model.config.is_cpv
@@ -88,16 +100,33 @@ class BatchPolicy:
             self.ref_emb[i, :n] = emb[start:start + n]
             self.ref_valid[i, :n] = True
             start += n
+        # The mean embedding distance of each reference's own k-step moves.
+        ahead = torch.from_numpy(np.minimum(np.arange(t_max + 1)[None, :] + self.k,
+                                            self.T[:, None]))
+        moves = (self.ref_emb - self.ref_emb[torch.arange(b)[:, None], ahead]).norm(dim=2)
+        inside = self.ref_valid & (torch.arange(t_max + 1)[None, :] < torch.from_numpy(
+            self.T)[:, None])
+        self.k_distance = (moves * inside).sum(1) / inside.sum(1).clamp(min=1)
 
     @torch.no_grad()
     def waypoints(self, x: torch.Tensor, g_current: torch.Tensor, t: np.ndarray,
                   rows: np.ndarray) -> np.ndarray:
-        if self.progress == "latent":
+        d = None
+        if self.progress == "latent" or self.lookahead == "latent":
             d = torch.cdist(g_current[:, None, :], self.ref_emb[rows])[:, 0]
             d[~self.ref_valid[rows]] = float("inf")
+        if self.progress == "latent":
             p = d.argmin(dim=1).numpy()
+        else:
+            p = np.asarray(waypoint_index(t, self.N[rows], self.T[rows], 0))
+        if self.lookahead == "fixed":
             return np.minimum(p + self.k, self.T[rows])
-        return np.asarray(waypoint_index(t, self.N[rows], self.T[rows], self.k))
+        j = torch.arange(d.shape[1])[None, :]
+        p_t = torch.from_numpy(np.asarray(p, dtype=np.int64))[:, None]
+        d_p = d.gather(1, p_t)
+        far = (j > p_t) & (d >= d_p + self.k_distance[rows][:, None]) & torch.isfinite(d)
+        first = torch.where(far, j, d.shape[1]).min(dim=1).values.numpy()
+        return np.minimum(first, self.T[rows])
 
     @torch.no_grad()
     def logits(self, obs: np.ndarray, t: np.ndarray | int, rows: np.ndarray | None = None
