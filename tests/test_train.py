@@ -494,3 +494,22 @@ def test_ddp_two_processes_deterministic_and_resumable(data_dir: Path,
     # ... and may not resume a 2-process run.
     proc = run_script(*common, "--name", "a", "--samples", "128")
     assert proc.returncode == 2 and "nproc-per-node" in proc.stderr, proc.stderr[-2000:]
+
+
+def test_snapshots_keep_the_weights_and_the_training_time(data_dir: Path,
+                                                          tmp_path: Path) -> None:
+    cfg = config(data_dir, tmp_path, "snap", 6, snapshot_every=3, checkpoint_every=3)
+    summary = train(cfg)
+    snaps = sorted((tmp_path / "snap" / "snapshots").glob("model_*.pt"))
+    assert [p.name for p in snaps] == [f"model_{3 * BATCH}.pt", f"model_{6 * BATCH}.pt"]
+    first, last = (load_checkpoint(p) for p in snaps)
+    assert first["step"] == 3 and last["step"] == 6
+    assert 0 < first["train_seconds"] < last["train_seconds"] <= summary["train_seconds"]
+    assert_same_tensors(last["model"], weights(tmp_path / "snap" / "model.pt"))
+    assert differs(first["model"], last["model"])
+    assert load_model(snaps[0]).config == cfg.model_config()  # evaluable as a model
+    # A resumed run counts the time of its earlier sittings.
+    grown = train(replace(cfg, samples=9 * BATCH))
+    assert grown["train_seconds"] > summary["train_seconds"]
+    assert load_checkpoint(tmp_path / "snap" / "checkpoint.pt")["train_seconds"] == \
+        pytest.approx(grown["train_seconds"], rel=0.5)

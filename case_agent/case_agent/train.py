@@ -61,6 +61,9 @@ class TrainConfig:
     # logged as heldout/* every heldout_every steps and at the end (0: never).
     heldout_every: int = 0
     heldout_states: int = 4096
+    # Keep the weights every snapshot_every steps (0: never) as snapshots/model_<samples>.pt,
+    # with the training time so far: success against training time (scripts/success_curve.py).
+    snapshot_every: int = 0
     threads: int = 0  # torch intra-op threads per process; 0 = torch's default
     progress_bar: bool = True
 
@@ -74,8 +77,9 @@ class TrainConfig:
         if self.batch_size % self.steps_per_pair:
             raise ValueError(f"steps_per_pair ({self.steps_per_pair}) must divide "
                              f"batch_size ({self.batch_size})")
-        if self.heldout_every < 0:
-            raise ValueError(f"heldout_every must be >= 0, got {self.heldout_every}")
+        for name in ("heldout_every", "snapshot_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.k < 0:
             raise ValueError(f"k must be >= 0, got {self.k}")
         if not self.lr > 0:
@@ -116,11 +120,12 @@ class TrainConfig:
 # Settings that do not change what is computed (runs_dir: a run folder may be moved; the
 # held-out measurement reads the weights only).
 _RESUMABLE_DIFFERENCES = {"checkpoint_every", "log_every", "threads", "progress_bar",
-                          "runs_dir", "heldout_every", "heldout_states"}
+                          "runs_dir", "heldout_every", "heldout_states", "snapshot_every"}
 # Fields added to TrainConfig after checkpoints were made: the value that reproduces what
 # the code did before the field existed.
 _BEFORE_THE_FIELD = {"channels": list(CPV_CHANNELS), "steps_per_pair": 1,
-                     "precision": "fp32", "heldout_every": 0, "heldout_states": 4096}
+                     "precision": "fp32", "heldout_every": 0, "heldout_states": 4096,
+                     "snapshot_every": 0}
 
 
 def bf16_supported() -> bool:
@@ -248,6 +253,7 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
         model = CaseModel(config.model_config())
     rng = np.random.default_rng(data_seed(config.seed, world))
     start = 0
+    seconds_before = 0.0  # training time of the earlier sittings of a resumed run
     last_saved: dict[str, float] = {}
     ckpt_path = run_dir / "checkpoint.pt"
     resumed = None
@@ -257,6 +263,7 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
         model = model_from_checkpoint(payload, ckpt_path)
         resumed = payload
         start = int(payload["step"])
+        seconds_before = float(payload.get("train_seconds", 0.0))
         last_saved = json.loads(payload.get("last_parts", "{}"))
         states = json.loads(payload["data_rng"])
         rng.bit_generator.state = states if world.size == 1 else states[world.rank]
@@ -323,8 +330,14 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
                 bar.set_postfix(loss=f"{parts['loss']:.3f}", acc=f"{parts['accuracy']:.2f}")
             if config.heldout_every and done % config.heldout_every == 0 and done < config.steps:
                 measure_heldout(done)
+            seconds = seconds_before + time.perf_counter() - t0
             if done % config.checkpoint_every == 0 or done == config.steps:
-                _save(ckpt_path, model, optimizer, rng, done, record, parts, world)
+                _save(ckpt_path, model, optimizer, rng, done, record, parts, world, seconds)
+            if config.snapshot_every and done % config.snapshot_every == 0 and world.leader:
+                save_checkpoint(run_dir / "snapshots" / f"model_{done * config.batch_size}.pt",
+                                model, train_config=record, step=done, train_seconds=seconds,
+                                data_split={"test_fraction":
+                                            float(data.meta.config["test_fraction"])})
             bar.update(1)
     finally:
         bar.close()
@@ -333,7 +346,7 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
     summary = {"name": config.name, "steps": config.steps, "resumed_from": start,
                "world_size": world.size, "precision": precision,
                "samples_per_s": ran * config.batch_size / elapsed if ran else None,
-               "final": last}
+               "train_seconds": seconds_before + elapsed, "final": last}
     if world.leader:
         measure_heldout(config.steps)
         if writer is not None:
@@ -342,7 +355,7 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
             summary["heldout"] = heldout_last
         # The split it was trained on, so that evaluation can check it tests unseen tasks.
         save_checkpoint(run_dir / "model.pt", model, train_config=record,
-                        data_split={"test_fraction": float(data.meta.config["test_fraction"])})
+                        train_seconds=seconds_before + elapsed, data_split={"test_fraction": float(data.meta.config["test_fraction"])})
         atomic_write_json(run_dir / "train_summary.json", summary)
     return summary
 
@@ -376,13 +389,14 @@ def _check_resumable(payload: dict[str, Any], config: TrainConfig, world: _World
 
 def _save(path: Path, model: CaseModel, optimizer: torch.optim.Optimizer,
           rng: np.random.Generator, step: int, record: dict[str, Any],
-          parts: dict[str, float], world: _World) -> None:
+          parts: dict[str, float], world: _World, seconds: float) -> None:
     states = _gather(world, rng.bit_generator.state)
     if not world.leader:
         return
     data_rng = json.dumps(states[0] if world.size == 1 else states)
     save_checkpoint(path, model, optimizer=optimizer.state_dict(), step=step,
-                    data_rng=data_rng, train_config=record, last_parts=json.dumps(parts))
+                    data_rng=data_rng, train_config=record, last_parts=json.dumps(parts),
+                    train_seconds=seconds)
 
 
 def logged_scalars(run_dir: str | Path, tag: str) -> dict[int, float]:
