@@ -513,3 +513,26 @@ def test_snapshots_keep_the_weights_and_the_training_time(data_dir: Path,
     assert grown["train_seconds"] > summary["train_seconds"]
     assert load_checkpoint(tmp_path / "snap" / "checkpoint.pt")["train_seconds"] == \
         pytest.approx(grown["train_seconds"], rel=0.5)
+
+
+def test_success_curve_evaluates_every_snapshot_once(data_dir: Path, tmp_path: Path) -> None:
+    train(config(data_dir, tmp_path, "curve", 4, snapshot_every=2))
+    script = ROOT / "scripts" / "success_curve.py"
+    plot = tmp_path / "curve.png"
+    args = [sys.executable, str(script), str(tmp_path / "curve"), "--episodes", "7",
+            "--plot", str(plot)]
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = [line for line in proc.stdout.splitlines() if line.startswith("| `")]
+    assert [row.split("|")[2].strip() for row in rows] == [f"{2 * BATCH}", f"{4 * BATCH}"]
+    evals = sorted((tmp_path / "curve" / "snapshots").glob("eval_*_7.json"))
+    assert len(evals) == 2 and plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    first = json.loads(evals[0].read_text())
+    assert first["episodes"] == 7 and first["samples"] in (2 * BATCH, 4 * BATCH)
+    # A rerun reads the kept evaluations instead of evaluating again.
+    stamps = [p.stat().st_mtime_ns for p in evals]
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and [p.stat().st_mtime_ns for p in evals] == stamps
+    proc = subprocess.run([sys.executable, str(script), str(tmp_path)], capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 2 and "no snapshots" in proc.stderr

@@ -355,7 +355,8 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
             summary["heldout"] = heldout_last
         # The split it was trained on, so that evaluation can check it tests unseen tasks.
         save_checkpoint(run_dir / "model.pt", model, train_config=record,
-                        train_seconds=seconds_before + elapsed, data_split={"test_fraction": float(data.meta.config["test_fraction"])})
+                        train_seconds=seconds_before + elapsed,
+                        data_split={"test_fraction": float(data.meta.config["test_fraction"])})
         atomic_write_json(run_dir / "train_summary.json", summary)
     return summary
 

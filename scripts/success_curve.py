@@ -1,0 +1,113 @@
+#!/usr/bin/env python3
+"""Unseen-task success against training time: every snapshot of the given runs
+(train.py --snapshot-every) evaluated on the same episodes, a table and a plot.
+
+    python scripts/success_curve.py runs/agent/case_ci_w128_s0 runs/old/case_ci_l_k4_s0 \
+        --episodes 700 --plot docs/success_vs_hours.png
+
+Each snapshot's evaluation is kept next to it (snapshots/eval_<samples>_<episodes>.json),
+so a rerun evaluates only new snapshots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
+from case_agent.evaluate import (EvalConfig, make_episodes, policy_actor, run_episodes,
+                                 summarize, training_test_fraction)
+from case_agent.policy import BatchPolicy
+from craft_sim.files import atomic_path, atomic_write_json
+
+
+def snapshots(run: Path) -> list[Path]:
+    found = sorted((run / "snapshots").glob("model_*.pt"),
+                   key=lambda p: int(p.stem.split("_")[1]))
+    return found
+
+
+def evaluate_snapshot(path: Path, episodes_config: EvalConfig, cache: dict) -> dict:
+    out = path.with_name(f"eval_{path.stem.split('_')[1]}_{episodes_config.episodes}.json")
+    if out.exists():
+        return json.loads(out.read_text())
+    payload = load_checkpoint(path)
+    fraction = training_test_fraction(payload)
+    if fraction is not None and fraction != episodes_config.test_fraction:
+        raise ValueError(f"{path}: trained on test fraction {fraction}, the episodes use "
+                         f"{episodes_config.test_fraction}")
+    model = model_from_checkpoint(payload, path)
+    key = episodes_config
+    if key not in cache:
+        cache[key] = make_episodes(episodes_config)
+    k = int(payload.get("train_config", {}).get("k", 4))
+    policy = BatchPolicy(model, k=k, progress=episodes_config.progress, seed=episodes_config.seed)
+    result = run_episodes(cache[key], policy_actor(policy), batch=episodes_config.batch)
+    summary = summarize(result, episodes_config, {
+        "checkpoint": str(path), "samples": int(path.stem.split("_")[1]),
+        "train_seconds": float(payload.get("train_seconds", 0.0)), "k": k})
+    atomic_write_json(out, summary)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("runs", type=Path, nargs="+")
+    p.add_argument("--episodes", type=int, default=700)
+    p.add_argument("--seed", type=int, default=EvalConfig.seed)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--plot", type=Path, default=None)
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    cache: dict = {}
+    curves: dict[str, list[dict]] = {}
+    for run in a.runs:
+        snaps = snapshots(run)
+        if not snaps:
+            print(f"error: {run}: no snapshots (train with --snapshot-every)", file=sys.stderr)
+            return 2
+        fraction = training_test_fraction(load_checkpoint(snaps[0]))
+        config = EvalConfig(episodes=a.episodes, seed=a.seed,
+                            test_fraction=fraction if fraction is not None
+                            else EvalConfig.test_fraction)
+        try:
+            curves[str(run)] = [evaluate_snapshot(s, config, cache) for s in snaps]
+        except ValueError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    print(f"unseen-task success ({a.episodes} episodes, seed {a.seed}, latent waypoints, "
+          "sampled actions)")
+    print("| run | samples | training hours | success | 8 tasks |\n|---|---:|---:|---:|---:|")
+    for run, rows in curves.items():
+        for r in rows:
+            eight = r["per_size"].get("8", {}).get("success")
+            print(f"| `{run}` | {r['samples']:,} | {r['train_seconds'] / 3600:.2f} | "
+                  f"{r['success']:.3f} | {'-' if eight is None else f'{eight:.2f}'} |")
+    if a.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for run, rows in curves.items():
+            ax.plot([r["train_seconds"] / 3600 for r in rows], [r["success"] for r in rows],
+                    marker="o", label=Path(run).name)
+        ax.set_xlabel("training hours on this machine")
+        ax.set_ylabel(f"unseen-task success ({a.episodes} episodes)")
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+        ax.legend()
+        fig.tight_layout()
+        with atomic_path(a.plot) as tmp:
+            fig.savefig(tmp, format="png", dpi=120)
+        print(f"wrote {a.plot}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
