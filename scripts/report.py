@@ -109,7 +109,8 @@ def protocol_command(given: list[str]) -> str:
     return " ".join(["python scripts/report.py", *argv])
 
 
-def mean_std(xs: list[float]) -> tuple[float, float, float]:
+def best_mean_std(xs: list[float]) -> tuple[float, float, float]:
+    """(best, mean, sample standard deviation) of one figure over seeds."""
     return max(xs), statistics.mean(xs), statistics.stdev(xs) if len(xs) > 1 else 0.0
 
 
@@ -230,7 +231,7 @@ def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Pat
         if not res:
             out.append(f"| {VARIANT_LABEL[label]} | - | - | - | 0 | {paper[label]} |")
             continue
-        best, avg, std = mean_std([r["success"] for r in res])
+        best, avg, std = best_mean_std([r["success"] for r in res])
         table[label] = (best, avg, std)
         out.append(f"| {VARIANT_LABEL[label]} | {best:.3f} | {avg:.3f} | {std:.3f} | "
                    f"{len(res)} | {paper[label]} |")
@@ -256,7 +257,7 @@ def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Pat
         res = results("case_ci_l", progress, 4, table_seeds)
         if res:
             privileged = "yes (expert length N)" if progress == "oracle" else "no"
-            best, avg, std = mean_std([r["success"] for r in res])
+            best, avg, std = best_mean_std([r["success"] for r in res])
             out.append(f"| {progress} | {privileged} | {best:.3f} | {avg:.3f} | {std:.3f} | "
                        f"{len(res)} |")
 
@@ -266,7 +267,7 @@ def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Pat
     for k in args.ks:
         res = results("case_ci_l", "latent", k, set(args.k_seeds))
         if res:
-            _, avg, std = mean_std([r["success"] for r in res])
+            _, avg, std = best_mean_std([r["success"] for r in res])
             k_series.append((k, avg, std))
             out.append(f"| {k} | {avg:.3f} | {std:.3f} | {len(res)} |")
 
