@@ -170,6 +170,7 @@ def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Pat
     run_cfg = configs[0] if configs else {}
     train_cmd = (f"python scripts/train.py --data {args.data} --variant VARIANT --k K --seed S "
                  f"--samples {args.samples} --lr-schedule {args.lr_schedule} --threads 1 "
+                 f"--precision {args.precision} --heldout-every {args.heldout_every} "
                  f"--runs-dir {args.runs}")
     eval_cmd = (f"python scripts/evaluate.py --checkpoint {args.runs}/NAME/model.pt "
                 f"--episodes {args.episodes} --seed {args.eval_seed} --progress MODE "
@@ -190,7 +191,8 @@ def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Pat
         "less often than one of a 2-task pair).",
         f"- Budget: {args.samples:,} training samples per run (batch "
         f"{run_cfg.get('batch_size', '?')}, Adam {run_cfg.get('lr', '?')}, "
-        f"{args.lr_schedule} rate, one thread per run, {args.jobs} runs side by side), "
+        f"{args.lr_schedule} rate, {args.precision} precision, one thread per run, "
+        f"{args.jobs} runs side by side), "
         f"seeds {args.seeds} for the table, {args.k_seeds} for the k ablation.",
         f"- Evaluation: {args.episodes} unseen-task episodes per run ({args.episodes // 7} per "
         f"size 2..8; the same episodes for every run, seed {args.eval_seed}), actions sampled "
@@ -352,6 +354,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--samples", type=int, default=3_000_000)
     p.add_argument("--lr-schedule", default="constant", choices=("constant", "cosine"))
     p.add_argument("--jobs", type=int, default=2, help="runs side by side (1 thread each)")
+    p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "auto"),
+                   help="train.py --precision (bf16: the fast loop, docs/benchmarks.md)")
+    p.add_argument("--heldout-every", type=int, default=2000,
+                   help="train.py --heldout-every: held-out accuracy in each run's logs")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--k-seeds", type=int, nargs="+", default=[0])
     p.add_argument("--ks", type=int, nargs="+", default=[1, 2, 3, 4, 6, 8])
@@ -386,6 +392,7 @@ def main(argv: list[str] | None = None) -> int:
                 run([PY, "scripts/train.py", "--data", args.data, "--variant", job.variant,
                      "--k", str(job.k), "--seed", str(job.seed), "--samples", str(args.samples),
                      "--lr-schedule", args.lr_schedule, "--runs-dir", args.runs,
+                     "--precision", args.precision, "--heldout-every", str(args.heldout_every),
                      "--threads", "1", "--no-progress-bar"], env)
             for ejob, _, progress, plan in evals:
                 if ejob != job or out_of_time():

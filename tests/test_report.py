@@ -73,11 +73,13 @@ def test_results_are_read_from_the_runs(tmp_path: Path) -> None:
     os.utime(stale, (1, 1))  # older than its model: not counted
     args = report.argparse.Namespace(
         data=str(tmp_path / "no_data"), runs=str(runs), samples=samples,
-        lr_schedule="constant", jobs=2, seeds=[0, 1], k_seeds=[0], ks=[2, 4, 8],
+        lr_schedule="constant", jobs=2, precision="bf16", heldout_every=2000, seeds=[0, 1],
+        k_seeds=[0], ks=[2, 4, 8],
         episodes=700, eval_seed=10_000, results=str(tmp_path / "docs" / "results.md"),
         argv=["--seeds", "0", "1", "--max-minutes", "5"])
     jobs, evals = report.protocol(args.seeds, args.k_seeds, args.ks)
     text = report.write_results(args, jobs, evals).read_text()
+    assert "--precision bf16 --heldout-every 2000" in text
 
     def row(prefix: str) -> str:
         return next(line for line in text.splitlines() if line.startswith(prefix))
