@@ -3,6 +3,7 @@ its last action; unsolvable maps are named as such; clearing and side-effect avo
 
 from __future__ import annotations
 
+import hashlib
 from collections import Counter
 from collections.abc import Sequence
 from typing import Any
@@ -330,3 +331,43 @@ def test_pickup_path_avoids_bread() -> None:
     info = replay(world, ["ChopTree"], plan)
     assert info["events"]["bread_eaten"] == 0
     assert plan.world.hunger == 1.0
+
+
+# --- the plans themselves, pinned ----------------------------------------------------------
+# sha256 of every plan (or unsolvable reason) below, recorded from the expert before its rule
+# facts moved into rules.yaml: a refactor of the expert must not change a single action.
+PINNED_PLANS_SHA256 = "1d1271a9b59bc4af0dfdf78baeb74649a5be9164206fd4d33c8426ce968dfbca"
+PINNED_UNSOLVABLE = 48
+
+
+def _walled_world(rng: np.random.Generator) -> World:
+    """A map crowded with rocks and trees, so that tools and targets are often walled in."""
+    types = rng.choice(8, size=int(rng.integers(30, 60)),
+                       p=[.35, .03, .35, .03, .06, .06, .02, .1])
+    positions = rng.permutation(100)[: len(types) + 1]
+    cells: list[tuple[int, ...]] = [()] * 100
+    for t, cell in zip(types.tolist(), positions[1:].tolist()):
+        cells[cell] = (t,)
+    return World(cells, int(positions[0]))
+
+
+def test_plans_for_seeded_maps_are_pinned() -> None:
+    """300 seeded states (random resets, crowded maps, each after up to 30 random actions,
+    so tools are sometimes held): the hash of every plan and every unsolvable reason."""
+    digest = hashlib.sha256()
+    rng = np.random.default_rng(20240610)
+    unsolvable = 0
+    for i in range(300):
+        tasks = sample_tasks(rng, int(rng.integers(1, 9)))
+        world = _walled_world(rng) if i % 3 == 2 else sample_world(rng, tasks)
+        for _ in range(int(rng.integers(0, 30))):
+            world.step(int(rng.choice(6, p=[.2, .2, .2, .2, .1, .1])))
+        try:
+            actions = solve(world, tasks).actions
+        except Unsolvable as e:
+            unsolvable += 1
+            digest.update(f"unsolvable {e}\n".encode())
+            continue
+        digest.update((",".join(map(str, actions)) + "\n").encode())
+    assert unsolvable == PINNED_UNSOLVABLE
+    assert digest.hexdigest() == PINNED_PLANS_SHA256
