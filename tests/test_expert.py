@@ -371,3 +371,41 @@ def test_plans_for_seeded_maps_are_pinned() -> None:
         digest.update((",".join(map(str, actions)) + "\n").encode())
     assert unsolvable == PINNED_UNSOLVABLE
     assert digest.hexdigest() == PINNED_PLANS_SHA256
+
+
+def test_rule_facts_the_expert_reads_come_from_the_tables() -> None:
+    """What the expert knows beyond BFS (tools, undoing a move, what a tool clears, what a
+    tool makes) is derived from rules.yaml; here it is checked against the spec."""
+    from craft_sim.rules import RULES
+
+    obj = RULES.type_index
+    assert RULES.tools == (obj("axe"), obj("hammer"))
+    assert [RULES.reverse_move(a) for a in (UP, RIGHT, DOWN, LEFT)] == [DOWN, LEFT, UP, RIGHT]
+    assert RULES.cleared_by(obj("axe")) == (obj("tree"),)
+    assert RULES.cleared_by(obj("hammer")) == (obj("rock"),)
+    # Bread from wheat with the axe, a house from sticks with the hammer; a chopped tree's
+    # sticks are not "made" (the tree is a blocker: clearing it is a step of its own).
+    made = {RULES.objects[t]: [(RULES.objects[s], RULES.objects[k]) for s, k in
+                                RULES.made_from(t)] for t in range(RULES.n_types)}
+    assert made == {"rock": [], "hammer": [], "tree": [], "axe": [],
+                    "bread": [("wheat", "axe")], "sticks": [], "house": [("sticks", "hammer")],
+                    "wheat": []}
+
+
+def test_expert_names_no_skill_object_or_move() -> None:
+    """expert.py takes every rule fact from the tables: no skill or object name appears
+    in it as a string, and no rules constant (AXE, HAMMER, ...) is imported."""
+    import ast
+    import inspect
+
+    from craft_sim import expert
+    from craft_sim.rules import RULES
+
+    tree = ast.parse(inspect.getsource(expert))
+    names = set(RULES.objects) | set(RULES.skills) | set(RULES.actions)
+    strings = {n.value for n in ast.walk(tree)
+               if isinstance(n, ast.Constant) and isinstance(n.value, str)}
+    assert not names & strings
+    imported = {a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)
+                for a in n.names}
+    assert not imported & {"ROCK", "HAMMER", "TREE", "AXE", "BREAD", "STICKS", "HOUSE", "WHEAT"}

@@ -21,13 +21,13 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from .rules import AXE, DROP, HAMMER, NOTHING, PICKUP, RULES, STICKS, WHEAT
+from .rules import DROP, NOTHING, PICKUP, RULES
 from .tasks import required_events
 from .world import EFFECT, N_CELLS, N_MOVES, N_TYPES, NEXT_CELL, World
 
 INF = 1 << 30
 FREE, SIDE_EFFECT, WALL = 0, 1, 2
-TOOLS = (AXE, HAMMER)
+TOOLS = RULES.tools  # the held types some skill needs (the axe, the hammer)
 MAX_STEPS = 2000  # a safety net: no solvable list of <= 16 skills needs this many
 
 # NEIGHBOURS[cell] = ((action, next_cell), ...) for the on-grid moves.
@@ -46,6 +46,10 @@ def _target_types() -> dict[str, tuple[int, int | None]]:
 
 
 SKILL_TARGET = _target_types()
+# The move that undoes each move (to step off a cell and back onto it).
+REVERSE_MOVE = tuple(RULES.reverse_move(a) for a in range(N_MOVES))
+CLEARED_BY = {tool: RULES.cleared_by(tool) for tool in TOOLS}  # the hammer: (rock,)
+MADE_FROM = [RULES.made_from(t) for t in range(N_TYPES)]  # bread: ((wheat, axe),)
 
 # _KIND[held + 1][contents] -> FREE / SIDE_EFFECT / WALL for a cell entered while holding.
 _KIND: list[dict[tuple[int, ...], int]] = [{} for _ in range(N_TYPES + 1)]
@@ -194,11 +198,10 @@ class _Planner:
         w = self.w
         if w.agent not in goals:
             return None
-        back = {0: 2, 1: 3, 2: 0, 3: 1}
         for a, n in NEIGHBOURS[w.agent]:
             k = _kind(w.holding, w.cells[n])
             if k == FREE or (not avoid and k == SIDE_EFFECT):
-                return [a, back[a]]
+                return [a, REVERSE_MOVE[a]]
         return None
 
     def fetch(self, tool: int) -> bool:
@@ -314,21 +317,25 @@ class _Planner:
             self.act(a)
         return True
 
-    def bake_step(self) -> bool:
-        """Bake a wheat into bread with the axe: for EatBread when no bread is left or
-        none can be reached (the solvability check counts reachable wheat as bread)."""
-        wheat = self.cells_with(WHEAT)
-        if not wheat:
-            return False
-        trial = _Planner(self.w, [])
-        if not (trial.fetch(AXE) and trial.walk_to_any(set(wheat))):
-            return False
-        for a in trial.actions:
-            self.act(a)
-        return True
+    def make_step(self, target: int) -> bool:
+        """Make one `target` from a source with a tool (bake a wheat into bread with the
+        axe): for a skill whose target is gone or out of reach (the solvability check
+        counts such sources as targets)."""
+        for source, tool in MADE_FROM[target]:
+            cells = self.cells_with(source)
+            if not cells:
+                continue
+            trial = _Planner(self.w, [])
+            if not (trial.fetch(tool) and trial.walk_to_any(set(cells))):
+                continue
+            for a in trial.actions:
+                self.act(a)
+            return True
+        return False
 
     def unstick(self, left: Counter) -> bool:
-        return self.clear_step() or ("EatBread" in left and self.bake_step())
+        return self.clear_step() or any(self.make_step(SKILL_TARGET[name][0])
+                                        for name in sorted(left))
 
     def run(self) -> Plan:
         while True:
@@ -367,7 +374,7 @@ def unsolvable_reason(world: World, tasks: Sequence[str]) -> str | None:
     chop every tree reachable with the axe. At the fixpoint count the resources of each
     skill (a chopped tree leaves sticks, a baked wheat leaves bread)."""
     w = world.copy()
-    chopped = broken = 0
+    cleared = [0] * N_TYPES  # blockers removed or transformed, per type (trees chopped)
     have = {tool: w.holding == tool for tool in TOOLS}
     while True:
         reach, _ = bfs(w, w.agent, NOTHING, avoid=False)
@@ -376,22 +383,19 @@ def unsolvable_reason(world: World, tasks: Sequence[str]) -> str | None:
             if not have[tool] and any(tool in w.cells[c] for c in region):
                 have[tool] = True
         progress = False
-        for tool, kind in ((HAMMER, "rock"), (AXE, "tree")):
+        for tool in TOOLS:
             if not have[tool]:
                 continue
-            t = RULES.type_index(kind)
-            d, _ = bfs(w, w.agent, tool, avoid=False)
-            for c in range(N_CELLS):
-                if d[c] > 0 and t in w.cells[c]:
-                    new = tuple(sorted(x for x in (
-                        [RULES.becomes[tool + 1, y] if y == t else y for y in w.cells[c]])
-                        if x >= 0))
-                    w.cells[c] = new
-                    progress = True
-                    if tool == HAMMER:
-                        broken += 1
-                    else:
-                        chopped += 1
+            for t in CLEARED_BY[tool]:
+                d, _ = bfs(w, w.agent, tool, avoid=False)
+                for c in range(N_CELLS):
+                    if d[c] > 0 and t in w.cells[c]:
+                        new = tuple(sorted(x for x in (
+                            [RULES.becomes[tool + 1, y] if y == t else y for y in w.cells[c]])
+                            if x >= 0))
+                        w.cells[c] = new
+                        progress = True
+                        cleared[t] += 1
         if not progress:
             break
 
@@ -404,23 +408,18 @@ def unsolvable_reason(world: World, tasks: Sequence[str]) -> str | None:
     if w.holding != NOTHING:
         counts[w.holding] += 1
     need = Counter(tasks)
-    wheat, bread = RULES.type_index("wheat"), RULES.type_index("bread")
     problems = []
     for name, mult in sorted(need.items()):
         target, tool = SKILL_TARGET[name]
         if tool is not None and not have[tool]:
             problems.append(f"{name} needs the {RULES.objects[tool]}, which cannot be reached")
             continue
-        if name == "ChopTree":
-            avail = chopped
-        elif name == "ChopRock":
-            avail = broken
-        elif name == "BuildHouse":
-            avail = counts[STICKS]  # chopped trees' sticks included
-        elif name == "MakeBread":
-            avail = counts[wheat]
-        else:  # EatBread: standing bread, plus bread baked from reachable wheat
-            avail = counts[bread] + (counts[wheat] if have[AXE] else 0)
+        if RULES.blocks[0, target]:  # a blocker (ChopTree): those the fixpoint cleared
+            avail = cleared[target]
+        else:  # reachable ones (chopped trees' sticks included), plus those a reachable
+            # tool makes from reachable sources (bread baked from wheat with the axe)
+            avail = counts[target] + sum(counts[source] for source, maker in
+                                         MADE_FROM[target] if have[maker])
         if avail < mult:
             problems.append(f"{name} x{mult} needs {mult} reachable "
                             f"{RULES.objects[target]}, only {avail} can be reached")

@@ -70,6 +70,30 @@ class Rules:
                 return steps
         return self.step_limits[-1][1]
 
+    # --- facts derived from the tables (for the expert; nothing here is a new rule) ------
+    @property
+    def tools(self) -> tuple[int, ...]:
+        """The types some skill needs held, in the order the skills first name them."""
+        return tuple(dict.fromkeys(t for s in self.skills.values() for t in s.tools))
+
+    def reverse_move(self, move: int) -> int:
+        """The move action that undoes `move` (its vector negated)."""
+        dr, dc = self.moves[move]
+        return self.moves.index((-dr, -dc))
+
+    def cleared_by(self, tool: int) -> tuple[int, ...]:
+        """The blocking types that stop blocking while `tool` is held (rock for the hammer)."""
+        return tuple(t for t in range(self.n_types)
+                     if self.blocks[0, t] and not self.blocks[tool + 1, t])
+
+    def made_from(self, target: int) -> tuple[tuple[int, int], ...]:
+        """(source, tool) pairs: walking into a non-blocking `source` while holding `tool`
+        turns it into `target` (wheat with the axe makes bread). Blocking sources (a tree
+        chopped into sticks) are left out: clearing a blocker is its own step."""
+        return tuple((source, tool) for tool in self.tools for source in range(self.n_types)
+                     if not self.blocks[0, source] and source != target
+                     and self.becomes[tool + 1, source] == target)
+
 
 def _load(path: Path) -> Rules:
     data = yaml.safe_load(path.read_text())
