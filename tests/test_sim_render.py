@@ -1,5 +1,6 @@
 """The 33x30x3 observation (spec Part 1): sprites, addition and clipping, the status row,
-and the three renderers (incremental, reference, batched) agreeing; the human view."""
+and the env's incremental image agreeing with the batched renderer (more of that in
+test_render_incremental.py); the human view."""
 
 from __future__ import annotations
 

@@ -40,5 +40,5 @@ def noop_mask(images: np.ndarray) -> np.ndarray:
             f = decode_observation(image, None)
         except ValueError:  # AmbiguousObservation included
             continue
-        mask[i] = noop_actions(frame_world(f.codes, f.agent, f.holding, f.hunger))
+        mask[i] = noop_actions(frame_world(f.codes, f.agent, f.held_code, f.hunger_byte))
     return mask

@@ -38,7 +38,7 @@ from .dataset import (FORMAT_VERSION, Meta, _pack, chunk_name, code_version,
                       write_chunk)
 from .decode import decode_frames, frame_world
 from .demos import Demo
-from .render import OBS_SHAPE
+from .render import OBS_SHAPE, hunger_byte
 from .split import TEST, TRAIN, split_of, test_multisets
 from .tasks import SKILLS, parse_tasks
 
@@ -83,7 +83,7 @@ def check_actions(frames: dict[str, np.ndarray], actions: np.ndarray) -> str:
         w.step(int(a))
         ok = (np.array_equal(cell_codes(w), frames["codes"][t + 1])
               and w.agent == frames["agent"][t + 1] and w.holding + 1 == frames["holding"][t + 1]
-              and int(np.float64(w.hunger) * 255.0) == frames["hunger"][t + 1])
+              and hunger_byte(w.hunger) == frames["hunger"][t + 1])
         if not ok:
             return f"action {a} at step {t} does not lead from frame {t} to frame {t + 1}"
     return ""

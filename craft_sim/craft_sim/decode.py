@@ -1,7 +1,7 @@
 """Observations back to state: the inverse of the 33x30x3 render, exactly.
 
 The training data stores a frame as compact codes (demos.py: 100 cell codes, the agent's
-cell, the held type + 1, the hunger byte). ``decode_observation`` turns one rendered
+cell, the held code = held type + 1, the hunger byte). ``decode_observation`` turns one rendered
 observation back into those codes, and ``decode_frames`` a whole episode. Every decoded
 frame is rendered again and compared with the input byte for byte, so anything that is not
 an observation the env can produce raises ValueError (naming the first problem found).
@@ -24,8 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .demos import render_frames
-from .render import AGENT_SPRITE, OBS_SHAPE, PX, SPRITES
+from .render import AGENT_SPRITE, OBS_SHAPE, PX, SPRITES, render_frames
 from .rules import NOTHING, RULES
 from .world import BLOCKING, COLS, N_CELLS, N_TYPES, PICKUPABLE, ROWS, World
 
@@ -47,10 +46,18 @@ class AmbiguousObservation(ValueError):
 
 
 class Frame(NamedTuple):
+    """One coded frame, as the data stores it (demos.Demo, one row)."""
+
     codes: np.ndarray  # (100,) uint8: 0 empty, 1 + type
     agent: int  # cell index r * 10 + c
-    holding: int  # held type + 1 (0 = nothing), as in the data
-    hunger: int  # the status byte, 255 * hunger truncated
+    held_code: int  # 0 = nothing, 1 + type (World.holding + 1); the data's "holding"
+    hunger_byte: int  # the status byte (render.hunger_byte), not World.hunger in [0, 1]
+
+    @property
+    def holding(self) -> int:
+        """The held *code* under its data-format name (tests/test_bags.py reads it); new
+        code reads ``held_code`` (World.holding is the held *type*)."""
+        return self.held_code
 
 
 def _check_shape(image: np.ndarray) -> np.ndarray:
@@ -196,13 +203,13 @@ def decode_frames(images: np.ndarray | Sequence[np.ndarray],
         except ValueError as e:
             raise type(e)(f"frame {i}: {e}") from None
         out["codes"][i], out["agent"][i] = f.codes, f.agent
-        out["holding"][i], out["hunger"][i] = f.holding, f.hunger
-        hint = f.holding - 1
+        out["holding"][i], out["hunger"][i] = f.held_code, f.hunger_byte
+        hint = f.held_code - 1
     return out
 
 
-def frame_world(codes: np.ndarray, agent: int, holding: int, hunger: int) -> World:
+def frame_world(codes: np.ndarray, agent: int, held_code: int, hunger_byte: int) -> World:
     """The World of one coded frame (events are not in a frame: all zero). Hunger is the
     status byte / 255: exact for the values the rules set (1.0 and 0.0)."""
     cells = [(int(c) - 1,) if c else () for c in np.asarray(codes).tolist()]
-    return World(cells, int(agent), int(holding) - 1, float(hunger) / 255.0)
+    return World(cells, int(agent), int(held_code) - 1, float(hunger_byte) / 255.0)

@@ -1,9 +1,21 @@
-"""The 33x30x3 cell-sprite observation (spec Part 1), in three equivalent forms:
+"""The 33x30x3 cell-sprite observation (spec Part 1): one renderer and its parts.
 
-- ``render_observation``: straightforward, from a World (the reference for tests);
-- ``ObservationRenderer``: incremental, re-drawing only the cells a step touched;
-- ``render_batch``: vectorized over many states given as per-cell type counts, used by
-  the batched world and by the data reader (render on the fly from compact codes).
+Each part of the image has one home here:
+
+- ``hunger_byte``: the status row's hunger value (255 * hunger, truncated);
+- ``cell_blocks``: the 3x3x3 blocks of cells from their contents (sprites added, clipped
+  at 255): the only place sprites are composed;
+- ``draw_status``: the status row (hunger block, holding block);
+- ``render_frames``: *the* renderer, batched, from cell codes (0 = empty, 1 + type per
+  cell; the agent's cell; the held code, 0 = nothing, 1 + type; the hunger byte): what
+  the data stores and what every other path is tested equal to.
+
+Two front doors lead to it: ``render_batch`` (per-cell type counts, as the batched world
+keeps them) and ``render_observation`` (a World). Both go through ``render_frames`` and
+redraw with ``cell_blocks`` only the cells a code cannot hold (two floor objects, which
+hand-made layouts allow). ``ObservationRenderer`` is the incremental optimisation behind
+it for one env (re-drawing only the cells a step touched), tested equal to it
+(tests/test_render_incremental.py).
 """
 
 from __future__ import annotations
@@ -30,88 +42,30 @@ SPRITES = np.stack([_sprite(name) for name in RULES.objects])
 AGENT_SPRITE = _sprite("agent")
 
 
-def cell_block(contents: tuple[int, ...], agent_here: bool, holding: int) -> np.ndarray:
-    """The 3x3x3 uint8 block of one cell: sprites added, clipped at 255."""
-    acc = np.zeros((PX, PX, 3), dtype=np.int32)
-    for t in contents:
-        acc += SPRITES[t]
-    if agent_here:
-        acc += AGENT_SPRITE
-        if holding != NOTHING:
-            acc += SPRITES[holding]
-    return np.minimum(acc, 255).astype(np.uint8)
-
-
-def _hunger_value(hunger: float) -> int:
+def hunger_byte(hunger: float | np.ndarray) -> np.uint8 | np.ndarray:
+    """The status row's hunger value of one hunger or an array of them, as uint8."""
     # The reference scales a float image by 255 and casts to uint8: truncation.
-    return int(np.float64(hunger) * 255.0)
+    return (np.asarray(hunger, dtype=np.float64) * 255.0).astype(np.uint8)
 
 
-def draw_status(img: np.ndarray, hunger: float, holding: int) -> None:
-    top = STATUS_ROW * PX
-    img[top:top + PX, 0:PX] = 0
-    img[top:top + PX, 0:PX, 2] = _hunger_value(hunger)
-    img[top:top + PX, PX:2 * PX] = 255 if holding != NOTHING else 0
-
-
-def render_observation(world: World) -> np.ndarray:
-    img = np.zeros(OBS_SHAPE, dtype=np.uint8)
-    for cell in range(N_CELLS):
-        r, c = divmod(cell, COLS)
-        img[r * PX:(r + 1) * PX, c * PX:(c + 1) * PX] = cell_block(
-            world.cells[cell], cell == world.agent, world.holding)
-    draw_status(img, world.hunger, world.holding)
-    return img
-
-
-class ObservationRenderer:
-    """Keeps one observation up to date; blocks are cached per distinct cell content."""
-
-    def __init__(self) -> None:
-        self.image = np.zeros(OBS_SHAPE, dtype=np.uint8)
-        self._cache: dict[tuple, np.ndarray] = {}
-        self._status: tuple[float, int] | None = None
-
-    def reset(self, world: World) -> np.ndarray:
-        self.image[:] = 0
-        for cell in range(N_CELLS):
-            self.update_cell(world, cell)
-        self._status = None
-        self.update_status(world)
-        return self.image
-
-    def update_cell(self, world: World, cell: int) -> None:
-        here = cell == world.agent
-        key = (world.cells[cell], here, world.holding if here else NOTHING)
-        block = self._cache.get(key)
-        if block is None:
-            block = self._cache[key] = cell_block(*key)
-        r, c = divmod(cell, COLS)
-        self.image[r * PX:(r + 1) * PX, c * PX:(c + 1) * PX] = block
-
-    def update_status(self, world: World) -> None:
-        status = (world.hunger, world.holding)
-        if status != self._status:
-            draw_status(self.image, world.hunger, world.holding)
-            self._status = status
-
-
+# --- cell blocks -------------------------------------------------------------------------
 # One matrix for everything a cell can show: floor types, the agent, the held type.
 # float32 so that the product goes through BLAS; every value is a small exact integer.
 _SPRITE_MATRIX = np.concatenate([SPRITES.reshape(N_TYPES, -1), AGENT_SPRITE.reshape(1, -1),
                                  SPRITES.reshape(N_TYPES, -1)]).astype(np.float32)
 
 
-def render_blocks(counts: np.ndarray, agent_here: np.ndarray, holding: np.ndarray) -> np.ndarray:
-    """Vectorized cell blocks. counts: (..., types) floor counts; agent_here: (...) bool;
-    holding: (...) held type or NOTHING. Returns (..., 3, 3, 3) uint8."""
+def cell_blocks(counts: np.ndarray, agent_here: np.ndarray, holding: np.ndarray) -> np.ndarray:
+    """Blocks of cells. counts: (..., types) floor counts; agent_here: (...) bool;
+    holding: (...) held type or NOTHING (drawn only where the agent is). Returns
+    (..., 3, 3, 3) uint8: the sprites of everything in the cell added, clipped at 255."""
     lead = counts.shape[:-1]
     n = int(np.prod(lead))
     x = np.zeros((n, 2 * N_TYPES + 1), dtype=np.float32)
     x[:, :N_TYPES] = counts.reshape(n, N_TYPES)
-    here = agent_here.reshape(n)
+    here = np.asarray(agent_here, dtype=bool).reshape(n)
     x[:, N_TYPES] = here
-    held = holding.reshape(n)
+    held = np.asarray(holding).reshape(n)
     carry = np.flatnonzero(here & (held != NOTHING))
     x[carry, N_TYPES + 1 + held[carry]] = 1.0
     acc = x @ _SPRITE_MATRIX
@@ -119,29 +73,80 @@ def render_blocks(counts: np.ndarray, agent_here: np.ndarray, holding: np.ndarra
     return acc.astype(np.uint8).reshape(*lead, PX, PX, 3)
 
 
+def cell_block(contents: tuple[int, ...], agent_here: bool, holding: int) -> np.ndarray:
+    """The (3, 3, 3) block of one cell given its floor types (a World cell)."""
+    counts = np.bincount(np.asarray(contents, dtype=np.int64), minlength=N_TYPES)
+    return cell_blocks(counts, np.asarray(agent_here), np.asarray(holding))
+
+
+def _code_counts(codes: np.ndarray) -> np.ndarray:
+    """(..., types) floor counts of cell codes."""
+    return (np.asarray(codes)[..., None] == np.arange(1, N_TYPES + 1)).astype(np.int64)
+
+
+# Every block a coded frame can show, from cell_blocks once: FLOOR_BLOCK[code] without the
+# agent, AGENT_BLOCK[code, held code] with it. Rendering a coded frame is then two lookups.
+_CODES = np.arange(N_TYPES + 1)
+FLOOR_BLOCK = cell_blocks(_code_counts(_CODES), np.zeros(N_TYPES + 1, bool),
+                          np.full(N_TYPES + 1, NOTHING))
+AGENT_BLOCK = cell_blocks(_code_counts(np.repeat(_CODES[:, None], N_TYPES + 1, axis=1)),
+                          np.ones((N_TYPES + 1, N_TYPES + 1), bool),
+                          np.broadcast_to(_CODES[None, :] - 1, (N_TYPES + 1, N_TYPES + 1)))
+
+
+# --- the image ---------------------------------------------------------------------------
+def block_view(images: np.ndarray) -> np.ndarray:
+    """A writable (..., rows + 1, PX, cols, PX, 3) view of images: the block of cell
+    (r, c) is view[..., r, :, c, :, :] (r = 10 is the status row)."""
+    return images.reshape(*images.shape[:-3], ROWS + 1, PX, COLS, PX, 3)
+
+
+def draw_status(images: np.ndarray, hunger: np.ndarray | int, carrying: np.ndarray | bool
+                ) -> None:
+    """Set the status row of one image (33, 30, 3) or a batch (..., 33, 30, 3) in place:
+    block (10, 0) blue = the hunger byte (red, green 0), block (10, 1) white when carrying,
+    else black. hunger: the byte(s) (``hunger_byte``); carrying: bool(s)."""
+    top = STATUS_ROW * PX
+    hunger_block = images[..., top:, 0:PX, :]
+    hunger_block[..., 0:2] = 0
+    hunger_block[..., 2] = np.asarray(hunger, dtype=np.uint8)[..., None, None]
+    images[..., top:, PX:2 * PX, :] = np.where(carrying, 255, 0).astype(np.uint8)[
+        ..., None, None, None]
+
+
+def render_frames(codes: np.ndarray, agent: np.ndarray, held_code: np.ndarray,
+                  hunger: np.ndarray) -> np.ndarray:
+    """The observations (n, 33, 30, 3) uint8 of n coded frames: codes (n, cells) 0 = empty
+    or 1 + type, agent (n,) cell index, held_code (n,) 0 = nothing or 1 + type, hunger (n,)
+    the status byte. The one renderer: every other path is tested equal to it."""
+    codes = np.asarray(codes)
+    n = len(codes)
+    rows = np.arange(n)
+    agent = np.asarray(agent).astype(np.int64)
+    held_code = np.asarray(held_code).astype(np.int64)
+    blocks = FLOOR_BLOCK[codes]  # (n, cells, 3, 3, 3)
+    blocks[rows, agent] = AGENT_BLOCK[codes[rows, agent], held_code]
+    img = np.zeros((n,) + OBS_SHAPE, dtype=np.uint8)
+    grid = blocks.reshape(n, ROWS, COLS, PX, PX, 3).transpose(0, 1, 3, 2, 4, 5)
+    img[:, :ROWS * PX] = grid.reshape(n, ROWS * PX, COLS * PX, 3)
+    draw_status(img, hunger, held_code > 0)
+    return img
+
+
 def render_batch(counts: np.ndarray, agent: np.ndarray, holding: np.ndarray,
                  hunger: np.ndarray) -> np.ndarray:
-    """Observations of B states: counts (B, cells, types), agent (B,) cell index,
-    holding (B,), hunger (B,) in [0, 1]. Returns (B, 33, 30, 3) uint8."""
-    hunger_px = (np.asarray(hunger, dtype=np.float64) * 255.0).astype(np.uint8)
-    return render_batch_status(counts, agent, holding, hunger_px)
-
-
-def render_batch_status(counts: np.ndarray, agent: np.ndarray, holding: np.ndarray,
-                        hunger_px: np.ndarray) -> np.ndarray:
-    """As render_batch, with hunger given as the status byte (255 * hunger, truncated)."""
-    b = counts.shape[0]
-    holding = np.asarray(holding)
-    agent_here = np.arange(N_CELLS)[None, :] == np.asarray(agent)[:, None]
-    held = np.broadcast_to(holding[:, None], (b, N_CELLS))
-    blocks = render_blocks(counts, agent_here, held)  # (B, cells, 3, 3, 3)
-    img = np.zeros((b,) + OBS_SHAPE, dtype=np.uint8)
-    grid = blocks.reshape(b, ROWS, COLS, PX, PX, 3).transpose(0, 1, 3, 2, 4, 5)
-    img[:, :ROWS * PX] = grid.reshape(b, ROWS * PX, COLS * PX, 3)
-    top = STATUS_ROW * PX
-    img[:, top:, 0:PX, 2] = np.asarray(hunger_px, dtype=np.uint8)[:, None, None]
-    img[:, top:, PX:2 * PX] = np.where(holding != NOTHING, 255, 0).astype(
-        np.uint8)[:, None, None, None]
+    """Observations of B states: counts (B, cells, types) floor counts, agent (B,) cell
+    index, holding (B,) held type or NOTHING, hunger (B,) in [0, 1]. (B, 33, 30, 3) uint8."""
+    counts = np.asarray(counts)
+    agent = np.asarray(agent).astype(np.int64)
+    holding = np.asarray(holding).astype(np.int64)
+    total = counts.sum(axis=-1)
+    codes = np.where(total == 1, counts.argmax(axis=-1) + 1, 0).astype(np.uint8)
+    img = render_frames(codes, agent, holding + 1, hunger_byte(hunger))
+    b, cell = np.nonzero(total > 1)  # what a code cannot hold: drawn from the counts
+    if b.size:
+        r, c = np.divmod(cell, COLS)
+        block_view(img)[b, r, :, c] = cell_blocks(counts[b, cell], cell == agent[b], holding[b])
     return img
 
 
@@ -152,3 +157,42 @@ def world_counts(world: World) -> np.ndarray:
         for t in contents:
             counts[cell, t] += 1
     return counts
+
+
+def render_observation(world: World) -> np.ndarray:
+    """The observation (33, 30, 3) uint8 of one World."""
+    return render_batch(world_counts(world)[None], np.array([world.agent]),
+                        np.array([world.holding]), np.array([world.hunger]))[0]
+
+
+class ObservationRenderer:
+    """Keeps one env's observation up to date: ``reset`` renders it with
+    ``render_observation``; after a step ``update_cell`` re-draws a touched cell (blocks
+    cached per distinct cell content) and ``update_status`` the status row when it changed.
+    An optimisation only: tested equal to ``render_observation`` after every step."""
+
+    def __init__(self) -> None:
+        self.image = np.zeros(OBS_SHAPE, dtype=np.uint8)
+        self._cells = block_view(self.image)
+        self._cache: dict[tuple, np.ndarray] = {}
+        self._status: tuple[float, int] | None = None
+
+    def reset(self, world: World) -> np.ndarray:
+        self.image[:] = render_observation(world)
+        self._status = (world.hunger, world.holding)
+        return self.image
+
+    def update_cell(self, world: World, cell: int) -> None:
+        here = cell == world.agent
+        key = (world.cells[cell], here, world.holding if here else NOTHING)
+        block = self._cache.get(key)
+        if block is None:
+            block = self._cache[key] = cell_block(*key)
+        r, c = divmod(cell, COLS)
+        self._cells[r, :, c] = block
+
+    def update_status(self, world: World) -> None:
+        status = (world.hunger, world.holding)
+        if status != self._status:
+            draw_status(self.image, hunger_byte(world.hunger), world.holding != NOTHING)
+            self._status = status

@@ -3,7 +3,7 @@
 Same rules tables as World.step, same episode starts as CraftEnv (``start_episode`` with
 one generator per world, seeded as gymnasium's vector envs seed: ``seed + i``), so B
 single envs with the same seeds give exactly the same observations, rewards and flags
-(tests/test_vec_env.py).
+(tests/test_sim_vec_env.py).
 """
 
 from __future__ import annotations
@@ -17,7 +17,8 @@ from gymnasium.utils import seeding
 
 from .env import CraftConfig
 from .episode import start_episode
-from .render import OBS_SHAPE, PX, render_batch, render_blocks, world_counts
+from .render import (OBS_SHAPE, block_view, cell_blocks, draw_status, hunger_byte,
+                     render_batch, world_counts)
 from .rules import DROP, N_ACTIONS, NOTHING, PICKUP, RULES
 from .tasks import required_events
 from .world import COLS, N_CELLS, N_MOVES, N_TYPES, NEXT_CELL, World
@@ -70,7 +71,7 @@ class VecCraftEnv:
         self.done = np.ones(b, dtype=bool)
         self.tasks: list[tuple[str, ...]] = [()] * b
         self.obs = np.zeros((b,) + OBS_SHAPE, dtype=np.uint8)
-        self._obs_cells = self.obs.reshape(b, RULES.rows + 1, PX, COLS, PX, 3)
+        self._obs_cells = block_view(self.obs)
         self._rngs: list[np.random.Generator | None] = [None] * b
         self._rows = np.arange(b)
 
@@ -165,14 +166,14 @@ class VecCraftEnv:
             self.counts[drop, before[drop], self.holding[drop]] += 1
             self.holding[drop] = NOTHING
 
-        # Redraw the two cells an action can change, and the status row.
+        # Redraw the two cells an action can change, and the status row: the incremental
+        # form of render_batch (tests/test_render_incremental.py).
         cells = np.stack([before, tgt], axis=1)  # (B, 2)
-        blocks = render_blocks(self.counts[rows[:, None], cells], cells == self.agent[:, None],
-                               np.broadcast_to(self.holding[:, None], cells.shape))
+        blocks = cell_blocks(self.counts[rows[:, None], cells], cells == self.agent[:, None],
+                             np.broadcast_to(self.holding[:, None], cells.shape))
         r, c = np.divmod(cells, COLS)
-        # (B, rows, px, cols, px, 3) view: a cell's block is [b, r, :, c, :, :].
         self._obs_cells[rows[:, None], r, :, c] = blocks
-        self._draw_status()
+        draw_status(self.obs, hunger_byte(self.hunger), self.holding != NOTHING)
 
         self.steps += active
         was_success = self.success.copy()
@@ -191,13 +192,6 @@ class VecCraftEnv:
                 self._load(int(i), world, tasks)
             self._render_full(finished)
         return self.obs.copy(), reward, terminated, truncated, info
-
-    def _draw_status(self) -> None:
-        top = RULES.rows * PX
-        self.obs[:, top:, 0:2 * PX] = 0
-        self.obs[:, top:, 0:PX, 2] = (self.hunger * 255.0).astype(np.uint8)[:, None, None]
-        self.obs[:, top:, PX:2 * PX] = np.where(self.holding != NOTHING, 255, 0).astype(
-            np.uint8)[:, None, None, None]
 
     def _check_actions(self, actions: Any) -> np.ndarray:
         a = np.asarray(actions)
