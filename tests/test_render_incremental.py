@@ -175,3 +175,21 @@ def test_draw_status_sets_one_image_or_a_batch() -> None:
         assert (img[30:, 0:3, :2] == 0).all() and (img[30:, 0:3, 2] == blue).all()
         assert (img[30:, 3:6] == white).all()
         assert (img[:30] == 77).all() and (img[30:, 6:] == 77).all()  # nothing else touched
+
+
+def test_decode_gives_back_the_held_code_and_the_hunger_byte() -> None:
+    """decode.Frame names the data's conventions: held_code = World.holding + 1 (0 =
+    nothing) and hunger_byte = the status byte, not the held type or the hunger in [0, 1]."""
+    from craft_sim.decode import decode_observation, frame_world
+
+    worlds = [w for w in random_worlds(3, 120) if all(len(c) <= 1 for c in w.cells)]
+    held = 0
+    for w in worlds:
+        frame = decode_observation(render_observation(w), w.holding)
+        codes, agent, held_code, byte = coded(w)
+        np.testing.assert_array_equal(frame.codes, codes)
+        assert (frame.agent, frame.held_code, frame.hunger_byte) == (agent, held_code, byte)
+        back = frame_world(*frame)
+        assert (back.cells, back.agent, back.holding) == (w.cells, w.agent, w.holding)
+        held += w.holding >= 0
+    assert held >= 3 and len(worlds) >= 60

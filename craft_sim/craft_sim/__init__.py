@@ -5,7 +5,7 @@ __version__ = "0.1.0"
 import gymnasium as _gym
 
 from .env import CraftConfig, CraftEnv, check_action
-from .render import OBS_SHAPE, render_batch, render_observation
+from .render import OBS_SHAPE, render_batch, render_frames, render_observation
 from .rules import N_ACTIONS, NOTHING, RULES
 from .tasks import SKILLS, parse_tasks, sample_tasks
 from .vec_env import VecConfig, VecCraftEnv
@@ -18,5 +18,5 @@ if ENV_ID not in _gym.registry:
 __all__ = [
     "CraftConfig", "CraftEnv", "ENV_ID", "N_ACTIONS", "NOTHING", "OBS_SHAPE", "RULES", "SKILLS",
     "VecConfig", "VecCraftEnv", "World", "check_action", "parse_tasks", "render_batch",
-    "render_observation", "sample_tasks", "sample_world",
+    "render_frames", "render_observation", "sample_tasks", "sample_world",
 ]
