@@ -15,6 +15,28 @@ OBJECTS = ("rock", "hammer", "tree", "axe", "bread", "sticks", "house", "wheat")
 PICKUPABLE = ("hammer", "axe", "sticks")
 BLOCKING = ("rock", "tree")
 EVENTS = ("tree_chopped", "rock_broken", "house_built", "bread_made", "bread_eaten")
+# The spec's sprite table (shared/craft_world_spec.md): pixel in the block, RGB; written out
+# here, not read from rules.yaml, so that the data is checked too.
+SPRITE = {
+    "agent": ((0, 0), (255, 0, 0)),
+    "rock": ((0, 1), (211, 211, 211)),
+    "hammer": ((0, 2), (0, 204, 204)),
+    "tree": ((1, 0), (34, 133, 34)),
+    "bread": ((1, 1), (255, 215, 0)),
+    "wheat": ((1, 2), (100, 215, 10)),
+    "sticks": ((2, 0), (160, 82, 45)),
+    "axe": ((2, 1), (102, 102, 255)),
+    "house": ((2, 2), (255, 52, 153)),
+}
+
+
+def expected_block(*names: str) -> np.ndarray:
+    """The 3x3x3 block the spec gives a cell showing these things (sprites added, clipped)."""
+    acc = np.zeros((3, 3, 3), dtype=np.int64)
+    for name in names:
+        (r, c), rgb = SPRITE[name]
+        acc[r, c] += rgb
+    return np.minimum(acc, 255).astype(np.uint8)
 
 
 def make_layout(agent: Sequence[int], objects: Sequence[Sequence[Any]] = (),

@@ -13,21 +13,7 @@ from craft_sim.render import (
     OBS_SHAPE, draw_status, hunger_byte, render_batch, render_frames, render_observation,
     world_counts,
 )
-from sim_helpers import OBJECTS, random_crowded_layout
-
-# The spec's sprite table (shared/craft_world_spec.md), written out, not read from the rules.
-SPRITE = {
-    "agent": ((0, 0), (255, 0, 0)),
-    "rock": ((0, 1), (211, 211, 211)),
-    "hammer": ((0, 2), (0, 204, 204)),
-    "tree": ((1, 0), (34, 133, 34)),
-    "bread": ((1, 1), (255, 215, 0)),
-    "wheat": ((1, 2), (100, 215, 10)),
-    "sticks": ((2, 0), (160, 82, 45)),
-    "axe": ((2, 1), (102, 102, 255)),
-    "house": ((2, 2), (255, 52, 153)),
-}
-
+from sim_helpers import OBJECTS, SPRITE, expected_block, random_crowded_layout
 
 def spec_image(world: World) -> np.ndarray:
     """The observation of a World, pixel by pixel as the spec words it (slow on purpose)."""
@@ -90,11 +76,7 @@ def test_every_code_and_held_code_at_the_agent_cell() -> None:
     images = render_frames(codes, np.full(81, 44), held, np.full(81, 255))
     for i in range(81):
         things = ["agent"] + [OBJECTS[t - 1] for t in (floor[i], held[i]) if t]
-        acc = np.zeros((3, 3, 3), dtype=np.int64)
-        for name in things:
-            (pr, pc), rgb = SPRITE[name]
-            acc[pr, pc] += rgb
-        np.testing.assert_array_equal(images[i, 12:15, 12:15], np.minimum(acc, 255))
+        np.testing.assert_array_equal(images[i, 12:15, 12:15], expected_block(*things))
         assert (images[i, 30:, 3:6] == (255 if held[i] else 0)).all()
 
 

@@ -12,30 +12,9 @@ from craft_sim.human_view import CELL
 from craft_sim.render import world_counts
 from craft_sim.world import World
 from sim_helpers import (
-    OBJECTS, PICKUP, RIGHT, block, env_from_layout, make_layout, random_crowded_layout,
+    OBJECTS, PICKUP, RIGHT, block, env_from_layout, expected_block, make_layout,
+    random_crowded_layout,
 )
-
-# The spec's table, written out here (not read from rules.yaml) so the data is checked too.
-SPRITE = {
-    "agent": ((0, 0), (255, 0, 0)),
-    "rock": ((0, 1), (211, 211, 211)),
-    "hammer": ((0, 2), (0, 204, 204)),
-    "tree": ((1, 0), (34, 133, 34)),
-    "bread": ((1, 1), (255, 215, 0)),
-    "wheat": ((1, 2), (100, 215, 10)),
-    "sticks": ((2, 0), (160, 82, 45)),
-    "axe": ((2, 1), (102, 102, 255)),
-    "house": ((2, 2), (255, 52, 153)),
-}
-
-
-def expected_block(*names: str) -> np.ndarray:
-    acc = np.zeros((3, 3, 3), dtype=np.int64)
-    for name in names:
-        (r, c), rgb = SPRITE[name]
-        acc[r, c] += rgb
-    return np.minimum(acc, 255).astype(np.uint8)
-
 
 def test_shape_and_dtype() -> None:
     obs, _ = CraftEnv().reset(seed=3)
