@@ -106,12 +106,12 @@ def draw_status(images: np.ndarray, hunger: np.ndarray | int, carrying: np.ndarr
     """Set the status row of one image (33, 30, 3) or a batch (..., 33, 30, 3) in place:
     block (10, 0) blue = the hunger byte (red, green 0), block (10, 1) white when carrying,
     else black. hunger: the byte(s) (``hunger_byte``); carrying: bool(s)."""
-    top = STATUS_ROW * PX
-    hunger_block = images[..., top:, 0:PX, :]
-    hunger_block[..., 0:2] = 0
-    hunger_block[..., 2] = np.asarray(hunger, dtype=np.uint8)[..., None, None]
-    images[..., top:, PX:2 * PX, :] = np.where(carrying, 255, 0).astype(np.uint8)[
-        ..., None, None, None]
+    hunger = np.asarray(hunger, dtype=np.uint8)
+    # One row of the two blocks per image, broadcast down the block's PX rows: one write.
+    status = np.zeros(hunger.shape + (1, 2 * PX, 3), dtype=np.uint8)
+    status[..., :PX, 2] = hunger[..., None, None]
+    status[..., PX:, :] = np.where(carrying, 255, 0).astype(np.uint8)[..., None, None, None]
+    images[..., STATUS_ROW * PX:, 0:2 * PX, :] = status
 
 
 def render_frames(codes: np.ndarray, agent: np.ndarray, held_code: np.ndarray,
