@@ -479,7 +479,7 @@ def test_decode_inverts_the_render_exactly_and_resolves_the_held_object():
             except AmbiguousObservation:
                 ambiguous += 1
                 f = decode_observation(img, holding=int(d["holding"][i]) - 1)
-                assert f.holding == d["holding"][i]
+                assert f.held_code == d["holding"][i]
         frames += len(images)
     assert frames > 1000
 
@@ -494,9 +494,9 @@ def test_the_ambiguous_cell_and_invalid_images():
     img = render_observation(w)
     with pytest.raises(AmbiguousObservation, match="pass the held type"):
         decode_observation(img)
-    assert decode_observation(img, holding=1).holding == 2  # hammer + 1
+    assert decode_observation(img, holding=1).held_code == 2  # hammer + 1
     f = decode_observation(img, holding=3)
-    assert f.holding == 4 and f.codes[11] == 2  # axe held, hammer on the floor
+    assert f.held_code == 4 and f.codes[11] == 2  # axe held, hammer on the floor
     good = render_observation(World([()] * 100, agent=0))
     bad_cases = {
         "shape": (good[:32], "shape"),

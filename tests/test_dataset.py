@@ -114,8 +114,8 @@ def test_expert_demo_starts_from_a_reset_map() -> None:
     rng = np.random.default_rng(1)
     for _ in range(10):
         tasks = sample_tasks(rng, 4)
-        demo, unsolvable = expert_demo(rng, tasks)
-        assert unsolvable >= 0 and demo.hunger[0] == 255 and demo.holding[0] == 0
+        demo, _ = expert_demo(rng, tasks)
+        assert demo.hunger[0] == 255 and demo.holding[0] == 0
         assert 15 <= int((demo.codes[0] > 0).sum()) <= 24 + len(tasks)
         layout = frame_layout(demo.codes[0], int(demo.agent[0]), 0, 255)
         frames = render_frames(demo.codes, demo.agent, demo.holding, demo.hunger)

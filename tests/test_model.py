@@ -157,7 +157,6 @@ def test_loss_parts_per_variant(variant: str) -> None:
     want = parts["loss_a"]
     if variant in ASSISTIVE:
         want += 0.5 * parts["loss_h"] + 2.0 * parts["loss_p"]
-        assert parts["loss_h"] >= 0.0 and parts["loss_p"] >= 0.0
     assert parts["loss"] == pytest.approx(want, rel=1e-5)
     # Gradients reach g, the policy and (where there is one) f.
     total.backward()
@@ -201,6 +200,29 @@ def test_loss_h_is_zero_for_an_additive_encoder(variant: str) -> None:
     use_encoder(model, additive_encoder(scale=1e-4))
     _, parts = model.loss(batch)
     assert parts["loss_h"] > 0.5
+
+
+def test_triplet_losses_equal_their_formula() -> None:
+    """L_H and L_P are mean(max(0, margin + d(anchor, positive) - d(anchor, negative)))
+    with the next sample as negative, computed here by hand from the encoder's output."""
+    model = make_model("case_ci_l", margin=5.0)
+    batch = random_batch(seed=9)
+    enc = additive_encoder(scale=0.05)
+    use_encoder(model, enc)
+    x = {k: to_input(batch[k]) for k in FRAMES}
+    whole_u, whole_r = enc(x["U0"], x["UN"]), enc(x["R0"], x["RT"])
+    parts_sum = enc(x["U0"], x["Ut"]) + enc(x["Ut"], x["UN"])
+
+    def triplet(a: torch.Tensor, p: torch.Tensor, n: torch.Tensor) -> float:
+        d_pos = (a - p + 1e-6).norm(dim=1)  # torch's pairwise_distance eps
+        d_neg = (a - n + 1e-6).norm(dim=1)
+        return float(torch.clamp(5.0 + d_pos - d_neg, min=0).mean())
+    _, parts = model.loss(batch)
+    want_h = triplet(parts_sum, whole_u, whole_u.roll(1, 0))
+    want_p = triplet(whole_u, whole_r, whole_r.roll(1, 0))
+    assert want_h > 0 and want_p > 0  # the margin makes both non-trivial here
+    assert parts["loss_h"] == pytest.approx(want_h, rel=1e-4)
+    assert parts["loss_p"] == pytest.approx(want_p, rel=1e-4)
 
 
 def test_loss_p_is_zero_when_u_and_r_embed_alike() -> None:

@@ -100,4 +100,8 @@ def test_results_are_read_from_the_runs(tmp_path: Path) -> None:
     assert "CASE+CI+L average success >= 0.85: measured 0.600: **NOT met**" in text
     assert "batch 256, Adam 0.001" in text
     assert "Made by `python scripts/report.py --seeds 0 1`" in text  # pacing flags left out
-    assert (tmp_path / "docs" / "results_per_size.png").stat().st_size > 0
+    import matplotlib.image
+
+    plot = matplotlib.image.imread(tmp_path / "docs" / "results_per_size.png")
+    assert plot.shape[:2] == (420, 600)  # 5 x 3.5 inches at 120 dpi
+    assert plot[..., :3].std() > 0.05  # lines and text, not a blank image

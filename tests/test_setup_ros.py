@@ -46,7 +46,9 @@ def test_case_msgs_action_round_trips():
     msg.action = 255  # uint8
 
     data = serialize_message(msg)
-    assert isinstance(data, bytes) and len(data) > 0
+    # CDR: a 4-byte encapsulation header, then the fields (the frame id's text inside).
+    assert isinstance(data, bytes) and data[:4] == b"\x00\x01\x00\x00"
+    assert b"craft_world" in data
     back = deserialize_message(data, Action)
     assert back == msg
     assert (back.episode_id, back.step, back.action) == (7, 4_000_000_000, 255)

@@ -53,12 +53,6 @@ class Frame(NamedTuple):
     held_code: int  # 0 = nothing, 1 + type (World.holding + 1); the data's "holding"
     hunger_byte: int  # the status byte (render.hunger_byte), not World.hunger in [0, 1]
 
-    @property
-    def holding(self) -> int:
-        """The held *code* under its data-format name (tests/test_bags.py reads it); new
-        code reads ``held_code`` (World.holding is the held *type*)."""
-        return self.held_code
-
 
 def _check_shape(image: np.ndarray) -> np.ndarray:
     image = np.asarray(image)
