@@ -32,6 +32,9 @@ from craft_sim.files import atomic_path, atomic_write_bytes
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
 
+# docs/results.md below this line is not the report's: kept when the report rewrites it.
+KEEP_MARKER = "<!-- report.py stops here; what follows is kept as it is -->"
+
 VARIANT_LABEL = {"cpv_full": "CPV-FULL", "cpv_goal": "CPV + goal guidance", "case": "CASE",
                  "case_ci": "CASE+CI", "case_ci_l": "CASE+CI+L"}
 
@@ -305,10 +308,16 @@ def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Pat
 
     path = ROOT / args.results
     path.parent.mkdir(parents=True, exist_ok=True)
+    kept = ""  # the sections after KEEP_MARKER are written by hand and kept as they are
+    if path.exists() and KEEP_MARKER in path.read_text():
+        kept = path.read_text().split(KEEP_MARKER, 1)[1]
     _plots(args, per_size_series, k_series)
     out += ["", "Plots: `results_per_size.png` (success against the number of tasks), "
             "`results_k.png` (the k ablation), next to this file.", ""]
-    atomic_write_bytes(path, "\n".join(out).encode())
+    text = "\n".join(out)
+    if kept:
+        text += "\n" + KEEP_MARKER + kept
+    atomic_write_bytes(path, text.encode())
     print(f"wrote {path} ({'complete' if complete else 'incomplete'})")
     return path
 

@@ -80,6 +80,11 @@ def test_results_are_read_from_the_runs(tmp_path: Path) -> None:
     jobs, evals = report.protocol(args.seeds, args.k_seeds, args.ks)
     text = report.write_results(args, jobs, evals).read_text()
     assert "--precision bf16 --heldout-every 2000" in text
+    # A hand-written part after the marker survives a rewrite.
+    results = tmp_path / "docs" / "results.md"
+    results.write_text(text + "\n" + report.KEEP_MARKER + "\n## By hand\n\nkept\n")
+    again = report.write_results(args, jobs, evals).read_text()
+    assert again.startswith(text) and again.endswith(report.KEEP_MARKER + "\n## By hand\n\nkept\n")
 
     def row(prefix: str) -> str:
         return next(line for line in text.splitlines() if line.startswith(prefix))
