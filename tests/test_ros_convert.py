@@ -93,6 +93,12 @@ def test_goal_message_and_unknown_tasks():
     msg.tasks = ["ChopTree", "Fly"]
     with pytest.raises(ValueError, match="unknown skill 'Fly'"):
         convert.goal_from_msg(msg)
+    msg.tasks = []  # nothing to do, and no reference to ask for
+    with pytest.raises(ValueError, match="EpisodeGoal.tasks is empty"):
+        convert.goal_from_msg(msg)
+    msg.tasks, msg.expert_length = ["ChopTree"], 0
+    with pytest.raises(ValueError, match="expert_length must be >= 1"):
+        convert.goal_from_msg(msg)
 
 
 def test_reference_round_trip_and_checks():
@@ -133,6 +139,8 @@ def test_state_json_round_trip_and_errors():
     with pytest.raises(ValueError, match=r"stamp must be \[sec, nanosec\]"):
         convert.state_from_msg(String(data=json.dumps({**json.loads(msg.data), "stamp": 3})))
     for data, problem in [("{", "not JSON"), ("[]", "JSON object"),
+                          ("[" * 1000 + "]" * 1000, "nested too deep"),
+                          ('{"a":' * 5000 + "1" + "}" * 5000, "nested too deep"),
                           ('{"episode_id": 1}', "missing the field 'step'"),
                           (json.dumps({**json.loads(msg.data), "step": -1}), "step must be"),
                           (json.dumps({**json.loads(msg.data), "events": {}}), "events must"),

@@ -5,6 +5,8 @@ none), documented in docs/ros.md and craft_sim/ros/params.py."""
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 from collections.abc import Iterator
 
@@ -85,10 +87,16 @@ def test_an_integer_for_a_float_parameter_is_taken_as_that_float(nodes, probe):
 
 
 def test_a_bad_progress_mode_is_refused_in_expert_mode_too():
-    proc = subprocess.run([ros2(), "run", "case_agent", "policy_node", "--ros-args",
-                           "-p", "mode:=expert", "-p", "progress_mode:=bogus"],
-                          capture_output=True, text=True, timeout=60)
-    out = proc.stdout + proc.stderr
+    # Its own session, so that a node that (wrongly) keeps running is ended with ros2 run.
+    proc = subprocess.Popen([ros2(), "run", "case_agent", "policy_node", "--ros-args",
+                             "-p", "mode:=expert", "-p", "progress_mode:=bogus"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    try:
+        out, _ = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, _ = proc.communicate()
     assert proc.returncode == 2, out
     assert ("policy_node: refused: parameter progress_mode must be one of ['oracle', "
             "'reference', 'latent'], got 'bogus'") in out, out
