@@ -333,15 +333,19 @@ class PolicyNode(Node):
             return
         # The first answer of an episode goes to its latest observation (a node started
         # late gets a few of the stream's past ones); then step by step.
-        obs = (max(live, key=lambda o: (o.stamp, o.step)) if ep.last_acted < 0
-               else min(live, key=lambda o: o.step))
-        if self.config.mode == "expert":
-            state = self.states.get((ep.episode_id, obs.step))
-            if state is None or state.get("stamp", obs.stamp) != obs.stamp:
-                # Not arrived yet, or one of a previous simulator run with the same episode
-                # id and step (it is replaced when this run's state arrives).
-                return
-        self._act(ep, obs)
+        if ep.last_acted < 0:
+            live.sort(key=lambda o: (o.stamp, o.step), reverse=True)
+        else:
+            live.sort(key=lambda o: o.step)
+        for obs in live:
+            if self.config.mode == "expert":
+                state = self.states.get((ep.episode_id, obs.step))
+                if state is None or state.get("stamp", obs.stamp) != obs.stamp:
+                    # Not arrived yet, or one of a previous simulator run with the same
+                    # episode id and step (replaced when this run's state arrives).
+                    continue
+            self._act(ep, obs)
+            return
 
     def _act(self, ep: Episode, obs: Step) -> None:
         ref, t, k = ep.reference, obs.step, self.config.k
