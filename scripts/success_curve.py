@@ -61,8 +61,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=EvalConfig.seed)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--plot", type=Path, default=None)
+    p.add_argument("--known", action="append", default=[], metavar="LABEL:HOURS:SUCCESS",
+                   help="a figure measured elsewhere (say where in LABEL), drawn as a point")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
+    known = []
+    for item in a.known:
+        try:
+            label, hours, success = item.rsplit(":", 2)
+            known.append((label, float(hours), float(success)))
+        except ValueError:
+            p.error(f"--known {item!r}: expected LABEL:HOURS:SUCCESS")
     cache: dict = {}
     curves: dict[str, list[dict]] = {}
     for run in a.runs:
@@ -97,11 +106,14 @@ def main(argv: list[str] | None = None) -> int:
         for run, rows in curves.items():
             ax.plot([r["train_seconds"] / 3600 for r in rows], [r["success"] for r in rows],
                     marker="o", label=Path(run).name)
+        for i, (label, hours, success) in enumerate(known):
+            ax.plot([hours], [success], marker="sx^v"[i % 4], linestyle="none", color="gray",
+                    label=label)
         ax.set_xlabel("training hours on this machine")
         ax.set_ylabel(f"unseen-task success ({a.episodes} episodes)")
         ax.set_ylim(0, 1)
         ax.grid(alpha=0.3)
-        ax.legend()
+        ax.legend(fontsize=7)
         fig.tight_layout()
         with atomic_path(a.plot) as tmp:
             fig.savefig(tmp, format="png", dpi=120)

@@ -520,7 +520,7 @@ def test_success_curve_evaluates_every_snapshot_once(data_dir: Path, tmp_path: P
     script = ROOT / "scripts" / "success_curve.py"
     plot = tmp_path / "curve.png"
     args = [sys.executable, str(script), str(tmp_path / "curve"), "--episodes", "7",
-            "--plot", str(plot)]
+            "--plot", str(plot), "--known", "old recipe (docs): 0.5:0.4"]
     proc = subprocess.run(args, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = [line for line in proc.stdout.splitlines() if line.startswith("| `")]
@@ -536,3 +536,6 @@ def test_success_curve_evaluates_every_snapshot_once(data_dir: Path, tmp_path: P
     proc = subprocess.run([sys.executable, str(script), str(tmp_path)], capture_output=True,
                           text=True, timeout=60)
     assert proc.returncode == 2 and "no snapshots" in proc.stderr
+    proc = subprocess.run([*args, "--known", "no-hours"], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2 and "LABEL:HOURS:SUCCESS" in proc.stderr
