@@ -18,6 +18,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Observation.msg"
   "msg/ReferenceTrajectory.msg"
   "msg/Waypoint.msg"
+  "msg/WorldState.msg"
   "srv/GetEpisodeResult.srv"
   "srv/GetReference.srv"
   "srv/GetWaypoint.srv"

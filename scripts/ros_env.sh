@@ -24,6 +24,8 @@ set +u
 source "$_case_root/ros_ws/install/setup.bash"
 eval "$_case_nounset"
 export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
+# The distribution of the ROS 2 wheels (a sourced ROS 2 install sets its own).
+export ROS_DISTRO="${ROS_DISTRO:-kilted}"
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 export FASTDDS_DEFAULT_PROFILES_FILE="$_case_root/config/fastdds_localhost.xml"
 unset _case_root _case_nounset

@@ -16,6 +16,7 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 
 from craft_sim.ros.processes import NodeProcess, ros2, wait_for  # noqa: F401 (for the tests)
+from craft_sim.ros.system import node  # noqa: F401 (for the tests: the system's nodes)
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -79,7 +80,7 @@ class Probe:
         """A function returning the latest counters of a node (e.g. '/sim_node')."""
         from case_msgs.msg import Counters
         from craft_sim.ros import convert
-        from craft_sim.ros.interface import LATCHED
+        from craft_sim.ros.interface import DEFAULT
 
-        box = self.collect(Counters, f"{node_ns_name}/counters", LATCHED)
+        box = self.collect(Counters, f"{node_ns_name}/counters", DEFAULT)
         return lambda: convert.counters_to_dict(box[-1]) if box else {}

@@ -216,7 +216,9 @@ def _time(stamp=STAMP):
 
 
 def raw(kind: str, msg, msgtype: str | None = None) -> Message:
-    """A message as the recorder hands it over: rclpy's serialized bytes, topic, type."""
+    """A message as the recorder hands it over: rclpy's serialized bytes, topic, type.
+    kind: the interface's name without its ``craft/``."""
+    kind = kind if "/" in kind else f"craft/{kind}"
     if msgtype is None:
         module = type(msg).__module__.split(".")
         msgtype = f"{module[0]}/{module[1]}/{type(msg).__name__}"
@@ -248,21 +250,18 @@ def test_rosbags_reads_the_routing_fields_of_rclpy_serialized_messages(frame_id)
         18, True, 9, ["EatBread"], "success", stamp, frame_id)))
     assert (result.route, result.episode_id, result.result_steps) == ("data", 18, 9)
     ref = read_routing(raw("reference_trajectory", ReferenceTrajectory(
-        header=convert.header(stamp, frame_id), tasks=["ChopTree", "BuildHouse"])))
-    assert (ref.route, ref.episode_id, ref.tasks, ref.stamp) == (
-        "data", None, ("BuildHouse", "ChopTree"), STAMP)
-    state = read_routing(raw("state_layout", convert.state_msg(21, 4, ["EatBread"], {
+        header=convert.header(stamp, frame_id), episode_id=22, tasks=["ChopTree"])))
+    assert (ref.route, ref.episode_id, ref.step) == ("data", 22, None)
+    state = read_routing(raw("state", convert.state_msg(21, 4, ["EatBread"], {
         e: 0 for e in ("tree_chopped", "rock_broken", "house_built", "bread_made",
-                       "bread_eaten")}, {"agent": [0, 0], "objects": []})))
+                       "bread_eaten")}, {"agent": [0, 0], "objects": []}, stamp, frame_id)))
     assert (state.route, state.episode_id, state.step) == ("data", 21, 4)
     counters = read_routing(raw("sim_node/counters", convert.counters_msg("/sim_node", {})))
     assert counters.route == "newest"
-    # What does not deserialize, or is not what the topic needs, is refused with the reason.
-    with pytest.raises(ValueError, match="without an integer episode_id"):
-        read_routing(raw("state_layout", String(data="{}")))
+    # What does not deserialize is refused with the reason.
     truncated = raw("observation", convert.observation_msg(1, 0, image))
     truncated.data = truncated.data[:-100]
-    with pytest.raises(ValueError, match=r"/observation: not a case_msgs/msg/Observation"):
+    with pytest.raises(ValueError, match=r"/craft/observation: not a case_msgs/msg/Observation"):
         read_routing(truncated)
     with pytest.raises(ValueError, match="not a case_msgs/msg/Nope"):
         read_routing(Message("/x", "case_msgs/msg/Nope", b"\x00\x01\x00\x00", 0))
@@ -306,12 +305,12 @@ class Sim:
 
     def reference(self, sec: int | None = None, tasks=None) -> Message:
         return raw("reference_trajectory", ReferenceTrajectory(
-            header=convert.header(_time((sec or self.sec, 5))),
+            header=convert.header(_time((sec or self.sec, 5))), episode_id=self.e,
             tasks=list(tasks or self.tasks)))
 
 
 def episode_bags(tmp_path, clock, logs, **kw) -> EpisodeBags:
-    kw.setdefault("topics", ("observation", "observation_image", "action"))
+    kw.setdefault("topics", ("craft/observation", "craft/observation_image", "craft/action"))
     return EpisodeBags(tmp_path, close_delay=0.5, pending_timeout=2.0, complete_timeout=3.0,
                        log=logs.append, clock=clock, **kw)
 
@@ -332,7 +331,7 @@ def test_episode_routing_waits_for_the_goal_links_images_and_closes_when_complet
     clock.t = 1.0
     bags.tick()
     assert 1 in bags.bags  # not complete: the observation and image of step 1 are missing
-    assert bags.missing(bags.bags[1]) == {"observation": [1], "observation_image": [1]}
+    assert bags.missing(bags.bags[1]) == {"craft/observation": [1], "craft/observation_image": [1]}
     bags.add(s.obs(1, done=True))
     bags.add(s.image_of(1))
     assert bags.bags[1].complete_at == 1.0
@@ -344,11 +343,11 @@ def test_episode_routing_waits_for_the_goal_links_images_and_closes_when_complet
     bags.tick()
     assert not bags.bags and bags.finished == [tmp_path / "episode_000001"]
     assert bag_topics(tmp_path / "episode_000001") == {
-        "/episode_goal": ("case_msgs/msg/EpisodeGoal", 1),
-        "/observation_image": ("sensor_msgs/msg/Image", 2),
-        "/observation": ("case_msgs/msg/Observation", 2),
-        "/action": ("case_msgs/msg/Action", 2),
-        "/episode_result": ("case_msgs/msg/EpisodeResult", 1)}
+        "/craft/episode_goal": ("case_msgs/msg/EpisodeGoal", 1),
+        "/craft/observation_image": ("sensor_msgs/msg/Image", 2),
+        "/craft/observation": ("case_msgs/msg/Observation", 2),
+        "/craft/action": ("case_msgs/msg/Action", 2),
+        "/craft/episode_result": ("case_msgs/msg/EpisodeResult", 1)}
     assert not any("dropped" in line or "INCOMPLETE" in line for line in logs)
     bags.add(s.obs(2))  # after its bag was closed: counted and logged, not recorded
     bags.tick()
@@ -363,19 +362,19 @@ def test_episode_routing_waits_for_the_goal_links_images_and_closes_when_complet
     assert bags.counts["dropped_no_goal"] == 1 and "dropped_no_goal: 1" in logs[-1]
     bags.add(s.goal(sec=20))
     bags.add(s.obs(0))
-    # A reference is routed by its stamp and tasks, also when it comes after a newer goal.
+    # A reference is routed by its episode id, also when it comes after a newer goal.
     bags.add(Sim(2, sec=30).goal())
     bags.add(Sim(3, ("ChopTree",), sec=40).goal())
     bags.add(s.reference(sec=25))  # -> episode 1 (second bag)
-    bags.add(s.reference(sec=41))  # -> episode 2: the latest EatBread goal
-    bags.add(s.reference(sec=45, tasks=["ChopTree"]))  # -> episode 3
-    bags.add(s.reference(sec=15))  # the closed first bag of episode 1
+    bags.add(Sim(2, sec=30).reference())  # -> episode 2
+    bags.add(Sim(3, ("ChopTree",), sec=40).reference())  # -> episode 3
+    bags.add(Sim(0).reference())  # an episode older than the open ones: stale
     assert bags.counts["dropped_stale"] == 2
     assert sorted(bags.close_all()) == [tmp_path / n for n in (
         "episode_000001_1", "episode_000002", "episode_000003")]
     for name in ("episode_000001_1", "episode_000002", "episode_000003"):
-        assert bag_topics(tmp_path / name)["/reference_trajectory"][1] == 1
-    assert bag_topics(tmp_path / "episode_000001_1")["/observation"][1] == 1
+        assert bag_topics(tmp_path / name)["/craft/reference_trajectory"][1] == 1
+    assert bag_topics(tmp_path / "episode_000001_1")["/craft/observation"][1] == 1
     assert bags.counts["bags_incomplete"] == 3  # closed at exit without their results
     assert any("episode_000002: episode 2, 2 messages, INCOMPLETE (the recorder stopped): "
                "missing episode_result" in line for line in logs)
@@ -385,10 +384,11 @@ def test_an_episode_that_never_completes_closes_after_complete_timeout_naming_wh
         tmp_path):
     clock = FakeClock()
     logs: list[str] = []
-    publishing = {"observation", "observation_image", "action", "reference_trajectory"}
+    publishing = {"craft/observation", "craft/observation_image", "craft/action",
+                  "craft/reference_trajectory"}
     bags = episode_bags(tmp_path, clock, logs, expect=lambda kind: kind in publishing,
-                        topics=("observation", "observation_image", "action", "waypoint",
-                                "reference_trajectory"))
+                        topics=("craft/observation", "craft/observation_image", "craft/action",
+                                "craft/waypoint", "craft/reference_trajectory"))
     s = Sim(1)
     bags.add(s.goal())
     for t in range(6):
@@ -398,8 +398,9 @@ def test_an_episode_that_never_completes_closes_after_complete_timeout_naming_wh
         if t < 5:
             bags.add(s.action(t))
     bags.add(s.result(5))
-    assert bags.missing(bags.bags[1]) == {"observation": [2, 3], "observation_image": [2, 3],
-                                          "reference_trajectory": []}
+    assert bags.missing(bags.bags[1]) == {"craft/observation": [2, 3],
+                                          "craft/observation_image": [2, 3],
+                                          "craft/reference_trajectory": []}
     # Nobody publishes waypoints: not waited for. While messages of it keep coming, the
     # episode waits; complete_timeout after the last one it is closed, with a warning.
     clock.t = 2.5
@@ -415,10 +416,10 @@ def test_an_episode_that_never_completes_closes_after_complete_timeout_naming_wh
     assert not bags.bags and bags.counts["bags_incomplete"] == 1
     assert bags.counts["missing_messages"] == 5
     assert any("episode_000001: episode 1, 18 messages, INCOMPLETE (nothing more of it came "
-               "for 3 s): missing observation steps [2-3]; observation_image steps [2-3]; "
-               "reference_trajectory" in line for line in logs), logs
+               "for 3 s): missing craft/observation steps [2-3]; craft/observation_image "
+               "steps [2-3]; craft/reference_trajectory" in line for line in logs), logs
     # A publisher that appears counts: the same episode with waypoints expected.
-    publishing.add("waypoint")
+    publishing.add("craft/waypoint")
     s2 = Sim(2, sec=50)
     bags.add(s2.goal())
     bags.add(s2.result(0))
@@ -440,12 +441,13 @@ def test_an_unreadable_message_is_counted_logged_and_left_out(tmp_path):
     bags.tick()
     assert bags.counts["unreadable"] == 1 and bags.counts["messages"] == 1
     assert any(line.startswith("unreadable: 1 message(s) that do not deserialize") and
-               "/observation: not a case_msgs/msg/Observation" in line for line in logs), logs
+               "/craft/observation: not a case_msgs/msg/Observation" in line
+               for line in logs), logs
     run = RunBag(tmp_path / "run", log=logs.append)
     run.add(bad)
     run.add(s.obs(0))
     assert run.close_all() == [tmp_path / "run"] and run.counts["unreadable"] == 1
-    assert bag_topics(tmp_path / "run") == {"/observation": ("case_msgs/msg/Observation", 1)}
+    assert bag_topics(tmp_path / "run") == {"/craft/observation": ("case_msgs/msg/Observation", 1)}
 
 
 # --- decoding observations -----------------------------------------------------------------
@@ -530,26 +532,27 @@ def write_episode_bag(path: Path, episode_id: int, demo, reason: str = "success"
     actions = demo.actions if actions is None else actions
     n = len(actions)
     with BagWriter(path) as w:
-        for topic, t in [("/episode_goal", "EpisodeGoal"), ("/observation", "Observation"),
-                         ("/action", "Action"), ("/episode_result", "EpisodeResult"),
-                         ("/reference_trajectory", "ReferenceTrajectory")]:
+        for topic, t in [("/craft/episode_goal", "EpisodeGoal"),
+                         ("/craft/observation", "Observation"),
+                         ("/craft/action", "Action"), ("/craft/episode_result", "EpisodeResult"),
+                         ("/craft/reference_trajectory", "ReferenceTrajectory")]:
             w.add_topic(topic, f"case_msgs/msg/{t}")
-        w.write("/episode_goal", serialize_message(convert.goal_msg(
+        w.write("/craft/episode_goal", serialize_message(convert.goal_msg(
             episode_id, demo.tasks, images[-1], n)), T0)
         for t in range(n + 1):  # actions first: the order in a bag does not matter
             if t < n:
-                w.write("/action", serialize_message(convert.action_msg(
+                w.write("/craft/action", serialize_message(convert.action_msg(
                     episode_id, t, int(actions[t]))), T0 + 10 * t + 11)
-            w.write("/observation", serialize_message(convert.observation_msg(
+            w.write("/craft/observation", serialize_message(convert.observation_msg(
                 episode_id, t, images[t], t == n)), T0 + 10 * t + 12)
         if reference is not None:
             frames = render_frames(reference.codes, reference.agent, reference.holding,
                                    reference.hunger)
             ref = SimpleNamespace(reference_id=99, seed=5, tasks=reference.tasks,
                                   frames=frames, actions=reference.actions)
-            w.write("/reference_trajectory", serialize_message(convert.reference_msg(ref)),
+            w.write("/craft/reference_trajectory", serialize_message(convert.reference_msg(ref)),
                     T0 + 1)
-        w.write("/episode_result", serialize_message(convert.result_msg(
+        w.write("/craft/episode_result", serialize_message(convert.result_msg(
             episode_id, reason == "success", n, demo.tasks, reason)), T0 + 10 * n + 20)
 
 
@@ -633,26 +636,28 @@ def test_unreadable_bags_and_messages_are_skipped_and_the_rest_converted(tmp_pat
     d = demos[2]
     images = render_frames(d.codes, d.agent, d.holding, d.hunger)
     with BagWriter(bags / "episode_000003") as w:
-        for topic, t in [("/episode_goal", "EpisodeGoal"), ("/observation", "Observation"),
-                         ("/action", "Action"), ("/episode_result", "EpisodeResult")]:
+        for topic, t in [("/craft/episode_goal", "EpisodeGoal"),
+                         ("/craft/observation", "Observation"),
+                         ("/craft/action", "Action"), ("/craft/episode_result", "EpisodeResult")]:
             w.add_topic(topic, f"case_msgs/msg/{t}")
-        w.write("/episode_goal", serialize_message(convert.goal_msg(
+        w.write("/craft/episode_goal", serialize_message(convert.goal_msg(
             3, d.tasks, images[-1], d.length)), T0)
         for t in range(d.length + 1):
             data = serialize_message(convert.observation_msg(3, t, images[t], t == d.length))
-            w.write("/observation", data[:-700] if t == 2 else data, T0 + 10 * t + 2)
+            w.write("/craft/observation", data[:-700] if t == 2 else data, T0 + 10 * t + 2)
             if t < d.length:
-                w.write("/action", serialize_message(convert.action_msg(
+                w.write("/craft/action", serialize_message(convert.action_msg(
                     3, t, int(d.actions[t]))), T0 + 10 * t + 1)
-        w.write("/episode_result", serialize_message(convert.result_msg(
+        w.write("/craft/episode_result", serialize_message(convert.result_msg(
             3, True, d.length, d.tasks, "success")), T0 + 10 * d.length + 5)
     # Episode 4: its storage file damaged after it was finished.
     write_episode_bag(bags / "episode_000004", 4, demos[3])
     storage = bags / "episode_000004" / "episode_000004.mcap"
     storage.write_bytes(storage.read_bytes()[:200] + b"\x00" * 64)
 
-    with pytest.raises(BagReadError, match=r"episode_000003: a message on /observation .* is "
-                                           r"not a case_msgs/msg/Observation"):
+    with pytest.raises(BagReadError,
+                       match=r"episode_000003: a message on /craft/observation .* is "
+                             r"not a case_msgs/msg/Observation"):
         read_episodes(bags / "episode_000003")
     problems: list = []
     (ep3,) = read_episodes(bags / "episode_000003", on_error=problems.append)
@@ -666,7 +671,8 @@ def test_unreadable_bags_and_messages_are_skipped_and_the_rest_converted(tmp_pat
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 3, r.stdout + r.stderr
     assert "1 pairs" in r.stdout and "0 unpaired, 1 skipped, 2 unreadable" in r.stdout
-    assert "unreadable message: " in r.stderr and "episode_000003: a message on /observation"\
+    assert "unreadable message: " in r.stderr \
+        and "episode_000003: a message on /craft/observation"\
         in r.stderr
     assert "unreadable bag: " in r.stderr and "episode_000004: cannot read the bag" in r.stderr
     assert "2 unreadable bag(s) or message(s) skipped (exit status 3)" in r.stderr
@@ -686,18 +692,19 @@ def test_a_bag_with_a_bad_observation_image_is_reported(tmp_path):
     images[1, 5, 5] = [9, 9, 9]
     n = demo.length
     with BagWriter(bag) as w:
-        for topic, t in [("/episode_goal", "EpisodeGoal"), ("/observation", "Observation"),
-                         ("/action", "Action"), ("/episode_result", "EpisodeResult")]:
+        for topic, t in [("/craft/episode_goal", "EpisodeGoal"),
+                         ("/craft/observation", "Observation"),
+                         ("/craft/action", "Action"), ("/craft/episode_result", "EpisodeResult")]:
             w.add_topic(topic, f"case_msgs/msg/{t}")
-        w.write("/episode_goal", serialize_message(convert.goal_msg(
+        w.write("/craft/episode_goal", serialize_message(convert.goal_msg(
             1, demo.tasks, images[-1], n)), T0)
         for t in range(n + 1):
-            w.write("/observation", serialize_message(convert.observation_msg(
+            w.write("/craft/observation", serialize_message(convert.observation_msg(
                 1, t, images[t], t == n)), T0 + t + 1)
             if t < n:
-                w.write("/action", serialize_message(convert.action_msg(
+                w.write("/craft/action", serialize_message(convert.action_msg(
                     1, t, int(demo.actions[t]))), T0 + t + 1)
-        w.write("/episode_result", serialize_message(convert.result_msg(
+        w.write("/craft/episode_result", serialize_message(convert.result_msg(
             1, True, n, demo.tasks, "success")), T0 + n + 2)
     (ep,) = read_episodes(bag)
     assert not ep.usable and ep.problem.startswith("frame 1: not an observation")

@@ -1,8 +1,9 @@
-"""Recording through the real system: sim_node, reference_server, policy_node (expert mode)
-and two bag_recorders (one bag per episode in mcap; one bag for the whole run in sqlite3),
-each a separate `ros2 run` process, driven by `ros2 run case_agent run_episodes`. The bags
-are converted with scripts/bag_to_dataset.py and checked against CraftEnv: the first
-frame's layout, replayed with the recorded actions, gives every recorded observation.
+"""Recording through the real system (the nodes of craft_sim.ros.system): sim_node,
+reference_server, policy_node (expert mode) and two bag_recorders (one bag per episode in
+mcap; one bag for the whole run in sqlite3), each a separate `ros2 run` process, driven by
+`ros2 run case_agent run_episodes`. The bags are converted with scripts/bag_to_dataset.py
+and checked against CraftEnv: the first frame's layout, replayed with the recorded
+actions, gives every recorded observation.
 Then, in the middle of an episode driven by hand, one recorder gets SIGINT and the other
 SIGTERM: both leave complete, readable bags."""
 
@@ -22,11 +23,10 @@ from craft_sim import CraftEnv
 from craft_sim.bags import PARTIAL, bag_topics, find_bags, read_bag
 from craft_sim.dataset import PairData
 from craft_sim.decode import decode_frames, frame_world
-from craft_sim.ros.interface import EVENTS
-from craft_sim.ros.recorder import EPISODE_TOPICS
+from craft_sim.ros.interface import DEFAULT, EPISODE_TOPICS
 from craft_sim.split import split_of
 
-from ros_helpers import REPO, NodeProcess, Probe, ros2, wait_for
+from ros_helpers import REPO, NodeProcess, Probe, node, ros2, wait_for
 
 TASKS = ("ChopTree", "EatBread", "MakeBread")
 N_EPISODES = 4
@@ -49,17 +49,13 @@ def probe():
 def system(tmp, probe):
     procs: dict[str, NodeProcess] = {}
     try:
-        procs["rec"] = NodeProcess(tmp, "bag_recorder", "craft_sim", "bag_recorder",
-                                   "--ros-args", "-p", f"out_dir:={tmp / 'bags'}")
-        procs["run_rec"] = NodeProcess(tmp, "run_recorder", "craft_sim", "bag_recorder",
-                                       "--ros-args", "-r", "__node:=run_recorder",
-                                       "-p", f"out_dir:={tmp / 'run'}",
-                                       "-p", "per_episode:=false", "-p", "storage:=sqlite3")
-        procs["sim"] = NodeProcess(tmp, "sim_node", "craft_sim", "sim_node")
-        procs["ref"] = NodeProcess(tmp, "reference_server", "craft_sim", "reference_server")
-        procs["policy"] = NodeProcess(tmp, "policy_node", "case_agent", "policy_node",
-                                      "--ros-args", "-p", "service_timeout:=1.0",
-                                      "-p", "retry_period:=0.2")
+        procs["rec"] = node("bag_recorder", out_dir=tmp / "bags").start(tmp)
+        procs["run_rec"] = node("bag_recorder", name="run_recorder", out_dir=tmp / "run",
+                                per_episode=False, storage="sqlite3").start(tmp)
+        procs["sim"] = node("sim_node").start(tmp)
+        procs["ref"] = node("reference_server").start(tmp)
+        procs["policy"] = node("policy_node", mode="expert", service_timeout=1.0,
+                               retry_period=0.2).start(tmp)
         for name in ("bag_recorder", "run_recorder"):
             procs["rec" if name == "bag_recorder" else "run_rec"].wait_log("recording [", 30)
 
@@ -69,7 +65,7 @@ def system(tmp, probe):
                 for t in EPISODE_TOPICS)
 
         probe.spin_until(recorders_subscribed, 30, "both recorders on every topic")
-        probe.client(ResetEpisode, "reset_episode", 30)
+        probe.client(ResetEpisode, "craft/reset_episode", 30)
         probe.spin_for(1.0)  # the other processes match the recorders too
         yield procs
     finally:
@@ -109,17 +105,19 @@ def test_every_episode_is_recorded_whole_in_its_own_bag(recorded):
     for e, bag in zip(episodes, bags):
         n = e["steps"]
         counts = {t.lstrip("/"): c for t, (_, c) in bag_topics(bag).items()}
-        assert counts == {"episode_goal": 1, "observation": n + 1, "observation_image": n + 1,
-                          "state_layout": n + 1, "action": n, "waypoint": n,
-                          "reference_trajectory": 1, "episode_result": 1}, bag
+        assert counts == {"craft/episode_goal": 1, "craft/observation": n + 1,
+                          "craft/observation_image": n + 1, "craft/state": n + 1,
+                          "craft/action": n, "craft/waypoint": n,
+                          "craft/reference_trajectory": 1, "craft/episode_result": 1}, bag
         msgs = by_topic(bag)
-        assert {m.episode_id for t in ("observation", "action", "waypoint", "episode_goal",
-                                       "episode_result") for m in msgs[t]} == {e["episode_id"]}
-        assert sorted(m.step for m in msgs["observation"]) == list(range(n + 1))
-        assert sorted(m.step for m in msgs["action"]) == list(range(n))
-        assert list(msgs["reference_trajectory"][0].tasks) == list(TASKS)
-        for obs, img in zip(sorted(msgs["observation"], key=lambda m: m.step),
-                            msgs["observation_image"]):
+        # Every per-episode message names its episode (the reference included).
+        assert {m.episode_id for t in EPISODE_TOPICS if t != "craft/observation_image"
+                for m in msgs[t]} == {e["episode_id"]}
+        assert sorted(m.step for m in msgs["craft/observation"]) == list(range(n + 1))
+        assert sorted(m.step for m in msgs["craft/action"]) == list(range(n))
+        assert list(msgs["craft/reference_trajectory"][0].tasks) == list(TASKS)
+        for obs, img in zip(sorted(msgs["craft/observation"], key=lambda m: m.step),
+                            msgs["craft/observation_image"]):
             assert bytes(np.asarray(obs.image.data)) == bytes(np.asarray(img.data))
 
 
@@ -131,12 +129,12 @@ def test_ros2_bag_info_on_a_recorded_bag(recorded):
     n = episodes[0]["steps"]
     assert f"Messages:          {3 * (n + 1) + 2 * n + 3}" in r.stdout
     for topic, msgtype, count in [
-            ("/observation", "case_msgs/msg/Observation", n + 1),
-            ("/observation_image", "sensor_msgs/msg/Image", n + 1),
-            ("/action", "case_msgs/msg/Action", n),
-            ("/episode_goal", "case_msgs/msg/EpisodeGoal", 1),
-            ("/episode_result", "case_msgs/msg/EpisodeResult", 1),
-            ("/state_layout", "std_msgs/msg/String", n + 1)]:
+            ("/craft/observation", "case_msgs/msg/Observation", n + 1),
+            ("/craft/observation_image", "sensor_msgs/msg/Image", n + 1),
+            ("/craft/action", "case_msgs/msg/Action", n),
+            ("/craft/episode_goal", "case_msgs/msg/EpisodeGoal", 1),
+            ("/craft/episode_result", "case_msgs/msg/EpisodeResult", 1),
+            ("/craft/state", "case_msgs/msg/WorldState", n + 1)]:
         assert f"Topic: {topic} | Type: {msgtype} | Count: {count} |" in r.stdout, r.stdout
 
 
@@ -144,15 +142,18 @@ def replay_and_compare(bag) -> tuple[np.ndarray, np.ndarray]:
     """The bag's frames and actions; asserts that CraftEnv, reset to the decoded first
     frame's layout and stepped with the recorded actions, shows every recorded frame."""
     msgs = by_topic(bag)
-    obs = sorted(msgs["observation"], key=lambda m: m.step)
+    obs = sorted(msgs["craft/observation"], key=lambda m: m.step)
     images = np.stack([np.asarray(o.image.data, np.uint8).reshape(33, 30, 3) for o in obs])
-    actions = np.array([a.action for a in sorted(msgs["action"], key=lambda m: m.step)])
+    actions = np.array([a.action for a in sorted(msgs["craft/action"], key=lambda m: m.step)])
     first = decode_frames(images[:1])
     world = frame_world(first["codes"][0], first["agent"][0], first["holding"][0],
                         first["hunger"][0])
-    state0 = next(json.loads(s.data) for s in msgs["state_layout"]
-                  if json.loads(s.data)["step"] == 0)
-    assert world.to_layout() == state0["layout"]  # the decoded frame is the sim's state
+    s = next(s for s in msgs["craft/state"] if s.step == 0)
+    state0 = {"agent": [int(s.agent_row), int(s.agent_col)],
+              "objects": [[t, int(r), int(c)] for t, r, c in zip(s.object_types, s.object_rows,
+                                                                 s.object_cols)],
+              "holding": s.holding or None, "hunger": float(s.hunger)}
+    assert world.to_layout() == state0  # the decoded frame is the sim's state
     env = CraftEnv()
     got, _ = env.reset(options={"layout": world.to_layout(), "tasks": list(TASKS)})
     assert np.array_equal(got, images[0])
@@ -185,9 +186,9 @@ def test_bags_convert_to_training_data_equal_to_what_the_env_produced(tmp, recor
 def test_recorders_stopped_by_sigint_and_sigterm_mid_episode_leave_complete_bags(
         tmp, system, recorded, probe):
     assert system["policy"].stop(signal.SIGINT) == 0  # from now on the episode is by hand
-    seen = probe.collect(Observation, "observation", EVENTS)
-    action = probe.publisher(Action, "action", EVENTS, subscribers=3)  # sim, two recorders
-    res = probe.call(probe.client(ResetEpisode, "reset_episode"),
+    seen = probe.collect(Observation, "craft/observation", DEFAULT)
+    action = probe.publisher(Action, "craft/action", DEFAULT, subscribers=3)  # sim, two recorders
+    res = probe.call(probe.client(ResetEpisode, "craft/reset_episode"),
                      ResetEpisode.Request(tasks=["EatBread"], seed=50))
     assert res.accepted, res.message
     eid = res.episode_id
@@ -205,12 +206,12 @@ def test_recorders_stopped_by_sigint_and_sigterm_mid_episode_leave_complete_bags
     bag = tmp / "bags" / f"episode_{eid:06d}"
     assert not list((tmp / "bags").glob(f"*{PARTIAL}"))
     msgs = by_topic(bag)
-    assert sorted(m.step for m in msgs["observation"]) == [0, 1, 2, 3]
-    assert sorted(m.step for m in msgs["action"]) == [0, 1, 2]
-    assert "episode_result" not in msgs and len(msgs["episode_goal"]) == 1
+    assert sorted(m.step for m in msgs["craft/observation"]) == [0, 1, 2, 3]
+    assert sorted(m.step for m in msgs["craft/action"]) == [0, 1, 2]
+    assert "craft/episode_result" not in msgs and len(msgs["craft/episode_goal"]) == 1
     r = subprocess.run([ros2(), "bag", "info", str(bag)], capture_output=True, text=True,
                        timeout=60)
-    assert r.returncode == 0 and "Topic: /observation | Type: case_msgs/msg/Observation | " \
+    assert r.returncode == 0 and "Topic: /craft/observation | Type: case_msgs/msg/Observation | " \
                                  "Count: 4 |" in r.stdout, r.stdout + r.stderr
 
     run_rec = system["run_rec"]
@@ -220,9 +221,9 @@ def test_recorders_stopped_by_sigint_and_sigterm_mid_episode_leave_complete_bags
     assert not list((tmp / "run").glob(f"*{PARTIAL}"))
     assert (run_bag / f"{run_bag.name}.db3").is_file()
     msgs = by_topic(run_bag)
-    assert [g.episode_id for g in msgs["episode_goal"]] == \
+    assert [g.episode_id for g in msgs["craft/episode_goal"]] == \
         [e["episode_id"] for e in recorded[0]] + [eid]
-    assert len([o for o in msgs["observation"] if o.episode_id == eid]) == 4
+    assert len([o for o in msgs["craft/observation"] if o.episode_id == eid]) == 4
     # The run's bag converts to the same pairs as the per-episode bags.
     out = tmp / "data_run"
     r = subprocess.run([sys.executable, str(TO_DATASET), str(run_bag), "--out", str(out)],
@@ -262,10 +263,10 @@ def test_a_failed_bag_write_is_logged_and_the_recorder_carries_on(tmp_path):
         def disk_full(m):
             raise OSError(28, "No space left on device")
 
-        m = Message("/observation", "case_msgs/msg/Observation", b"", 1, None)
-        node._write("observation", disk_full, m)
-        node._write("observation", disk_full, m)
-        node._write("observation", taken.append, m)
+        m = Message("/craft/observation", "case_msgs/msg/Observation", b"", 1, None)
+        node._write("craft/observation", disk_full, m)
+        node._write("craft/observation", disk_full, m)
+        node._write("craft/observation", taken.append, m)
         assert node.write_failures == 2 and taken == [m]
     finally:
         if node is not None:

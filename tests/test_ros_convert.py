@@ -2,18 +2,15 @@
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 from builtin_interfaces.msg import Time
-from case_msgs.msg import Action, EpisodeGoal, Observation, ReferenceTrajectory
-from craft_sim import OBS_SHAPE, CraftEnv
+from case_msgs.msg import Action, EpisodeGoal, Observation, ReferenceTrajectory, WorldState
+from craft_sim import OBS_SHAPE, CraftEnv, World
 from craft_sim.ros import convert
 from craft_sim.session import Reference
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Image
-from std_msgs.msg import String
 
 
 def _obs(seed: int = 0) -> np.ndarray:
@@ -123,39 +120,42 @@ def test_reference_round_trip_and_checks():
         convert.reference_from_msg(msg)
 
 
-def test_state_json_round_trip_and_errors():
+def test_state_message_round_trip_and_errors():
     env = CraftEnv()
-    env.reset(seed=1, options={"tasks": ["EatBread"]})
-    events = {"tree_chopped": 0, "rock_broken": 0, "house_built": 0, "bread_made": 0,
-              "bread_eaten": 0}
-    msg = convert.state_msg(4, 0, ["EatBread"], events, env.layout())
-    state = convert.state_from_msg(msg)
-    assert state["episode_id"] == 4 and state["tasks"] == ("EatBread",)
-    assert state["layout"] == json.loads(json.dumps(env.layout()))
-    assert "stamp" not in state
-    stamped = convert.state_from_msg(convert.state_msg(4, 0, ["EatBread"], events, env.layout(),
-                                                       Time(sec=5, nanosec=7)))
-    assert stamped["stamp"] == (5, 7)
-    with pytest.raises(ValueError, match=r"stamp must be \[sec, nanosec\]"):
-        convert.state_from_msg(String(data=json.dumps({**json.loads(msg.data), "stamp": 3})))
-    for data, problem in [("{", "not JSON"), ("[]", "JSON object"),
-                          ("[" * 1000 + "]" * 1000, "nested too deep"),
-                          ('{"a":' * 5000 + "1" + "}" * 5000, "nested too deep"),
-                          ('{"episode_id": 1}', "missing the field 'step'"),
-                          (json.dumps({**json.loads(msg.data), "step": -1}), "step must be"),
-                          (json.dumps({**json.loads(msg.data), "events": {}}), "events must"),
-                          (json.dumps({**json.loads(msg.data),
-                                       "events": {**events, "bread_made": -1}}), "events must"),
-                          (json.dumps({**json.loads(msg.data), "tasks": 3}), "list of skill"),
-                          (json.dumps({**json.loads(msg.data), "tasks": [["EatBread"]]}),
-                           "unknown skill"),
-                          (json.dumps({**json.loads(msg.data), "layout": {"agent": [0, 0]}}),
-                           "layout is missing the field 'objects'"),
-                          (json.dumps({**json.loads(msg.data),
-                                       "layout": {**env.layout(), "agent": [12, 0]}}),
-                           "layout.agent")]:
+    env.reset(seed=1, options={"tasks": ["EatBread", "ChopTree"]})
+    env.step(4)  # whatever it does: a state after a step
+    events = {"tree_chopped": 2, "rock_broken": 0, "house_built": 1, "bread_made": 0,
+              "bread_eaten": 3}
+    layout = env.layout()
+    msg = convert.state_msg(4, 1, ["EatBread", "ChopTree"], events, layout,
+                            Time(sec=5, nanosec=7))
+    assert isinstance(msg, WorldState) and msg.episode_id == 4 and msg.step == 1
+    # Through the wire and back: every field as it was.
+    state = convert.state_from_msg(deserialize_message(serialize_message(msg), WorldState))
+    assert state == {"episode_id": 4, "step": 1, "tasks": ("ChopTree", "EatBread"),
+                     "events": events, "layout": layout, "stamp": (5, 7)}
+    assert World.from_layout(state["layout"]).to_layout() == layout
+    held = {**layout, "holding": "axe", "objects": [*layout["objects"], ["axe",
+                                                                          *layout["agent"]]]}
+    assert convert.state_from_msg(convert.state_msg(4, 1, ["EatBread"], events, held)
+                                  )["layout"]["holding"] == "axe"
+
+    def bad(**fields) -> WorldState:
+        m = deserialize_message(serialize_message(msg), WorldState)
+        for k, v in fields.items():
+            setattr(m, k, v)
+        return m
+
+    for m, problem in [(bad(tasks=["Fly"]), "unknown skill"),
+                       (bad(event_names=["tree_chopped"]), "event_names must be the rules'"),
+                       (bad(event_counts=[1, 2]), "one count each"),
+                       (bad(object_rows=[1]), "equal lengths"),
+                       (bad(agent_row=12), "layout.agent"),
+                       (bad(object_types=["Unicorn"] * len(msg.object_types)),
+                        "object type"),
+                       (bad(holding="tree"), "holding")]:
         with pytest.raises(ValueError, match=problem):
-            convert.state_from_msg(String(data=data))
+            convert.state_from_msg(m)
 
 
 def test_counters_and_results():

@@ -35,7 +35,7 @@ from case_agent.evaluate import Episode, policy_actor, run_episodes
 from case_agent.model import CaseModel, ModelConfig, to_input
 from case_agent.policy import BatchPolicy
 from case_msgs.msg import (Action, EpisodeGoal, EpisodeResult, Observation, ReferenceTrajectory,
-                           Waypoint)
+                           Waypoint, WorldState)
 from craft_sim.env import CraftConfig, CraftEnv
 from craft_sim.expert import solve
 from craft_sim.ros import convert
@@ -43,17 +43,15 @@ from craft_sim.ros.interface import SERVICES
 from craft_sim.session import EpisodeSettings, SimSession, make_reference
 from craft_sim.world import World
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from std_msgs.msg import String
 
-from ros_helpers import NodeProcess, Probe, ros2
+from ros_helpers import NodeProcess, Probe, node, ros2
 
 MODES = ("latent", "reference", "oracle")
 K = 4
 SEEDS = (316, 317, 318)  # with this checkpoint: one success (seed 317) and two failures
 REFERENCE_SEED = 316  # episode e (1, 2, 3 in a fresh simulator) gets reference seed 316 + e
-SIM_PARAMS = ("-p", "min_tasks:=1", "-p", "max_tasks:=2")  # sampled lists, limit 90 steps
-TO_ROOT = tuple(a for name in ("get_reference", "get_waypoint")
-                for a in ("-r", f"{name}:=/{name}"))
+SIM_PARAMS = {"min_tasks": 1, "max_tasks": 2}  # sampled lists, limit 90 steps
+TO_ROOT = tuple(f"{name}:=/{name}" for name in ("craft/get_reference", "craft/get_waypoint"))
 # The probe keeps everything: a deep volatile history, compatible with every publisher.
 KEEP_ALL = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000,
                       reliability=ReliabilityPolicy.RELIABLE,
@@ -102,18 +100,17 @@ def stacks(tmp_path_factory, checkpoint, probe) -> Iterator[dict[str, NodeProces
     logs = tmp_path_factory.mktemp("equivalence_logs")
     procs: dict[str, NodeProcess] = {}
     try:
-        procs["ref"] = NodeProcess(logs, "eq_reference_server", "craft_sim",
-                                   "reference_server")
+        procs["ref"] = node("reference_server").start(logs, log_name="eq_reference_server")
         for mode in MODES:
-            ns = ("-r", f"__ns:=/eq_{mode}", *TO_ROOT)
-            procs[f"sim_{mode}"] = NodeProcess(logs, f"eq_sim_{mode}", "craft_sim", "sim_node",
-                                               "--ros-args", *ns, *SIM_PARAMS)
-            procs[f"policy_{mode}"] = NodeProcess(
-                logs, f"eq_policy_{mode}", "case_agent", "policy_node", "--ros-args", *ns,
-                "-p", "mode:=network", "-p", f"checkpoint:={checkpoint}",
-                "-p", f"progress_mode:={mode}", "-p", "greedy:=true", "-p", f"k:={K}",
-                "-p", f"reference_seed:={REFERENCE_SEED}", "-p", "torch_threads:=1")
-        for name in ("get_reference", "get_waypoint"):
+            ns = f"/eq_{mode}"
+            procs[f"sim_{mode}"] = node("sim_node", namespace=ns, remap=TO_ROOT,
+                                        **SIM_PARAMS).start(logs, log_name=f"eq_sim_{mode}")
+            # The network is the policy node's default mode.
+            procs[f"policy_{mode}"] = node(
+                "policy_node", namespace=ns, remap=TO_ROOT, checkpoint=checkpoint,
+                progress_mode=mode, greedy=True, k=K, reference_seed=REFERENCE_SEED,
+                torch_threads=1).start(logs, log_name=f"eq_policy_{mode}")
+        for name in ("craft/get_reference", "craft/get_waypoint"):
             probe.client(SERVICES[name][0], name, 30)
         yield procs
     finally:
@@ -125,25 +122,25 @@ def stacks(tmp_path_factory, checkpoint, probe) -> Iterator[dict[str, NodeProces
 def record_ros_run(probe: Probe, mode: str, tmp_path: Path) -> tuple[dict, dict[int, dict]]:
     """Run the episodes through ROS; (summary, {episode_id: what went over the wire})."""
     ns = f"/eq_{mode}"
-    goals = probe.collect(EpisodeGoal, f"{ns}/episode_goal", KEEP_ALL)
-    results = probe.collect(EpisodeResult, f"{ns}/episode_result", KEEP_ALL)
-    refs = probe.collect(ReferenceTrajectory, f"{ns}/reference_trajectory", KEEP_ALL)
-    actions = probe.collect(Action, f"{ns}/action", KEEP_ALL)
-    waypoints = probe.collect(Waypoint, f"{ns}/waypoint", KEEP_ALL)
+    goals = probe.collect(EpisodeGoal, f"{ns}/craft/episode_goal", KEEP_ALL)
+    results = probe.collect(EpisodeResult, f"{ns}/craft/episode_result", KEEP_ALL)
+    refs = probe.collect(ReferenceTrajectory, f"{ns}/craft/reference_trajectory", KEEP_ALL)
+    actions = probe.collect(Action, f"{ns}/craft/action", KEEP_ALL)
+    waypoints = probe.collect(Waypoint, f"{ns}/craft/waypoint", KEEP_ALL)
     first_obs: list[Observation] = []
     first_state: list[dict] = []
     probe.node.create_subscription(
-        Observation, f"{ns}/observation",
+        Observation, f"{ns}/craft/observation",
         lambda m: first_obs.append(m) if m.step == 0 else None, KEEP_ALL)
 
-    def on_state(msg: String) -> None:
+    def on_state(msg: WorldState) -> None:
         state = convert.state_from_msg(msg)
         if state["step"] == 0:
             first_state.append(state)
 
-    probe.node.create_subscription(String, f"{ns}/state_layout", on_state, KEEP_ALL)
-    probe.spin_until(lambda: probe.node.count_publishers(f"{ns}/action") >= 1
-                     and probe.node.count_publishers(f"{ns}/state_layout") >= 1, 30,
+    probe.node.create_subscription(WorldState, f"{ns}/craft/state", on_state, KEEP_ALL)
+    probe.spin_until(lambda: probe.node.count_publishers(f"{ns}/craft/action") >= 1
+                     and probe.node.count_publishers(f"{ns}/craft/state") >= 1, 30,
                      f"the nodes in {ns}")
     probe.spin_for(0.5)  # let the publishers match the probe's new subscriptions
     summary_path = tmp_path / "summary.json"

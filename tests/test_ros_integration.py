@@ -17,21 +17,22 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from case_msgs.msg import Action, EpisodeGoal, EpisodeResult, Observation
+from case_msgs.msg import Action, EpisodeGoal, EpisodeResult, Observation, WorldState
 from case_msgs.srv import GetReference, GetWaypoint, ResetEpisode
 from craft_sim.ros import convert
-from craft_sim.ros.interface import EVENTS, LATCHED, STREAM, qos_of
+from craft_sim.ros.interface import DEFAULT, LATCHED, qos_of
+from craft_sim.ros.sim_node import REJECTIONS
 from craft_sim.rules import RULES
 from craft_sim.waypoint import waypoint_index
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
-from std_msgs.msg import String
 
-from ros_helpers import NodeProcess, Probe, ros2, wait_for
+from ros_helpers import NodeProcess, Probe, node, ros2, wait_for
 
-FAST_RETRY = ("-p", "service_timeout:=1.0", "-p", "retry_period:=0.2")
+# The expert teacher (the policy node's default is the network), retrying fast.
+EXPERT = node("policy_node", mode="expert", service_timeout=1.0, retry_period=0.2)
 
 
 @pytest.fixture(scope="module")
@@ -50,19 +51,18 @@ def probe():
 def stack(logs, probe):
     procs: dict[str, NodeProcess] = {}
     try:
-        procs["policy"] = NodeProcess(logs, "policy_node", "case_agent", "policy_node",
-                                      "--ros-args", *FAST_RETRY)
+        procs["policy"] = EXPERT.start(logs)
         probe.spin_until(lambda: "policy_node" in probe.node.get_node_names(), 30,
                          "policy_node in the graph")
-        procs["sim"] = NodeProcess(logs, "sim_node", "craft_sim", "sim_node")
-        procs["ref"] = NodeProcess(logs, "reference_server", "craft_sim", "reference_server")
-        procs["probe_sim"] = NodeProcess(logs, "probe_sim", "craft_sim", "sim_node",
-                                         "--ros-args", "-r", "__ns:=/probe",
-                                         "-p", "max_steps:=30",
-                                         "-p", "publish_human_view:=true")
-        for name in ("reset_episode", "get_reference", "get_waypoint", "/probe/reset_episode"):
-            probe.client(ResetEpisode if "reset" in name else GetWaypoint
-                         if "waypoint" in name else GetReference, name, 30)
+        procs["sim"] = node("sim_node").start(logs)
+        procs["ref"] = node("reference_server").start(logs)
+        procs["probe_sim"] = node("sim_node", namespace="/probe", max_steps=30,
+                                  publish_human_view=True).start(logs, log_name="probe_sim")
+        for name, srv in [("craft/reset_episode", ResetEpisode),
+                          ("craft/get_reference", GetReference),
+                          ("craft/get_waypoint", GetWaypoint),
+                          ("/probe/craft/reset_episode", ResetEpisode)]:
+            probe.client(srv, name, 30)
         yield procs
     finally:
         for p in procs.values():
@@ -71,7 +71,7 @@ def stack(logs, probe):
 
 @pytest.fixture(scope="module")
 def results(probe, stack):
-    return probe.collect(EpisodeResult, "episode_result", EVENTS)
+    return probe.collect(EpisodeResult, "craft/episode_result", DEFAULT)
 
 
 def run_episodes(tmp_path, *args: str, timeout: float = 120) -> tuple[subprocess.CompletedProcess,
@@ -86,7 +86,7 @@ def run_episodes(tmp_path, *args: str, timeout: float = 120) -> tuple[subprocess
 
 def play_one(probe, results, tasks=("EatBread",), seed=1) -> dict:
     """Reset the main simulator; the policy plays; the episode's result."""
-    res = probe.call(probe.client(ResetEpisode, "reset_episode"),
+    res = probe.call(probe.client(ResetEpisode, "craft/reset_episode"),
                      ResetEpisode.Request(tasks=list(tasks), seed=seed))
     assert res.accepted, res.message
     eid = res.episode_id
@@ -113,7 +113,7 @@ def refused_and_still_serving(stack, probe, results, msg_type, topic: str, messa
     in its log, and the node then still plays an episode to success."""
     counters = probe.counters("/policy_node")
     before = counters().get(counter, 0)
-    pub = probe.publisher(msg_type, topic, STREAM)
+    pub = probe.publisher(msg_type, topic, DEFAULT)
     try:
         for m in messages:
             pub.publish(m)
@@ -132,31 +132,74 @@ def test_bad_observation_images_are_counted_and_the_policy_keeps_serving(stack, 
     bad_size.image = convert.numpy_to_image(np.zeros((10, 10, 3), np.uint8))
     bad_encoding = convert.observation_msg(0, 0, np.zeros((33, 30, 3), np.uint8))
     bad_encoding.image.encoding = "bgr8"
-    refused_and_still_serving(stack, probe, results, Observation, "observation",
+    refused_and_still_serving(stack, probe, results, Observation, "craft/observation",
                               [bad_size, bad_encoding], "bad_observation",
                               ["size must be 33x30 (height x width), got 10x10",
                                "encoding must be 'rgb8', got 'bgr8'"])
 
 
 def test_bad_states_are_counted_and_the_policy_keeps_serving(stack, probe, results):
-    """Garbage on state_layout (the privileged state the expert mode plans from) is refused
-    on arrival, named in the log, and never reaches the planner."""
-    good = {"episode_id": 999, "step": 0, "tasks": ["EatBread"], "layout": {},
-            "events": {name: 0 for name in RULES.events}}
-    bad = [String(data="{not json"),
-           String(data=json.dumps({**good, "layout": {"agent": [0, 0]}})),
-           String(data=json.dumps({**good, "tasks": [["EatBread"]],
-                                   "layout": {"agent": [0, 0], "objects": []}}))]
-    refused_and_still_serving(stack, probe, results, String, "state_layout", bad, "bad_state",
-                              ["layout is missing the field 'objects'",
-                               "unknown skill ['EatBread']"])
+    """A bad WorldState on craft/state (the privileged state the expert mode plans from) is
+    refused on arrival, named in the log, and never reaches the planner."""
+    events = {name: 0 for name in RULES.events}
+    good = convert.state_msg(999, 0, ["EatBread"], events, {"agent": [0, 0], "objects": []})
+    bad_cell = convert.state_msg(999, 0, ["EatBread"], events, {"agent": [0, 0], "objects": []})
+    bad_cell.agent_row = 40
+    bad_task = convert.state_msg(999, 0, ["EatBread"], events, {"agent": [0, 0], "objects": []})
+    bad_task.tasks = ["FlyToMoon"]
+    bad_lengths = convert.state_msg(999, 0, ["EatBread"], events, {"agent": [0, 0],
+                                                                  "objects": [["tree", 1, 1]]})
+    bad_lengths.object_cols = []
+    assert convert.state_from_msg(good)["episode_id"] == 999
+    refused_and_still_serving(stack, probe, results, WorldState, "craft/state",
+                              [bad_cell, bad_task, bad_lengths], "bad_state",
+                              ["layout.agent", "unknown skill 'FlyToMoon'",
+                               "must have equal lengths"])
+
+
+def test_plain_publishers_with_default_qos_reach_the_nodes(stack, probe, results):
+    """A publisher with rclpy's default QoS (RELIABLE, VOLATILE, depth 10: what `ros2 topic
+    pub` offers) reaches the nodes' subscriptions, the latched goal's included: each message
+    below is counted by the node it reached."""
+    policy = probe.counters("/policy_node")
+    sim_counters = probe.counters("/probe/sim_node")
+
+    def sim() -> dict[str, int]:  # an action is rejected for one reason or another
+        c = sim_counters()
+        return {"rejected": sum(c.get(k, 0) for k in REJECTIONS)} if c else {}
+
+    goal = convert.goal_msg(77, ["EatBread"], np.zeros((33, 30, 3), np.uint8), 3)
+    goal.tasks = []  # refused as bad_goal: it shows that it arrived, and disturbs nothing
+    bad_obs = convert.observation_msg(77, 0, np.zeros((33, 30, 3), np.uint8))
+    bad_obs.image.encoding = "mono8"
+    bad_state = convert.state_msg(77, 0, ["EatBread"], {e: 0 for e in RULES.events},
+                                  {"agent": [0, 0], "objects": []})
+    bad_state.agent_row = 50
+    cases = [(policy, "bad_goal", EpisodeGoal, "craft/episode_goal", goal),
+             (policy, "bad_observation", Observation, "craft/observation", bad_obs),
+             (policy, "bad_state", WorldState, "craft/state", bad_state),
+             (sim, "rejected", Action, "/probe/craft/action",
+              Action(episode_id=0, step=0, action=9))]
+    probe.spin_until(lambda: policy() and sim(), 10, "the counters")
+    for counters, name, msg_type, topic, msg in cases:
+        before = counters().get(name, 0)
+        pub = probe.node.create_publisher(msg_type, topic, 10)  # the default QoS
+        try:
+            probe.spin_until(lambda pub=pub: pub.get_subscription_count() >= 1, 10,
+                             f"a subscription of {topic} matching the default QoS")
+            pub.publish(msg)
+            probe.spin_until(lambda c=counters, n=name, b=before: c().get(n, 0) > b, 10,
+                             f"one more {name} from a default-QoS publisher on {topic}")
+        finally:
+            probe.node.destroy_publisher(pub)
+    assert play_one(probe, results)["success"]
 
 
 def test_reset_with_an_unknown_task_is_refused(stack, probe, results):
-    res = probe.call(probe.client(ResetEpisode, "reset_episode"),
+    res = probe.call(probe.client(ResetEpisode, "craft/reset_episode"),
                      ResetEpisode.Request(tasks=["ChopTree", "FlyToMoon"], seed=-1))
     assert not res.accepted and "unknown skill 'FlyToMoon'" in res.message
-    res = probe.call(probe.client(ResetEpisode, "reset_episode"),
+    res = probe.call(probe.client(ResetEpisode, "craft/reset_episode"),
                      ResetEpisode.Request(tasks=[], seed=-1, split="dev"))
     assert not res.accepted and "split must be" in res.message
     stack["sim"].wait_log("resets_refused: unknown skill 'FlyToMoon'")
@@ -164,15 +207,15 @@ def test_reset_with_an_unknown_task_is_refused(stack, probe, results):
 
 
 def test_waypoint_for_an_unknown_reference_is_refused(stack, probe):
-    wp = probe.client(GetWaypoint, "get_waypoint")
+    wp = probe.client(GetWaypoint, "craft/get_waypoint")
     res = probe.call(wp, GetWaypoint.Request(reference_id=0, t=0, n_estimate=5, k=4))
     assert not res.ok and "unknown reference_id 0" in res.message
     stack["ref"].wait_log("unknown_reference: unknown reference_id 0")
-    bad = probe.call(probe.client(GetReference, "get_reference"),
+    bad = probe.call(probe.client(GetReference, "craft/get_reference"),
                      GetReference.Request(tasks=["Fly"], seed=1))
     assert not bad.ok and "unknown skill 'Fly'" in bad.message
     # Still serving.
-    ref = probe.call(probe.client(GetReference, "get_reference"),
+    ref = probe.call(probe.client(GetReference, "craft/get_reference"),
                      GetReference.Request(tasks=["EatBread", "ChopTree"], seed=7))
     assert ref.ok, ref.message
     r = convert.reference_from_msg(ref.reference)
@@ -185,7 +228,7 @@ def test_waypoint_for_an_unknown_reference_is_refused(stack, probe):
     res = probe.call(wp, GetWaypoint.Request(reference_id=r.reference_id, t=3, n_estimate=0,
                                              k=4))
     assert not res.ok and "n_estimate must be >= 1" in res.message
-    again = probe.call(probe.client(GetReference, "get_reference"),
+    again = probe.call(probe.client(GetReference, "craft/get_reference"),
                        GetReference.Request(tasks=["ChopTree", "EatBread"], seed=7))
     assert again.ok and again.reference.reference_id == r.reference_id  # cached
 
@@ -193,12 +236,12 @@ def test_waypoint_for_an_unknown_reference_is_refused(stack, probe):
 @pytest.fixture(scope="module")
 def probe_episode(stack, probe):
     """Drive the /probe simulator by hand: (reset, act, observations, results, counters)."""
-    obs = probe.collect(Observation, "/probe/observation", EVENTS)
-    res = probe.collect(EpisodeResult, "/probe/episode_result", EVENTS)
-    goals = probe.collect(EpisodeGoal, "/probe/episode_goal", LATCHED)
+    obs = probe.collect(Observation, "/probe/craft/observation", DEFAULT)
+    res = probe.collect(EpisodeResult, "/probe/craft/episode_result", DEFAULT)
+    goals = probe.collect(EpisodeGoal, "/probe/craft/episode_goal", LATCHED)
     counters = probe.counters("/probe/sim_node")
-    action = probe.publisher(Action, "/probe/action", EVENTS)
-    reset_client = probe.client(ResetEpisode, "/probe/reset_episode")
+    action = probe.publisher(Action, "/probe/craft/action", DEFAULT)
+    reset_client = probe.client(ResetEpisode, "/probe/craft/reset_episode")
 
     def reset(tasks=("EatBread",), seed=5) -> int:
         r = probe.call(reset_client, ResetEpisode.Request(tasks=list(tasks), seed=seed))
@@ -250,8 +293,8 @@ def test_reset_during_an_episode_ends_it_as_reset(stack, probe, probe_episode):
 
 
 def test_human_view_is_published_when_asked(stack, probe, probe_episode):
-    views = probe.collect(Image, "/probe/human_view", qos_of("human_view"))
-    plain = probe.collect(Image, "/probe/observation_image", EVENTS)
+    views = probe.collect(Image, "/probe/craft/human_view", qos_of("craft/human_view"))
+    plain = probe.collect(Image, "/probe/craft/observation_image", DEFAULT)
     probe.spin_for(0.3)  # let the new subscriptions match
     reset, *_ = probe_episode
     reset(seed=12)
@@ -316,7 +359,7 @@ def test_run_episodes_ignores_a_forged_result_and_takes_the_simulators(tmp_path,
     seen = len(goals)
     runner, out, summary = start_runner(tmp_path, "--episodes", "1", "--tasks", "EatBread",
                                         "--seed", "21")
-    forger = probe.node.create_publisher(EpisodeResult, "/probe/episode_result", EVENTS)
+    forger = probe.node.create_publisher(EpisodeResult, "/probe/craft/episode_result", DEFAULT)
     try:
         goal = probe.spin_until(lambda: goals[-1] if len(goals) > seen else None, 30,
                                 "the runner's episode")
@@ -400,13 +443,13 @@ def test_network_mode_runs_episodes_with_a_checkpoint(tmp_path, logs, stack):
     torch.manual_seed(0)
     ckpt = tmp_path / "random.pt"
     save_checkpoint(ckpt, CaseModel(ModelConfig()))
-    ns = ("-r", "__ns:=/net", "-r", "get_reference:=/get_reference",
-          "-r", "get_waypoint:=/get_waypoint")
+    ns = ("-r", "__ns:=/net", "-r", "craft/get_reference:=/craft/get_reference",
+          "-r", "craft/get_waypoint:=/craft/get_waypoint")
     procs = [NodeProcess(logs, "net_sim", "craft_sim", "sim_node", "--ros-args", *ns,
                          "-p", "max_steps:=12"),
+             # No mode: the network is the policy node's default.
              NodeProcess(logs, "net_policy", "case_agent", "policy_node", "--ros-args", *ns,
-                         "-p", "mode:=network", "-p", f"checkpoint:={ckpt}",
-                         "-p", "progress_mode:=oracle")]
+                         "-p", f"checkpoint:={ckpt}", "-p", "progress_mode:=oracle")]
     try:
         proc, summary = run_episodes(tmp_path, "--episodes", "2", "--seed", "0",
                                      "--ros-args", "-r", "__ns:=/net")
@@ -435,7 +478,7 @@ def test_run_goes_on_when_the_reference_server_is_killed_and_restarted(tmp_path,
         stack["ref"].kill_node()
         time.sleep(1.5)  # the policy waits, retries and logs
         assert runner.poll() is None, "the run ended before the server came back"
-        stack["ref"] = NodeProcess(logs, "reference_server_2", "craft_sim", "reference_server")
+        stack["ref"] = node("reference_server").start(logs, log_name="reference_server_2")
         assert runner.wait(timeout=120) == 0, out.read_text()
     finally:
         if runner.poll() is None:

@@ -1,7 +1,9 @@
 """Parameters as a ROS 2 user sets them (`ros2 run` processes, the standard parameter
 services): an integer for a float parameter, a bad progress_mode in expert mode, and the
 semantics of SetParameters (one at a time, in order) vs SetParametersAtomically (all or
-none), documented in docs/ros.md and craft_sim/ros/params.py."""
+none), documented in docs/ros.md and craft_sim/ros/params.py; start-up-only parameters
+read-only in their descriptors; the policy node with no parameters is the product (the
+network with the shipped checkpoint)."""
 
 from __future__ import annotations
 
@@ -13,10 +15,11 @@ from collections.abc import Iterator
 import pytest
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType
-from rcl_interfaces.srv import GetParameters, SetParameters, SetParametersAtomically
+from rcl_interfaces.srv import (DescribeParameters, GetParameters, SetParameters,
+                                SetParametersAtomically)
 from rclpy.parameter import Parameter, parameter_value_to_python
 
-from ros_helpers import NodeProcess, Probe, ros2
+from ros_helpers import REPO, NodeProcess, Probe, node, ros2
 
 NS = "/pparams"
 
@@ -31,15 +34,17 @@ def probe() -> Iterator[Probe]:
 @pytest.fixture(scope="module")
 def nodes(tmp_path_factory, probe) -> Iterator[dict[str, NodeProcess]]:
     logs = tmp_path_factory.mktemp("params_logs")
-    ns = ("--ros-args", "-r", f"__ns:={NS}")
     procs: dict[str, NodeProcess] = {}
     try:
         # An integer for the double service_timeout, as `-p service_timeout:=3` gives.
-        procs["policy"] = NodeProcess(logs, "params_policy", "case_agent", "policy_node", *ns,
-                                      "-p", "service_timeout:=3", "-p", "retry_period:=1")
-        procs["sim"] = NodeProcess(logs, "params_sim", "craft_sim", "sim_node", *ns)
-        for node in ("policy_node", "sim_node"):
-            probe.client(GetParameters, f"{NS}/{node}/get_parameters", 30)
+        procs["policy"] = node("policy_node", namespace=NS, mode="expert", service_timeout=3,
+                               retry_period=1).start(logs, log_name="params_policy")
+        procs["sim"] = node("sim_node", namespace=NS).start(logs, log_name="params_sim")
+        # No parameters at all: the product.
+        procs["product"] = node("policy_node", namespace=f"{NS}/product").start(
+            logs, log_name="params_product_policy")
+        for name in ("policy_node", "sim_node", "product/policy_node"):
+            probe.client(GetParameters, f"{NS}/{name}/get_parameters", 60)
         yield procs
     finally:
         codes = {name: p.stop() for name, p in procs.items()}
@@ -125,10 +130,48 @@ def test_set_parameters_is_one_at_a_time_and_atomically_is_all_or_none(nodes, pr
         "min_tasks": 13, "max_tasks": 14}
     # ...and one refused value leaves every other one of the call unset.
     r = set_all(probe, sim, ("max_steps", 5), ("seed", 3))
-    assert not r.successful and "parameter seed is read-only at run time" in r.reason
+    assert not r.successful and "read-only parameter: seed" in r.reason, r.reason
     r = set_all(probe, sim, ("max_steps", 5), ("min_tasks", 15))
     assert not r.successful and "min_tasks" in r.reason
     assert {k: v for k, (_, v) in get(probe, sim, "max_steps", "min_tasks", "seed").items()} \
         == {"max_steps": 0, "min_tasks": 13, "seed": 0}
     r = set_all(probe, sim, ("min_tasks", 2), ("max_tasks", 8))
     assert r.successful, r.reason
+
+
+def test_the_policy_node_with_no_parameters_runs_the_network_with_the_shipped_checkpoint(
+        nodes, probe):
+    got = get(probe, "product/policy_node", "mode", "checkpoint", "progress_mode")
+    assert got["mode"][1] == "network" and got["progress_mode"][1] == "latent"
+    assert got["checkpoint"][1] == str(REPO / "case_agent" / "checkpoints" / "default.pt")
+    nodes["product"].wait_log("ready: mode network, k 4, progress latent, checkpoint "
+                              f"{REPO / 'case_agent' / 'checkpoints' / 'default.pt'}", 60)
+
+
+def test_start_up_only_parameters_are_read_only_in_their_descriptors(nodes, probe):
+    expect = {"policy_node": {"mode", "checkpoint", "k", "progress_mode", "greedy",
+                              "torch_threads"},
+              "sim_node": {"seed", "auto_reset"}}
+    for name, read_only in expect.items():
+        names = sorted(get_names(probe, name))
+        res = probe.call(probe.client(DescribeParameters,
+                                      f"{NS}/{name}/describe_parameters"),
+                         DescribeParameters.Request(names=names))
+        got = {d.name for d in res.descriptors if d.read_only}
+        assert got == read_only, (name, got)
+        assert all(d.description.endswith("(start-up only)") == d.read_only
+                   for d in res.descriptors if d.name in names and d.description), name
+    # rclpy refuses a change of one (the node is not asked): SetParameters says why.
+    (r,) = set_each(probe, "policy_node", ("k", 7))
+    assert not r.successful and "read-only parameter: k" in r.reason, r.reason
+    assert get(probe, "policy_node", "k")["k"][1] == 4
+
+
+def get_names(probe: Probe, node_name: str) -> list[str]:
+    """The parameters a node declared (without rclpy's own use_sim_time...)."""
+    from rcl_interfaces.srv import ListParameters
+
+    res = probe.call(probe.client(ListParameters, f"{NS}/{node_name}/list_parameters"),
+                     ListParameters.Request())
+    return [n for n in res.result.names
+            if n not in ("use_sim_time", "start_type_description_service")]

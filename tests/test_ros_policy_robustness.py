@@ -4,7 +4,7 @@ The test process plays the simulator itself (the core's SimSession, its messages
 craft_sim.ros.convert and published by the probe), so it decides exactly what the policy
 gets and in which order: the real episode's goal, observations and states, and in between
 one stray message (a goal or an observation of another episode id, a goal with no tasks, a
-state string nested a thousand deep, a flood of bad states). A reference_server serves the
+state with a cell off the map, a flood of bad states). A reference_server serves the
 references; both nodes run in the namespace /pp. Each test then checks that the policy
 answered the real episode's next step and played it to success, and what it counted.
 It also checks that the waypoint the policy publishes is the one it used, computed from
@@ -17,16 +17,16 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from case_msgs.msg import Action, EpisodeGoal, Observation, ReferenceTrajectory, Waypoint
+from case_msgs.msg import (Action, EpisodeGoal, Observation, ReferenceTrajectory, Waypoint,
+                           WorldState)
 from case_msgs.srv import GetReference
 from craft_sim.ros import convert
-from craft_sim.ros.interface import LATCHED, STREAM
+from craft_sim.ros.interface import DEFAULT, LATCHED
 from craft_sim.session import EpisodeSettings, EpisodeStart, SimSession
 from craft_sim.waypoint import waypoint_index
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from std_msgs.msg import String
 
-from ros_helpers import NodeProcess, Probe
+from ros_helpers import NodeProcess, Probe, node
 
 NS = "/pp"
 K = 4
@@ -45,14 +45,12 @@ def probe() -> Iterator[Probe]:
 @pytest.fixture(scope="module")
 def nodes(tmp_path_factory, probe) -> Iterator[dict[str, NodeProcess]]:
     logs = tmp_path_factory.mktemp("policy_robustness_logs")
-    ns = ("--ros-args", "-r", f"__ns:={NS}")
-    procs = {"ref": NodeProcess(logs, "pp_reference_server", "craft_sim", "reference_server",
-                                *ns),
-             "policy": NodeProcess(logs, "pp_policy_node", "case_agent", "policy_node", *ns,
-                                   "-p", "service_timeout:=1.0", "-p", "retry_period:=0.2",
-                                   "-p", f"k:={K}")}
+    procs = {"ref": node("reference_server", namespace=NS).start(
+                 logs, log_name="pp_reference_server"),
+             "policy": node("policy_node", namespace=NS, mode="expert", service_timeout=1.0,
+                            retry_period=0.2, k=K).start(logs, log_name="pp_policy_node")}
     try:
-        probe.client(GetReference, f"{NS}/get_reference", 30)
+        probe.client(GetReference, f"{NS}/craft/get_reference", 30)
         yield procs
     finally:
         codes = {name: p.stop() for name, p in procs.items()}
@@ -67,16 +65,16 @@ class ProbeSim:
     def __init__(self, probe: Probe) -> None:
         self.probe = probe
         self.session = SimSession(EpisodeSettings(), first_seed=0)
-        self.goal = probe.publisher(EpisodeGoal, f"{NS}/episode_goal", LATCHED)
-        self.obs = probe.publisher(Observation, f"{NS}/observation", STREAM)
-        self.state = probe.publisher(String, f"{NS}/state_layout", STREAM)
-        self.actions = probe.collect(Action, f"{NS}/action", KEEP_ALL)
-        self.waypoints = probe.collect(Waypoint, f"{NS}/waypoint", KEEP_ALL)
-        self.references = probe.collect(ReferenceTrajectory, f"{NS}/reference_trajectory",
+        self.goal = probe.publisher(EpisodeGoal, f"{NS}/craft/episode_goal", LATCHED)
+        self.obs = probe.publisher(Observation, f"{NS}/craft/observation", DEFAULT)
+        self.state = probe.publisher(WorldState, f"{NS}/craft/state", DEFAULT)
+        self.actions = probe.collect(Action, f"{NS}/craft/action", KEEP_ALL)
+        self.waypoints = probe.collect(Waypoint, f"{NS}/craft/waypoint", KEEP_ALL)
+        self.references = probe.collect(ReferenceTrajectory, f"{NS}/craft/reference_trajectory",
                                         KEEP_ALL)
         self.policy_counters = probe.counters(f"{NS}/policy_node")
         self.ref_counters = probe.counters(f"{NS}/reference_server")
-        probe.spin_until(lambda: probe.node.count_publishers(f"{NS}/action") >= 1, 30,
+        probe.spin_until(lambda: probe.node.count_publishers(f"{NS}/craft/action") >= 1, 30,
                          "the policy's action publisher")
         probe.spin_for(0.3)  # let the collectors match
         self.start: EpisodeStart | None = None
@@ -93,14 +91,14 @@ class ProbeSim:
         self.publish_step(s.obs, 0)
         return s
 
-    def state_msg(self, stamp) -> String:
+    def state_msg(self, stamp) -> WorldState:
         st = self.session.state()
         return convert.state_msg(st["episode_id"], st["step"], st["tasks"], st["events"],
                                  st["layout"], stamp)
 
     def publish_step(self, obs: np.ndarray, step: int, done: bool = False,
                      between: list | None = None) -> None:
-        """state_layout then observation of `step` (as sim_node does); `between`: (publisher,
+        """state then observation of `step` (as sim_node does); `between`: (publisher,
         message) pairs sent after the observation and before the state instead."""
         stamp = self.now()
         state = self.state_msg(stamp)
@@ -155,7 +153,8 @@ def test_published_waypoint_is_the_one_computed_from_the_reference_held(sim, nod
     start = sim.begin(("BuildHouse", "EatBread"), seed=11)
     assert sim.play_out()
     eid = start.episode_id
-    (ref_msg,) = [r for r in sim.references if tuple(r.tasks) == start.tasks]
+    (ref_msg,) = [r for r in sim.references if r.episode_id == eid]
+    assert tuple(ref_msg.tasks) == start.tasks
     ref = convert.reference_from_msg(ref_msg)
     sim.probe.spin_until(lambda: len([w for w in sim.waypoints if w.episode_id == eid])
                          >= sim.session.step_count, 10, "every waypoint")
@@ -218,14 +217,20 @@ def test_a_goal_with_an_empty_task_list_is_refused_and_counted(sim, nodes):
     assert sim.policy_counters().get("bad_goal", 0) == before + 1
 
 
-def test_a_state_nested_a_thousand_deep_is_counted_and_the_node_goes_on(sim, nodes):
+def bad_state(sim: ProbeSim, row: int) -> WorldState:
+    """A state of the running episode with the agent off the map (row >= 10)."""
+    msg = sim.state_msg(sim.now())
+    msg.agent_row = row
+    return msg
+
+
+def test_a_state_with_a_cell_off_the_map_is_counted_and_the_node_goes_on(sim, nodes):
     before = sim.policy_counters().get("bad_state", 0)
     start = sim.begin(("ChopTree",), seed=7)
     sim.step()
-    deep = String(data="[" * 1000 + "]" * 1000)  # 2 kB
-    sim.state.publish(deep)
+    sim.state.publish(bad_state(sim, 200))
     counted(sim, "bad_state", before)
-    nodes["policy"].wait_log("bad_state: state_layout: JSON nested too deep (2000 characters)")
+    nodes["policy"].wait_log("bad_state: WorldState: layout.agent")
     assert nodes["policy"].alive()
     assert sim.play_out()
     assert start.episode_id == sim.session.episode_id
@@ -234,15 +239,15 @@ def test_a_state_nested_a_thousand_deep_is_counted_and_the_node_goes_on(sim, nod
 def test_a_flood_of_bad_states_is_counted_in_full_and_logged_throttled(sim, nodes):
     before = sim.policy_counters().get("bad_state", 0)
     sim.probe.spin_for(2.1)  # a fresh log window for bad_state
-    log_before = nodes["policy"].log().count("bad_state: state_layout: not JSON")
+    log_before = nodes["policy"].log().count("bad_state: WorldState:")
     for i in range(40):  # within the 2 s window, paced so that no history drops any
-        sim.state.publish(String(data=f"{{not json {i}"))
+        sim.state.publish(bad_state(sim, 10 + i))
         sim.probe.spin_for(0.01)
     counted(sim, "bad_state", before, 40)
-    logged = nodes["policy"].log().count("bad_state: state_layout: not JSON") - log_before
+    logged = nodes["policy"].log().count("bad_state: WorldState:") - log_before
     assert 1 <= logged <= 5, logged
     sim.probe.spin_for(2.1)
-    sim.state.publish(String(data="{not json, after the window"))
+    sim.state.publish(bad_state(sim, 99))
     nodes["policy"].wait_log("bad_state: 35 more not logged in 2 s")
     start = sim.begin(("EatBread",), seed=8)
     assert sim.play_out() and start.episode_id == sim.session.episode_id

@@ -11,7 +11,6 @@ are drained before the bags are closed."""
 
 from __future__ import annotations
 
-import json
 import time
 
 import numpy as np
@@ -21,12 +20,14 @@ from builtin_interfaces.msg import Time
 from case_msgs.msg import (Action, EpisodeGoal, EpisodeResult, Observation,
                            ReferenceTrajectory, Waypoint)
 from craft_sim.bags import bag_topics, read_bag
-from craft_sim.ros.interface import TOPICS
-from craft_sim.ros.recorder import EPISODE_TOPICS, Recorder
+from craft_sim.ros import convert
+from craft_sim.ros.interface import EPISODE_TOPICS, TOPICS
+from craft_sim.ros.recorder import Recorder
+from craft_sim.rules import RULES
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
-from std_msgs.msg import Header, String
+from std_msgs.msg import Header
 
 N = 20  # steps of the recorded episode
 
@@ -59,29 +60,30 @@ def publish_episode(pubs: dict, e: int, steps: int | None, tasks=("EatBread",)) 
     step's observation, image, state and (but the last) waypoint and action, then the result
     (steps=None: the episode is still running, no result)."""
     h = Header(stamp=_stamp(e, 0), frame_id="craft_world")
-    pubs["episode_goal"].publish(EpisodeGoal(header=h, episode_id=e, tasks=list(tasks),
-                                             goal_image=_image(_stamp(e, 0)),
-                                             expert_length=N))
-    pubs["reference_trajectory"].publish(ReferenceTrajectory(
-        header=Header(stamp=_stamp(e, 0), frame_id="craft_world"), reference_id=7, seed=e,
-        tasks=list(tasks), frames=[_image(_stamp(e, 0))] * 2, actions=bytes([4])))
+    pubs["craft/episode_goal"].publish(EpisodeGoal(
+        header=h, episode_id=e, tasks=list(tasks), goal_image=_image(_stamp(e, 0)),
+        expert_length=N))
+    pubs["craft/reference_trajectory"].publish(ReferenceTrajectory(
+        header=Header(stamp=_stamp(e, 0), frame_id="craft_world"), episode_id=e,
+        reference_id=7, seed=e, tasks=list(tasks), frames=[_image(_stamp(e, 0))] * 2,
+        actions=bytes([4])))
     for t in range((steps if steps is not None else 3) + 1):
         stamp = _stamp(e, t)
         head = Header(stamp=stamp, frame_id="craft_world")
-        pubs["observation"].publish(Observation(header=head, episode_id=e, step=t,
-                                                done=t == steps, image=_image(stamp)))
-        pubs["observation_image"].publish(_image(stamp))
-        pubs["state_layout"].publish(String(data=json.dumps(
-            {"episode_id": e, "step": t, "tasks": list(tasks), "events": {}, "layout": {},
-             "stamp": [stamp.sec, stamp.nanosec]})))
+        pubs["craft/observation"].publish(Observation(header=head, episode_id=e, step=t,
+                                                      done=t == steps, image=_image(stamp)))
+        pubs["craft/observation_image"].publish(_image(stamp))
+        pubs["craft/state"].publish(convert.state_msg(
+            e, t, tasks, dict.fromkeys(RULES.events, 0), {"agent": [0, 0], "objects": []},
+            stamp))
         if steps is None or t < steps:
-            pubs["waypoint"].publish(Waypoint(header=head, episode_id=e, reference_id=7, t=t,
-                                              n_estimate=N, k=4, index=min(t + 4, 1),
-                                              waypoint=_image(stamp),
-                                              reference_goal=_image(stamp)))
-            pubs["action"].publish(Action(header=head, episode_id=e, step=t, action=t % 4))
+            pubs["craft/waypoint"].publish(Waypoint(
+                header=head, episode_id=e, reference_id=7, t=t, n_estimate=N, k=4,
+                index=min(t + 4, 1), waypoint=_image(stamp), reference_goal=_image(stamp)))
+            pubs["craft/action"].publish(Action(header=head, episode_id=e, step=t,
+                                                action=t % 4))
     if steps is not None:
-        pubs["episode_result"].publish(EpisodeResult(
+        pubs["craft/episode_result"].publish(EpisodeResult(
             header=Header(stamp=_stamp(e, steps + 1), frame_id="craft_world"), episode_id=e,
             success=True, steps=steps, tasks=list(tasks), reason="success"))
 
@@ -141,10 +143,12 @@ def test_a_backlog_in_the_executor_does_not_cut_the_episode_short(system, tmp_pa
     bag = tmp_path / "bags" / "episode_000001"
     assert bag.is_dir(), "the complete episode's bag was not finished"
     counts = {t.lstrip("/"): n for t, (_, n) in bag_topics(bag).items()}
-    assert counts == {"episode_goal": 1, "reference_trajectory": 1, "observation": N + 1,
-                      "observation_image": N + 1, "state_layout": N + 1, "waypoint": N,
-                      "action": N, "episode_result": 1}
-    assert sorted(m.msg.step for m in read_bag(bag, ["/observation"])) == list(range(N + 1))
+    assert counts == {"craft/episode_goal": 1, "craft/reference_trajectory": 1,
+                      "craft/observation": N + 1, "craft/observation_image": N + 1,
+                      "craft/state": N + 1, "craft/waypoint": N, "craft/action": N,
+                      "craft/episode_result": 1}
+    assert sorted(m.msg.step for m in read_bag(bag, ["/craft/observation"])) == list(
+        range(N + 1))
     assert not any(k.startswith("dropped") and v for k, v in rec.bags.counts.items()), \
         rec.bags.counts
     assert 2 in rec.bags.bags  # the running episode's bag is still open
@@ -161,5 +165,5 @@ def test_a_stop_takes_what_is_queued_before_closing_the_bags(system, tmp_path):
     (bag,) = rec.finish()
     assert bag == tmp_path / "bags" / "episode_000003"
     counts = {t.lstrip("/"): n for t, (_, n) in bag_topics(bag).items()}
-    assert counts["observation"] == N + 1 and counts["action"] == N, counts
+    assert counts["craft/observation"] == N + 1 and counts["craft/action"] == N, counts
     assert rec.bags.counts["bags_incomplete"] == 0

@@ -18,8 +18,8 @@ from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
-from craft_sim.ros.interface import STREAM
-from craft_sim.ros.recorder import DIAGNOSTICS, Recorder
+from craft_sim.ros.interface import DEFAULT, DIAGNOSTICS
+from craft_sim.ros.recorder import Recorder
 
 
 def _spin_until(executor, cond, timeout: float, what: str):
@@ -40,7 +40,7 @@ def test_the_recorder_reports_its_health_on_diagnostics(tmp_path):
         probe = rclpy.create_node("health_probe", context=context)
         got: list[DiagnosticArray] = []
         probe.create_subscription(DiagnosticArray, DIAGNOSTICS, got.append, 10)
-        pub = probe.create_publisher(Observation, "observation", STREAM)
+        pub = probe.create_publisher(Observation, "craft/observation", DEFAULT)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(rec)
         executor.add_node(probe)
@@ -74,4 +74,48 @@ def test_the_recorder_reports_its_health_on_diagnostics(tmp_path):
                 if n is rec:
                     n.finish()
                 n.destroy_node()
+        rclpy.shutdown(context=context)
+
+
+def test_the_nodes_report_their_health_on_diagnostics():
+    """sim_node, reference_server and policy_node (the same helper as the recorder's): one
+    status each, OK with every counter; WARN with the reason after a rejection."""
+    from case_agent.ros.policy_node import PolicyNode
+    from case_msgs.msg import Action
+    from craft_sim.ros.reference_server import ReferenceServer
+    from craft_sim.ros.sim_node import SimNode
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    nodes = []
+    try:
+        nodes += [SimNode(context=context), ReferenceServer(context=context),
+                  PolicyNode(context=context, parameter_overrides=[
+                      Parameter("mode", value="expert")])]
+        probe = rclpy.create_node("health_probe", context=context)
+        nodes.append(probe)
+        latest: dict[str, DiagnosticStatus] = {}
+        probe.create_subscription(DiagnosticArray, DIAGNOSTICS, lambda m: latest.update(
+            {s.name: s for s in m.status}), 10)
+        executor = SingleThreadedExecutor(context=context)
+        for n in nodes:
+            executor.add_node(n)
+        names = {"sim_node: simulator", "reference_server: references",
+                 "policy_node: policy (expert)"}
+        _spin_until(executor, lambda: names <= set(latest), 5, f"statuses {names}")
+        for name in names:
+            assert latest[name].level == DiagnosticStatus.OK, latest[name]
+        values = {kv.key: kv.value for kv in latest["sim_node: simulator"].values}
+        assert values["actions"] == "0" and values["no_episode"] == "0", values
+        pub = probe.create_publisher(Action, "craft/action", DEFAULT)
+        _spin_until(executor, lambda: pub.get_subscription_count() >= 1, 5, "the simulator")
+        pub.publish(Action(episode_id=3, step=0, action=1))  # no episode is running
+        _spin_until(executor, lambda: latest["sim_node: simulator"].level
+                    == DiagnosticStatus.WARN, 5, "a WARN status")
+        s = latest["sim_node: simulator"]
+        assert s.message.startswith("no_episode: rejected action 1"), s.message
+        assert {kv.key: kv.value for kv in s.values}["no_episode"] == "1"
+    finally:
+        for n in nodes:
+            n.destroy_node()
         rclpy.shutdown(context=context)

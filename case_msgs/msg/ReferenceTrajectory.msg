@@ -1,5 +1,8 @@
 # An expert reference trajectory R_0..R_T of a task multiset in another (seeded) map.
 std_msgs/Header header
+# The episode this reference is for (set by the policy node when it publishes it on
+# `craft/reference_trajectory`; 0 in a GetReference answer, which serves any episode).
+uint32 episode_id
 # Assigned by the reference server; 0 is never used. Valid until that server forgets it
 # (restart or LRU eviction): GetWaypoint then answers ok=false.
 uint32 reference_id

@@ -113,21 +113,22 @@ class _Collect:
 def read_episodes(bag: str | Path, namespace: str = "/",
                   on_error: Callable[[BagReadError], None] | None = None) -> list[Episode]:
     """The episodes of one bag (any number), in episode-id order. Topics are looked for
-    under `namespace` ('/': /episode_goal, /observation, ...). A bag that cannot be read
-    raises BagReadError; so does a message that does not deserialize, unless `on_error` is
-    given (read_bag: it is called and the message left out, so its episode misses it). An
-    observation with a bad image makes its episode unusable, with the reason."""
+    under `namespace` ('/': /craft/episode_goal, /craft/observation, ...). A bag that
+    cannot be read raises BagReadError; so does a message that does not deserialize,
+    unless `on_error` is given (read_bag: it is called and the message left out, so its
+    episode misses it). An observation with a bad image makes its episode unusable, with
+    the reason."""
     ns = "/" + namespace.strip("/")
     ns = "" if ns == "/" else ns
-    topics = {f"{ns}/{t}": t for t in ("episode_goal", "episode_result", "observation",
-                                         "action", "reference_trajectory")}
+    topics = {f"{ns}/craft/{t}": t for t in ("episode_goal", "episode_result", "observation",
+                                               "action", "reference_trajectory")}
     eps: dict[int, _Collect] = defaultdict(_Collect)
     refs: list[tuple[int, Any]] = []
     for m in read_bag(bag, topics, on_error):
         kind = topics[m.topic]
         msg = m.msg
-        if kind == "reference_trajectory":
-            refs.append((m.timestamp, msg))
+        if kind == "reference_trajectory" and int(msg.episode_id) == 0:
+            refs.append((m.timestamp, msg))  # no episode named: matched by tasks below
             continue
         c = eps[int(msg.episode_id)]
         if kind == "episode_goal":
@@ -135,6 +136,8 @@ def read_episodes(bag: str | Path, namespace: str = "/",
                 c.goal, c.goal_time = msg, m.timestamp
         elif kind == "episode_result":
             c.result = c.result or msg
+        elif kind == "reference_trajectory":
+            c.references.append(msg)
         elif kind == "observation":
             step = int(msg.step)
             try:
@@ -151,7 +154,8 @@ def read_episodes(bag: str | Path, namespace: str = "/",
             if step in c.actions and c.actions[step] != a:
                 c.conflicts.append(f"two different actions at step {step}")
             c.actions.setdefault(step, a)
-    # A reference belongs to the latest episode with the same tasks whose goal came first.
+    # A reference without an episode id belongs to the latest episode with the same tasks
+    # whose goal came first.
     for stamp, r in refs:
         tasks = sorted(r.tasks)
         owners = [c for c in eps.values() if c.goal is not None and c.goal_time <= stamp

@@ -15,13 +15,14 @@ per-step messages. So:
 
 - a message of an episode whose goal has not arrived yet waits (``pending_timeout``) for
   it; the goal then takes it along;
-- messages that carry no episode id are linked to one: an image (``observation_image``)
-  by the header stamp it shares with its ``observation``; a reference trajectory by its
-  header stamp and task list: the episode with the same tasks whose goal stamp is the
-  latest one not after it. An image that cannot be linked within ``pending_timeout`` goes
-  to the newest open episode, a reference that no goal fits is dropped;
+- a message that carries no episode id is linked to one: an image (``observation_image``)
+  by the header stamp it shares with its ``observation``; a message with tasks (none of
+  the interface's: the reference trajectory has its episode id) by its header stamp and
+  task list: the episode with the same tasks whose goal stamp is the latest one not after
+  it. An image that cannot be linked within ``pending_timeout`` goes to the newest open
+  episode, a message with tasks that no goal fits is dropped;
 - a bag closes when its episode is **complete**: its result is in and so is every step the
-  result names (``result.steps`` = N: observation, observation_image and state_layout of
+  result names (``result.steps`` = N: observation, observation_image and state of
   steps 0..N, action and waypoint of steps 0..N-1, and, when N > 0, the reference
   trajectory), for each of those topics that is recorded and has a publisher (``expect``)
   or already brought a message of the episode; ``close_delay`` after that (extra messages
@@ -41,7 +42,6 @@ episode, whose goal never came, that no episode fits) is counted by reason in ``
 
 from __future__ import annotations
 
-import json
 import time
 from collections import Counter
 from collections.abc import Callable, Hashable
@@ -53,12 +53,12 @@ from .bags import PARTIAL, BagWriter, TopicQos, typestore
 
 # Per-step topics of an episode whose result names N steps: topic -> the steps it must
 # hold, 0..N-1+extra (the simulator publishes N+1 observations, the policy answers N).
-STEP_TOPICS: dict[str, int] = {"observation": 1, "observation_image": 1, "state_layout": 1,
-                               "action": 0, "waypoint": 0}
-ONCE_TOPICS = ("reference_trajectory",)  # one message per episode
+# The names are craft_sim.ros.interface's (this module imports no ROS).
+STEP_TOPICS: dict[str, int] = {"craft/observation": 1, "craft/observation_image": 1,
+                               "craft/state": 1, "craft/action": 0, "craft/waypoint": 0}
+ONCE_TOPICS = ("craft/reference_trajectory",)  # one message per episode
 GOAL_TYPE = "case_msgs/msg/EpisodeGoal"
 RESULT_TYPE = "case_msgs/msg/EpisodeResult"
-STRING_TYPE = "std_msgs/msg/String"
 
 DROP_REASONS = {
     "unreadable": "message(s) that do not deserialize",
@@ -89,27 +89,14 @@ class Message:
     arrived: float = 0.0  # monotonic
 
 
-def _state_fields(text: str) -> tuple[int, int | None] | None:
-    """(episode_id, step) of the state JSON on a std_msgs/String; None if it has none."""
-    try:
-        state = json.loads(text)
-    except ValueError:
-        return None
-    if not isinstance(state, dict):
-        return None
-    e, step = state.get("episode_id"), state.get("step")
-    if not isinstance(e, int) or isinstance(e, bool) or e < 0:
-        return None
-    return e, step if isinstance(step, int) and not isinstance(step, bool) else None
-
-
 def read_routing(m: Message, store: Any = None) -> Message:
-    """Deserialize `m` with rosbags and fill in what routing needs: the episode id (the
-    field ``episode_id``; for the state JSON on a std_msgs/String, its ``episode_id``), the
-    step (``step``, or ``t`` of a Waypoint), the header stamp as the link between an
-    observation and its image, the stamp and tasks of a goal and of a message without an
-    episode id (a reference trajectory), the steps a result names. ValueError (naming the
-    topic and type) when the bytes are not a message of the type."""
+    """Deserialize `m` with rosbags and fill in what routing needs, read generically from
+    the message's fields: the episode id (``episode_id``: every per-episode message of the
+    interface has one), the step (``step``, or ``t`` of a Waypoint), the header stamp as
+    the link between an observation and its image (the one message without an episode
+    id), the stamp and tasks of a goal (and of any other message with tasks and no episode
+    id), the steps a result names. ValueError (naming the topic and type) when the bytes
+    are not a message of the type."""
     store = store if store is not None else typestore()
     try:
         msg = store.deserialize_cdr(m.data, m.msgtype)
@@ -118,14 +105,6 @@ def read_routing(m: Message, store: Any = None) -> Message:
     header = getattr(msg, "header", None)
     stamp = ((int(header.stamp.sec), int(header.stamp.nanosec))
              if header is not None and hasattr(header, "stamp") else None)
-    if m.msgtype == STRING_TYPE:
-        fields = _state_fields(msg.data)
-        if fields is None:
-            if m.kind == "state_layout":
-                raise ValueError(f"{m.topic}: a state without an integer episode_id")
-            return m  # some other text: whatever episode runs
-        m.route, (m.episode_id, m.step) = "data", fields
-        return m
     if hasattr(msg, "episode_id"):
         m.route, m.episode_id = "data", int(msg.episode_id)
         step = getattr(msg, "step", getattr(msg, "t", None))

@@ -1,12 +1,13 @@
 """``ros2 run case_agent policy_node``: the agent as a ROS 2 node.
 
-Subscribes to ``episode_goal`` (latched), ``observation`` and, in expert mode,
-``state_layout`` (PRIVILEGED). At the start of an episode it asks ``get_reference`` for an
-expert reference of the episode's task list in another map (seed ``reference_seed`` +
-episode id); at each step it computes its waypoint itself from that reference (network
-mode: the agent's progress mode; expert mode: the PRIVILEGED N) and publishes the
-``action`` answering the observation and, for recording, the ``waypoint`` it used and the
-episode's ``reference_trajectory``. No service call per step. ``get_reference`` calls are
+Subscribes to ``craft/episode_goal`` (latched), ``craft/observation`` and, in expert mode,
+``craft/state`` (PRIVILEGED). At the start of an episode it asks ``craft/get_reference``
+for an expert reference of the episode's task list in another map (seed
+``reference_seed`` + episode id); at each step it computes its waypoint itself from that
+reference (network mode: the agent's progress mode; expert mode: the PRIVILEGED N) and
+publishes the ``craft/action`` answering the observation and, for recording, the
+``craft/waypoint`` it used and the episode's ``craft/reference_trajectory`` (with its
+``episode_id``). No service call per step. ``get_reference`` calls are
 asynchronous with a deadline and retried every ``retry_period`` while the server is down;
 a refusal (``ok=false``) is retried a few times, then the episode is given up.
 
@@ -17,10 +18,12 @@ than the one followed can take over. An observation of an episode without a goal
 an older one, and a goal no observation followed, are counted (``other_episode``,
 ``ignored_goals``) and ignored: one stray message (a second simulator, a replayed bag)
 does not stall the running episode. Every input is decoded inside a try; a bad one is
-counted and logged (throttled) and the node carries on. Counters on ``~/counters``.
+counted and logged (throttled) and the node carries on. Counters on ``~/counters``, health
+on ``/diagnostics``.
 
-Modes: ``expert`` plans with craft_sim.expert from ``state_layout`` (a privileged teacher,
-for tests and data); ``network`` runs case_agent.agent.Agent from ``checkpoint``.
+Modes: ``network`` (the default: the product) runs case_agent.agent.Agent from
+``checkpoint`` (default: the shipped one); ``expert`` plans with craft_sim.expert from
+``craft/state`` (a privileged teacher, for tests and data).
 """
 
 from __future__ import annotations
@@ -35,23 +38,22 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from case_msgs.msg import Action, EpisodeGoal, Observation, ReferenceTrajectory, Waypoint
+from case_msgs.msg import EpisodeGoal, Observation, ReferenceTrajectory, WorldState
 from case_msgs.srv import GetReference
 from craft_sim.ros import convert
+from craft_sim.ros import interface as ifc
 from craft_sim.ros.calls import ServiceCaller
 from craft_sim.ros.diagnostics import CounterBoard
-from craft_sim.ros.interface import EVENTS, qos_of
 from craft_sim.ros.spin import spin_node
 from craft_sim.ros.params import ConfigError, ConfigUpdater, declare_config, param
 from craft_sim.session import Reference
 from craft_sim.waypoint import waypoint_index
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
-from std_msgs.msg import String
 
 from ..controllers import ExpertController, NetworkController
 
-# The shipped default checkpoint (it may not exist yet: network mode then refuses to start).
+# The shipped checkpoint (a missing file: network mode refuses to start, saying so).
 DEFAULT_CHECKPOINT = str(Path(__file__).resolve().parents[2] / "checkpoints" / "default.pt")
 MODES = ("expert", "network")
 # case_agent.policy.PROGRESS_MODES (not imported: it pulls in torch, which expert mode needs
@@ -64,8 +66,8 @@ GOALS_KEPT = 8  # goals remembered (the followed one, newer ones not followed ye
 @dataclass(frozen=True)
 class PolicyNodeConfig:
     # The controller is built from these at start-up: read-only at run time.
-    mode: str = param("expert", "'expert' (privileged planner on state_layout) or 'network' "
-                                "(the CASE agent of `checkpoint`)", read_only=True)
+    mode: str = param("network", "'network' (the CASE agent of `checkpoint`) or 'expert' "
+                                 "(privileged planner on craft/state)", read_only=True)
     checkpoint: str = param(DEFAULT_CHECKPOINT, "checkpoint of network mode", read_only=True)
     k: int = param(4, "waypoint lookahead: I = min(p + k, T)", read_only=True)
     progress_mode: str = param("latent", "network mode: how the agent finds its progress "
@@ -136,10 +138,6 @@ class Episode:
         return (self.episode_id, *self.stamp)
 
 
-def _stamp(msg: Any) -> tuple[int, int]:
-    return (int(msg.header.stamp.sec), int(msg.header.stamp.nanosec))
-
-
 def guarded(method: Callable[..., None]) -> Callable[..., None]:
     """A callback that no input can end: an exception is counted (callback_errors) and
     logged (throttled), and the node carries on."""
@@ -170,20 +168,16 @@ class PolicyNode(Node):
             "observations", "actions", "episodes", "references", "bad_observation",
             "bad_goal", "bad_state", "bad_reference", "reference_failures",
             "reference_refused", "stale_answers", "expert_fallbacks", "controller_failures",
-            "other_episode", "ignored_goals", "callback_errors"))
+            "other_episode", "ignored_goals", "callback_errors"), what=f"policy ({c.mode})")
         group = ReentrantCallbackGroup()
-        self.create_subscription(EpisodeGoal, "episode_goal", self._on_goal,
-                                 qos_of("episode_goal"), callback_group=group)
-        self.create_subscription(Observation, "observation", self._on_observation,
-                                 qos_of("observation"), callback_group=group)
+        ifc.subscribe(self, ifc.EPISODE_GOAL, self._on_goal, callback_group=group)
+        ifc.subscribe(self, ifc.OBSERVATION, self._on_observation, callback_group=group)
         if c.mode == "expert":
-            self.create_subscription(String, "state_layout", self._on_state,
-                                     qos_of("state_layout"), callback_group=group)
-        self.pub_action = self.create_publisher(Action, "action", EVENTS)
-        self.pub_waypoint = self.create_publisher(Waypoint, "waypoint", EVENTS)
-        self.pub_reference = self.create_publisher(ReferenceTrajectory, "reference_trajectory",
-                                                   qos_of("reference_trajectory"))
-        self.get_reference = ServiceCaller(self, GetReference, "get_reference",
+            ifc.subscribe(self, ifc.STATE, self._on_state, callback_group=group)
+        self.pub_action = ifc.publisher(self, ifc.ACTION)
+        self.pub_waypoint = ifc.publisher(self, ifc.WAYPOINT)
+        self.pub_reference = ifc.publisher(self, ifc.REFERENCE_TRAJECTORY)
+        self.get_reference = ServiceCaller(self, GetReference, ifc.GET_REFERENCE,
                                            c.service_timeout, group)
         ConfigUpdater(self, PolicyNodeConfig, lambda: self.config, self._apply_config)
         self.goals: OrderedDict[tuple[int, int, int], Episode] = OrderedDict()
@@ -203,7 +197,7 @@ class PolicyNode(Node):
     # --- inputs --------------------------------------------------------------------------
     @guarded
     def _on_goal(self, msg: EpisodeGoal) -> None:
-        key = (int(msg.episode_id), *_stamp(msg))
+        key = (int(msg.episode_id), *convert.stamp_of(msg))
         if key in self.goals:
             return  # the latched goal again
         try:
@@ -212,7 +206,7 @@ class PolicyNode(Node):
             self.counters.warn("bad_goal", f"episode {int(msg.episode_id)}: {e}")
             return
         self._order += 1
-        ep = Episode(episode_id, _stamp(msg), self._order, tasks, goal, n)
+        ep = Episode(episode_id, convert.stamp_of(msg), self._order, tasks, goal, n)
         self.goals[key] = ep
         for old in [k for k, g in self.goals.items() if g is not self.episode]:
             if len(self.goals) <= GOALS_KEPT:
@@ -236,11 +230,11 @@ class PolicyNode(Node):
                                                   f"{e}")
             return
         self.counters.inc("observations")
-        self._take(Step(episode_id, step, done, image, _stamp(msg)))
+        self._take(Step(episode_id, step, done, image, convert.stamp_of(msg)))
         self._advance()
 
     @guarded
-    def _on_state(self, msg: String) -> None:
+    def _on_state(self, msg: WorldState) -> None:
         try:
             state = convert.state_from_msg(msg)
         except ValueError as e:
@@ -340,7 +334,7 @@ class PolicyNode(Node):
         for obs in live:
             if self.config.mode == "expert":
                 state = self.states.get((ep.episode_id, obs.step))
-                if state is None or state.get("stamp", obs.stamp) != obs.stamp:
+                if state is None or state["stamp"] != obs.stamp:
                     # Not arrived yet, or one of a previous simulator run with the same
                     # episode id and step (replaced when this run's state arrives).
                     continue
@@ -434,6 +428,7 @@ class PolicyNode(Node):
             return
         ep.reference, ep.reference_images = ref, list(response.reference.frames)
         ep.reference_msg = response.reference
+        ep.reference_msg.episode_id = ep.episode_id  # the episode it is published for
         self.counters.inc("references")
         if ep is self.episode:
             self._publish_reference(ep)

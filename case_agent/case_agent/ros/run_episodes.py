@@ -31,7 +31,7 @@ from case_msgs.msg import EpisodeResult
 from case_msgs.srv import GetEpisodeResult, ResetEpisode
 from craft_sim.files import atomic_write_json
 from craft_sim.ros import convert
-from craft_sim.ros.interface import EVENTS
+from craft_sim.ros import interface as ifc
 from rcl_interfaces.srv import GetParameters
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -98,9 +98,11 @@ class Runner:
         self.node, self.args = node, args
         self.results: dict[int, EpisodeResult] = {}
         self.forged = 0  # episode_result messages that the simulator's record contradicts
-        node.create_subscription(EpisodeResult, "episode_result", self._on_result, EVENTS)
-        self.reset = node.create_client(ResetEpisode, "reset_episode")
-        self.record = node.create_client(GetEpisodeResult, "get_episode_result")
+        # VOLATILE: the results of this run's episodes, not the history of earlier ones.
+        node.create_subscription(EpisodeResult, ifc.EPISODE_RESULT, self._on_result,
+                                 ifc.reader_qos(ifc.EPISODE_RESULT))
+        self.reset = node.create_client(ResetEpisode, ifc.RESET_EPISODE)
+        self.record = node.create_client(GetEpisodeResult, ifc.GET_EPISODE_RESULT)
 
     def _on_result(self, msg: EpisodeResult) -> None:
         self.results[int(msg.episode_id)] = msg
@@ -148,11 +150,11 @@ class Runner:
                 return (f"{client.srv_name} is not available after {a.wait:g} s (is sim_node "
                         "running?)")
         n = self.node
-        if not self.spin_until(lambda: n.count_publishers("episode_result") > 0, a.wait):
+        if not self.spin_until(lambda: n.count_publishers(ifc.EPISODE_RESULT) > 0, a.wait):
             return f"nothing publishes episode_result after {a.wait:g} s"
         if a.wait_agent and not self.spin_until(
-                lambda: n.count_subscribers("observation") > 0
-                and n.count_publishers("action") > 0, a.wait):
+                lambda: n.count_subscribers(ifc.OBSERVATION) > 0
+                and n.count_publishers(ifc.ACTION) > 0, a.wait):
             return (f"no agent (a node subscribed to observation and publishing action) after "
                     f"{a.wait:g} s (is policy_node running?)")
         return None

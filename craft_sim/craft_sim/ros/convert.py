@@ -9,16 +9,15 @@ keep serving.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time
 from case_msgs.msg import (Action, Counters, EpisodeGoal, EpisodeResult, Observation,
-                           ReferenceTrajectory, Waypoint)
+                           ReferenceTrajectory, Waypoint, WorldState)
 from sensor_msgs.msg import Image
-from std_msgs.msg import Header, String
+from std_msgs.msg import Header
 
 from ..env import check_action
 from ..render import OBS_SHAPE
@@ -151,11 +150,14 @@ def result_to_dict(msg: EpisodeResult) -> dict[str, Any]:
 
 # --- references and waypoints --------------------------------------------------------------
 def reference_msg(ref: Reference, stamp: Time | None = None, frame_id: str = FRAME_ID,
-                  frames: list[Image] | None = None) -> ReferenceTrajectory:
+                  frames: list[Image] | None = None,
+                  episode_id: int = 0) -> ReferenceTrajectory:
     """frames: the reference's frames already as Image messages (a server's cache), else
-    converted here."""
-    msg = ReferenceTrajectory(header=header(stamp, frame_id), reference_id=ref.reference_id,
-                              seed=ref.seed, tasks=list(ref.tasks))
+    converted here. episode_id: the episode it is published for (0 in a GetReference
+    answer)."""
+    msg = ReferenceTrajectory(header=header(stamp, frame_id), episode_id=episode_id,
+                              reference_id=ref.reference_id, seed=ref.seed,
+                              tasks=list(ref.tasks))
     msg.frames = (frames if frames is not None
                   else [obs_to_image(f, stamp, frame_id) for f in ref.frames])
     msg.actions = np.asarray(ref.actions, dtype=np.uint8).tobytes()
@@ -188,60 +190,52 @@ def waypoint_msg(episode_id: int, reference_id: int, t: int, n_estimate: int, k:
 
 # --- privileged state (expert / teacher mode, recording) -----------------------------------
 def state_msg(episode_id: int, step: int, tasks: Sequence[str], events: Mapping[str, int],
-              layout: Mapping[str, Any], stamp: Time | None = None) -> String:
-    """The simulator's full state as JSON on a std_msgs/String (PRIVILEGED). stamp: that of
-    the step's observation, so that a reader can pair the two exactly (a restarted
-    simulator reuses episode ids and steps)."""
-    state = {"episode_id": episode_id, "step": step, "tasks": list(tasks),
-             "events": dict(events), "layout": layout}
-    if stamp is not None:
-        state["stamp"] = [int(stamp.sec), int(stamp.nanosec)]
-    return String(data=json.dumps(state, separators=(",", ":")))
+              layout: Mapping[str, Any], stamp: Time | None = None,
+              frame_id: str = FRAME_ID) -> WorldState:
+    """The simulator's full state (PRIVILEGED) as a WorldState: the layout of
+    World.to_layout, the events by name in the rules' order. stamp: that of the step's
+    observation, so that a reader pairs the two exactly (a restarted simulator reuses
+    episode ids and steps)."""
+    objects = list(layout["objects"])
+    holding = layout.get("holding")
+    return WorldState(
+        header=header(stamp, frame_id), episode_id=episode_id, step=step, tasks=list(tasks),
+        event_names=list(RULES.events), event_counts=[int(events[e]) for e in RULES.events],
+        agent_row=int(layout["agent"][0]), agent_col=int(layout["agent"][1]),
+        object_types=[str(o[0]) for o in objects], object_rows=[int(o[1]) for o in objects],
+        object_cols=[int(o[2]) for o in objects], holding=holding or "",
+        hunger=float(layout.get("hunger", 0.0)))
 
 
-def state_from_msg(msg: String) -> dict[str, Any]:
-    """The state JSON as a dict with episode_id, step, tasks (canonical), events, layout;
-    ValueError naming what is missing or wrong (the layout as World.from_layout checks
-    it)."""
+def state_from_msg(msg: WorldState) -> dict[str, Any]:
+    """The state as the core's dict: episode_id, step, tasks (canonical), events (name ->
+    count), layout (World.to_layout's schema, checked by World.from_layout) and stamp (the
+    header's (sec, nanosec)); ValueError naming what is wrong."""
+    tasks = tasks_from_msg(msg.tasks, "WorldState.tasks")
+    names, counts = list(msg.event_names), [int(c) for c in msg.event_counts]
+    if names != list(RULES.events) or len(counts) != len(names):
+        raise ValueError(f"WorldState.event_names must be the rules' events {list(RULES.events)}"
+                         f" with one count each, got {names} and {len(counts)} counts")
+    n = len(msg.object_types)
+    if not len(msg.object_rows) == len(msg.object_cols) == n:
+        raise ValueError(f"WorldState: object_types, object_rows and object_cols must have "
+                         f"equal lengths, got {n}, {len(msg.object_rows)}, "
+                         f"{len(msg.object_cols)}")
+    layout = {"agent": [int(msg.agent_row), int(msg.agent_col)],
+              "objects": [[t, int(r), int(c)] for t, r, c in
+                          zip(msg.object_types, msg.object_rows, msg.object_cols)],
+              "holding": msg.holding or None, "hunger": float(msg.hunger)}
     try:
-        state = json.loads(msg.data)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"state_layout: not JSON ({e})") from None
-    except RecursionError:
-        # json's decoder recurses once per nested array/object: a short string nested a
-        # thousand deep must not end the reader.
-        raise ValueError(f"state_layout: JSON nested too deep ({len(msg.data)} characters)"
-                         ) from None
-    if not isinstance(state, dict):
-        raise ValueError("state_layout: must be a JSON object")
-    for key in ("episode_id", "step", "tasks", "events", "layout"):
-        if key not in state:
-            raise ValueError(f"state_layout: missing the field {key!r}")
-    for key in ("episode_id", "step"):
-        if not isinstance(state[key], int) or isinstance(state[key], bool) or state[key] < 0:
-            raise ValueError(f"state_layout.{key} must be a non-negative integer, "
-                             f"got {state[key]!r}")
-    state["tasks"] = tasks_from_msg(state["tasks"], "state_layout.tasks")
-    events = state["events"]
-    if (not isinstance(events, dict) or set(events) != set(RULES.events)
-            or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0
-                       for v in events.values())):
-        raise ValueError(f"state_layout.events must map each of {list(RULES.events)} to a "
-                         f"non-negative count, got {events!r}")
-    try:
-        World.from_layout(state["layout"])  # ValueError naming what is wrong in the layout
-    except ValueError:
-        raise
-    except Exception as e:  # noqa: BLE001 - any malformed layout is a ValueError here
-        raise ValueError(f"state_layout.layout: cannot be read ({type(e).__name__}: {e})"
-                         ) from None
-    if "stamp" in state:
-        stamp = state["stamp"]
-        if (not isinstance(stamp, list) or len(stamp) != 2
-                or not all(isinstance(v, int) and v >= 0 for v in stamp)):
-            raise ValueError(f"state_layout.stamp must be [sec, nanosec], got {stamp!r}")
-        state["stamp"] = (stamp[0], stamp[1])
-    return state
+        World.from_layout(layout)  # ValueError naming what is wrong in the layout
+    except ValueError as e:
+        raise ValueError(f"WorldState: {e}") from None
+    return {"episode_id": int(msg.episode_id), "step": int(msg.step), "tasks": tasks,
+            "events": dict(zip(names, counts)), "layout": layout, "stamp": stamp_of(msg)}
+
+
+def stamp_of(msg: Any) -> tuple[int, int]:
+    """(sec, nanosec) of a message's header stamp."""
+    return (int(msg.header.stamp.sec), int(msg.header.stamp.nanosec))
 
 
 # --- diagnostics ---------------------------------------------------------------------------

@@ -1,5 +1,9 @@
-"""Diagnostics counters of a node, published as case_msgs/Counters on ``~/counters``
-(latched): what it served and what it rejected, and the last warning.
+"""Diagnostics of a node: its counters (what it served, what it rejected, the last
+warning) as case_msgs/Counters on ``~/counters``, and its health on the standard
+``/diagnostics`` (diagnostic_msgs/DiagnosticArray: one DiagnosticStatus named
+``<node>: <what>``, level OK, or WARN for ``HEALTH_HOLD`` s after a warning, with every
+counter as a KeyValue), both at least every ``period`` s and at once after a logged warning.
+``health_status`` builds one status (the bag recorder's too).
 
 Warnings are counted every time but logged throttled, per counter name: at most
 ``burst`` lines per ``period`` seconds, then one line saying how many were left out, so that
@@ -9,40 +13,72 @@ from __future__ import annotations
 
 import time
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 from case_msgs.msg import Counters
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
+from std_msgs.msg import Header
 
 from . import convert
-from .interface import COUNTERS, LATCHED
+from .interface import COUNTERS, DIAGNOSTICS, qos_of
+
+OK, WARN, ERROR = 0, 1, 2  # DiagnosticStatus levels
+HEALTH_HOLD = 10.0  # s a WARN or ERROR stays after the problem that raised it
+DIAGNOSTICS_PERIOD = 1.0  # s between two health messages
+
+
+def health_status(name: str, counts: Mapping[str, int], level: int, message: str,
+                  extra: Iterable[tuple[str, str]] = ()) -> DiagnosticStatus:
+    """One DiagnosticStatus: `level` OK, WARN or ERROR; every counter as a KeyValue, then
+    the `extra` (key, value) pairs."""
+    if level not in (OK, WARN, ERROR):
+        raise ValueError(f"diagnostic level must be 0 (OK), 1 (WARN) or 2 (ERROR), got {level}")
+    values = [KeyValue(key=k, value=str(int(v))) for k, v in sorted(counts.items())]
+    values += [KeyValue(key=k, value=v) for k, v in extra]
+    return DiagnosticStatus(level=bytes([level]), name=name, message=message,
+                            hardware_id="", values=values)
+
+
+def diagnostics_publisher(node: Node) -> Any:
+    return node.create_publisher(DiagnosticArray, DIAGNOSTICS, qos_of(DIAGNOSTICS))
+
+
+def publish_health(node: Node, pub: Any, statuses: list[DiagnosticStatus]) -> None:
+    header = Header(stamp=node.get_clock().now().to_msg(), frame_id="")
+    pub.publish(DiagnosticArray(header=header, status=statuses))
 
 
 class CounterBoard:
+    """A node's counters, logged warnings and health. `what`: the second part of the
+    DiagnosticStatus name (``<node>: <what>``)."""
+
     def __init__(self, node: Node, names: Iterable[str], period: float = 0.5,
-                 log_burst: int = 5, log_period: float = 2.0) -> None:
+                 log_burst: int = 5, log_period: float = 2.0, what: str = "node") -> None:
         self.node = node
         self.values: Counter[str] = Counter({n: 0 for n in names})
         self.last_warning = ""
         self.log_burst, self.log_period = log_burst, log_period
         # name -> [window start, lines logged in it, lines left out of it]
         self._windows: dict[str, list[float]] = {}
-        self._pub = node.create_publisher(Counters, COUNTERS, LATCHED)
-        self._dirty = True
+        self.what = what
+        self._pub = node.create_publisher(Counters, COUNTERS, qos_of(DIAGNOSTICS))
+        self._health_pub = diagnostics_publisher(node)
+        self._warned_at = -HEALTH_HOLD
+        self._health_at = 0.0
         self._timer = node.create_timer(period, self.flush)
         self.flush()
 
     def inc(self, name: str, n: int = 1) -> None:
         self.values[name] += n
-        self._dirty = True
 
     def warn(self, name: str, message: str) -> None:
         """Count a rejection or problem, log it (throttled per name) and publish the counters
         (now when it was logged, else with the next periodic flush)."""
         self.values[name] += 1
         self.last_warning = f"{name}: {message}"
-        self._dirty = True
-        now = time.monotonic()
+        now = self._warned_at = time.monotonic()
         w = self._windows.get(name)
         if w is None or now - w[0] >= self.log_period:
             if w is not None and w[2]:
@@ -53,14 +89,26 @@ class CounterBoard:
         if w[1] < self.log_burst:
             w[1] += 1
             self.node.get_logger().warning(f"{name}: {message}")
-            self.flush()
+            self.flush(health=True)
         else:
             w[2] += 1
 
-    def flush(self) -> None:
-        if not self._dirty:
-            return
-        self._dirty = False
+    def health(self) -> tuple[int, str]:
+        """(level, message): WARN for HEALTH_HOLD s after a warning, else OK."""
+        if time.monotonic() - self._warned_at < HEALTH_HOLD:
+            return WARN, self.last_warning
+        return OK, "running"
+
+    def flush(self, health: bool = False) -> None:
+        """Publish the counters (every `period` s: a subscriber that comes late gets them
+        within one period) and, at most every DIAGNOSTICS_PERIOD s or when a warning is
+        logged (`health`), the health."""
         self._pub.publish(convert.counters_msg(
             self.node.get_fully_qualified_name(), self.values, self.last_warning,
             self.node.get_clock().now().to_msg()))
+        now = time.monotonic()
+        if health or now - self._health_at >= DIAGNOSTICS_PERIOD:
+            self._health_at = now
+            level, message = self.health()
+            publish_health(self.node, self._health_pub, [health_status(
+                f"{self.node.get_name()}: {self.what}", self.values, level, message)])

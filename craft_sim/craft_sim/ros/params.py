@@ -5,8 +5,11 @@ tuple[str, ...]), its default, ``metadata={"description": ...}`` and, in
 ``__post_init__``, its checks (ValueError naming the parameter). ``declare_config``
 declares them on a node (with descriptions, so that ``ros2 param describe`` shows them)
 and builds the config from their values; ``ConfigUpdater`` is an on-set-parameters
-callback that refuses a change the dataclass refuses, or a change to a start-up-only field
-(``param(..., read_only=True)``, or ``startup_param``), with its message as the reason.
+callback that refuses a change the dataclass refuses, with its message as the reason. A
+start-up-only field (``param(..., read_only=True)``, the one spelling) is declared with
+``read_only`` in its ParameterDescriptor (``ros2 param describe`` shows it), so that rclpy
+refuses a change at run time ("Trying to set a read-only parameter") instead of a node
+accepting and ignoring it.
 
 An integer for a float field is taken as that float, on the command line
 (``-p service_timeout:=3``) and at run time (a pre-set callback turns it into a DOUBLE before
@@ -54,11 +57,6 @@ def param(default: Any, description: str, read_only: bool = False) -> Any:
                                                         "read_only": read_only})
 
 
-def startup_param(default: Any, description: str) -> Any:
-    """A parameter used at start-up only (read-only at run time)."""
-    return param(default, description, read_only=True)
-
-
 def _read_only(f: dataclasses.Field) -> bool:
     return bool(f.metadata.get("read_only", False))
 
@@ -98,9 +96,6 @@ def declare_config(node: Node, cls: type[C]) -> C:
                 and f.name in overrides
                 and overrides[f.name].type_ == Parameter.Type.INTEGER):
             overrides[f.name] = _as_double(overrides[f.name])
-        default = f.default
-        # Start-up-only ones are refused at run time by ConfigUpdater (a read-only
-        # descriptor would also refuse setting an empty string array's default here).
         desc = ParameterDescriptor(name=f.name, type=int(ptype),
                                    description=f.metadata.get("description", "")
                                    + (" (start-up only)" if _read_only(f) else ""))
@@ -111,10 +106,16 @@ def declare_config(node: Node, cls: type[C]) -> C:
                 try:
                     value = node.get_parameter(f.name).value
                 except ParameterUninitializedException:
-                    value = list(default)
+                    value = list(f.default)
                     node.set_parameters([Parameter(f.name, ptype, value)])
             else:
-                value = node.declare_parameter(f.name, default, desc).value
+                value = node.declare_parameter(f.name, f.default, desc).value
+            if _read_only(f):
+                # Read-only from now on (set after the default: a read-only parameter cannot
+                # be set at all once declared).
+                node.set_descriptor(f.name, ParameterDescriptor(
+                    name=f.name, type=int(ptype), description=desc.description,
+                    read_only=True))
         except ParameterException as e:
             raise ConfigError(f"parameter {f.name} ({ptype.name.lower()}, "
                               f"{desc.description}): {e}") from None
@@ -134,7 +135,6 @@ class ConfigUpdater:
                  apply: Callable[[C], None]) -> None:
         self.node, self.cls, self.get, self.apply = node, cls, get, apply
         self.types = _field_types(cls)
-        self.read_only = {f.name for f in dataclasses.fields(cls) if _read_only(f)}
         node.add_pre_set_parameters_callback(self._pre_set)
         node.add_on_set_parameters_callback(self._on_set)
         node.add_post_set_parameters_callback(self._post_set)
@@ -156,11 +156,6 @@ class ConfigUpdater:
                     f"parameter {p.name} must be of type {self.types[p.name].name}, "
                     f"got {p.type_.name}"))
             value = _to_field(p.value, self.types[p.name])
-            if p.name in self.read_only and value != current[p.name]:
-                reason = (f"parameter {p.name} is read-only at run time (used at start-up "
-                          "only): restart the node to change it")
-                self.node.get_logger().warning(f"refused parameter change: {reason}")
-                return SetParametersResult(successful=False, reason=reason)
             changes[p.name] = value
         if not changes:
             return SetParametersResult(successful=True)

@@ -5,13 +5,15 @@ record`` is not on PyPI).
 
 Subscribes with ``raw=True`` (the serialized bytes are written as they came, never
 re-serialized) to the topics of an episode, with the QoS their publishers offer
-(``interface.TOPICS``): ``observation``, ``observation_image``, ``state_layout``,
-``episode_goal`` (latched), ``episode_result``, ``action``, ``waypoint`` and
-``reference_trajectory``. Writes one bag per episode, ``<out_dir>/episode_<id>`` (6
-digits), split on the episode id of the messages (``craft_sim.recording.EpisodeBags``), or with
+(``interface.subscribe``: they match a publisher with default QoS too):
+``craft/observation``, ``craft/observation_image``, ``craft/state``,
+``craft/episode_goal`` (latched), ``craft/episode_result``, ``craft/action``,
+``craft/waypoint`` and ``craft/reference_trajectory``. Writes one bag per episode,
+``<out_dir>/episode_<id>`` (6 digits), split on the episode id of the messages
+(``craft_sim.recording.EpisodeBags``), or with
 ``-p per_episode:=false`` one bag for the whole run, ``<out_dir>/run_<date>_<time>``.
 Timestamps are the reception times. Every message is deserialized by rosbags
-(``craft_sim.recording.read_routing``) for its episode id and step; one that does not
+(``craft_sim.recording.read_routing``) for its ``episode_id`` and step; one that does not
 deserialize is counted and logged, not recorded. A bag is closed when its episode is
 complete (the result and every step it names), or when nothing more of it has come for
 ``complete_timeout``, with a warning naming what is missing; every drop is counted and
@@ -30,31 +32,25 @@ from __future__ import annotations
 import signal
 import sys
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
-from std_msgs.msg import Header
 
 from ..bags import STORAGES, TopicQos
 from ..recording import EpisodeBags, Message, RunBag, unique_bag_path
-from .interface import TOPICS
-from .params import ConfigError, ConfigUpdater, declare_config, startup_param
+from .diagnostics import (DIAGNOSTICS_PERIOD, ERROR, HEALTH_HOLD, OK, WARN,
+                          diagnostics_publisher, health_status, publish_health)
+from .interface import EPISODE_GOAL, EPISODE_TOPICS, TOPICS, subscribe
+from .params import ConfigError, ConfigUpdater, declare_config, param
 
 READER_DEPTH = 10_000  # messages each subscription can hold before the recorder takes them
-# The topics of an episode (relative names: a namespace applies).
-EPISODE_TOPICS = ("episode_goal", "observation", "observation_image", "state_layout",
-                  "action", "waypoint", "reference_trajectory", "episode_result")
-DIAGNOSTICS = "/diagnostics"  # the standard topic (absolute, as diagnostic_updater's)
-DIAGNOSTICS_PERIOD = 1.0  # s
-HEALTH_HOLD = 10.0  # s a WARN or ERROR stays after the problem that raised it
 DRAIN_SECONDS = 3.0  # at most this long, at a stop, to take what is still queued
 # Counters whose increase means something was lost (WARN), or could not be written (ERROR).
 LOSSES = ("unreadable", "dropped_stale", "dropped_no_goal", "dropped_unlinked",
@@ -65,24 +61,25 @@ FAILURES = ("write_failures",)
 @dataclass(frozen=True)
 class RecorderConfig:
     # The bags and subscriptions are made at start-up: every parameter is read-only.
-    out_dir: str = startup_param("runs/bags", "folder of the bags (created if missing)")
-    storage: str = startup_param("mcap", "bag storage: 'mcap' or 'sqlite3'")
-    per_episode: bool = startup_param(True, "one bag per episode (else one bag for the "
-                                            "whole run)")
-    topics: tuple[str, ...] = startup_param((), "topics to record (names of "
-                                                "interface.TOPICS); empty: the episode topics")
-    prefix: str = startup_param("episode", "per-episode bag names: <prefix>_<episode id>")
-    close_delay: float = startup_param(0.5, "seconds between an episode's completeness (its "
-                                            "result and every step it names are in) and the "
-                                            "closing of its bag (extra messages still on "
-                                            "their way)")
-    complete_timeout: float = startup_param(10.0, "seconds without a message of an episode "
-                                                  "that has ended (its result, or a newer "
-                                                  "goal) but is not complete, before its bag "
-                                                  "is closed incomplete (with a warning)")
-    pending_timeout: float = startup_param(5.0, "seconds a message waits for its episode's "
-                                                "goal (or its observation) before it is "
-                                                "dropped")
+    out_dir: str = param("runs/bags", "folder of the bags (created if missing)",
+                         read_only=True)
+    storage: str = param("mcap", "bag storage: 'mcap' or 'sqlite3'", read_only=True)
+    per_episode: bool = param(True, "one bag per episode (else one bag for the whole run)",
+                              read_only=True)
+    topics: tuple[str, ...] = param((), "topics to record (names of interface.TOPICS); "
+                                        "empty: the episode topics", read_only=True)
+    prefix: str = param("episode", "per-episode bag names: <prefix>_<episode id>",
+                        read_only=True)
+    close_delay: float = param(0.5, "seconds between an episode's completeness (its result "
+                                    "and every step it names are in) and the closing of its "
+                                    "bag (extra messages still on their way)", read_only=True)
+    complete_timeout: float = param(10.0, "seconds without a message of an episode that has "
+                                          "ended (its result, or a newer goal) but is not "
+                                          "complete, before its bag is closed incomplete "
+                                          "(with a warning)", read_only=True)
+    pending_timeout: float = param(5.0, "seconds a message waits for its episode's goal (or "
+                                        "its observation) before it is dropped",
+                                   read_only=True)
 
     def __post_init__(self) -> None:
         if self.storage not in STORAGES:
@@ -94,8 +91,8 @@ class RecorderConfig:
         if unknown:
             raise ValueError(f"parameter topics: unknown topics {unknown}; known: "
                              f"{sorted(TOPICS)}")
-        if self.per_episode and self.topics and "episode_goal" not in self.topics:
-            raise ValueError("parameter topics must include episode_goal with per_episode "
+        if self.per_episode and self.topics and EPISODE_GOAL not in self.topics:
+            raise ValueError(f"parameter topics must include {EPISODE_GOAL} with per_episode "
                              "(the goal opens each episode's bag)")
         if not self.prefix or "/" in self.prefix:
             raise ValueError(f"parameter prefix must be a non-empty name without '/', got "
@@ -103,14 +100,6 @@ class RecorderConfig:
         for name in ("close_delay", "complete_timeout", "pending_timeout"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"parameter {name} must be >= 0, got {getattr(self, name)}")
-
-
-def reader_qos(qos: QoSProfile) -> QoSProfile:
-    """The publisher's reliability and durability, with a deep history (READER_DEPTH): a
-    recorder that falls behind for a moment (a busy machine) loses nothing, while the
-    publisher's own history (the depth of interface.TOPICS) is what a late start gets."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=READER_DEPTH,
-                      reliability=qos.reliability, durability=qos.durability)
 
 
 def topic_qos(qos: QoSProfile) -> TopicQos:
@@ -126,15 +115,6 @@ def type_name(msg_type: type) -> str:
     return f"{module[0]}/{module[1]}/{msg_type.__name__}"
 
 
-def health_status(name: str, counts: Mapping[str, int], level: int, message: str,
-                  extra: Iterable[tuple[str, str]] = ()) -> DiagnosticStatus:
-    """One DiagnosticStatus: `level` 0 OK, 1 WARN, 2 ERROR; every counter as a KeyValue."""
-    values = [KeyValue(key=k, value=str(int(v))) for k, v in sorted(counts.items())]
-    values += [KeyValue(key=k, value=v) for k, v in extra]
-    return DiagnosticStatus(level=bytes([level]), name=name, message=message,
-                            hardware_id="", values=values)
-
-
 class Recorder(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("bag_recorder", **kwargs)
@@ -145,11 +125,9 @@ class Recorder(Node):
         topics = c.topics or EPISODE_TOPICS
         self.subscriptions_by_topic: dict[str, tuple[str, str, TopicQos]] = {}
         for topic in topics:
-            msg_type, qos = TOPICS[topic][0], TOPICS[topic][1]
-            sub = self.create_subscription(
-                msg_type, topic,
-                lambda data, info, t=topic: self._on_raw(t, data, info), reader_qos(qos),
-                raw=True)
+            msg_type, qos = TOPICS[topic].type, TOPICS[topic].qos
+            sub = subscribe(self, topic, lambda data, info, t=topic: self._on_raw(t, data, info),
+                            depth=READER_DEPTH, raw=True)[0]
             self.subscriptions_by_topic[topic] = (sub.topic_name, type_name(msg_type),
                                                   topic_qos(qos))
         if c.per_episode:
@@ -164,8 +142,7 @@ class Recorder(Node):
         self.received = 0
         # Every parameter is start-up only: the updater refuses each change, naming it.
         ConfigUpdater(self, RecorderConfig, lambda: self.config, lambda config: None)
-        self._health_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS,
-                                                 QoSProfile(depth=10))
+        self._health_pub = diagnostics_publisher(self)
         self._health: dict[str, Any] = {"level": 0, "seen": {}, "since": {}}
         self.create_timer(0.1, self._tick)
         self.create_timer(DIAGNOSTICS_PERIOD, self.publish_health)
@@ -224,9 +201,9 @@ class Recorder(Node):
             h["seen"][k] = counts[k]
         recent = [k for k, t in h["since"].items() if now - t < HEALTH_HOLD]
         if any(k in FAILURES for k in recent):
-            level = 2
+            level = ERROR
         else:
-            level = 1 if recent else 0
+            level = WARN if recent else OK
         what = ", ".join(f"{k} {counts[k]}" for k in recent)
         message = (f"{what} (in the last {HEALTH_HOLD:g} s)" if recent else
                    f"recording: {counts['open_bags']} open bag(s), "
@@ -236,10 +213,9 @@ class Recorder(Node):
     def publish_health(self) -> None:
         level, message = self.health()
         self._health["level"] = level
-        status = health_status(f"{self.get_name()}: bags", self.counts(), level, message,
-                               [("out_dir", self.config.out_dir)])
-        header = Header(stamp=self.get_clock().now().to_msg(), frame_id="")
-        self._health_pub.publish(DiagnosticArray(header=header, status=[status]))
+        publish_health(self, self._health_pub, [health_status(
+            f"{self.get_name()}: bags", self.counts(), level, message,
+            [("out_dir", self.config.out_dir)])])
 
     def drain(self, executor: Any, limit: float = DRAIN_SECONDS) -> int:
         """Take what is still queued for the recorder (at a stop) until nothing has come

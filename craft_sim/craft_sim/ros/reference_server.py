@@ -1,11 +1,11 @@
 """``ros2 run craft_sim reference_server``: expert reference trajectories and CASE waypoints.
 
-Serves ``get_reference`` (case_msgs/GetReference: an expert demo of a task list in a map
-drawn from (tasks, seed), cached by that key with an id) and ``get_waypoint``
+Serves ``craft/get_reference`` (case_msgs/GetReference: an expert demo of a task list in a
+map drawn from (tasks, seed), cached by that key with an id) and ``craft/get_waypoint``
 (case_msgs/GetWaypoint: R_I and R_T of a cached reference, I = waypoint_index(t,
 n_estimate, T, k)). The cache is an LRU of ``cache_size`` references; an id it no longer
 holds (or one from before a restart) is answered ok=false, and the client asks for the
-reference again. Counters on ``~/counters``. See docs/ros.md.
+reference again. Counters on ``~/counters``, health on ``/diagnostics``. See docs/ros.md.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from rclpy.node import Node
 from ..expert import ExpertFailure
 from . import convert
 from .diagnostics import CounterBoard
+from .interface import GET_REFERENCE, GET_WAYPOINT
 from .spin import spin_node
 from .params import ConfigUpdater, declare_config, param
 from ..session import Reference, ReferenceStore
@@ -45,9 +46,10 @@ class ReferenceServer(Node):
         self.store = ReferenceStore(self.config.cache_size, self.config.seed)
         self.counters = CounterBoard(self, ("references_created", "references_cached",
                                             "waypoints", "bad_reference_request",
-                                            "unknown_reference", "bad_waypoint_request"))
-        self.create_service(GetReference, "get_reference", self._on_get_reference)
-        self.create_service(GetWaypoint, "get_waypoint", self._on_get_waypoint)
+                                            "unknown_reference", "bad_waypoint_request"),
+                                     what="references")
+        self.create_service(GetReference, GET_REFERENCE, self._on_get_reference)
+        self.create_service(GetWaypoint, GET_WAYPOINT, self._on_get_waypoint)
         ConfigUpdater(self, ReferenceServerConfig, lambda: self.config, self._apply_config)
         self.get_logger().info(f"ready: cache of {self.config.cache_size} references")
 

@@ -1,13 +1,15 @@
 """``ros2 run craft_sim sim_node``: the Craft World simulator as a ROS 2 node.
 
 Owns one CraftEnv (through the core's ``craft_sim.session.SimSession``). Publishes, per
-step, ``observation`` (case_msgs/Observation), ``observation_image`` (sensor_msgs/Image),
-``state_layout`` (PRIVILEGED state JSON, for an expert policy and recording) and, with
-``publish_human_view``, ``human_view``; per episode the latched ``episode_goal`` and
-``episode_result``; its counters on ``~/counters``. Takes ``action`` (case_msgs/Action)
-and serves ``reset_episode`` (case_msgs/ResetEpisode) and ``get_episode_result``
-(case_msgs/GetEpisodeResult: its own record of a finished episode, which a runner checks
-an ``episode_result`` message against). See docs/ros.md.
+step, ``craft/observation`` (case_msgs/Observation), ``craft/observation_image``
+(sensor_msgs/Image), ``craft/state`` (case_msgs/WorldState, PRIVILEGED, for an expert
+policy and recording) and, with ``publish_human_view``, ``craft/human_view``; per episode
+the latched ``craft/episode_goal`` and ``craft/episode_result``; its counters on
+``~/counters`` and its health on ``/diagnostics``. Takes ``craft/action``
+(case_msgs/Action) and serves ``craft/reset_episode`` (case_msgs/ResetEpisode) and
+``craft/get_episode_result`` (case_msgs/GetEpisodeResult: its own record of a finished
+episode, which a runner checks an ``episode_result`` message against). Names and QoS:
+``interface.py``; see docs/ros.md.
 """
 
 from __future__ import annotations
@@ -16,17 +18,15 @@ import sys
 from collections import OrderedDict
 from dataclasses import dataclass
 
-from case_msgs.msg import Action, EpisodeGoal, EpisodeResult, Observation
+from case_msgs.msg import Action, EpisodeResult
 from case_msgs.srv import GetEpisodeResult, ResetEpisode
 from rclpy.node import Node
-from sensor_msgs.msg import Image
-from std_msgs.msg import String
 
 from ..split import TEST, TRAIN
 from ..tasks import parse_tasks
 from . import convert
 from .diagnostics import CounterBoard
-from .interface import EVENTS, qos_of
+from . import interface as ifc
 from .spin import spin_node
 from .params import ConfigUpdater, declare_config, param
 from ..session import EpisodeSettings, Rejected, SimSession
@@ -87,20 +87,18 @@ class SimNode(Node):
         self.session = SimSession(self.config.episode_settings(), self.config.seed)
         self.counters = CounterBoard(self, ("actions", "episodes_started", "episodes_finished",
                                             "episodes_succeeded", "resets_refused",
-                                            "unsolvable_maps") + REJECTIONS)
-        self.pub_obs = self.create_publisher(Observation, "observation", qos_of("observation"))
-        self.pub_image = self.create_publisher(Image, "observation_image",
-                                               qos_of("observation_image"))
-        self.pub_state = self.create_publisher(String, "state_layout", qos_of("state_layout"))
-        self.pub_goal = self.create_publisher(EpisodeGoal, "episode_goal",
-                                              qos_of("episode_goal"))
-        self.pub_result = self.create_publisher(EpisodeResult, "episode_result",
-                                                qos_of("episode_result"))
+                                            "unsolvable_maps") + REJECTIONS,
+                                     what="simulator")
+        self.pub_obs = ifc.publisher(self, ifc.OBSERVATION)
+        self.pub_image = ifc.publisher(self, ifc.OBSERVATION_IMAGE)
+        self.pub_state = ifc.publisher(self, ifc.STATE)
+        self.pub_goal = ifc.publisher(self, ifc.EPISODE_GOAL)
+        self.pub_result = ifc.publisher(self, ifc.EPISODE_RESULT)
         self.pub_human = None
-        self.create_subscription(Action, "action", self._on_action, EVENTS)
-        self.create_service(ResetEpisode, "reset_episode", self._on_reset)
+        ifc.subscribe(self, ifc.ACTION, self._on_action)
+        self.create_service(ResetEpisode, ifc.RESET_EPISODE, self._on_reset)
         self.records: OrderedDict[int, EpisodeResult] = OrderedDict()
-        self.create_service(GetEpisodeResult, "get_episode_result", self._on_get_result)
+        self.create_service(GetEpisodeResult, ifc.GET_EPISODE_RESULT, self._on_get_result)
         ConfigUpdater(self, SimNodeConfig, lambda: self.config, self._apply_config)
         self._apply_config(self.config)
         self._auto_timer = None
@@ -116,7 +114,7 @@ class SimNode(Node):
         self.config = config
         self.session.configure(config.episode_settings())
         if config.publish_human_view and self.pub_human is None:
-            self.pub_human = self.create_publisher(Image, "human_view", qos_of("human_view"))
+            self.pub_human = ifc.publisher(self, ifc.HUMAN_VIEW)
 
     # --- episodes ------------------------------------------------------------------------
     def _stamp(self):
@@ -174,7 +172,7 @@ class SimNode(Node):
         s, stamp, fid = self.session, self._stamp(), self.config.frame_id
         st = s.state()
         self.pub_state.publish(convert.state_msg(st["episode_id"], st["step"], st["tasks"],
-                                                 st["events"], st["layout"], stamp))
+                                                 st["events"], st["layout"], stamp, fid))
         msg = convert.observation_msg(s.episode_id, step, obs, done, stamp, fid)
         self.pub_image.publish(msg.image)
         self.pub_obs.publish(msg)

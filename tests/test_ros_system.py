@@ -1,0 +1,53 @@
+"""craft_sim.ros.system: the one description of the system (nodes and parameters) that the
+main job, the ROS tests and the ROS benches start their nodes from, and the command lines it
+gives `ros2 run`. The tests that start nodes (test_ros_integration, test_ros_bags, ...)
+run them through it; this checks the table and the command lines themselves."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from craft_sim.ros import interface, system
+
+
+def test_the_system_is_the_four_nodes_with_their_defaults():
+    assert [(n.name, n.package, n.executable) for n in system.SYSTEM] == [
+        ("sim_node", "craft_sim", "sim_node"),
+        ("reference_server", "craft_sim", "reference_server"),
+        ("policy_node", "case_agent", "policy_node"),
+        ("bag_recorder", "craft_sim", "bag_recorder")]
+    # The policy node is started with no mode: its default, the network (the product).
+    assert system.node("policy_node").command() == ["run", "case_agent", "policy_node"]
+    # Every topic's publisher is a node of the system (or all of them).
+    publishers = {t.publisher for t in interface.TOPICS.values()}
+    assert publishers <= set(system.NODES) | {"every node"}, publishers
+    assert {s[1] for s in interface.SERVICES.values()} <= set(system.NODES)
+
+
+def test_command_lines_carry_parameters_names_namespaces_and_remappings():
+    spec = system.node("bag_recorder", name="run_recorder", namespace="/pair1",
+                       remap=["craft/action:=/other/action"], out_dir=Path("/tmp/b"),
+                       per_episode=False, close_delay=0.5, topics=["craft/action"])
+    assert spec.command() == [
+        "run", "craft_sim", "bag_recorder", "--ros-args", "-r", "__node:=run_recorder",
+        "-r", "__ns:=/pair1", "-r", "craft/action:=/other/action", "-p", "out_dir:=/tmp/b",
+        "-p", "per_episode:=false", "-p", "close_delay:=0.5", "-p", "topics:=[craft/action]"]
+    # A parameter set to None goes back to the node's default.
+    assert "out_dir" not in spec.with_(out_dir=None).parameters
+    both = system.system(policy_node={"mode": "expert"}, only=["sim_node", "policy_node"],
+                         namespace="/x")
+    assert [s.command() for s in both] == [
+        ["run", "craft_sim", "sim_node", "--ros-args", "-r", "__ns:=/x"],
+        ["run", "case_agent", "policy_node", "--ros-args", "-r", "__ns:=/x",
+         "-p", "mode:=expert"]]
+
+
+def test_unknown_nodes_and_values_are_refused_by_name():
+    with pytest.raises(KeyError, match="no node 'planner' in the system"):
+        system.node("planner")
+    with pytest.raises(KeyError, match=r"no nodes \['planner'\]"):
+        system.system(planner={"k": 1})
+    with pytest.raises(TypeError, match="not a bool, number, string or list"):
+        system.node("sim_node", seed={"a": 1}).ros_args()
+
