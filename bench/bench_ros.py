@@ -3,17 +3,18 @@ the same policy on the same episodes in one process.
 
 For each policy (``expert``: policy_node's privileged planner; ``network``: the CASE agent,
 progress ``latent``, greedy), three fresh processes are started with ``ros2 run``
-(reference_server, sim_node, policy_node) and ``ros2 run case_agent run_episodes`` plays
---episodes episodes (seeds --seed, --seed + 1, ...; tasks sampled by the simulator from
---split). A probe node in this process subscribes to ``observation`` and ``action`` and
-measures:
+(reference_server, sim_node, policy_node: the nodes of craft_sim.ros.system) and
+``ros2 run case_agent run_episodes`` plays --episodes episodes (seeds --seed, --seed + 1,
+...; tasks sampled by the simulator from --split). A probe node in this process subscribes
+to ``craft/observation`` and ``craft/action`` and measures:
 
 - **step latency**: for every step t, the time from the simulator's stamp on observation
-  t (``header.stamp``, taken just before sim_node publishes state_layout and the
+  t (``header.stamp``, taken just before sim_node publishes craft/state and the
   observation) to the arrival of the action for step t at the probe. The probe gets the
   action at about the time sim_node does (the same publisher, one more subscriber), so this
-  is the simulator's wait for its answer: delivery to the policy, the policy's work
-  (get_waypoint call, expert plan or network forward pass), delivery back. All processes
+  is the simulator's wait for its answer: delivery to the policy, the policy's work (its
+  waypoint from the reference it holds, the expert plan or the network's forward pass; no
+  service call), delivery back. All processes
   share the system clock. Also given: the policy's own stamp on the action minus the
   observation stamp (without the way back);
   The latency of step 0 includes the policy's wait for the episode's reference
@@ -59,7 +60,8 @@ from typing import Any
 import numpy as np
 
 from craft_sim.files import atomic_write_bytes
-from ros_procs import ROOT, NodeProcess, SpinningNode, load_average, own_domain_id, ros2
+from craft_sim.ros import system
+from ros_procs import ROOT, SpinningNode, load_average, own_domain_id, ros2
 
 DEFAULT_CHECKPOINT = ROOT / "case_agent" / "checkpoints" / "default.pt"
 TARGET_STEPS_PER_S = 200.0
@@ -104,18 +106,17 @@ def run_ros(policy: str, args: argparse.Namespace, checkpoint: Path | None,
             tmp: Path) -> dict[str, Any]:
     from case_msgs.msg import Action, Observation
     from case_msgs.srv import GetReference, GetWaypoint, ResetEpisode
+    from craft_sim.ros import interface as ifc
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     logs = tmp / f"logs_{policy}"
     logs.mkdir()
-    policy_args = ["--ros-args", "-p", f"k:={K}"]
+    params: dict[str, Any] = {"mode": policy, "k": K}
     if policy == "network":
-        policy_args += ["-p", "mode:=network", "-p", f"checkpoint:={checkpoint}",
-                        "-p", "progress_mode:=latent", "-p", "greedy:=true",
-                        "-p", "torch_threads:=1"]
-    procs = [NodeProcess(logs, "reference_server", "craft_sim", "reference_server"),
-             NodeProcess(logs, "sim_node", "craft_sim", "sim_node"),
-             NodeProcess(logs, "policy_node", "case_agent", "policy_node", *policy_args)]
+        params.update(checkpoint=checkpoint, progress_mode="latent", greedy=True,
+                      torch_threads=1)
+    procs = [system.node("reference_server").start(logs), system.node("sim_node").start(logs),
+             system.node("policy_node", **params).start(logs)]
     probe = SpinningNode(f"bench_probe_{os.getpid()}")
     obs: dict[tuple[int, int], int] = {}
     acts: dict[tuple[int, int], tuple[int, int]] = {}
@@ -131,17 +132,18 @@ def run_ros(policy: str, args: argparse.Namespace, checkpoint: Path | None,
                                                       stamp_ns(msg.header.stamp))
 
     node = probe.node
-    node.create_subscription(Observation, "observation", on_obs, deep)
-    node.create_subscription(Action, "action", on_action, deep)
+    node.create_subscription(Observation, ifc.OBSERVATION, on_obs, deep)
+    node.create_subscription(Action, ifc.ACTION, on_action, deep)
     try:
         t_start = time.monotonic()
-        for srv, name in ((ResetEpisode, "reset_episode"), (GetReference, "get_reference"),
-                          (GetWaypoint, "get_waypoint")):
+        for srv, name in ((ResetEpisode, ifc.RESET_EPISODE), (GetReference, ifc.GET_REFERENCE),
+                          (GetWaypoint, ifc.GET_WAYPOINT)):
             cli = node.create_client(srv, name)
             if not cli.wait_for_service(timeout_sec=60):
                 raise RuntimeError(f"{name} not available: " + procs[1].log()[-2000:])
         deadline = time.monotonic() + 60
-        while node.count_publishers("action") < 1 or node.count_subscribers("observation") < 2:
+        while (node.count_publishers(ifc.ACTION) < 1
+               or node.count_subscribers(ifc.OBSERVATION) < 2):
             if time.monotonic() > deadline or not procs[2].alive():
                 raise RuntimeError("policy_node not up: " + procs[2].log()[-2000:])
             time.sleep(0.05)

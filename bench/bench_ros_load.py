@@ -2,11 +2,12 @@
 (1,000 by default) in one run, with no deadlock, bounded memory, and every episode
 recorded in a bag that reads back.
 
-Started with ``ros2 run``: reference_server, sim_node, policy_node (--policy, expert by
-default: the fastest) and, when craft_sim has the ``bag_recorder`` executable, the
-recorder (one bag per episode, --storage) into --bags (default: a temporary folder,
-removed at the end unless --keep-bags). ``ros2 run case_agent run_episodes`` plays the
-episodes (seeds --seed + i, tasks from --split), each with a --episode-timeout.
+Started with ``ros2 run`` (the nodes of craft_sim.ros.system): reference_server, sim_node,
+policy_node (--policy, expert by default: the fastest) and, when craft_sim has the
+``bag_recorder`` executable, the recorder (one bag per episode, --storage) into --bags
+(default: a temporary folder, removed at the end unless --keep-bags).
+``ros2 run case_agent run_episodes`` plays the episodes (seeds --seed + i, tasks from
+--split), each with a --episode-timeout.
 
 Checks (each reported, exit status 1 if one fails):
 
@@ -45,6 +46,7 @@ from pathlib import Path
 from typing import Any
 
 from craft_sim.files import atomic_write_bytes
+from craft_sim.ros import system
 from ros_procs import NodeProcess, SpinningNode, load_average, own_domain_id, ros2, wait_for
 
 EPISODE_LINE = re.compile(r"^episode (\d+)/(\d+) ")
@@ -133,32 +135,28 @@ def main() -> int:
                     ("not run (--no-record)" if a.no_record else
                      "craft_sim has no bag_recorder executable: nothing recorded"),
     }
-    policy_args = ["--ros-args", "-p", "service_timeout:=2.0"]
-    if a.policy == "network":
-        policy_args += ["-p", "mode:=network"]
-        if a.checkpoint:
-            policy_args += ["-p", f"checkpoint:={a.checkpoint}"]
+    params: dict[str, Any] = {"mode": a.policy, "service_timeout": 2.0}
+    if a.policy == "network" and a.checkpoint:
+        params["checkpoint"] = a.checkpoint
     procs: dict[str, NodeProcess] = {}
     samples: list[dict[str, Any]] = []
     checks: dict[str, Any] = {}
     runner = None
     graph = SpinningNode(f"load_probe_{os.getpid()}")
     try:
-        procs["reference_server"] = NodeProcess(tmp, "reference_server", "craft_sim",
-                                                "reference_server")
-        procs["sim_node"] = NodeProcess(tmp, "sim_node", "craft_sim", "sim_node")
-        procs["policy_node"] = NodeProcess(tmp, "policy_node", "case_agent", "policy_node",
-                                           *policy_args)
+        # The nodes of craft_sim.ros.system.
+        procs["reference_server"] = system.node("reference_server").start(tmp)
+        procs["sim_node"] = system.node("sim_node").start(tmp)
+        procs["policy_node"] = system.node("policy_node", **params).start(tmp)
         subscribers = 1
         if record:
-            procs["bag_recorder"] = NodeProcess(
-                tmp, "bag_recorder", "craft_sim", "bag_recorder", "--ros-args",
-                "-p", f"out_dir:={bag_dir}", "-p", f"storage:={a.storage}")
+            procs["bag_recorder"] = system.node("bag_recorder", out_dir=bag_dir,
+                                                storage=a.storage).start(tmp)
             subscribers = 2
         n = graph.node
-        wait_for(lambda: n.count_subscribers("observation") >= subscribers
-                 and n.count_publishers("action") >= 1
-                 and n.count_subscribers("action") >= subscribers, 60,
+        wait_for(lambda: n.count_subscribers("craft/observation") >= subscribers
+                 and n.count_publishers("craft/action") >= 1
+                 and n.count_subscribers("craft/action") >= subscribers, 60,
                  "the policy (and the recorder) in the graph")
         summary_path = tmp / "summary.json"
         cmd = [ros2(), "run", "case_agent", "run_episodes", "--episodes", str(a.episodes),

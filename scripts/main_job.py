@@ -1,9 +1,10 @@
 #!/usr/bin/env python3
 """The main job: the whole ROS 2 system on a handful of unseen-task episodes.
 
-Starts, as separate processes over DDS (`ros2 run`), the simulator (craft_sim sim_node),
-the reference server, the policy node with the shipped checkpoint (network mode) and a bag
-recorder (one rosbag2 bag per episode), then drives the episodes with
+Starts, as separate processes over DDS (`ros2 run`), the system of
+craft_sim/ros/system.py: the simulator (craft_sim sim_node), the reference server, the
+policy node (its default: the CASE network with the shipped checkpoint) and a bag recorder
+(one rosbag2 bag per episode), then drives the episodes with
 `ros2 run case_agent run_episodes`, stops everything with SIGINT, and prints a summary:
 success per episode and overall, where the bags are, and a GIF of one episode.
 
@@ -26,7 +27,7 @@ from pathlib import Path
 import imageio.v3 as iio
 import numpy as np
 
-from craft_sim.ros.processes import NodeProcess
+from craft_sim.ros import system
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CHECKPOINT = ROOT / "case_agent" / "checkpoints" / "default.pt"
@@ -40,8 +41,8 @@ def episode_gif(bag: Path, path: Path, fps: float = 6.0) -> int:
     from craft_sim.human_view import draw_world
 
     images, tasks = [], ()
-    for m in read_bag(bag, ["/observation", "/episode_goal"]):
-        if m.topic == "/episode_goal":
+    for m in read_bag(bag, ["/craft/observation", "/craft/episode_goal"]):
+        if m.topic == "/craft/episode_goal":
             tasks = tuple(m.msg.tasks)
             continue
         img = m.msg.image
@@ -85,15 +86,13 @@ def main(argv: list[str] | None = None) -> int:
     logs.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ)
     env.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))  # away from others' runs
-    nodes = {
-        "sim_node": ("craft_sim", "sim_node", "--ros-args", "-p", f"seed:={a.seed}"),
-        "reference_server": ("craft_sim", "reference_server"),
-        "policy_node": ("case_agent", "policy_node", "--ros-args", "-p", "mode:=network",
-                        "-p", f"checkpoint:={a.checkpoint}",
-                        "-p", f"greedy:={'true' if a.greedy else 'false'}"),
-        "bag_recorder": ("craft_sim", "bag_recorder", "--ros-args", "-p", f"out_dir:={bags}"),
-    }
-    procs = {name: NodeProcess(logs, name, *cmd, env=env) for name, cmd in nodes.items()}
+    # The system's nodes; only what differs from their defaults is given here.
+    specs = system.system(
+        sim_node={"seed": a.seed},
+        policy_node={} if a.checkpoint == DEFAULT_CHECKPOINT and not a.greedy else
+        {"checkpoint": str(a.checkpoint), "greedy": a.greedy},
+        bag_recorder={"out_dir": str(bags)})
+    procs = system.start(specs, logs, env)
     summary_path = out / "summary.json"
     rc = 1
     try:
@@ -104,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         rc = runner.returncode
     finally:
         time.sleep(1.0)  # let the recorder close the last episode's bag
-        codes = {name: proc.stop() for name, proc in reversed(list(procs.items()))}
+        codes = system.stop(procs)
     dead = {n: c for n, c in codes.items() if c not in (0, -signal.SIGINT, 130)}
     if dead:
         print(f"warning: nodes exited with {dead}; logs in {logs}", file=sys.stderr)
