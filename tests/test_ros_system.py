@@ -51,3 +51,33 @@ def test_unknown_nodes_and_values_are_refused_by_name():
     with pytest.raises(TypeError, match="not a bool, number, string or list"):
         system.node("sim_node", seed={"a": 1}).ros_args()
 
+
+
+def _qos_label(qos) -> str:
+    for label, known in (("default", interface.DEFAULT), ("latched", interface.LATCHED),
+                         ("results", interface.RESULTS)):
+        if qos == known:
+            return label
+    return f"{qos.durability.name}, depth {qos.depth}"
+
+
+def _type_name(t: type) -> str:
+    return f"{t.__module__.split('.')[0]}/{t.__name__}"
+
+
+def test_the_docs_table_of_topics_and_services_is_the_interface_table():
+    text = (Path(__file__).resolve().parent.parent / "docs" / "ros.md").read_text()
+    section = text.split("## Topics and services", 1)[1].split("\n## ", 1)[0]
+    rows = {}
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 6 and cells[0].startswith("`"):
+            rows[cells[0].strip("`")] = tuple(cells[1:5])
+    expect = {}
+    for name, t in interface.TOPICS.items():
+        if name.endswith("/counters"):  # one row for every node's private ~/counters
+            name, t = "<node>/counters", t._replace(publisher="every node")
+        expect[name] = ("topic", _type_name(t.type), _qos_label(t.qos), t.publisher)
+    for name, (srv, server, _) in interface.SERVICES.items():
+        expect[name] = ("service", _type_name(srv), "", server)
+    assert rows == expect
