@@ -1,8 +1,8 @@
 """The ROS loop and the in-process evaluation play the same episodes the same way.
 
-Two `ros2 run` processes per progress mode (sim_node and policy_node mode:=network,
-greedy, in their own namespace; one reference_server for all) play three episodes driven
-by run_episodes with fixed seeds, in each progress mode (oracle, reference, latent). The
+Two `ros2 run` processes per progress mode (sim_node and policy_node in its default
+network mode, greedy, in their own namespace; one reference_server for all) play three
+episodes driven by run_episodes with fixed seeds, in each progress mode (oracle, reference, latent). The
 test process records what went over the wire (the goals, the first observation and state
 of each episode, the references the policy got, every action and waypoint, the results)
 and replays the same episodes in-process, twice: a CraftEnv

@@ -1,7 +1,8 @@
 """What the policy node (``case_agent/ros/policy_node.py``) asks for an action, without ROS.
 
 ``ExpertController`` (expert / teacher mode) plans with craft_sim.expert from the
-PRIVILEGED state the simulator publishes on ``state_layout``; it keeps its plan while the
+PRIVILEGED state the simulator publishes on ``craft/state`` (as the dict of
+``craft_sim.ros.convert.state_from_msg``); it keeps its plan while the
 state is the one the plan predicted and plans again when it is not. ``NetworkController``
 (network mode) wraps ``case_agent.agent.Agent``, imported only when that mode is used; it
 computes its waypoint itself, from the reference frames it was given at the start of the

@@ -184,9 +184,8 @@ class BagWriter:
     """One rosbag2 bag, written from serialized messages.
 
         with BagWriter("runs/bags/episode_000001") as bag:
-            bag.add_topic("/observation", "case_msgs/msg/Observation", TopicQos(10, True,
-                                                                                True))
-            bag.write("/observation", cdr_bytes, timestamp_ns)
+            bag.add_topic("/craft/observation", "case_msgs/msg/Observation", TopicQos())
+            bag.write("/craft/observation", cdr_bytes, timestamp_ns)
 
     ``close()`` (or the end of the ``with`` block, also on an exception: what was written is
     kept) finishes the bag and renames it into place; ``abort()`` discards it.
@@ -223,7 +222,7 @@ class BagWriter:
 
     # --- topics and messages -----------------------------------------------------------
     def add_topic(self, topic: str, msgtype: str, qos: TopicQos | None = None) -> None:
-        """Declare a topic (absolute name, e.g. '/observation'). Adding it again with the
+        """Declare a topic (absolute name, e.g. '/craft/observation'). Adding it again with the
         same type does nothing; with another type is an error."""
         msgtype = full_type_name(msgtype)
         known = self._connections.get(topic)
