@@ -2,10 +2,10 @@
 
 Two `ros2 run` processes per progress mode (sim_node and policy_node in its default
 network mode, greedy, in their own namespace; one reference_server for all) play three
-episodes driven by run_episodes with fixed seeds, in each progress mode (oracle, reference, latent). The
-test process records what went over the wire (the goals, the first observation and state
-of each episode, the references the policy got, every action and waypoint, the results)
-and replays the same episodes in-process, twice: a CraftEnv
+episodes driven by run_episodes with fixed seeds, in each progress mode (oracle,
+reference, latent). The test process records what went over the wire (the goals, the
+first observation and state of each episode, the references the policy got, every action
+and waypoint, the results) and replays the same episodes in-process, twice: a CraftEnv
 with case_agent.agent.Agent (one episode at a time, as the node does), and
 case_agent.evaluate.run_episodes with a BatchPolicy (the evaluation harness, all three
 episodes in one batch). The action sequences and the success of every episode must be
