@@ -52,7 +52,8 @@ def system(tmp, probe):
         procs["rec"] = node("bag_recorder", out_dir=tmp / "bags").start(tmp)
         procs["run_rec"] = node("bag_recorder", name="run_recorder", out_dir=tmp / "run",
                                 per_episode=False, storage="sqlite3").start(tmp)
-        procs["sim"] = node("sim_node").start(tmp)
+        # No step published twice: the episode driven by hand below counts every message.
+        procs["sim"] = node("sim_node", republish_period=0).start(tmp)
         procs["ref"] = node("reference_server").start(tmp)
         procs["policy"] = node("policy_node", mode="expert", service_timeout=1.0,
                                retry_period=0.2).start(tmp)

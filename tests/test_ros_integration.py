@@ -57,7 +57,8 @@ def stack(logs, probe):
         procs["sim"] = node("sim_node").start(logs)
         procs["ref"] = node("reference_server").start(logs)
         procs["probe_sim"] = node("sim_node", namespace="/probe", max_steps=30,
-                                  publish_human_view=True).start(logs, log_name="probe_sim")
+                                  publish_human_view=True, republish_period=1.0).start(
+            logs, log_name="probe_sim")
         for name, srv in [("craft/reset_episode", ResetEpisode),
                           ("craft/get_reference", GetReference),
                           ("craft/get_waypoint", GetWaypoint),
@@ -408,6 +409,31 @@ def test_run_episodes_waits_about_as_long_as_the_step_limit_takes(tmp_path, stac
     (ep,) = json.loads(summary.read_text())["episodes"]
     assert ep["reason"] == "no result within 2 s", ep  # 0.5 + 0.05 x 30
     assert time.monotonic() - t0 < 30
+
+
+def test_a_policy_started_in_the_middle_of_an_episode_gets_the_step_and_plays_it(
+        stack, probe, probe_episode, logs):
+    """Per-step topics are not latched: the simulator publishes the waiting step again
+    (the same messages) after republish_period (1 s on /probe) without an action, so a
+    policy that starts after the step was published still plays the episode."""
+    reset, act, obs, res, _, counters = probe_episode
+    eid = reset(tasks=("ChopTree",), seed=7)
+    act(eid, 0, 4, expect_step=1)  # the episode is under way: step 1 waits for an action
+    copies = probe.spin_until(
+        lambda: [o for o in obs if o.episode_id == eid and o.step == 1][1:] and
+        [o for o in obs if o.episode_id == eid and o.step == 1], 10,
+        "the waiting step published again")
+    assert len({convert.stamp_of(o) for o in copies}) == 1  # the same message
+    probe.spin_until(lambda: counters().get("republished_steps", 0) >= 1, 10, "the count")
+    late = node("policy_node", namespace="/probe", mode="expert",
+                remap=["craft/get_reference:=/craft/get_reference"]).start(
+        logs, log_name="late_policy")
+    try:
+        end = probe.spin_until(lambda: next((r for r in res if r.episode_id == eid), None),
+                               60, f"the result of episode {eid}")
+        assert (end.reason, end.success) == ("success", True), end
+    finally:
+        assert late.stop() == 0, late.log()
 
 
 def test_bad_startup_parameters_are_refused_with_a_clear_message(stack):

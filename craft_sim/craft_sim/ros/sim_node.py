@@ -15,6 +15,7 @@ episode, which a runner checks an ``episode_result`` message against). Names and
 from __future__ import annotations
 
 import sys
+import time
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -52,6 +53,10 @@ class SimNodeConfig:
     auto_reset: bool = param(False, "start an episode at startup and a new one after each "
                                     "episode ends", read_only=True)
     max_map_tries: int = param(1000, "unsolvable maps resampled before a reset is refused")
+    republish_period: float = param(5.0, "seconds without an accepted action after which the "
+                                         "current step's state and observation are published "
+                                         "again (the same messages: a policy started or "
+                                         "restarted mid-episode gets the step); 0: never")
     frame_id: str = param("craft_world", "frame_id of the headers")
 
     def __post_init__(self) -> None:
@@ -71,6 +76,9 @@ class SimNodeConfig:
                              f"got {self.default_split!r}")
         if self.max_map_tries < 1:
             raise ValueError(f"parameter max_map_tries must be >= 1, got {self.max_map_tries}")
+        if not self.republish_period >= 0:
+            raise ValueError(f"parameter republish_period must be >= 0 (0: never), got "
+                             f"{self.republish_period}")
         parse_tasks(self.default_tasks, "parameter default_tasks")
 
     def episode_settings(self) -> EpisodeSettings:
@@ -87,7 +95,8 @@ class SimNode(Node):
         self.session = SimSession(self.config.episode_settings(), self.config.seed)
         self.counters = CounterBoard(self, ("actions", "episodes_started", "episodes_finished",
                                             "episodes_succeeded", "resets_refused",
-                                            "unsolvable_maps") + REJECTIONS,
+                                            "unsolvable_maps", "republished_steps")
+                                     + REJECTIONS,
                                      what="simulator")
         self.pub_obs = ifc.publisher(self, ifc.OBSERVATION)
         self.pub_image = ifc.publisher(self, ifc.OBSERVATION_IMAGE)
@@ -102,6 +111,11 @@ class SimNode(Node):
         ConfigUpdater(self, SimNodeConfig, lambda: self.config, self._apply_config)
         self._apply_config(self.config)
         self._auto_timer = None
+        # The current step's messages (state, image, observation) while it waits for its
+        # action, and when they were last published.
+        self._step_msgs: tuple = ()
+        self._step_published = time.monotonic()
+        self.create_timer(0.25, self._republish)
         if self.config.auto_reset:
             self._schedule_auto_reset()
         self.get_logger().info(
@@ -171,11 +185,11 @@ class SimNode(Node):
     def _publish_step(self, obs, step: int, done: bool) -> None:
         s, stamp, fid = self.session, self._stamp(), self.config.frame_id
         st = s.state()
-        self.pub_state.publish(convert.state_msg(st["episode_id"], st["step"], st["tasks"],
-                                                 st["events"], st["layout"], stamp, fid))
+        state = convert.state_msg(st["episode_id"], st["step"], st["tasks"], st["events"],
+                                  st["layout"], stamp, fid)
         msg = convert.observation_msg(s.episode_id, step, obs, done, stamp, fid)
-        self.pub_image.publish(msg.image)
-        self.pub_obs.publish(msg)
+        self._step_msgs = () if done else (state, msg)
+        self._publish_step_msgs(state, msg)
         if self.config.publish_human_view and self.pub_human is not None:
             try:
                 from ..human_view import draw_world  # OpenCV only when asked for
@@ -185,6 +199,22 @@ class SimNode(Node):
                     draw_world(env.world, env.tasks, env.steps, env.success), stamp, fid))
             except Exception as e:  # noqa: BLE001 - the view is an extra; the episode goes on
                 self.counters.warn("human_view_failures", f"{type(e).__name__}: {e}")
+
+    def _publish_step_msgs(self, state, msg) -> None:
+        self.pub_state.publish(state)
+        self.pub_image.publish(msg.image)
+        self.pub_obs.publish(msg)
+        self._step_published = time.monotonic()
+
+    def _republish(self) -> None:
+        """The current step again, unchanged, when no action came for republish_period: a
+        policy that started (or restarted) after it was published gets it too (per-step
+        topics are not latched). Receivers tell the copy by its step and stamp."""
+        period = self.config.republish_period
+        if (period > 0 and self._step_msgs and self.session.active
+                and time.monotonic() - self._step_published >= period):
+            self._publish_step_msgs(*self._step_msgs)
+            self.counters.inc("republished_steps")
 
     def _publish_result(self, end) -> None:
         self.counters.inc("episodes_finished")
