@@ -322,8 +322,8 @@ def test_grouped_loss_is_the_loss_of_the_samples_listed_one_by_one(variant: str)
                                                 whole_u.roll(1, 0)[group], reduction="none")
     want_h = h.view(4, 3).mean(1).mean()
     want_p = torch.nn.functional.triplet_margin_loss(whole_u, whole_r, whole_r.roll(1, 0))
-    assert grouped["loss_h"] == pytest.approx(float(want_h), rel=1e-4)
-    assert grouped["loss_p"] == pytest.approx(float(want_p), rel=1e-4)
+    assert grouped["loss_h"] == pytest.approx(float(want_h.detach()), rel=1e-4)
+    assert grouped["loss_p"] == pytest.approx(float(want_p.detach()), rel=1e-4)
 
 
 def test_channels_are_part_of_the_config() -> None:
