@@ -80,7 +80,8 @@ class Agent:
 
     def act(self, obs: np.ndarray, t: int) -> int:
         self._check()
-        return int(self.policy.act(obs[None], t, _ROW)[0])
+        with torch.inference_mode():
+            return int(self.policy.act(obs[None], t, _ROW)[0])
 
     def act_and_waypoint(self, obs: np.ndarray, t: int) -> tuple[int, int | None]:
         """(action, I): the action of `act` and the waypoint index it used (from the same
@@ -88,8 +89,9 @@ class Agent:
         model, which uses no waypoint."""
         self._check()
         p = self.policy
-        logits, idx = p.logits(obs[None], t, _ROW)
-        action = int(p.choose(logits, obs[None])[0])
+        with torch.inference_mode():  # no autograd bookkeeping on the single-step path
+            logits, idx = p.logits(obs[None], t, _ROW)
+            action = int(p.choose(logits, obs[None])[0])
         return action, None if idx is None else int(idx[0])
 
     @torch.no_grad()

@@ -46,6 +46,7 @@ from craft_sim.ros.calls import ServiceCaller
 from craft_sim.ros.diagnostics import CounterBoard
 from craft_sim.ros.spin import spin_node
 from craft_sim.ros.params import ConfigError, ConfigUpdater, declare_config, param
+from craft_sim.ros.profile import StepProfile
 from craft_sim.session import Reference
 from craft_sim.waypoint import waypoint_index
 from rclpy.callback_groups import ReentrantCallbackGroup
@@ -109,6 +110,8 @@ class Step:
     done: bool
     image: np.ndarray
     stamp: tuple[int, int]  # of the observation's header
+    received: int = 0  # time.time_ns() at the callback's start (for StepProfile)
+    decoded: int = 0  # and after the message was decoded
 
 
 @dataclass(eq=False)
@@ -186,6 +189,7 @@ class PolicyNode(Node):
         self.states: OrderedDict[tuple[int, int], dict] = OrderedDict()
         self._order = 0
         self.create_timer(0.05, self._tick, callback_group=group)
+        self.profile = StepProfile("policy_node")  # CRAFT_ROS_PROFILE: per-step timestamps
         self.get_logger().info(f"ready: mode {c.mode}, k {c.k}"
                                + (f", progress {c.progress_mode}, checkpoint {c.checkpoint}"
                                   if c.mode == "network" else ""))
@@ -223,6 +227,7 @@ class PolicyNode(Node):
 
     @guarded
     def _on_observation(self, msg: Observation) -> None:
+        received = time.time_ns()
         try:
             episode_id, step, done, image = convert.observation_from_msg(msg)
         except ValueError as e:
@@ -230,7 +235,8 @@ class PolicyNode(Node):
                                                   f"{e}")
             return
         self.counters.inc("observations")
-        self._take(Step(episode_id, step, done, image, convert.stamp_of(msg)))
+        self._take(Step(episode_id, step, done, image, convert.stamp_of(msg), received,
+                        time.time_ns()))
         self._advance()
 
     @guarded
@@ -343,6 +349,7 @@ class PolicyNode(Node):
 
     def _act(self, ep: Episode, obs: Step) -> None:
         ref, t, k = ep.reference, obs.step, self.config.k
+        started = time.time_ns()
         index: int | None
         try:
             if self.config.mode == "expert":
@@ -364,13 +371,21 @@ class PolicyNode(Node):
             action, index, n = ExpertController.FALLBACK_ACTION, None, 0
             self.counters.warn("controller_failures", f"episode {ep.episode_id} step {t}: "
                                                       f"{type(e).__name__}: {e}")
+        computed = time.time_ns()
         stamp, fid = self.get_clock().now().to_msg(), self.config.frame_id
+        # The action first: the simulator waits for it; the waypoint (for recording) after.
+        self.pub_action.publish(convert.action_msg(ep.episode_id, t, action, stamp, fid))
+        published = time.time_ns()
         if index is not None:
             images = ep.reference_images
             self.pub_waypoint.publish(convert.waypoint_msg(
                 ep.episode_id, ref.reference_id, t, n, k, index, images[index],
                 images[ref.T], stamp, fid))
-        self.pub_action.publish(convert.action_msg(ep.episode_id, t, action, stamp, fid))
+        if self.profile.on:
+            self.profile.record(e=ep.episode_id, t=t, stamp=obs.stamp[0] * 1_000_000_000
+                                + obs.stamp[1], received=obs.received, decoded=obs.decoded,
+                                started=started, computed=computed, published=published,
+                                published_waypoint=time.time_ns())
         ep.last_acted, ep.last_stamp = t, obs.stamp
         ep.pending = {s: o for s, o in ep.pending.items() if s > t}
         self.counters.inc("actions")

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import sys
 import time
+from time import time_ns
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -30,6 +31,7 @@ from .diagnostics import CounterBoard
 from . import interface as ifc
 from .spin import spin_node
 from .params import ConfigUpdater, declare_config, param
+from .profile import StepProfile
 from ..session import EpisodeSettings, Rejected, SimSession
 
 REJECTIONS = ("invalid_action", "no_episode", "wrong_episode", "stale_step", "future_step")
@@ -116,6 +118,8 @@ class SimNode(Node):
         self._step_msgs: tuple = ()
         self._step_published = time.monotonic()
         self.create_timer(0.25, self._republish)
+        self.profile = StepProfile("sim_node")  # CRAFT_ROS_PROFILE: per-step timestamps
+        self._published: dict[str, int] = {}
         if self.config.auto_reset:
             self._schedule_auto_reset()
         self.get_logger().info(
@@ -188,8 +192,12 @@ class SimNode(Node):
         state = convert.state_msg(st["episode_id"], st["step"], st["tasks"], st["events"],
                                   st["layout"], stamp, fid)
         msg = convert.observation_msg(s.episode_id, step, obs, done, stamp, fid)
+        built = time_ns()
         self._step_msgs = () if done else (state, msg)
         self._publish_step_msgs(state, msg)
+        if self.profile.on:
+            self._published.update(stamp=stamp.sec * 1_000_000_000 + stamp.nanosec,
+                                   built=built)
         if self.config.publish_human_view and self.pub_human is not None:
             try:
                 from ..human_view import draw_world  # OpenCV only when asked for
@@ -201,9 +209,16 @@ class SimNode(Node):
                 self.counters.warn("human_view_failures", f"{type(e).__name__}: {e}")
 
     def _publish_step_msgs(self, state, msg) -> None:
+        # The state first (an expert policy needs it with the observation), the viewer's
+        # copy of the image last: it is off the step's critical path.
         self.pub_state.publish(state)
-        self.pub_image.publish(msg.image)
+        t_state = time_ns()
         self.pub_obs.publish(msg)
+        t_obs = time_ns()
+        self.pub_image.publish(msg.image)
+        if self.profile.on:
+            self._published.update(published_state=t_state, published=t_obs,
+                                   published_image=time_ns())
         self._step_published = time.monotonic()
 
     def _republish(self) -> None:
@@ -232,14 +247,19 @@ class SimNode(Node):
         self.counters.flush()
 
     def _on_action(self, msg: Action) -> None:
+        received = time_ns()
         try:
             action = self.session.check(int(msg.episode_id), int(msg.step), int(msg.action))
         except Rejected as r:
             self.counters.warn(r.kind, f"rejected action {int(msg.action)}: {r}")
             return
         out = self.session.step(action)
+        stepped = time_ns()
         self.counters.inc("actions")
         self._publish_step(out.obs, out.step, out.done)
+        if self.profile.on:
+            self.profile.record(e=int(msg.episode_id), t=int(msg.step), received=received,
+                                stepped=stepped, **self._published)
         if out.done:
             self._publish_result(self.session.end(out.reason))
             if self.config.auto_reset:
