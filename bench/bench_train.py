@@ -10,7 +10,7 @@ is not counted).
 
 Settings (CASE+CI+L, CPV's sizes, batch 256, k 4, one step t per pair unless m8):
   today        BASELINE_COMMIT's loop, 1 process, torch's default threads (2 here)
-  1x2 fp32     this loop (each distinct frame's first conv once), 1 process x 2 threads
+  1x2 fp32     this loop, 1 process x 2 threads
   1x2 bf16     ... with bf16 autocast
   2x1 fp32     2 processes x 1 thread (torchrun, DDP over gloo)
   2x1 bf16     ... with bf16 autocast

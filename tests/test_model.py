@@ -171,7 +171,6 @@ def test_loss_parts_per_variant(variant: str) -> None:
 def use_encoder(model: CaseModel, enc) -> None:
     """Replace g by `enc(first, second)` wherever the model encodes pairs."""
     model.encode_pairs = enc
-    model.encode_frame_pairs = lambda frames, first, second: enc(frames[first], frames[second])
 
 
 def additive_encoder(scale: float, seed: int = 0):
@@ -274,19 +273,6 @@ def test_w_in_loss_has_the_papers_pairs_and_sign(variant: str) -> None:
 
 
 # --- the training forward pass: each frame once, samples grouped by pair ----------------
-@pytest.mark.parametrize("channels", ((16, 32, 64), (8, 12, 20)))
-def test_encode_frame_pairs_equals_the_stacked_conv(channels: tuple[int, int, int]) -> None:
-    torch.manual_seed(0)
-    model = CaseModel(ModelConfig(variant="case_ci_l", embed_dim=EMBED, channels=channels))
-    x = to_input(random_frames(7, 11))
-    first, second = torch.tensor([0, 1, 2, 6, 6, 3]), torch.tensor([5, 5, 4, 0, 6, 3])
-    want = model.encode_pairs(x[first], x[second])
-    got = model.encode_frame_pairs(x, first, second)
-    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
-    # Not the same as the pairs swapped: the slots have their own weights.
-    assert not torch.allclose(got, model.encode_pairs(x[second], x[first]), atol=1e-3)
-
-
 def grouped_batch(pairs: int, per_pair: int, seed: int = 0) -> dict[str, torch.Tensor]:
     batch = {name: random_frames(pairs, seed * 10 + i)
              for i, name in enumerate(("U0", "UN", "R0", "RT"))}

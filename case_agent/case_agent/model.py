@@ -6,11 +6,8 @@ current and the reference trajectory (by default CPV's sizes: conv 3x3/3 -> 16, 
 f (frame encoder): the same CNN over one frame, the "current image" branch. pi: an MLP
 over [f(U_t), plan] (or plan alone) -> 6 logits.
 
-Training encodes each distinct frame once: the first conv (3x3, stride 3) sees each 3x3
-cell of the two stacked frames, so it is the sum of one conv per frame; ``loss`` computes
-that per distinct frame of the batch and adds the two halves for each pair (the same
-function as the stacked conv, to rounding). A batch may also share its per-pair frames
-(U_0, U_N, R_0, R_T) between several steps t of one pair (``group``).
+A training batch may share its per-pair frames (U_0, U_N, R_0, R_T) between several steps
+t of one pair (``group``); each pair of frames that g needs is encoded once.
 
 Variants (``ModelConfig.variant``):
   case       plan = W = g(U_t, U_N) - g(R_I, R_T); no f; loss L_a
@@ -96,22 +93,6 @@ class FrameCNN(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.fc(self.convs(x).flatten(1))
 
-    def slot_features(self, frames: torch.Tensor) -> torch.Tensor:
-        """The first conv's share of each frame in each input slot, without the bias:
-        (F, 3, 33, 30) -> (F, in_frames, c1, 11, 10). The first conv of frames stacked on
-        channels is the sum over slots (its stride equals its kernel: no overlap)."""
-        conv = self.convs[0]
-        c1, c = conv.out_channels, frames.shape[1]
-        weight = conv.weight.view(c1, self.in_frames, c, *conv.kernel_size)
-        weight = weight.transpose(0, 1).reshape(self.in_frames * c1, c, *conv.kernel_size)
-        out = F.conv2d(frames, weight, stride=conv.stride)
-        return out.view(len(frames), self.in_frames, c1, *out.shape[2:])
-
-    def from_first_conv(self, pre_bias: torch.Tensor) -> torch.Tensor:
-        """The rest of the network from the first conv's output before its bias."""
-        h = torch.relu(pre_bias + self.convs[0].bias[:, None, None])
-        return self.fc(self.convs[2:](h).flatten(1))
-
 
 def to_input(frames: torch.Tensor) -> torch.Tensor:
     """(B, 33, 30, 3) uint8 -> (B, 3, 33, 30) float in [0, 1]."""
@@ -136,14 +117,6 @@ class CaseModel(nn.Module):
     def encode_pairs(self, first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
         """g over pairs of frames given as (B, 3, 33, 30) floats."""
         return self.g(torch.cat([first, second], dim=1))
-
-    def encode_frame_pairs(self, frames: torch.Tensor, first: torch.Tensor,
-                           second: torch.Tensor) -> torch.Tensor:
-        """g over the pairs (frames[first[i]], frames[second[i]]) of (F, 3, 33, 30) distinct
-        frames: each frame's first-conv share is computed once, however many pairs use
-        it. Equal to encode_pairs(frames[first], frames[second]) up to rounding."""
-        share = self.g.slot_features(frames)
-        return self.g.from_first_conv(share[first, 0] + share[second, 1])
 
     def logits(self, plan: torch.Tensor, current: torch.Tensor | None) -> torch.Tensor:
         if self.f is not None:
@@ -202,7 +175,7 @@ class CaseModel(nn.Module):
             n = n_step if per_step else n_pair
             spans[(a, c)] = (start, start + n, per_step)
             start += n
-        emb = self.encode_frame_pairs(x, torch.cat(firsts), torch.cat(seconds)).float()
+        emb = self.encode_pairs(x[torch.cat(firsts)], x[torch.cat(seconds)]).float()
 
         def g(pair: tuple[str, str]) -> torch.Tensor:
             """The pair's embedding for each sample."""

@@ -216,13 +216,18 @@ def train(config: TrainConfig) -> dict[str, Any]:
     """Train (or resume) a run; returns a summary. Same config (and world size), same
     result."""
     world = _join_world()
-    try:
+    if world.size == 1:
         return _train(config, world)
-    finally:
-        if world.size > 1:
-            import torch.distributed as dist
+    import torch.distributed as dist
 
-            dist.destroy_process_group()
+    try:
+        summary = _train(config, world)
+        # Every process waits for rank 0's last writes: no rank tears the group down while
+        # another still uses it (one did abort at exit without this).
+        dist.barrier()
+        return summary
+    finally:
+        dist.destroy_process_group()
 
 
 def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
