@@ -41,6 +41,7 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
         return 2
     try:
         with rclpy.init(args=args):
+            context = rclpy.utilities.get_default_context()
             try:
                 node = make()
             except ConfigError as e:
@@ -48,7 +49,14 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
                 return 2
             executor = make_executor(kind)
             executor.add_node(node)
-            executor.spin()
+            try:
+                executor.spin()
+            except Exception:
+                # Ctrl-C between two waits: rclpy's signal handler shut the context down
+                # and the next wait fails with "context is not valid" (an RCLError), not
+                # ExternalShutdownException. A shutdown, not a failure.
+                if context.ok():
+                    raise
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     return 0
