@@ -7,11 +7,13 @@ endif()
 
 find_package(ament_cmake REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
+find_package(builtin_interfaces REQUIRED)
 find_package(std_msgs REQUIRED)
 find_package(sensor_msgs REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Action.msg"
+  "msg/AgentReady.msg"
   "msg/Counters.msg"
   "msg/EpisodeGoal.msg"
   "msg/EpisodeResult.msg"
@@ -23,7 +25,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/GetReference.srv"
   "srv/GetWaypoint.srv"
   "srv/ResetEpisode.srv"
-  DEPENDENCIES std_msgs sensor_msgs
+  DEPENDENCIES builtin_interfaces std_msgs sensor_msgs
 )
 
 # Workaround for the ROS 2 PyPI wheels (ros-*): their
