@@ -1,0 +1,194 @@
+#!/usr/bin/env python3
+"""The model sweep of issue 9: one setting changed at a time from the shipped recipe
+(CASE+CI, g and f 32/64/128, Adam 1e-3 with a cosine rate, batch 256, bf16), every
+setting trained at one fixed sample budget with 2 seeds, and compared by held-out
+per-step accuracy on test-split expert states and by unseen-task success.
+
+    python scripts/sweep.py                          # everything (hours; resumable)
+    python scripts/sweep.py --settings base lr2e-3   # only these settings
+    python scripts/sweep.py --write-only             # the table from what exists
+
+Each run is runs/sweep/<setting>_s<seed>; a finished run (model.pt and its summary) and
+its evaluation (eval_latent.json) are kept and skipped on a rerun; a run interrupted
+mid-training resumes from its checkpoint. Two runs train side by side, one thread each
+(as scripts/report.py does): the same two cores as the recipe's 2-process DDP run, and
+the same batch per step, with each run its own single data stream. The table is written
+to runs/sweep/sweep.md and printed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import statistics
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import tyro
+
+from craft_sim.files import atomic_write_bytes
+
+ROOT = Path(__file__).resolve().parent.parent
+PY = sys.executable
+
+# The recipe's flags that every sweep run shares (the sample budget is the sweep's).
+BASE_FLAGS = {"variant": "case_ci", "channels": "32 64 128", "k": "4", "lr": "0.001",
+              "batch-size": "256", "lr-schedule": "cosine", "precision": "bf16"}
+
+# One setting changed at a time: name -> flags that replace BASE_FLAGS'.
+SETTINGS: dict[str, dict[str, str]] = {
+    "base": {},
+    "w16": {"channels": "16 32 64"},
+    "w48": {"channels": "48 96 192"},
+    "w64": {"channels": "64 128 256"},
+    "lr5e-4": {"lr": "0.0005"},
+    "lr2e-3": {"lr": "0.002"},
+    "b128": {"batch-size": "128"},
+    "b512": {"batch-size": "512"},
+}
+
+
+@dataclass
+class SweepConfig:
+    data: str = "data/paper"
+    runs: str = "runs/sweep"
+    samples: int = 2_000_000  # per run
+    seeds: tuple[int, ...] = (0, 1)
+    settings: tuple[str, ...] = tuple(SETTINGS)
+    jobs: int = 2  # runs side by side, one thread each
+    heldout_every: int = 1000  # steps
+    episodes: int = 700
+    eval_seed: int = 10_000
+    max_minutes: float | None = None  # start no new job after this many minutes
+    write_only: bool = False
+    # train.py flags given to every run, over the setting's (e.g. tiny widths for a test).
+    override: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        unknown = [s for s in self.settings if s not in SETTINGS]
+        if unknown:
+            raise ValueError(f"unknown settings {unknown}; known: {list(SETTINGS)}")
+
+
+def flags(config: SweepConfig, setting: str) -> dict[str, str]:
+    """The train.py flags of one setting's runs."""
+    return {**BASE_FLAGS, **SETTINGS[setting], **config.override}
+
+
+def run_dir(config: SweepConfig, setting: str, seed: int) -> Path:
+    return Path(config.runs) / f"{setting}_s{seed}"
+
+
+def finished(path: Path, config: SweepConfig, setting: str) -> bool:
+    summary = path / "train_summary.json"
+    if not (path / "model.pt").exists() or not summary.exists():
+        return False
+    batch = int(flags(config, setting)["batch-size"])
+    return json.loads(summary.read_text())["steps"] >= math.ceil(config.samples / batch)
+
+
+def train_command(config: SweepConfig, setting: str, seed: int) -> list[str]:
+    cmd = [PY, "scripts/train.py", "--data", config.data, "--seed", str(seed),
+           "--samples", str(config.samples), "--runs-dir", config.runs,
+           "--name", f"{setting}_s{seed}", "--heldout-every", str(config.heldout_every),
+           "--threads", "1", "--no-progress-bar"]
+    for name, value in flags(config, setting).items():
+        cmd += [f"--{name}", *value.split()]
+    return cmd
+
+
+def _run(cmd: list[str], env: dict[str, str]) -> None:
+    print("$", " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True, cwd=ROOT, env=env, stdout=subprocess.DEVNULL)
+
+
+def pipeline(config: SweepConfig, setting: str, seed: int, env: dict[str, str]) -> None:
+    """Train one run (resuming if interrupted), then evaluate it."""
+    path = run_dir(config, setting, seed)
+    if not finished(path, config, setting):
+        _run(train_command(config, setting, seed), env)
+    out = path / "eval_latent.json"
+    if not out.exists() or out.stat().st_mtime < (path / "model.pt").stat().st_mtime:
+        _run([PY, "scripts/evaluate.py", "--checkpoint", str(path / "model.pt"),
+              "--episodes", str(config.episodes), "--seed", str(config.eval_seed),
+              "--progress", "latent", "--threads", "1", "--out", str(out)], env)
+
+
+def _read(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def table(config: SweepConfig) -> str:
+    lines = [
+        f"Sweep at {config.samples:,} samples per run, seeds {list(config.seeds)}: held-out "
+        "per-step accuracy (test-split expert states, the end of training) and unseen-task "
+        f"success ({config.episodes} episodes, evaluation seed {config.eval_seed}, latent "
+        "waypoints, sampled actions), mean over seeds (each seed in brackets).",
+        "",
+        "| setting | flags changed | held-out accuracy | success | 8 tasks | train min/run |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    for setting in config.settings:
+        acc, succ, eight, minutes = [], [], [], []
+        for seed in config.seeds:
+            path = run_dir(config, setting, seed)
+            summary = _read(path / "train_summary.json")
+            if summary is None or not finished(path, config, setting):
+                continue
+            if "accuracy" in summary.get("heldout", {}):
+                acc.append(summary["heldout"]["accuracy"])
+            minutes.append(summary["train_seconds"] / 60)
+            ev = _read(path / "eval_latent.json")
+            if ev is not None:
+                succ.append(ev["success"])
+                if "8" in ev["per_size"]:
+                    eight.append(ev["per_size"]["8"]["success"])
+
+        def cell(xs: list[float]) -> str:
+            if not xs:
+                return "-"
+            each = ", ".join(f"{x:.3f}" for x in xs)
+            return f"{statistics.mean(xs):.3f} ({each})"
+
+        changed = " ".join(f"--{k} {v}" for k, v in SETTINGS[setting].items()) or "(recipe)"
+        mins = f"{statistics.mean(minutes):.0f}" if minutes else "-"
+        lines.append(f"| {setting} | `{changed}` | {cell(acc)} | {cell(succ)} | "
+                     f"{cell(eight)} | {mins} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    # A bad flag or value (an unknown setting): tyro names it and exits with status 2.
+    config = tyro.cli(SweepConfig, args=argv, prog="scripts/sweep.py",
+                      description=__doc__.splitlines()[0])
+    if not config.write_only:
+        if not (Path(config.data) / "meta.json").exists():
+            print(f"error: no dataset at {config.data} (make it with scripts/generate_data.py)",
+                  file=sys.stderr)
+            return 2
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+        t0 = time.monotonic()
+        todo = [(s, seed) for s in config.settings for seed in config.seeds]
+
+        def job(item: tuple[str, int]) -> None:
+            if config.max_minutes is not None and time.monotonic() - t0 > 60 * config.max_minutes:
+                return
+            pipeline(config, *item, env)
+
+        with ThreadPoolExecutor(max_workers=config.jobs) as pool:
+            for future in [pool.submit(job, item) for item in todo]:
+                future.result()
+    text = table(config)
+    Path(config.runs).mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(Path(config.runs) / "sweep.md", text.encode())
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

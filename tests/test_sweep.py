@@ -1,0 +1,61 @@
+"""scripts/sweep.py end to end at a tiny budget: every (setting, seed) trained with the
+setting's flags, evaluated, tabled; a rerun trains nothing again."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+spec = importlib.util.spec_from_file_location("sweep", ROOT / "scripts" / "sweep.py")
+sweep = importlib.util.module_from_spec(spec)
+sys.modules["sweep"] = sweep  # its dataclasses look their module up there
+spec.loader.exec_module(sweep)
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sweep_data") / "tiny"
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "generate_data.py"),
+                           "--out", str(out), "--n-train", "40", "--n-test", "10",
+                           "--chunk-pairs", "20", "--workers", "1"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out
+
+
+def test_settings_change_one_flag_each_and_unknown_ones_are_refused() -> None:
+    config = sweep.SweepConfig()
+    base = sweep.flags(config, "base")
+    for setting in sweep.SETTINGS:
+        changed = {k for k, v in sweep.flags(config, setting).items() if base[k] != v}
+        assert len(changed) == (0 if setting == "base" else 1), setting
+    with pytest.raises(ValueError, match="bogus"):
+        sweep.SweepConfig(settings=("base", "bogus"))
+    with pytest.raises(SystemExit) as exit_:
+        sweep.main(["--settings", "bogus", "--write-only"])
+    assert exit_.value.code == 2
+
+
+def test_a_tiny_sweep_trains_evaluates_tables_and_resumes(tiny_data: Path,
+                                                         tmp_path: Path) -> None:
+    runs = tmp_path / "sweep"
+    argv = ["--data", str(tiny_data), "--runs", str(runs), "--samples", "64",
+            "--settings", "base", "b128", "--seeds", "0", "--jobs", "1",
+            "--heldout-every", "0", "--episodes", "7",
+            "--override", "channels", "4 4 4", "heldout-states", "16"]
+    assert sweep.main(argv) == 0
+    for name, batch in (("base_s0", 256), ("b128_s0", 128)):
+        cfg = json.loads((runs / name / "config.json").read_text())
+        assert cfg["batch_size"] == batch and list(cfg["channels"]) == [4, 4, 4]
+        assert json.loads((runs / name / "eval_latent.json").read_text())["episodes"] == 7
+    table = (runs / "sweep.md").read_text()
+    assert "| base |" in table and "| b128 | `--batch-size 128` |" in table
+    first = {p: p.stat().st_mtime_ns for p in runs.glob("*/model.pt")}
+    assert sweep.main(argv) == 0  # nothing left to do: no model is rewritten
+    assert first == {p: p.stat().st_mtime_ns for p in runs.glob("*/model.pt")}
