@@ -4,6 +4,9 @@
     python scripts/train.py --data data/paper --variant case_ci_l --k 4 --seed 0 \
         --samples 1000000
 
+Every field of TrainConfig (case_agent/train.py) is a flag, its ModelConfig's too
+(--variant, --channels, --hidden, ...): --help lists them.
+
 The run lives in runs/<name>/ (config, TensorBoard logs, checkpoint.pt, model.pt).
 Killing it and rerunning the same command resumes from the last checkpoint. Both cores
 (or several machines) in one run, DDP over gloo, each process one thread:
@@ -13,33 +16,22 @@ Killing it and rerunning the same command resumes from the last checkpoint. Both
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
-from dataclasses import fields
+
+import tyro
 
 from case_agent.train import TrainConfig, train
 
 
 def parse_args(argv: list[str] | None) -> TrainConfig:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    for f in fields(TrainConfig):
-        value = f.default  # the field's own default (the instance fills in `name`)
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(value, bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=value)
-        elif isinstance(value, tuple):
-            parser.add_argument(flag, type=int, nargs=len(value), default=value,
-                                metavar="N")
-        else:
-            parser.add_argument(flag, type=type(value), default=value)
-    args = parser.parse_args(argv)
-    try:
-        return TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig)})
-    except ValueError as e:
-        parser.error(str(e))
-        raise  # unreachable: parser.error exits
+    """TrainConfig from the command line: one flag per field, the model's fields without a
+    prefix (--channels, not --model.channels). A bad flag or value: a message naming it,
+    exit status 2."""
+    return tyro.cli(TrainConfig, args=argv, prog="scripts/train.py",
+                    description=__doc__.splitlines()[0],
+                    config=(tyro.conf.OmitArgPrefixes,))
 
 
 def main(argv: list[str] | None = None) -> int:

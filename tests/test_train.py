@@ -4,6 +4,7 @@ same seed same run, refused resumes, bad checkpoint files, and scripts/train.py'
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import re
 import shutil
@@ -18,8 +19,9 @@ import pytest
 import torch
 
 import case_agent.train as train_mod
-from case_agent.checkpoint import (FORMAT_VERSION, load_checkpoint, load_model,
-                                   model_from_checkpoint, save_checkpoint)
+from case_agent.checkpoint import (FORMAT_VERSION, PolicyDefaults, load_checkpoint,
+                                   load_model, model_from_checkpoint, policy_defaults,
+                                   save_checkpoint)
 from case_agent.model import CaseModel, ModelConfig
 from case_agent.train import TrainConfig, logged_scalars, train
 
@@ -42,11 +44,17 @@ def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def config(data_dir: Path, runs: Path, name: str, steps: int, **kw: Any) -> TrainConfig:
+    """A tiny run's config; kw in the flat record's keys (model fields among them)."""
     base = dict(data=str(data_dir), variant="case_ci_l", k=4, seed=0, samples=steps * BATCH,
                 batch_size=BATCH, lr=1e-3, embed_dim=16, name=name, runs_dir=str(runs),
                 checkpoint_every=1000, log_every=1000, threads=1, progress_bar=False)
     base.update(kw)
-    return TrainConfig(**base)
+    return TrainConfig.from_dict(base)
+
+
+def changed(cfg: TrainConfig, **kw: Any) -> TrainConfig:
+    """cfg with some flat record keys changed (model fields too)."""
+    return TrainConfig.from_dict({**cfg.to_dict(), **kw})
 
 
 def weights(path: Path) -> dict[str, torch.Tensor]:
@@ -94,7 +102,7 @@ def stop_after(monkeypatch: pytest.MonkeyPatch, n_batches: int) -> None:
 # --- config ----------------------------------------------------------------------------
 def test_train_config_checks() -> None:
     assert TrainConfig(samples=1000, batch_size=256).steps == 4
-    assert TrainConfig(variant="case", k=2, seed=3).name == "case_k2_s3"
+    assert TrainConfig(model=ModelConfig(variant="case"), k=2, seed=3).name == "case_k2_s3"
     for bad, message in (({"variant": "nope"}, "variant"), ({"samples": 0}, "samples"),
                          ({"batch_size": 0}, "batch_size"), ({"k": -1}, "k must"),
                          ({"lr": 0.0}, "lr must"), ({"checkpoint_every": 0}, "checkpoint"),
@@ -103,12 +111,35 @@ def test_train_config_checks() -> None:
                                                                "channels"),
                          ({"steps_per_pair": 3}, "divide"), ({"steps_per_pair": 0}, ">= 1"),
                          ({"precision": "fp16"}, "precision"),
-                         ({"heldout_every": -1}, "heldout_every")):
+                         ({"lr_schedule": "linear"}, "lr_schedule"),
+                         ({"progress": "psychic"}, "progress must"),
+                         ({"heldout_every": -1}, "heldout_every"),
+                         ({"no_such_key": 1}, "unknown training config keys.*no_such_key")):
         with pytest.raises(ValueError, match=message):
-            TrainConfig(**bad)
-    wide = TrainConfig(channels=[32, 64, 128])
-    assert wide.channels == (32, 64, 128) and wide.model_config().channels == (32, 64, 128)
+            TrainConfig.from_dict(bad)
+    with pytest.raises(ValueError, match="model must be a ModelConfig"):
+        TrainConfig(model={"variant": "case"})
+    wide = TrainConfig.from_dict({"channels": [32, 64, 128]})
+    assert wide.model.channels == (32, 64, 128)
     assert wide.to_dict()["channels"] == [32, 64, 128]
+
+
+def test_the_record_is_flat_and_reads_back() -> None:
+    """config.json and checkpoints keep one flat record (model fields among the others, as
+    the runs made before TrainConfig held a ModelConfig); from_dict reads it back, also
+    from a run's config.json with its world_size and precision_used."""
+    cfg = TrainConfig(model=ModelConfig(variant="cpv_full", hidden=64, margin=0.5,
+                                        lambda_h=2.0, lambda_p=0.0, channels=(8, 16, 32)),
+                      k=2, progress="reference", name="x")
+    record = cfg.to_dict()
+    assert "model" not in record
+    assert {k: record[k] for k in ("variant", "hidden", "margin", "lambda_h", "lambda_p",
+                                   "channels", "k", "progress")} == {
+        "variant": "cpv_full", "hidden": 64, "margin": 0.5, "lambda_h": 2.0, "lambda_p": 0.0,
+        "channels": [8, 16, 32], "k": 2, "progress": "reference"}
+    assert TrainConfig.from_dict(record) == cfg
+    assert TrainConfig.from_dict(json.loads(json.dumps(
+        {**record, "world_size": 2, "precision_used": "bf16"}))) == cfg
 
 
 # --- a tiny run ------------------------------------------------------------------------
@@ -141,11 +172,13 @@ def test_tiny_run_lowers_the_loss(data_dir: Path, tmp_path: Path,
     assert json.loads((run / "train_summary.json").read_text())["steps"] == 100
     ckpt = load_checkpoint(run / "checkpoint.pt")
     assert ckpt["step"] == 100 and ckpt["train_config"]["name"] == "tiny"
+    assert ckpt["policy"] == {"k": 4, "progress": "latent"}  # how it acts by default
     final = load_model(run / "model.pt")
-    assert not final.training and final.config == cfg.model_config()
+    assert not final.training and final.config == cfg.model
     assert_same_tensors(final.state_dict(), ckpt["model"])
     test_fraction = json.loads((data_dir / "meta.json").read_text())["config"]["test_fraction"]
     assert load_checkpoint(run / "model.pt")["data_split"] == {"test_fraction": test_fraction}
+    assert load_checkpoint(run / "model.pt")["policy"] == ckpt["policy"]
     assert not list(run.glob(".*.tmp"))  # no temporary files left behind
     # TensorBoard logs, every log_every steps, on a samples axis.
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -249,6 +282,21 @@ def test_bad_checkpoint_files(tmp_path: Path) -> None:
         load_model(misfit)
 
 
+def test_a_checkpoint_records_its_policy_and_older_ones_default(tmp_path: Path) -> None:
+    model = CaseModel(ModelConfig(variant="case", embed_dim=8, hidden=8))
+    cases = [({"policy": {"k": 2, "progress": "oracle"}, "train_config": {"k": 6}},
+              PolicyDefaults(2, "oracle")),
+             ({"train_config": {"k": 6}}, PolicyDefaults(6, "latent")),  # before the record
+             ({}, PolicyDefaults(4, "latent"))]  # before train_config.k
+    for extra, expect in cases:
+        save_checkpoint(tmp_path / "m.pt", model, **extra)
+        assert policy_defaults(load_checkpoint(tmp_path / "m.pt"), "m.pt") == expect
+    for bad in ({"k": -1, "progress": "latent"}, {"k": 2, "progress": "psychic"},
+                {"k": 2}, {"k": "4", "progress": "latent"}, [4, "latent"]):
+        with pytest.raises(ValueError, match="there.pt: bad policy record"):
+            policy_defaults({"policy": bad}, "there.pt")
+
+
 # --- resume and determinism -----------------------------------------------------------
 @pytest.mark.parametrize("fast", ({}, {"steps_per_pair": 4, "precision": "bf16"}),
                          ids=("plain", "grouped_bf16"))
@@ -311,7 +359,7 @@ def test_resume_with_another_config_is_refused(data_dir: Path, tmp_path: Path,
                           ({"steps_per_pair": 2}, "steps_per_pair"),
                           ({"precision": "bf16"}, "precision")):
         with pytest.raises(ValueError, match=rf"checkpoint.pt.*'{field}'"):
-            train(replace(cfg, **change))
+            train(changed(cfg, **change))
     assert ckpt.read_bytes() == before  # a refused resume leaves the run as it was
     assert train(cfg)["resumed_from"] == 2
 
@@ -336,16 +384,93 @@ def run_script(*args: str) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.parametrize("args,message", [
-    (("--variant", "nope"), "variant must be one of"),
-    (("--samples", "0"), "samples must be >= 1"),
-    (("--lr", "abc"), "invalid float value"),
-    (("--no-such-flag",), "unrecognized arguments"),
+    (("--variant", "nope"), "invalid choice 'nope' for argument '--variant'"),
+    (("--samples", "0"), "samples must be >= 1, got 0"),
+    (("--lr", "abc"), "Error parsing --lr"),
+    (("--channels", "8", "8"), "Expected 3 values"),
+    (("--no-such-flag",), "Unrecognized options: --no-such-flag"),
 ])
 def test_train_script_bad_args(args: tuple[str, ...], message: str, tmp_path: Path) -> None:
     proc = run_script(*args, "--runs-dir", str(tmp_path))
     assert proc.returncode != 0
     assert message in proc.stderr, proc.stderr
     assert not any(tmp_path.iterdir())  # nothing was started
+
+
+def load_script(name: str) -> Any:
+    spec = importlib.util.spec_from_file_location(f"script_{name}",
+                                                  ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+# The command the shipped agent was trained with (docs/results.md, the checkpoints' README)
+# and the record that the argparse command line of before tyro made of it: its config.json.
+SHIPPED_COMMAND = ("--data data/paper --variant case_ci --channels 32 64 128 --k 4 --seed 0 "
+                   "--samples 10000000 --lr-schedule cosine --precision bf16 --threads 1 "
+                   "--heldout-every 1000 --checkpoint-every 500 --snapshot-every 4000 "
+                   "--runs-dir runs/agent --name case_ci_w128_s0 --no-progress-bar")
+SHIPPED_RECORD = {
+    "data": "data/paper", "variant": "case_ci", "k": 4, "seed": 0, "samples": 10000000,
+    "batch_size": 256, "lr": 0.001, "lr_schedule": "cosine", "embed_dim": 256,
+    "channels": [32, 64, 128], "steps_per_pair": 1, "precision": "bf16",
+    "name": "case_ci_w128_s0", "runs_dir": "runs/agent", "checkpoint_every": 500,
+    "log_every": 20, "heldout_every": 1000, "heldout_states": 4096, "snapshot_every": 4000,
+    "threads": 1, "progress_bar": False}
+
+
+def test_the_cited_train_command_parses_as_before() -> None:
+    script = load_script("train")
+    cfg = script.parse_args(SHIPPED_COMMAND.split())
+    record = cfg.to_dict()
+    assert {k: record[k] for k in SHIPPED_RECORD} == SHIPPED_RECORD
+    # The keys that command line did not have: the values the code of then used.
+    assert {k: record[k] for k in set(record) - set(SHIPPED_RECORD)} == {
+        "hidden": 256, "margin": 1.0, "lambda_h": 1.0, "lambda_p": 1.0, "progress": "latent"}
+    assert cfg == TrainConfig.from_dict(SHIPPED_RECORD)
+    # Every model field is a flag of its own; the boolean has both spellings.
+    more = script.parse_args(["--hidden", "64", "--margin", "0.5", "--lambda-h", "2",
+                              "--lambda-p", "0", "--embed-dim", "32", "--variant", "cpv_full",
+                              "--progress", "reference", "--progress-bar"])
+    assert more.model == ModelConfig(variant="cpv_full", embed_dim=32, hidden=64, margin=0.5,
+                                     lambda_h=2.0, lambda_p=0.0)
+    assert more.progress == "reference" and more.progress_bar
+    assert more.name == "cpv_full_k4_s0"
+
+
+def test_a_run_recorded_in_the_format_of_before_resumes_to_the_same_weights(
+        data_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A run folder as the code before TrainConfig held a ModelConfig wrote it (config.json
+    and checkpoint.pt with SHIPPED_RECORD's keys, no policy record) resumes under this code
+    to the weights of an uninterrupted run, and is refused with another model field."""
+    whole = config(data_dir, tmp_path, "whole", 6, checkpoint_every=2, variant="case_ci",
+                   channels=(8, 16, 16))
+    train(whole)
+    broken = changed(whole, name="broken")
+    stop_after(monkeypatch, 3)
+    with pytest.raises(Stop):
+        train(broken)
+    monkeypatch.undo()
+    run = tmp_path / "broken"
+    payload = load_checkpoint(run / "checkpoint.pt")
+    assert payload["step"] == 2
+    old = {k: v for k, v in payload["train_config"].items()
+           if k in SHIPPED_RECORD or k in ("world_size", "precision_used")}
+    assert sorted(old) == sorted([*SHIPPED_RECORD, "world_size", "precision_used"])
+    del payload["policy"]
+    torch.save({**payload, "train_config": old}, run / "checkpoint.pt")
+    (run / "config.json").write_text(json.dumps(old, indent=2))
+    before = (run / "checkpoint.pt").read_bytes()
+    with pytest.raises(ValueError, match="'hidden'"):
+        train(changed(broken, hidden=128))
+    assert (run / "checkpoint.pt").read_bytes() == before
+    summary = train(broken)
+    assert summary["resumed_from"] == 2
+    assert_same_tensors(weights(tmp_path / "whole" / "model.pt"), weights(run / "model.pt"))
+    assert json.loads((run / "config.json").read_text()) == {
+        **whole.to_dict(), "name": "broken", "world_size": 1, "precision_used": "fp32"}
 
 
 def test_train_script_runs_and_reports_bad_data(data_dir: Path, tmp_path: Path) -> None:
@@ -507,7 +632,7 @@ def test_snapshots_keep_the_weights_and_the_training_time(data_dir: Path,
     assert 0 < first["train_seconds"] < last["train_seconds"] <= summary["train_seconds"]
     assert_same_tensors(last["model"], weights(tmp_path / "snap" / "model.pt"))
     assert differs(first["model"], last["model"])
-    assert load_model(snaps[0]).config == cfg.model_config()  # evaluable as a model
+    assert load_model(snaps[0]).config == cfg.model  # evaluable as a model
     # A resumed run counts the time of its earlier sittings.
     grown = train(replace(cfg, samples=9 * BATCH))
     assert grown["train_seconds"] > summary["train_seconds"]

@@ -1,8 +1,13 @@
 """Checkpoints: weights plus the model config and a format version, written atomically,
-loaded with ``torch.load(weights_only=True)``; a bad file gives a ValueError naming it."""
+loaded with ``torch.load(weights_only=True)``; a bad file gives a ValueError naming it.
+
+A trained checkpoint also records how its policy acts unless told otherwise (``policy``:
+the trained k and a progress mode), which scripts/evaluate.py and the policy node take as
+their defaults (``policy_defaults``)."""
 
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -11,8 +16,32 @@ import torch
 from craft_sim.files import atomic_path
 
 from .model import CaseModel, ModelConfig
+from .policy import PROGRESS_MODES
 
 FORMAT_VERSION = 1
+# The policy of a checkpoint that records neither k nor a progress mode: the k every run
+# was trained with before TrainConfig.k existed, and the only mode that uses nothing
+# privileged.
+LEGACY_K = 4
+LEGACY_PROGRESS = "latent"
+
+
+@dataclass(frozen=True)
+class PolicyDefaults:
+    """How a checkpoint's policy acts unless a flag or parameter says otherwise."""
+
+    k: int  # waypoint lookahead, I = min(p + k, T): the k the model was trained with
+    progress: str  # how the policy finds its progress p (case_agent.policy.PROGRESS_MODES)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.k, bool) or not isinstance(self.k, int) or self.k < 0:
+            raise ValueError(f"policy k must be an integer >= 0, got {self.k!r}")
+        if self.progress not in PROGRESS_MODES:
+            raise ValueError(f"policy progress must be one of {PROGRESS_MODES}, got "
+                             f"{self.progress!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
 
 
 def save_checkpoint(path: str | Path, model: CaseModel, **extra: Any) -> None:
@@ -54,6 +83,23 @@ def model_from_checkpoint(payload: dict[str, Any], path: str | Path = "<checkpoi
     except RuntimeError as e:
         raise ValueError(f"{path}: weights do not fit the model config: {e}") from e
     return model
+
+
+def policy_defaults(payload: dict[str, Any], path: str | Path = "<checkpoint>"
+                    ) -> PolicyDefaults:
+    """The recorded policy of a checkpoint (``policy``, written by training); one written
+    before that: the k of its ``train_config`` (LEGACY_K without one) and LEGACY_PROGRESS.
+    A bad record is a ValueError naming the file."""
+    recorded = payload.get("policy")
+    try:
+        if recorded is None:
+            return PolicyDefaults(k=int(payload.get("train_config", {}).get("k", LEGACY_K)),
+                                  progress=LEGACY_PROGRESS)
+        if not isinstance(recorded, dict):
+            raise ValueError(f"expected a dict, got {type(recorded).__name__}")
+        return PolicyDefaults(**recorded)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{path}: bad policy record in checkpoint: {e}") from e
 
 
 def load_model(path: str | Path) -> CaseModel:

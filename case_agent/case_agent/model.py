@@ -21,6 +21,7 @@ Variants (``ModelConfig.variant``):
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -36,12 +37,14 @@ CPV_CHANNELS = (16, 32, 64)
 
 @dataclass(frozen=True)
 class ModelConfig:
-    variant: str = "case_ci_l"
-    embed_dim: int = 256
-    hidden: int = 256
-    margin: float = 1.0
-    lambda_h: float = 1.0
-    lambda_p: float = 1.0
+    """The network; every field is also a flag of scripts/train.py (TrainConfig.model)."""
+
+    variant: Literal[VARIANTS] = "case_ci_l"  # see the module's docstring
+    embed_dim: int = 256  # the size of g's and f's embeddings
+    hidden: int = 256  # the width of pi's two hidden layers
+    margin: float = 1.0  # of the triplet losses L_H and L_P
+    lambda_h: float = 1.0  # weight of L_H (variants with the assistive losses)
+    lambda_p: float = 1.0  # weight of L_P (variants with the assistive losses)
     channels: tuple[int, int, int] = CPV_CHANNELS  # the three convs' widths (g and f)
 
     def __post_init__(self) -> None:

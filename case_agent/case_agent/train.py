@@ -17,9 +17,9 @@ import math
 import os
 import time
 from contextlib import nullcontext
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -28,48 +28,57 @@ from torch import nn
 from craft_sim.dataset import PairData
 from craft_sim.files import atomic_write_json
 
-from .checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
+from .checkpoint import (PolicyDefaults, load_checkpoint, model_from_checkpoint,
+                         save_checkpoint)
 from .heldout import HeldOutStates
 from .model import CPV_CHANNELS, FRAMES, CaseModel, ModelConfig
+from .policy import PROGRESS_MODES
 
 PRECISIONS = ("fp32", "bf16", "auto")
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    data: str = "data/small"
-    variant: str = "case_ci_l"
-    k: int = 4
-    seed: int = 0
+    """One training run. On the command line (scripts/train.py) every field is a flag, the
+    model's fields too: ``--variant``, ``--channels 32 64 128``, ``--hidden``..."""
+
+    data: str = "data/small"  # a folder of scripts/generate_data.py
+    # The network trained (its fields are flags of their own, not --model.*).
+    model: ModelConfig = field(default_factory=ModelConfig)
+    k: int = 4  # waypoint lookahead: I = min(t + k, T) in training
+    seed: int = 0  # the initial weights and the data stream
     samples: int = 200_000  # the sample budget: steps = ceil(samples / batch_size)
     batch_size: int = 256
     lr: float = 1e-3
-    lr_schedule: str = "constant"  # or "cosine": decays to 0 over the budget
-    embed_dim: int = 256
-    channels: tuple[int, int, int] = CPV_CHANNELS  # widths of the convs of g and f
+    lr_schedule: Literal[LR_SCHEDULES] = "constant"  # cosine: decays to 0
     # Samples of a batch that share one pair of demos (and its U_0, U_N, R_0, R_T frames,
     # encoded once): batch_size / steps_per_pair pairs, steps_per_pair steps t of each.
     steps_per_pair: int = 1
     # "bf16": autocast to bfloat16 (on a CPU with native bf16, e.g. AMX / AVX512-BF16);
     # "auto": bf16 where the CPU has it, else fp32. The run records what it used.
-    precision: str = "fp32"
-    name: str = ""  # default: <variant>_k<k>_s<seed>
-    runs_dir: str = "runs"
+    precision: Literal[PRECISIONS] = "fp32"
+    name: str = ""  # the run folder's name; default: <variant>_k<k>_s<seed>
+    runs_dir: str = "runs"  # the run folder is <runs_dir>/<name>
     checkpoint_every: int = 100  # steps
     log_every: int = 20  # steps
     # Accuracy on a fixed sample of expert states of the *test* split (unseen task lists),
     # logged as heldout/* every heldout_every steps and at the end (0: never).
     heldout_every: int = 0
-    heldout_states: int = 4096
+    heldout_states: int = 4096  # the size of that sample
     # Keep the weights every snapshot_every steps (0: never) as snapshots/model_<samples>.pt,
     # with the training time so far: success against training time (scripts/success_curve.py).
     snapshot_every: int = 0
     threads: int = 0  # torch intra-op threads per process; 0 = torch's default
-    progress_bar: bool = True
+    progress_bar: bool = True  # a tqdm bar on stderr (rank 0)
+    # The progress mode the trained policy acts with unless told otherwise (recorded in its
+    # checkpoints with k; scripts/evaluate.py --progress and the policy node's progress_mode
+    # override it). Training does not use it.
+    progress: Literal[PROGRESS_MODES] = "latent"
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
-        self.model_config()  # validates
+        if not isinstance(self.model, ModelConfig):
+            raise ValueError(f"model must be a ModelConfig, got {type(self.model).__name__}")
         for name in ("samples", "batch_size", "checkpoint_every", "log_every",
                      "steps_per_pair", "heldout_states"):
             if getattr(self, name) < 1:
@@ -84,14 +93,17 @@ class TrainConfig:
             raise ValueError(f"k must be >= 0, got {self.k}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
-        if self.lr_schedule not in ("constant", "cosine"):
-            raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got "
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got "
                              f"{self.lr_schedule!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got "
                              f"{self.precision!r}")
+        if self.progress not in PROGRESS_MODES:
+            raise ValueError(f"progress must be one of {PROGRESS_MODES}, got "
+                             f"{self.progress!r}")
         if not self.name:
-            object.__setattr__(self, "name", f"{self.variant}_k{self.k}_s{self.seed}")
+            object.__setattr__(self, "name", f"{self.model.variant}_k{self.k}_s{self.seed}")
 
     @property
     def steps(self) -> int:
@@ -101,31 +113,46 @@ class TrainConfig:
     def run_dir(self) -> Path:
         return Path(self.runs_dir) / self.name
 
-    def model_config(self) -> ModelConfig:
-        return ModelConfig(variant=self.variant, embed_dim=self.embed_dim,
-                           channels=self.channels)
-
     def to_dict(self) -> dict[str, Any]:
-        """As written to config.json and checkpoints (tuples as lists)."""
-        d = asdict(self)
-        d["channels"] = list(self.channels)
+        """The flat record written to config.json and checkpoints: the model's fields among
+        the others (tuples as lists), as runs have always recorded them."""
+        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "model"}
+        d.update(self.model.to_dict())
         return d
+
+    @classmethod
+    def from_dict(cls, record: dict[str, Any]) -> TrainConfig:
+        """The config of a flat record (to_dict's, or a run's config.json: the keys that
+        only describe the run, world_size and precision_used, are left out). A missing key
+        takes the field's default; an unknown one is a ValueError naming it."""
+        model_keys = {f.name for f in fields(ModelConfig)}
+        own_keys = set(cls.field_names()) - {"model"}
+        unknown = set(record) - model_keys - own_keys - set(_RECORD_ONLY)
+        if unknown:
+            raise ValueError(f"unknown training config keys: {sorted(unknown)}")
+        model = ModelConfig(**{k: v for k, v in record.items() if k in model_keys})
+        return cls(model=model, **{k: v for k, v in record.items() if k in own_keys})
 
     @classmethod
     def field_names(cls) -> list[str]:
         return [f.name for f in fields(cls)]
 
 
-# Fields that may differ between a run and its resumption without changing its result.
-# Settings that do not change what is computed (runs_dir: a run folder may be moved; the
-# held-out measurement reads the weights only).
+# Keys of a run's record that describe the run rather than configure it.
+_RECORD_ONLY = ("world_size", "precision_used")
+# Keys of the record that may differ between a run and its resumption without changing its
+# result. Settings that do not change what is computed (runs_dir: a run folder may be
+# moved; the held-out measurement reads the weights only; progress is for acting later).
 _RESUMABLE_DIFFERENCES = {"checkpoint_every", "log_every", "threads", "progress_bar",
-                          "runs_dir", "heldout_every", "heldout_states", "snapshot_every"}
-# Fields added to TrainConfig after checkpoints were made: the value that reproduces what
-# the code did before the field existed.
+                          "runs_dir", "heldout_every", "heldout_states", "snapshot_every",
+                          "progress"}
+# Keys added to the record after checkpoints were made: the value that reproduces what the
+# code did before the key existed (hidden..lambda_p: ModelConfig's defaults, which
+# TrainConfig did not set before it held a ModelConfig).
 _BEFORE_THE_FIELD = {"channels": list(CPV_CHANNELS), "steps_per_pair": 1,
                      "precision": "fp32", "heldout_every": 0, "heldout_states": 4096,
-                     "snapshot_every": 0}
+                     "snapshot_every": 0, "hidden": 256, "margin": 1.0, "lambda_h": 1.0,
+                     "lambda_p": 1.0, "progress": "latent"}
 
 
 def bf16_supported() -> bool:
@@ -255,7 +282,7 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
     # numpy Generator; all restored on resume.
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
-        model = CaseModel(config.model_config())
+        model = CaseModel(config.model)
     rng = np.random.default_rng(data_seed(config.seed, world))
     start = 0
     seconds_before = 0.0  # training time of the earlier sittings of a resumed run
@@ -284,6 +311,8 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
 
         step_module = DistributedDataParallel(step_module)
     record = {**config.to_dict(), "world_size": world.size, "precision_used": precision}
+    # How the trained policy acts by default (scripts/evaluate.py, the policy node).
+    policy = PolicyDefaults(k=config.k, progress=config.progress).to_dict()
     if world.leader:
         atomic_write_json(run_dir / "config.json", record)
 
@@ -337,10 +366,12 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
                 measure_heldout(done)
             seconds = seconds_before + time.perf_counter() - t0
             if done % config.checkpoint_every == 0 or done == config.steps:
-                _save(ckpt_path, model, optimizer, rng, done, record, parts, world, seconds)
+                _save(ckpt_path, model, optimizer, rng, done, record, policy, parts, world,
+                      seconds)
             if config.snapshot_every and done % config.snapshot_every == 0 and world.leader:
                 save_checkpoint(run_dir / "snapshots" / f"model_{done * config.batch_size}.pt",
-                                model, train_config=record, step=done, train_seconds=seconds,
+                                model, train_config=record, policy=policy, step=done,
+                                train_seconds=seconds,
                                 data_split={"test_fraction":
                                             float(data.meta.config["test_fraction"])})
             bar.update(1)
@@ -359,7 +390,7 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
         if heldout_last:
             summary["heldout"] = heldout_last
         # The split it was trained on, so that evaluation can check it tests unseen tasks.
-        save_checkpoint(run_dir / "model.pt", model, train_config=record,
+        save_checkpoint(run_dir / "model.pt", model, train_config=record, policy=policy,
                         train_seconds=seconds_before + elapsed,
                         data_split={"test_fraction": float(data.meta.config["test_fraction"])})
         atomic_write_json(run_dir / "train_summary.json", summary)
@@ -368,9 +399,10 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
 
 def _check_resumable(payload: dict[str, Any], config: TrainConfig, world: _World,
                      precision: str, path: Path) -> None:
-    # Fields added to TrainConfig after a checkpoint was made take the value that
-    # reproduces the old code.
-    defaults = {f.name: f.default for f in fields(TrainConfig)}
+    # Every key of the flat record, with its field's default; keys added to the record
+    # after a checkpoint was made take the value that reproduces the old code.
+    defaults = {**{f.name: f.default for f in fields(TrainConfig) if f.name != "model"},
+                **ModelConfig().to_dict()}
     saved = {**defaults, **_BEFORE_THE_FIELD, **payload.get("train_config", {})}
     now = config.to_dict()
     changed = {k for k in set(defaults) if saved.get(k) != now.get(k)}
@@ -395,14 +427,15 @@ def _check_resumable(payload: dict[str, Any], config: TrainConfig, world: _World
 
 def _save(path: Path, model: CaseModel, optimizer: torch.optim.Optimizer,
           rng: np.random.Generator, step: int, record: dict[str, Any],
-          parts: dict[str, float], world: _World, seconds: float) -> None:
+          policy: dict[str, Any], parts: dict[str, float], world: _World,
+          seconds: float) -> None:
     states = _gather(world, rng.bit_generator.state)
     if not world.leader:
         return
     data_rng = json.dumps(states[0] if world.size == 1 else states)
     save_checkpoint(path, model, optimizer=optimizer.state_dict(), step=step,
-                    data_rng=data_rng, train_config=record, last_parts=json.dumps(parts),
-                    train_seconds=seconds)
+                    data_rng=data_rng, train_config=record, policy=policy,
+                    last_parts=json.dumps(parts), train_seconds=seconds)
 
 
 def logged_scalars(run_dir: str | Path, tag: str) -> dict[int, float]:
