@@ -4,11 +4,13 @@ in every progress mode, Agent == BatchPolicy, and scripts/evaluate.py."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -369,6 +371,59 @@ def test_evaluate_script_with_a_checkpoint(tmp_path: Path) -> None:
     assert "PRIVILEGED" in proc.stdout
 
 
+def load_script(name: str) -> Any:
+    spec = importlib.util.spec_from_file_location(f"script_{name}",
+                                                  ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_cited_evaluate_commands_parse_as_before() -> None:
+    """The command lines the docs cite (the argparse flags of before tyro) give the same
+    settings."""
+    script = load_script("evaluate")
+    cmd = script.parse_args(
+        "--checkpoint case_agent/checkpoints/default.pt --episodes 700 --progress latent "
+        "--threads 1 --seed 20000 --split train --greedy --lookahead latent".split())
+    assert cmd.checkpoint == Path("case_agent/checkpoints/default.pt")
+    assert cmd.evaluation == EvalConfig(episodes=700, progress="latent", seed=20000,
+                                        split="train", greedy=True)
+    assert (cmd.threads, cmd.lookahead, cmd.k, cmd.expert_replay) == (1, "latent", None, False)
+    cmd = script.parse_args(
+        "--expert-replay --sizes 2 3 --test-fraction 0.3 --k 2 --plan-source goal --mask-noop "
+        "--reference own_map --batch 7 --out x/e.json".split())
+    assert cmd.expert_replay and cmd.mask_noop and (cmd.k, cmd.plan_source) == (2, "goal")
+    assert cmd.evaluation == EvalConfig(sizes=(2, 3), test_fraction=0.3, reference="own_map",
+                                        batch=7)
+    assert cmd.out == Path("x/e.json")
+
+
+def test_evaluate_script_defaults_to_the_policy_the_checkpoint_records(tmp_path: Path
+                                                                       ) -> None:
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, lively_model("case"), train_config={"k": 1},
+                    policy={"k": 3, "progress": "reference"})
+    out = tmp_path / "eval.json"
+    common = ("--checkpoint", str(path), "--episodes", "2", "--sizes", "2", "--out", str(out))
+    proc = run_script(*common)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(out.read_text())
+    assert summary["k"] == 3 and summary["config"]["progress"] == "reference"
+    # A flag wins over the record.
+    proc = run_script(*common, "--k", "0", "--progress", "latent")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(out.read_text())
+    assert summary["k"] == 0 and summary["config"]["progress"] == "latent"
+    # A bad record: refused, naming the file.
+    bad = tmp_path / "bad_policy.pt"
+    save_checkpoint(bad, lively_model("case"), policy={"k": 2, "progress": "psychic"})
+    proc = run_script("--checkpoint", str(bad), "--episodes", "2")
+    assert proc.returncode == 2 and "bad_policy.pt: bad policy record" in proc.stderr, \
+        proc.stderr
+
+
 def test_evaluate_script_errors(tmp_path: Path) -> None:
     missing = tmp_path / "missing.pt"
     proc = run_script("--checkpoint", str(missing), "--episodes", "2")
@@ -377,10 +432,14 @@ def test_evaluate_script_errors(tmp_path: Path) -> None:
     bad.write_bytes(b"not a checkpoint")
     proc = run_script("--checkpoint", str(bad), "--episodes", "2")
     assert proc.returncode == 2 and str(bad) in proc.stderr, proc.stderr
-    for args in ((), ("--expert-replay", "--checkpoint", str(bad)),
-                 ("--expert-replay", "--episodes", "0")):
+    for args, message in (((), "give --checkpoint or --expert-replay"),
+                          (("--expert-replay", "--checkpoint", str(bad)), "one of them"),
+                          (("--expert-replay", "--episodes", "0"), "episodes and batch must"),
+                          (("--expert-replay", "--split", "dev"), "split must be"),
+                          (("--expert-replay", "--sizes"), "sizes must name"),
+                          (("--expert-replay", "--no-such-flag"), "Unrecognized options")):
         proc = run_script(*args)
-        assert proc.returncode == 2 and "error" in proc.stderr, (args, proc.stderr)
+        assert proc.returncode == 2 and message in proc.stderr, (args, proc.stderr)
 
 
 def test_own_map_reference_is_the_episodes_own_solution_and_privileged() -> None:
