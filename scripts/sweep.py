@@ -41,15 +41,15 @@ BASE_FLAGS = {"variant": "case_ci", "channels": "32 64 128", "k": "4", "lr": "0.
               "batch-size": "256", "lr-schedule": "cosine", "precision": "bf16"}
 
 # One setting changed at a time: name -> flags that replace BASE_FLAGS'.
-SETTINGS: dict[str, dict[str, str]] = {
+SETTINGS: dict[str, dict[str, str]] = {  # in the order they run
     "base": {},
-    "w16": {"channels": "16 32 64"},
     "w48": {"channels": "48 96 192"},
+    "lr2e-3": {"lr": "0.002"},
+    "b512": {"batch-size": "512"},
     "w64": {"channels": "64 128 256"},
     "lr5e-4": {"lr": "0.0005"},
-    "lr2e-3": {"lr": "0.002"},
     "b128": {"batch-size": "128"},
-    "b512": {"batch-size": "512"},
+    "w16": {"channels": "16 32 64"},
 }
 
 
