@@ -400,6 +400,20 @@ def test_the_cited_evaluate_commands_parse_as_before() -> None:
     assert cmd.out == Path("x/e.json")
 
 
+def test_the_agent_defaults_to_the_policy_the_checkpoint_records(tmp_path: Path) -> None:
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, lively_model("case"), train_config={"k": 1},
+                    policy={"k": 3, "progress": "reference"})
+    agent = Agent.from_checkpoint(path)
+    assert (agent.k, agent.progress) == (3, "reference")
+    agent = Agent.from_checkpoint(path, k=0, progress="oracle")  # given: they win
+    assert (agent.k, agent.progress) == (0, "oracle")
+    old = tmp_path / "old.pt"  # from before the policy record: its trained k, latent
+    save_checkpoint(old, lively_model("case"), train_config={"k": 2})
+    agent = Agent.from_checkpoint(old)
+    assert (agent.k, agent.progress) == (2, "latent")
+
+
 def test_evaluate_script_defaults_to_the_policy_the_checkpoint_records(tmp_path: Path
                                                                        ) -> None:
     path = tmp_path / "m.pt"

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checkpoint import load_checkpoint, model_from_checkpoint
+from .checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
 from .model import CaseModel, to_input, waypoint_embedding
 from .policy import BatchPolicy
 
@@ -34,14 +34,15 @@ class Agent:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path = DEFAULT_CHECKPOINT, k: int | None = None,
-                        **kwargs: object) -> Agent:
-        """Load a checkpoint (ValueError naming the file if it is missing or bad). k
-        defaults to the k the model was trained with."""
+                        progress: str | None = None, **kwargs: object) -> Agent:
+        """Load a checkpoint (ValueError naming the file if it is missing or bad). k and
+        progress default to the policy it records (checkpoint.policy_defaults: the k the
+        model was trained with; latent where it records no mode)."""
         payload = load_checkpoint(path)
         model = model_from_checkpoint(payload, path)
-        if k is None:
-            k = int(payload.get("train_config", {}).get("k", 4))
-        return cls(model, k=k, **kwargs)
+        recorded = policy_defaults(payload, path)
+        return cls(model, k=recorded.k if k is None else k,
+                   progress=recorded.progress if progress is None else progress, **kwargs)
 
     @property
     def k(self) -> int:

@@ -68,11 +68,12 @@ class ExpertController:
 class NetworkController:
     """The trained CASE agent (case_agent.agent.Agent) behind the policy node."""
 
-    def __init__(self, checkpoint: str | Path, k: int, progress: str, greedy: bool,
-                 threads: int = 1) -> None:
-        """threads: torch intra-op threads (0: torch's default, one per core). One is the
-        default: a batch of one gains nothing from more, and on a busy machine more threads
-        make each step much slower (they wait for each other)."""
+    def __init__(self, checkpoint: str | Path, k: int | None, progress: str | None,
+                 greedy: bool, threads: int = 1) -> None:
+        """k, progress: None for the checkpoint's own (Agent.from_checkpoint). threads:
+        torch intra-op threads (0: torch's default, one per core). One is the default: a
+        batch of one gains nothing from more, and on a busy machine more threads make each
+        step much slower (they wait for each other)."""
         path = Path(checkpoint)
         if not path.is_file():
             raise FileNotFoundError(

@@ -57,6 +57,9 @@ from ..controllers import ExpertController, NetworkController
 # The shipped checkpoint (a missing file: network mode refuses to start, saying so).
 DEFAULT_CHECKPOINT = str(Path(__file__).resolve().parents[2] / "checkpoints" / "default.pt")
 MODES = ("expert", "network")
+# The k of expert mode, which has no checkpoint to take it from (case_agent.checkpoint's
+# LEGACY_K, not imported: it pulls in torch, which expert mode need not load).
+EXPERT_K = 4
 # case_agent.policy.PROGRESS_MODES (not imported: it pulls in torch, which expert mode needs
 # not load; tests/test_ros_policy_params.py checks that the two agree).
 PROGRESS_MODES = ("oracle", "reference", "latent")
@@ -70,10 +73,13 @@ class PolicyNodeConfig:
     mode: str = param("network", "'network' (the CASE agent of `checkpoint`) or 'expert' "
                                  "(privileged planner on craft/state)", read_only=True)
     checkpoint: str = param(DEFAULT_CHECKPOINT, "checkpoint of network mode", read_only=True)
-    k: int = param(4, "waypoint lookahead: I = min(p + k, T)", read_only=True)
-    progress_mode: str = param("latent", "network mode: how the agent finds its progress "
-                                         "('latent', 'reference' or 'oracle' = PRIVILEGED N;"
-                                         " checked in expert mode too)", read_only=True)
+    # -1 and '': the policy the checkpoint records (its trained k and progress mode).
+    k: int = param(-1, "waypoint lookahead: I = min(p + k, T); -1: the checkpoint's "
+                       "(the k it was trained with; 4 in expert mode)", read_only=True)
+    progress_mode: str = param("", "network mode: how the agent finds its progress "
+                                   "('latent', 'reference' or 'oracle' = PRIVILEGED N; '': "
+                                   "the checkpoint's, latent where it records none; checked "
+                                   "in expert mode too)", read_only=True)
     # Sampled by default, as in every reported evaluation: argmax repeats a mistake in the
     # same state: the shipped checkpoint drops from 0.529 to 0.331 (docs/diagnostics.md).
     greedy: bool = param(False, "network mode: argmax actions (else sampled)", read_only=True)
@@ -88,11 +94,11 @@ class PolicyNodeConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"parameter mode must be one of {list(MODES)}, got {self.mode!r}")
-        if self.progress_mode not in PROGRESS_MODES:
+        if self.progress_mode not in ("", *PROGRESS_MODES):
             raise ValueError(f"parameter progress_mode must be one of {list(PROGRESS_MODES)}, "
-                             f"got {self.progress_mode!r}")
-        if self.k < 0:
-            raise ValueError(f"parameter k must be >= 0, got {self.k}")
+                             f"got {self.progress_mode!r} ('': the checkpoint's)")
+        if self.k < -1:
+            raise ValueError(f"parameter k must be >= 0 (-1: the checkpoint's), got {self.k}")
         if self.torch_threads < 0:
             raise ValueError(f"parameter torch_threads must be >= 0, got {self.torch_threads}")
         if self.reference_seed < 0:
@@ -161,12 +167,16 @@ class PolicyNode(Node):
         c = self.config
         if c.mode == "network":
             try:
-                self.controller: Any = NetworkController(c.checkpoint, c.k, c.progress_mode,
-                                                         c.greedy, c.torch_threads)
+                self.controller: Any = NetworkController(
+                    c.checkpoint, None if c.k < 0 else c.k, c.progress_mode or None,
+                    c.greedy, c.torch_threads)
             except (FileNotFoundError, ValueError, ImportError) as e:
                 raise ConfigError(f"mode network: {e}") from None
+            # The parameters, or where they are unset the checkpoint's recorded policy.
+            self.k, self.progress = self.controller.k, self.controller.progress
         else:
             self.controller = ExpertController()
+            self.k, self.progress = (EXPERT_K if c.k < 0 else c.k), c.progress_mode or "latent"
         self.counters = CounterBoard(self, (
             "observations", "actions", "episodes", "references", "bad_observation",
             "bad_goal", "bad_state", "bad_reference", "reference_failures",
@@ -190,8 +200,8 @@ class PolicyNode(Node):
         self._order = 0
         self.create_timer(0.05, self._tick, callback_group=group)
         self.profile = StepProfile("policy_node")  # CRAFT_ROS_PROFILE: per-step timestamps
-        self.get_logger().info(f"ready: mode {c.mode}, k {c.k}"
-                               + (f", progress {c.progress_mode}, checkpoint {c.checkpoint}"
+        self.get_logger().info(f"ready: mode {c.mode}, k {self.k}"
+                               + (f", progress {self.progress}, checkpoint {c.checkpoint}"
                                   if c.mode == "network" else ""))
 
     def _apply_config(self, config: PolicyNodeConfig) -> None:
@@ -348,7 +358,7 @@ class PolicyNode(Node):
             return
 
     def _act(self, ep: Episode, obs: Step) -> None:
-        ref, t, k = ep.reference, obs.step, self.config.k
+        ref, t, k = ep.reference, obs.step, self.k
         started = time.time_ns()
         index: int | None
         try:
