@@ -36,7 +36,7 @@ import numpy as np
 
 import craft_sim
 from craft_sim.files import atomic_write_bytes
-from craft_sim.demos import expert_demo
+from craft_sim.one_shot import expert_demo
 from craft_sim.expert import ExpertFailure, Unsolvable, solve
 from craft_sim.tasks import sample_tasks
 from craft_sim.world import sample_world

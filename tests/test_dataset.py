@@ -20,8 +20,9 @@ import pytest
 from craft_sim import CraftConfig, CraftEnv
 from craft_sim.dataset import (CHUNK_KEYS, FORMAT_VERSION, NO_ACTION, PairData, read_chunk,
                                read_meta)
-from craft_sim.demos import expert_demo, record, render_frames
+from craft_sim.demos import record, render_frames
 from craft_sim.expert import Unsolvable, solve
+from craft_sim.one_shot import expert_demo
 from craft_sim.split import TEST, TRAIN, multisets, sample_split_tasks, split_of, stable_hash
 from craft_sim.split import test_multisets as held_out  # not collected as a test
 from craft_sim.tasks import sample_tasks

@@ -17,11 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from craft_sim import CraftConfig, VecConfig, VecCraftEnv, render_observation
-from craft_sim.demos import expert_demo, record, render_frames
-from craft_sim.expert import Unsolvable, solve
-from craft_sim.split import TEST, TRAIN, sample_split_tasks
-from craft_sim.world import sample_world
+from craft_sim import CraftConfig, VecConfig, VecCraftEnv
+from craft_sim.one_shot import OTHER_MAP, OWN_MAP, Episode, sample_episode
+from craft_sim.split import TEST, TRAIN
 
 from .policy import PRIVILEGED_MODES, PROGRESS_MODES, BatchPolicy
 
@@ -39,12 +37,12 @@ class EvalConfig:
     # "other_map": the protocol (the reference solves the same multiset in another map);
     # "own_map": a diagnostic, PRIVILEGED: the reference is the episode's own expert
     # solution, so its order and timing match the agent's map exactly.
-    reference: str = "other_map"
+    reference: str = OTHER_MAP
 
     def __post_init__(self) -> None:
         if self.progress not in PROGRESS_MODES:
             raise ValueError(f"progress must be one of {PROGRESS_MODES}, got {self.progress!r}")
-        if self.reference not in ("other_map", "own_map"):
+        if self.reference not in (OTHER_MAP, OWN_MAP):
             raise ValueError(f"reference must be 'other_map' or 'own_map', got "
                              f"{self.reference!r}")
         if self.episodes < 1 or self.batch < 1:
@@ -69,42 +67,13 @@ def training_test_fraction(payload: dict[str, Any]) -> float | None:
     return None
 
 
-@dataclass
-class Episode:
-    tasks: tuple[str, ...]
-    layout: dict[str, Any]
-    goal: np.ndarray  # U_N (33, 30, 3)
-    expert_actions: np.ndarray  # the own-map solution (privileged; used by oracle N/tests)
-    reference: np.ndarray  # R_0..R_T frames (T+1, 33, 30, 3)
-    reference_actions: np.ndarray
-
-    @property
-    def expert_length(self) -> int:
-        return len(self.expert_actions)
-
-
 def make_episodes(config: EvalConfig) -> list[Episode]:
-    """The evaluation episodes, a function of the config only (seeded per episode)."""
-    out = []
-    for i in range(config.episodes):
-        rng = np.random.default_rng(np.random.SeedSequence(config.seed, spawn_key=(i,)))
-        size = config.sizes[i % len(config.sizes)]
-        tasks = sample_split_tasks(rng, size, config.split, config.test_fraction)
-        while True:
-            world = sample_world(rng, tasks)
-            try:
-                plan = solve(world, tasks)
-                break
-            except Unsolvable:
-                continue
-        ref, _ = expert_demo(rng, tasks)
-        if config.reference == "own_map":
-            ref = record(world, tasks, plan.actions)
-        out.append(Episode(tasks, world.to_layout(), render_observation(plan.world),
-                           np.asarray(plan.actions, dtype=np.int64),
-                           render_frames(ref.codes, ref.agent, ref.holding, ref.hunger),
-                           ref.actions.astype(np.int64)))
-    return out
+    """The evaluation episodes, a function of the config only: episode i is the one-shot
+    episode of key (config.seed, i) with a list of size sizes[i % len(sizes)] drawn from the
+    split (craft_sim.one_shot, the builder the ROS nodes and the data engine use too)."""
+    return [sample_episode(config.seed, i, config.sizes[i % len(config.sizes)], config.split,
+                           config.test_fraction, reference_map=config.reference)
+            for i in range(config.episodes)]
 
 
 Actor = Callable[[np.ndarray, int, np.ndarray], np.ndarray]  # (obs, t, rows) -> actions
@@ -161,7 +130,7 @@ def summarize(result: dict[str, np.ndarray], config: EvalConfig,
                             if (m & ok).any() else None}
     return {
         "config": {**asdict(config), "sizes": list(config.sizes)},
-        "privileged": config.progress in PRIVILEGED_MODES or config.reference == "own_map",
+        "privileged": config.progress in PRIVILEGED_MODES or config.reference == OWN_MAP,
         "episodes": int(len(ok)),
         "success": float(ok.mean()),
         "mean_success_length": float(steps[ok].mean()) if ok.any() else None,

@@ -19,8 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from .demos import Demo, expert_demo, render_frames
+from .demos import Demo, record, render_frames
 from .files import atomic_path
+from .one_shot import solvable_pair
 from .rules import RULES_PATH
 from .split import TEST, TRAIN, sample_split_tasks, split_of
 from .tasks import SKILLS
@@ -84,10 +85,9 @@ def generate_chunk(config: GenerationConfig, split: str, index: int,
     for p in range(n_pairs):
         size = int(config.sizes[rng.integers(0, len(config.sizes))])
         tasks = sample_split_tasks(rng, size, split, config.test_fraction)
-        for _ in range(2):  # U then R, on independent maps
-            demo, bad = expert_demo(rng, tasks)
-            unsolvable[size] += bad
-            demos.append(demo)
+        for solved in solvable_pair(rng, tasks):  # U then R: the maps of an episode
+            unsolvable[size] += solved.unsolvable
+            demos.append(record(solved.world, tasks, solved.plan.actions))
         sizes[p] = size
         for name in tasks:
             tasks_counts[p, SKILLS.index(name)] += 1

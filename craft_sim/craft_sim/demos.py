@@ -14,13 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .expert import ExpertFailure, Unsolvable, solve
 from .render import hunger_byte, render_frames
-from .world import N_CELLS, World, sample_world
+from .world import N_CELLS, World
 
-__all__ = ["Demo", "cell_codes", "expert_demo", "record", "render_frames"]
-
-MAX_MAP_TRIES = 1000
+__all__ = ["Demo", "cell_codes", "record", "render_frames"]
 
 
 @dataclass
@@ -77,18 +74,3 @@ def record(world: World, tasks: Sequence[str], actions: Sequence[int]) -> Demo:
                 current[cell] = contents[0] + 1 if contents else 0
     return Demo(tuple(sorted(tasks)), codes, agent, holding, hunger,
                 np.asarray(actions, dtype=np.uint8))
-
-
-def expert_demo(rng: np.random.Generator, tasks: Sequence[str]) -> tuple[Demo, int]:
-    """A demo of `tasks` on a fresh random map; unsolvable maps are resampled.
-    Returns the demo and the number of unsolvable maps seen first."""
-    unsolvable = 0
-    for _ in range(MAX_MAP_TRIES):
-        world = sample_world(rng, tasks)
-        try:
-            plan = solve(world, tasks)
-        except Unsolvable:
-            unsolvable += 1
-            continue
-        return record(world, tasks, plan.actions), unsolvable
-    raise ExpertFailure(f"no solvable map for {list(tasks)} in {MAX_MAP_TRIES} tries")

@@ -1,6 +1,10 @@
 """What the ROS nodes of craft_sim do, without ROS: the simulator's episode bookkeeping
 (``SimSession``) and the reference server's store (``ReferenceStore``).
 
+Both build their episodes with ``one_shot`` (the builder evaluation uses): a reset with
+seed s and the reference of its list with seed s are the map and the reference of one
+episode, the one ``make_episodes`` draws for key (s, 0) when its list is the same.
+
 The nodes (``ros/sim_node.py``, ``ros/reference_server.py``) only turn messages into calls
 of these classes and their results back into messages (``ros/convert.py``). This core
 module imports no rclpy and no message package, so it is tested without ROS.
@@ -17,18 +21,16 @@ from typing import Any
 
 import numpy as np
 
-from .demos import expert_demo, render_frames
 from .env import CraftConfig, CraftEnv, check_action
-from .expert import ExpertFailure, Unsolvable, solve
-from .render import render_observation
+from .expert import ExpertFailure
+from .one_shot import SPLITS, Episode, make_episode, sample_episode
 from .rules import RULES
-from .split import TEST, TRAIN, sample_split_tasks, split_of, stable_hash
-from .tasks import parse_tasks, sample_tasks
+from .split import split_of
+from .tasks import parse_tasks
 from .waypoint import waypoint_index
-from .world import sample_world
 
-SPLITS = ("", TRAIN, TEST)
 UINT32_MAX = 2**32 - 1
+SIZE_STREAM = 1  # spawn key (index, SIZE_STREAM): a sampled list's size, apart from the rest
 
 
 class Rejected(Exception):
@@ -51,17 +53,38 @@ class EpisodeSettings:
     max_map_tries: int = 1000
 
 
-@dataclass
+@dataclass(frozen=True)
 class EpisodeStart:
+    """A started episode: the one-shot episode and the simulator's view of its start."""
+
     episode_id: int
-    seed: int
-    tasks: tuple[str, ...]
+    episode: Episode  # tasks, own map, goal, expert solution, reference; seed and index
     split: str  # the split the task multiset belongs to
     obs: np.ndarray
-    goal_image: np.ndarray  # U_N: the last frame of the expert solution in this map
-    expert_length: int  # N (privileged)
-    unsolvable_maps: int  # maps resampled because the list could not be done there
     step_limit: int
+
+    @property
+    def seed(self) -> int:
+        return int(self.episode.seed)
+
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        return self.episode.tasks
+
+    @property
+    def goal_image(self) -> np.ndarray:
+        """U_N: the last frame of the expert solution in this map."""
+        return self.episode.goal
+
+    @property
+    def expert_length(self) -> int:
+        """N (PRIVILEGED)."""
+        return self.episode.expert_length
+
+    @property
+    def unsolvable_maps(self) -> int:
+        """Maps redrawn because the list could not be done there."""
+        return self.episode.unsolvable_maps
 
 
 @dataclass
@@ -109,57 +132,52 @@ class SimSession:
         return self.env.steps
 
     # --- reset -----------------------------------------------------------------------------
-    def _tasks_for(self, rng: np.random.Generator, tasks: Sequence[str],
-                   split: str) -> tuple[str, ...]:
-        s = self.settings
+    def _episode(self, tasks: Sequence[str], split: str, seed: int, index: int) -> Episode:
+        s, tries = self.settings, self.settings.max_map_tries
         if tasks:
             canon = parse_tasks(tasks)
             if split and split_of(canon, s.test_fraction) != split:
                 raise ValueError(f"tasks {list(canon)} belong to the "
                                  f"{split_of(canon, s.test_fraction)!r} split, not {split!r}")
-            return canon
-        size = int(rng.integers(s.min_tasks, s.max_tasks + 1))
-        if split:
-            return sample_split_tasks(rng, size, split, s.test_fraction)
-        if s.default_tasks:
-            return s.default_tasks
-        return sample_tasks(rng, size)
+            return make_episode(canon, seed, index, max_tries=tries)
+        if s.default_tasks and not split:
+            return make_episode(s.default_tasks, seed, index, max_tries=tries)
+        # The size from a stream of its own: the episode's stream then holds what it holds
+        # in evaluation (the list, the maps), so a sampled reset equals make_episodes'
+        # episode of the same key and size.
+        sizes = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index,
+                                                                              SIZE_STREAM)))
+        size = int(sizes.integers(s.min_tasks, s.max_tasks + 1))
+        return sample_episode(seed, index, size, split, s.test_fraction, max_tries=tries)
 
-    def reset(self, tasks: Sequence[str] = (), seed: int = -1, split: str = "") -> EpisodeStart:
-        """Start the next episode. ValueError (nothing changes) for a bad request: an
-        unknown skill, a bad split, a seed < -1, no solvable map. The caller ends a running
-        episode first (``end("reset")``)."""
+    def reset(self, tasks: Sequence[str] = (), seed: int = -1, split: str = "",
+              index: int = 0) -> EpisodeStart:
+        """Start the next episode: the one-shot episode of key (seed, index). ValueError
+        (nothing changes) for a bad request: an unknown skill, a bad split, a seed < -1,
+        no solvable map (one_shot.NoSolvableMap), an expert failure. The caller ends a
+        running episode first (``end("reset")``)."""
         if split not in SPLITS:
             raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
         if seed < -1:
             raise ValueError(f"seed must be >= 0, or -1 for the next seed; got {seed}")
+        if index < 0:
+            raise ValueError(f"index must be >= 0, got {index}")
         split = split or self.settings.default_split
         use_seed = self.next_seed if seed == -1 else int(seed)
-        rng = np.random.default_rng(use_seed)
-        canon = self._tasks_for(rng, tasks, split)
-        unsolvable = 0
-        for _ in range(self.settings.max_map_tries):
-            world = sample_world(rng, canon)
-            try:
-                plan = solve(world.copy(), canon)
-            except (Unsolvable, ExpertFailure):
-                unsolvable += 1
-                continue
-            break
-        else:
-            raise ValueError(f"no solvable map for {list(canon)} in "
-                             f"{self.settings.max_map_tries} tries (seed {use_seed})")
-        obs, _ = self.env.reset(seed=use_seed,
-                                options={"tasks": list(canon), "layout": world.to_layout()})
+        try:
+            episode = self._episode(tasks, split, use_seed, index)
+        except ExpertFailure as e:  # a planner bug: this reset is refused, the node goes on
+            raise ValueError(f"the expert failed on seed {use_seed}, index {index}: "
+                             f"{e}") from e
+        obs, _ = self.env.reset(seed=use_seed, options={"tasks": list(episode.tasks),
+                                                         "layout": episode.layout})
         if seed == -1:
             self.next_seed += 1
         self.episode_id = self.episode_id + 1 if self.episode_id < UINT32_MAX else 1
         self.active = True
-        self.current = EpisodeStart(
-            episode_id=self.episode_id, seed=use_seed, tasks=canon,
-            split=split_of(canon, self.settings.test_fraction), obs=obs,
-            goal_image=render_observation(plan.world), expert_length=len(plan.actions),
-            unsolvable_maps=unsolvable, step_limit=self.env.step_limit)
+        self.current = EpisodeStart(self.episode_id, episode,
+                                    split_of(episode.tasks, self.settings.test_fraction),
+                                    obs, self.env.step_limit)
         return self.current
 
     # --- steps -----------------------------------------------------------------------------
@@ -213,11 +231,10 @@ class SimSession:
 
 
 # --- the reference server ------------------------------------------------------------------
-REFERENCE_SALT = 0x5EF0  # reference maps are drawn apart from episode maps of the same seed
-
-
 @dataclass
 class Reference:
+    """An episode's reference as a server hands it out: with an id, for waypoint calls."""
+
     reference_id: int
     seed: int
     tasks: tuple[str, ...]
@@ -231,23 +248,20 @@ class Reference:
         return len(self.frames) - 1
 
 
-def reference_rng(tasks: Sequence[str], seed: int) -> np.random.Generator:
-    return np.random.default_rng([int(seed), stable_hash(tasks) & 0xFFFFFFFF, REFERENCE_SALT])
-
-
-def make_reference(tasks: Sequence[str], seed: int, reference_id: int) -> Reference:
-    """An expert demo of `tasks` on a map drawn from (tasks, seed), unsolvable maps
-    resampled."""
-    canon = parse_tasks(tasks)
-    demo, _ = expert_demo(reference_rng(canon, seed), canon)
-    frames = render_frames(demo.codes, demo.agent, demo.holding, demo.hunger)
-    return Reference(reference_id, int(seed), canon, frames, demo.actions.copy())
+def make_reference(tasks: Sequence[str], seed: int, reference_id: int,
+                   index: int = 0) -> Reference:
+    """The reference of the one-shot episode of `tasks` with key (seed, index): an expert
+    demo in another map than the episode's own (the one a SimSession reset with the same
+    list and seed plays in)."""
+    episode = make_episode(tasks, seed, index)
+    return Reference(reference_id, int(seed), episode.tasks, episode.reference,
+                     episode.reference_actions.astype(np.uint8))
 
 
 class ReferenceStore:
-    """References by (tasks, seed) and by id, least recently used dropped past `capacity`.
-    Ids start at a per-process random base, so that an id from before a restart is
-    unknown (not someone else's reference) afterwards."""
+    """References by (tasks, seed, index) and by id, least recently used dropped past
+    `capacity`. Ids start at a per-process random base, so that an id from before a
+    restart is unknown (not someone else's reference) afterwards."""
 
     def __init__(self, capacity: int = 64, seed: int = 0, first_id: int | None = None) -> None:
         if capacity < 1:
@@ -257,8 +271,8 @@ class ReferenceStore:
         if first_id is None:
             first_id = (time.time_ns() ^ (os.getpid() << 16)) % (2**31) + 1
         self._next_id = first_id
-        self._by_key: OrderedDict[tuple[tuple[str, ...], int], Reference] = OrderedDict()
-        self._by_id: dict[int, tuple[tuple[str, ...], int]] = {}
+        self._by_key: OrderedDict[tuple[tuple[str, ...], int, int], Reference] = OrderedDict()
+        self._by_id: dict[int, tuple[tuple[str, ...], int, int]] = {}
         self.created = 0
         self.hits = 0
         self.evicted = 0
@@ -271,9 +285,11 @@ class ReferenceStore:
         self._next_id = rid + 1 if rid < UINT32_MAX else 1
         return rid
 
-    def get(self, tasks: Sequence[str], seed: int = -1) -> tuple[Reference, bool]:
-        """(reference, whether it was cached). seed -1: the next seed of the store's own
-        sequence. ValueError for an unknown skill, an empty list or a seed < -1."""
+    def get(self, tasks: Sequence[str], seed: int = -1,
+            index: int = 0) -> tuple[Reference, bool]:
+        """(reference, whether it was cached): that of the episode of `tasks` with key
+        (seed, index) (make_reference). seed -1: the next seed of the store's own sequence.
+        ValueError for an unknown skill, an empty list, a seed < -1 or no solvable map."""
         canon = parse_tasks(tasks)
         if not canon:
             raise ValueError("tasks must name at least one skill")
@@ -281,13 +297,15 @@ class ReferenceStore:
             raise ValueError(f"seed must be >= 0, or -1 for the next seed; got {seed}")
         if seed == -1:
             seed = int(self._seeds.integers(0, 2**31))
-        key = (canon, int(seed))
+        if index < 0:
+            raise ValueError(f"index must be >= 0, got {index}")
+        key = (canon, int(seed), int(index))
         ref = self._by_key.get(key)
         if ref is not None:
             self._by_key.move_to_end(key)
             self.hits += 1
             return ref, True
-        ref = make_reference(canon, seed, self._new_id())
+        ref = make_reference(canon, seed, self._new_id(), index)
         self._by_key[key] = ref
         self._by_id[ref.reference_id] = key
         self.created += 1

@@ -1,7 +1,9 @@
 """``ros2 run craft_sim reference_server``: expert reference trajectories and CASE waypoints.
 
-Serves ``craft/get_reference`` (case_msgs/GetReference: an expert demo of a task list in a
-map drawn from (tasks, seed), cached by that key with an id) and ``craft/get_waypoint``
+Serves ``craft/get_reference`` (case_msgs/GetReference: the reference of the one-shot
+episode of a task list and seed, ``craft_sim.one_shot``, an expert demo in another map than
+that episode's own, i.e. than a sim_node reset with that list and seed plays in; cached by
+(tasks, seed) with an id) and ``craft/get_waypoint``
 (case_msgs/GetWaypoint: R_I and R_T of a cached reference, I = waypoint_index(t,
 n_estimate, T, k)). The cache is an LRU of ``cache_size`` references; an id it no longer
 holds (or one from before a restart) is answered ok=false, and the client asks for the
