@@ -1,5 +1,9 @@
-"""How an episode starts: the one place that turns (rng, config, options) into a world and
-a task list, shared by CraftEnv and VecCraftEnv so that both draw the same episodes."""
+"""How an env episode starts: the one place that turns (rng, config, options) into a world
+and a task list, shared by CraftEnv and VecCraftEnv so that both draw the same episodes.
+
+A plain env reset (spec Part 1) takes any drawn map, solvable or not. The one-shot episode
+(a solvable map, its goal image and a reference in another map) is built by
+``one_shot.py``, which hands its map to the env as the ``layout`` option."""
 
 from __future__ import annotations
 
