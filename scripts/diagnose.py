@@ -10,15 +10,17 @@ already the reference's end R_T.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
+import tyro
 
-from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
+from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
 from case_agent.evaluate import EvalConfig, make_episodes, policy_actor
 from case_agent.policy import PROGRESS_MODES, BatchPolicy
 from craft_sim import CraftConfig, VecConfig, VecCraftEnv
@@ -26,24 +28,31 @@ from craft_sim.rules import RULES
 from craft_sim.tasks import required_events
 
 
+@dataclass(frozen=True)
+class DiagnoseCommand:
+    """Why do episodes fail? (scripts/diagnose.py)"""
+
+    checkpoint: Path  # the agent's checkpoint
+    episodes: int = 140  # unseen-task episodes (EvalConfig's sizes, one list per episode)
+    seed: int = EvalConfig.seed  # of the episodes and the sampled actions
+    progress: Literal[PROGRESS_MODES] | None = None  # default: the checkpoint's
+    threads: int = 1  # torch intra-op threads
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--checkpoint", type=Path, required=True)
-    p.add_argument("--episodes", type=int, default=140)
-    p.add_argument("--seed", type=int, default=EvalConfig.seed)
-    p.add_argument("--progress", default="latent", choices=PROGRESS_MODES)
-    p.add_argument("--threads", type=int, default=1)
-    a = p.parse_args(argv)
+    a = tyro.cli(DiagnoseCommand, args=argv, prog="scripts/diagnose.py")
     torch.set_num_threads(a.threads)
     try:
         payload = load_checkpoint(a.checkpoint)
+        model = model_from_checkpoint(payload, a.checkpoint)
+        recorded = policy_defaults(payload, a.checkpoint)
+        progress = recorded.progress if a.progress is None else a.progress
+        config = EvalConfig(episodes=a.episodes, seed=a.seed, progress=progress)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    model = model_from_checkpoint(payload, a.checkpoint)
-    k = int(payload.get("train_config", {}).get("k", 4))
-    eps = make_episodes(EvalConfig(episodes=a.episodes, seed=a.seed, progress=a.progress))
-    policy = BatchPolicy(model, k=k, progress=a.progress, seed=a.seed)
+    eps = make_episodes(config)
+    policy = BatchPolicy(model, k=recorded.k, progress=progress, seed=a.seed)
     env = VecCraftEnv(VecConfig(num_envs=len(eps), env=CraftConfig()))
     obs, _ = env.reset(options=[{"tasks": list(e.tasks), "layout": e.layout} for e in eps])
     policy_actor(policy)(eps, obs)  # begins the episodes
@@ -68,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     last = [len(set(cells[-50:, i].tolist())) for i in failed]
     taken = acts[acts >= 0]
     report = {
-        "checkpoint": str(a.checkpoint), "episodes": len(eps), "progress": a.progress,
+        "checkpoint": str(a.checkpoint), "episodes": len(eps), "progress": progress,
         "success": float(env.success.mean()), "failed": int(len(failed)),
         "failed_share_of_required_events_done": float(done_share[failed].mean())
         if len(failed) else None,

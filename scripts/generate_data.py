@@ -10,15 +10,15 @@ interrupted run stopped (finished chunks are kept). Uses all cores.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
 import time
-from dataclasses import asdict, fields
+from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
+import tyro
 from tqdm import tqdm
 
 from craft_sim.dataset import (FORMAT_VERSION, GenerationConfig, chunk_name, code_version,
@@ -34,27 +34,26 @@ def _job(args: tuple[GenerationConfig, str, str, int, int]) -> tuple[str, int, f
     return chunk_name(split, index), n_pairs, time.perf_counter() - t0
 
 
-def parse_args(argv: list[str] | None) -> tuple[GenerationConfig, argparse.Namespace]:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("data/small"))
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    defaults = GenerationConfig()
-    for f in fields(GenerationConfig):
-        flag = "--" + f.name.replace("_", "-")
-        value = getattr(defaults, f.name)
-        if isinstance(value, tuple):
-            parser.add_argument(flag, type=int, nargs="+", default=list(value))
-        else:
-            parser.add_argument(flag, type=type(value), default=value)
-    args = parser.parse_args(argv)
-    try:
-        config = GenerationConfig(**{f.name: getattr(args, f.name) for f in fields(
-            GenerationConfig)})
-    except ValueError as e:
-        parser.error(str(e))
-    if args.workers < 1:
-        parser.error(f"--workers must be >= 1, got {args.workers}")
-    return config, args
+@dataclass(frozen=True)
+class GenerateCommand:
+    """Generate paired expert demonstrations (U, R) for training and unseen-task testing."""
+
+    out: Path = Path("data/small")  # the data folder (a rerun of the same command resumes)
+    workers: int = os.cpu_count() or 1  # processes making chunks
+    # What is generated (GenerationConfig's fields: --n-train, --n-test, --sizes, ...).
+    generation: GenerationConfig = field(default_factory=GenerationConfig)
+
+    def __post_init__(self) -> None:
+        if self.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {self.workers}")
+
+
+def parse_args(argv: list[str] | None) -> tuple[GenerationConfig, GenerateCommand]:
+    """The command line: GenerateCommand's fields, GenerationConfig's without a prefix. A
+    bad flag or value: a message naming it, exit status 2."""
+    command = tyro.cli(GenerateCommand, args=argv, prog="scripts/generate_data.py",
+                       config=(tyro.conf.OmitArgPrefixes,))
+    return command.generation, command
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,7 +14,6 @@ its checkpoint.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -24,9 +23,14 @@ import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
+import tyro
+
+from case_agent.evaluate import EvalConfig
+from case_agent.train import LR_SCHEDULES, PRECISIONS
 from craft_sim.files import atomic_path, atomic_write_bytes
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -37,6 +41,29 @@ KEEP_MARKER = "<!-- report.py stops here; what follows is kept as it is -->"
 
 VARIANT_LABEL = {"cpv_full": "CPV-FULL", "cpv_goal": "CPV + goal guidance", "case": "CASE",
                  "case_ci": "CASE+CI", "case_ci_l": "CASE+CI+L"}
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    """The protocol: what is trained and evaluated, and where the report goes."""
+
+    data: str = "data/paper"  # a folder of scripts/generate_data.py
+    runs: str = "runs/report"  # the runs dir of every training run
+    samples: int = 3_000_000  # train.py --samples of every run
+    lr_schedule: Literal[LR_SCHEDULES] = "constant"  # train.py --lr-schedule
+    jobs: int = 2  # runs side by side (1 thread each)
+    # train.py --precision (bf16: the fast loop, docs/benchmarks.md)
+    precision: Literal[PRECISIONS] = "fp32"
+    # train.py --heldout-every: held-out accuracy in each run's logs
+    heldout_every: int = 2000
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])  # seeds of the table
+    k_seeds: list[int] = field(default_factory=lambda: [0])  # seeds of the k ablation
+    ks: list[int] = field(default_factory=lambda: [1, 2, 3, 4, 6, 8])  # the k ablation's k
+    episodes: int = 700  # evaluate.py --episodes of every evaluation
+    eval_seed: int = EvalConfig.seed  # evaluate.py --seed: the same episodes for every run
+    results: str = "docs/results.md"  # the report (its plots go beside it)
+    max_minutes: float | None = None  # start no new job after this many minutes
+    write_only: bool = False  # rewrite the report from what exists, train nothing
 
 
 @dataclass(frozen=True)
@@ -148,7 +175,9 @@ def train_accuracy(run_dir: Path, last: int = 25) -> float | None:
     return statistics.mean(values) if values else None
 
 
-def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Path:
+def write_results(args: ReportConfig, jobs: list[Job], evals: list,
+                  argv: list[str] | None = None) -> Path:
+    """Write the report from the runs; argv: the command line that made it (cited)."""
     """docs/results.md and its plots, from the run folders only (every figure is read from a
     run's config, training summary or evaluation file)."""
     from craft_sim.rules import RULES
@@ -184,7 +213,7 @@ def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Pat
     out = [
         "# Results: the paper's table, reproduced on this machine",
         "",
-        f"Made by `{protocol_command(getattr(args, 'argv', []))}`. "
+        f"Made by `{protocol_command(argv or [])}`. "
         + ("All runs finished." if complete else
            f"**Incomplete: {n_jobs}/{len(jobs)} training runs and {n_evals}/{len(evals)} "
            "evaluations finished so far; rerun the command to continue.**"),
@@ -322,7 +351,7 @@ def write_results(args: argparse.Namespace, jobs: list[Job], evals: list) -> Pat
     return path
 
 
-def _plots(args: argparse.Namespace, per_size: dict[str, list[float]],
+def _plots(args: ReportConfig, per_size: dict[str, list[float]],
            k_series: list[tuple[int, float, float]]) -> None:
     import matplotlib
 
@@ -357,27 +386,8 @@ def _plots(args: argparse.Namespace, per_size: dict[str, list[float]],
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", default="data/paper")
-    p.add_argument("--runs", default="runs/report")
-    p.add_argument("--samples", type=int, default=3_000_000)
-    p.add_argument("--lr-schedule", default="constant", choices=("constant", "cosine"))
-    p.add_argument("--jobs", type=int, default=2, help="runs side by side (1 thread each)")
-    p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "auto"),
-                   help="train.py --precision (bf16: the fast loop, docs/benchmarks.md)")
-    p.add_argument("--heldout-every", type=int, default=2000,
-                   help="train.py --heldout-every: held-out accuracy in each run's logs")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--k-seeds", type=int, nargs="+", default=[0])
-    p.add_argument("--ks", type=int, nargs="+", default=[1, 2, 3, 4, 6, 8])
-    p.add_argument("--episodes", type=int, default=700)
-    p.add_argument("--eval-seed", type=int, default=10_000)
-    p.add_argument("--results", default="docs/results.md")
-    p.add_argument("--max-minutes", type=float, default=None,
-                   help="start no new job after this many minutes")
-    p.add_argument("--write-only", action="store_true")
-    args = p.parse_args(argv)
-    args.argv = list(sys.argv[1:] if argv is None else argv)
+    args = tyro.cli(ReportConfig, args=argv, prog="scripts/report.py")
+    given = list(sys.argv[1:] if argv is None else argv)
     if not (Path(args.data) / "meta.json").exists() and not args.write_only:
         print(f"error: no dataset at {args.data} (make it with scripts/generate_data.py)",
               file=sys.stderr)
@@ -416,14 +426,14 @@ def main(argv: list[str] | None = None) -> int:
                     cmd += ["--plan-source", plan]
                 run(cmd, env)
             with lock:
-                write_results(args, jobs, evals)
+                write_results(args, jobs, evals, given)
 
         # Independent single-threaded runs side by side use 2 cores better than one run
         # with 2 threads (measured: docs/benchmarks.md, training section).
         with ThreadPoolExecutor(max_workers=args.jobs) as pool:
             for future in [pool.submit(pipeline, job) for job in jobs]:
                 future.result()
-    write_results(args, jobs, evals)
+    write_results(args, jobs, evals, given)
     return 0
 
 

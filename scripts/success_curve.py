@@ -11,14 +11,16 @@ so a rerun evaluates only new snapshots.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import torch
+import tyro
 
-from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
+from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
 from case_agent.evaluate import (EvalConfig, make_episodes, policy_actor, run_episodes,
                                  summarize, training_test_fraction)
 from case_agent.policy import BatchPolicy
@@ -44,7 +46,7 @@ def evaluate_snapshot(path: Path, episodes_config: EvalConfig, cache: dict) -> d
     key = episodes_config
     if key not in cache:
         cache[key] = make_episodes(episodes_config)
-    k = int(payload.get("train_config", {}).get("k", 4))
+    k = policy_defaults(payload, path).k
     policy = BatchPolicy(model, k=k, progress=episodes_config.progress, seed=episodes_config.seed)
     result = run_episodes(cache[key], policy_actor(policy), batch=episodes_config.batch)
     summary = summarize(result, episodes_config, {
@@ -54,16 +56,25 @@ def evaluate_snapshot(path: Path, episodes_config: EvalConfig, cache: dict) -> d
     return summary
 
 
+@dataclass(frozen=True)
+class CurveCommand:
+    """Unseen-task success against training time, one curve per run folder."""
+
+    # The run folders (train.py --snapshot-every): one curve each.
+    runs: tyro.conf.Positional[tuple[Path, ...]]
+    episodes: int = 700  # unseen-task episodes per snapshot (the same ones for every one)
+    seed: int = EvalConfig.seed  # of the episodes and the sampled actions
+    threads: int = 1  # torch intra-op threads
+    plot: Path | None = None  # write the plot here (PNG)
+    # A figure measured elsewhere (say where in LABEL), drawn as a point; repeatable.
+    known: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("runs", type=Path, nargs="+")
-    p.add_argument("--episodes", type=int, default=700)
-    p.add_argument("--seed", type=int, default=EvalConfig.seed)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--plot", type=Path, default=None)
-    p.add_argument("--known", action="append", default=[], metavar="LABEL:HOURS:SUCCESS",
-                   help="a figure measured elsewhere (say where in LABEL), drawn as a point")
-    a = p.parse_args(argv)
+    a = tyro.cli(CurveCommand, args=argv, prog="scripts/success_curve.py")
+    if not a.runs:
+        print("error: give one run folder or more", file=sys.stderr)
+        return 2
     torch.set_num_threads(a.threads)
     known = []
     for item in a.known:
@@ -71,7 +82,8 @@ def main(argv: list[str] | None = None) -> int:
             label, hours, success = item.rsplit(":", 2)
             known.append((label, float(hours), float(success)))
         except ValueError:
-            p.error(f"--known {item!r}: expected LABEL:HOURS:SUCCESS")
+            print(f"error: --known {item!r}: expected LABEL:HOURS:SUCCESS", file=sys.stderr)
+            return 2
     cache: dict = {}
     curves: dict[str, list[dict]] = {}
     for run in a.runs:

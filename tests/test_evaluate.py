@@ -519,3 +519,10 @@ def test_diagnose_script_reports_the_failures(tmp_path: Path) -> None:
                            "--checkpoint", str(tmp_path / "missing.pt")],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "missing.pt" in proc.stderr
+    # Without --progress: the mode the checkpoint records.
+    save_checkpoint(path, lively_model("case_ci"), policy={"k": 2, "progress": "reference"})
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "diagnose.py"),
+                           "--checkpoint", str(path), "--episodes", "2"],
+                          capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads(proc.stdout)["progress"] == "reference"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -71,19 +72,19 @@ def test_results_are_read_from_the_runs(tmp_path: Path) -> None:
     _fake_run(runs, "case_ci_l_k8_s0", steps // 2, {"eval_latent.json": 0.95})  # unfinished
     stale = runs / "case_k4_s1" / "eval_latent.json"
     os.utime(stale, (1, 1))  # older than its model: not counted
-    args = report.argparse.Namespace(
+    argv = ["--seeds", "0", "1", "--max-minutes", "5"]
+    args = report.ReportConfig(
         data=str(tmp_path / "no_data"), runs=str(runs), samples=samples,
         lr_schedule="constant", jobs=2, precision="bf16", heldout_every=2000, seeds=[0, 1],
         k_seeds=[0], ks=[2, 4, 8],
-        episodes=700, eval_seed=10_000, results=str(tmp_path / "docs" / "results.md"),
-        argv=["--seeds", "0", "1", "--max-minutes", "5"])
+        episodes=700, eval_seed=10_000, results=str(tmp_path / "docs" / "results.md"))
     jobs, evals = report.protocol(args.seeds, args.k_seeds, args.ks)
-    text = report.write_results(args, jobs, evals).read_text()
+    text = report.write_results(args, jobs, evals, argv).read_text()
     assert "--precision bf16 --heldout-every 2000" in text
     # A hand-written part after the marker survives a rewrite.
     results = tmp_path / "docs" / "results.md"
     results.write_text(text + "\n" + report.KEEP_MARKER + "\n## By hand\n\nkept\n")
-    again = report.write_results(args, jobs, evals).read_text()
+    again = report.write_results(args, jobs, evals, argv).read_text()
     assert again.startswith(text) and again.endswith(report.KEEP_MARKER + "\n## By hand\n\nkept\n")
 
     def row(prefix: str) -> str:
@@ -110,3 +111,21 @@ def test_results_are_read_from_the_runs(tmp_path: Path) -> None:
     plot = matplotlib.image.imread(tmp_path / "docs" / "results_per_size.png")
     assert plot.shape[:2] == (420, 600)  # 5 x 3.5 inches at 120 dpi
     assert plot[..., :3].std() > 0.05  # lines and text, not a blank image
+
+
+def test_the_cited_report_command_lines_parse() -> None:
+    """The flags the docs cite (argparse's of before tyro) give the same protocol; a bad
+    value is refused, naming the flag, with exit status 2."""
+    cfg = report.tyro.cli(report.ReportConfig, args=[
+        "--data", "data/paper", "--samples", "1000000", "--lr-schedule", "cosine",
+        "--precision", "bf16", "--heldout-every", "500", "--seeds", "0", "1",
+        "--k-seeds", "0", "--ks", "2", "4", "--episodes", "140", "--eval-seed", "7",
+        "--max-minutes", "60", "--write-only", "--jobs", "1"])
+    assert cfg == report.ReportConfig(samples=1_000_000, lr_schedule="cosine",
+                                      precision="bf16", heldout_every=500, seeds=[0, 1],
+                                      k_seeds=[0], ks=[2, 4], episodes=140, eval_seed=7,
+                                      max_minutes=60.0, write_only=True, jobs=1)
+    assert report.ReportConfig().eval_seed == 10_000 and not report.ReportConfig().write_only
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "report.py"),
+                           "--precision", "fp16"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "--precision" in proc.stderr, proc.stderr
