@@ -49,7 +49,7 @@ from ros_helpers import NodeProcess, Probe, node, ros2
 MODES = ("latent", "reference", "oracle")
 K = 4
 SEEDS = (316, 317, 318)  # with this checkpoint: one success (seed 317) and two failures
-REFERENCE_SEED = 316  # episode e (1, 2, 3 in a fresh simulator) gets reference seed 316 + e
+REFERENCE_SEED = 1  # the episode of seed s gets reference seed 1 + s (317, 318, 319)
 SIM_PARAMS = {"min_tasks": 1, "max_tasks": 2}  # sampled lists, limit 90 steps
 TO_ROOT = tuple(f"{name}:=/{name}" for name in ("craft/get_reference", "craft/get_waypoint"))
 # The probe keeps everything: a deep volatile history, compatible with every publisher.
@@ -164,6 +164,7 @@ def record_ros_run(probe: Probe, mode: str, tmp_path: Path) -> tuple[dict, dict[
     episodes = {}
     for goal in goals:
         eid, tasks, goal_image, n = convert.goal_from_msg(goal)
+        seed = int(goal.seed)
         obs = [m for m in first_obs if m.episode_id == eid]
         state = [s for s in first_state if s["episode_id"] == eid]
         assert len(obs) == 1 and len(state) == 1, (eid, len(obs), len(state))
@@ -176,7 +177,7 @@ def record_ros_run(probe: Probe, mode: str, tmp_path: Path) -> tuple[dict, dict[
         episodes[eid] = {"tasks": tasks, "goal": goal_image, "expert_length": n,
                          "first_obs": convert.image_to_obs(obs[0].image),
                          "layout": state[0]["layout"], "tasks_state": state[0]["tasks"],
-                         "reference": by_seed[REFERENCE_SEED + eid],
+                         "reference": by_seed[REFERENCE_SEED + seed], "seed": seed,
                          "actions": [a for _, a in acts], "result": result,
                          "waypoints": wps}
     return summary, episodes
@@ -246,8 +247,9 @@ def test_ros_and_in_process_give_the_same_episodes(mode, stacks, probe, checkpoi
         assert start.expert_length == ep["expert_length"]
         assert session.env.layout() == ep["layout"]
         np.testing.assert_array_equal(start.goal_image, ep["goal"])
+        assert ep["seed"] == seed  # the goal says the episode's seed
         served = ep["reference"]
-        again = make_reference(ep["tasks"], REFERENCE_SEED + eid, 0)
+        again = make_reference(ep["tasks"], REFERENCE_SEED + seed, 0)
         np.testing.assert_array_equal(again.frames, served.frames)
         np.testing.assert_array_equal(again.actions, served.actions)
 

@@ -31,6 +31,7 @@ class Agent:
         self.policy = BatchPolicy(model, k=k, progress=progress, greedy=greedy, seed=seed,
                                   plan_source=plan_source, mask_noop=mask_noop)
         self.started = False
+        self.prepared = False  # prepare_episode done, start_episode not yet
 
     @classmethod
     def from_checkpoint(cls, path: str | Path = DEFAULT_CHECKPOINT, k: int | None = None,
@@ -53,10 +54,33 @@ class Agent:
         return self.policy.progress
 
     def begin_episode(self, first_obs: np.ndarray, goal_image: np.ndarray,
-                      reference_frames: np.ndarray, expert_length: int | None = None) -> None:
-        self.policy.begin(first_obs[None], goal_image[None], [reference_frames],
-                          None if expert_length is None else np.array([expert_length]))
+                      reference_frames: np.ndarray, expert_length: int | None = None,
+                      sample_seed: int | None = None) -> None:
+        """prepare_episode, then start_episode."""
+        self.prepare_episode(goal_image, reference_frames, expert_length, sample_seed)
+        self.start_episode(first_obs)
+
+    def prepare_episode(self, goal_image: np.ndarray, reference_frames: np.ndarray,
+                        expert_length: int | None = None,
+                        sample_seed: int | None = None) -> None:
+        """What needs no first frame (most of the work: the reference's embeddings), so a
+        node can do it before the episode's first observation; start_episode completes it.
+        sample_seed: restart the sampler from this seed (None: it goes on), so that an
+        episode's sampled actions do not depend on the episodes played before it."""
+        self.started = False
+        self.policy.prepare(goal_image[None], [reference_frames],
+                            None if expert_length is None else np.array([expert_length]))
+        if sample_seed is not None:
+            self.policy.generator.manual_seed(int(sample_seed))
         self.reference_length = len(reference_frames) - 1
+        self.prepared = True
+
+    def start_episode(self, first_obs: np.ndarray) -> None:
+        """The episode's first frame U_0, after prepare_episode."""
+        if not self.prepared:
+            raise RuntimeError("Agent: call prepare_episode() (or begin_episode()) first")
+        self.policy.first_frames(first_obs[None])
+        self.prepared = False
         self.started = True
 
     def _check(self) -> None:

@@ -89,10 +89,23 @@ class NetworkController:
         self.k = self.agent.k
 
     def begin(self, first_obs: np.ndarray, goal_image: np.ndarray,
-              reference_frames: np.ndarray, expert_length: int) -> None:
+              reference_frames: np.ndarray, expert_length: int,
+              sample_seed: int | None = None) -> None:
+        """prepare, then start."""
+        self.prepare(goal_image, reference_frames, expert_length, sample_seed)
+        self.start(first_obs)
+
+    def prepare(self, goal_image: np.ndarray, reference_frames: np.ndarray,
+                expert_length: int, sample_seed: int | None = None) -> None:
+        """An episode's reference and goal, before its first observation (Agent's
+        prepare_episode); sample_seed: the sampler restarts from it."""
         # expert_length is PRIVILEGED: the agent uses it only in its 'oracle' mode.
-        self.agent.begin_episode(first_obs, goal_image, reference_frames,
-                                 expert_length=expert_length)
+        self.agent.prepare_episode(goal_image, reference_frames, expert_length=expert_length,
+                                   sample_seed=sample_seed)
+
+    def start(self, first_obs: np.ndarray) -> None:
+        """The prepared episode's first observation."""
+        self.agent.start_episode(first_obs)
 
     @property
     def progress(self) -> str:

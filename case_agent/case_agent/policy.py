@@ -59,18 +59,38 @@ class BatchPolicy:
         self.plan_source = plan_source
         self.generator = torch.Generator().manual_seed(seed)
 
-    @torch.no_grad()
     def begin(self, first_obs: np.ndarray, goals: np.ndarray,
               references: Sequence[np.ndarray], expert_lengths: np.ndarray | None = None
               ) -> None:
         """Start B episodes: their first frames U_0, goal images U_N, reference frames
         R_0..R_T (one array each) and, for the oracle mode only, the expert lengths N."""
-        g = self.model.encode_pairs
-        b = len(goals)
-        if len(references) != b or len(first_obs) != b:
+        if len(first_obs) != len(goals):
             raise ValueError("begin: first_obs, goals and references must have one entry "
                              "per episode")
+        self.prepare(goals, references, expert_lengths)
+        self.first_frames(first_obs)
+
+    @torch.no_grad()
+    def first_frames(self, first_obs: np.ndarray) -> None:
+        """The second half of begin: the episodes' first frames U_0 (after prepare)."""
+        if len(first_obs) != len(self.goal):
+            raise ValueError(f"first_frames: {len(first_obs)} frames for {len(self.goal)} "
+                             "prepared episodes")
         self.u0 = to_input(torch.from_numpy(np.ascontiguousarray(first_obs)))
+        if self.cpv and self.plan_source == "goal":
+            self.whole = self.model.encode_pairs(self.u0, self.goal)
+
+    @torch.no_grad()
+    def prepare(self, goals: np.ndarray, references: Sequence[np.ndarray],
+                expert_lengths: np.ndarray | None = None) -> None:
+        """The first half of begin, everything that needs no first frame (the reference
+        embeddings: most of begin's time), so that a node can do it before the episode's
+        first observation arrives; first_frames completes it."""
+        g = self.model.encode_pairs
+        b = len(goals)
+        if len(references) != b:
+            raise ValueError(f"prepare: {b} goals and {len(references)} references (one "
+                             "each per episode)")
         self.goal = to_input(torch.from_numpy(np.ascontiguousarray(goals)))
         self.T = np.array([len(r) - 1 for r in references], dtype=np.int64)
         if np.any(self.T < 1):
@@ -84,8 +104,8 @@ class BatchPolicy:
         if self.cpv:
             r0 = to_input(torch.from_numpy(np.stack([r[0] for r in references])))
             rt = to_input(torch.from_numpy(np.stack([r[-1] for r in references])))
-            self.whole = g(r0, rt) if self.plan_source == "reference" else g(self.u0,
-                                                                                self.goal)
+            if self.plan_source == "reference":
+                self.whole = g(r0, rt)  # "goal": from U_0, in first_frames
             return
         # g(R_j, R_T) for every frame j of every reference, padded to (B, Tmax + 1, D).
         frames = to_input(torch.from_numpy(np.concatenate(references)))

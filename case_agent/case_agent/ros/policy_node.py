@@ -1,15 +1,24 @@
 """``ros2 run case_agent policy_node``: the agent as a ROS 2 node.
 
 Subscribes to ``craft/episode_goal`` (latched), ``craft/observation`` and, in expert mode,
-``craft/state`` (PRIVILEGED). At the start of an episode it asks ``craft/get_reference``
+``craft/state`` (PRIVILEGED). When an episode's goal arrives it asks ``craft/get_reference``
 for an expert reference of the episode's task list in another map (seed
-``reference_seed`` + episode id); at each step it computes its waypoint itself from that
+``reference_seed`` + the episode's seed, ``EpisodeGoal.seed``: the same reference in any
+simulator, whatever its episode ids); at each step it computes its waypoint itself from that
 reference (network mode: the agent's progress mode; expert mode: the PRIVILEGED N) and
 publishes the ``craft/action`` answering the observation and, for recording, the
 ``craft/waypoint`` it used and the episode's ``craft/reference_trajectory`` (with its
 ``episode_id``). No service call per step. ``get_reference`` calls are
 asynchronous with a deadline and retried every ``retry_period`` while the server is down;
 a refusal (``ok=false``) is retried a few times, then the episode is given up.
+
+Step 0 as fast as the others: once it holds the reference of a new goal, the node prepares
+its controller for it (network mode: the reference's embeddings, unless another episode
+is still being played) and publishes ``craft/agent_ready`` (case_msgs/AgentReady: the
+episode id and the goal's stamp); sim_node holds the episode's first observation until
+then (at most its ``agent_ready_timeout``). In network mode the sampler restarts from the
+episode's seed at each episode, so an episode's sampled actions do not depend on which
+simulator played it or what was played before.
 
 Which episode it plays: the simulator's current one. A goal is followed once an observation
 of it arrives (an observation belongs to the goal of its episode id with the latest stamp
@@ -38,6 +47,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from builtin_interfaces.msg import Time
 from case_msgs.msg import EpisodeGoal, Observation, ReferenceTrajectory, WorldState
 from case_msgs.srv import GetReference
 from craft_sim.ros import convert
@@ -85,8 +95,8 @@ class PolicyNodeConfig:
     greedy: bool = param(False, "network mode: argmax actions (else sampled)", read_only=True)
     torch_threads: int = param(1, "network mode: torch intra-op threads (0: torch's "
                                   "default, one per core)", read_only=True)
-    reference_seed: int = param(0, "the reference map of episode e has seed "
-                                   "reference_seed + e")
+    reference_seed: int = param(0, "the reference map of an episode with seed s "
+                                   "(EpisodeGoal.seed) has seed reference_seed + s")
     service_timeout: float = param(2.0, "seconds to wait for a service answer")
     retry_period: float = param(0.5, "seconds between tries while a service fails")
     frame_id: str = param("craft_world", "frame_id of the headers")
@@ -128,6 +138,7 @@ class Episode:
     tasks: tuple[str, ...]
     goal_image: np.ndarray
     expert_length: int  # PRIVILEGED N
+    seed: int  # the episode's (EpisodeGoal.seed): names its reference map, seeds sampling
     reference: Reference | None = None
     reference_images: list = field(default_factory=list)  # R_0..R_T as Image messages
     reference_msg: ReferenceTrajectory | None = None  # published once it is followed
@@ -141,6 +152,7 @@ class Episode:
     last_acted: int = -1
     last_stamp: tuple[int, int] = (0, 0)  # of the last observation answered
     begun: bool = False
+    finished: bool = False  # its last observation (done) came
 
     @property
     def key(self) -> tuple[int, int, int]:
@@ -190,6 +202,8 @@ class PolicyNode(Node):
         self.pub_action = ifc.publisher(self, ifc.ACTION)
         self.pub_waypoint = ifc.publisher(self, ifc.WAYPOINT)
         self.pub_reference = ifc.publisher(self, ifc.REFERENCE_TRAJECTORY)
+        self.pub_ready = ifc.publisher(self, ifc.AGENT_READY)
+        self._prepared: Episode | None = None  # the episode the controller is prepared for
         self.get_reference = ServiceCaller(self, GetReference, ifc.GET_REFERENCE,
                                            c.service_timeout, group)
         ConfigUpdater(self, PolicyNodeConfig, lambda: self.config, self._apply_config)
@@ -216,11 +230,14 @@ class PolicyNode(Node):
             return  # the latched goal again
         try:
             episode_id, tasks, goal, n = convert.goal_from_msg(msg)
+            if int(msg.seed) < 0:
+                raise ValueError(f"EpisodeGoal.seed must be >= 0, got {int(msg.seed)}")
         except ValueError as e:
             self.counters.warn("bad_goal", f"episode {int(msg.episode_id)}: {e}")
             return
         self._order += 1
-        ep = Episode(episode_id, convert.stamp_of(msg), self._order, tasks, goal, n)
+        ep = Episode(episode_id, convert.stamp_of(msg), self._order, tasks, goal, n,
+                     int(msg.seed))
         self.goals[key] = ep
         for old in [k for k, g in self.goals.items() if g is not self.episode]:
             if len(self.goals) <= GOALS_KEPT:
@@ -293,6 +310,7 @@ class PolicyNode(Node):
         if ep is not current:
             self._follow(ep)
         if obs.done:
+            ep.finished = True
             ep.pending = {t: o for t, o in ep.pending.items() if t > obs.step}
             ep.last_acted = max(ep.last_acted, obs.step)
             return
@@ -319,7 +337,8 @@ class PolicyNode(Node):
             del self.states[k]
         self.counters.inc("episodes")
         self.get_logger().info(f"episode {ep.episode_id}: tasks {list(ep.tasks)}")
-        self._publish_reference(ep)  # when it came before the episode was followed
+        # Its reference, when it came before the episode was followed, goes out after the
+        # first action (_act): a large message, off the path of step 0.
 
     def _forget(self, ep: Episode) -> None:
         self.goals.pop(ep.key, None)
@@ -371,8 +390,12 @@ class PolicyNode(Node):
                     self.counters.warn("expert_fallbacks", problem)
             else:
                 if not ep.begun:
-                    self.controller.begin(obs.image, ep.goal_image, ref.frames,
-                                          ep.expert_length)
+                    if self._prepared is ep:
+                        self.controller.start(obs.image)
+                    else:  # not prepared before its first observation (see _ready)
+                        self.controller.begin(obs.image, ep.goal_image, ref.frames,
+                                              ep.expert_length, sample_seed=ep.seed)
+                    self._prepared = None
                     ep.begun = True
                 n = self.controller.n_estimate(t)
                 action, index = self.controller.act(obs.image, t)
@@ -386,6 +409,7 @@ class PolicyNode(Node):
         # The action first: the simulator waits for it; the waypoint (for recording) after.
         self.pub_action.publish(convert.action_msg(ep.episode_id, t, action, stamp, fid))
         published = time.time_ns()
+        self._publish_reference(ep)  # once per episode (see _follow)
         if index is not None:
             images = ep.reference_images
             self.pub_waypoint.publish(convert.waypoint_msg(
@@ -402,7 +426,7 @@ class PolicyNode(Node):
 
     # --- the reference -------------------------------------------------------------------
     def _request_reference(self, ep: Episode) -> None:
-        seed = self.config.reference_seed + ep.episode_id
+        seed = self.config.reference_seed + ep.seed
         ep.reference_pending = True
         ep.reference_tries += 1
         self.get_reference.call(GetReference.Request(tasks=list(ep.tasks), seed=seed),
@@ -457,10 +481,33 @@ class PolicyNode(Node):
         self.counters.inc("references")
         if ep is self.episode:
             self._publish_reference(ep)
+        self._ready(ep)
         if ep.reference_tries > 1:
             self.get_logger().info(f"episode {ep.episode_id}: got reference "
                                    f"{ref.reference_id} after {ep.reference_tries} tries")
         self._advance()
+
+    def _ready(self, ep: Episode) -> None:
+        """Prepare the controller for `ep` (its reference just came) and tell the simulator
+        that the episode's first observation can come (craft/agent_ready)."""
+        current = self.episode
+        # Only when no other episode is being played: a stray goal (another simulator) must
+        # not take the controller from the running episode (that one prepares at its first
+        # observation, as before).
+        if (self.config.mode == "network" and not ep.begun
+                and (current is None or current is ep or current.finished)):
+            try:
+                self.controller.prepare(ep.goal_image, ep.reference.frames, ep.expert_length,
+                                        sample_seed=ep.seed)
+                self._prepared = ep
+            except Exception as e:  # noqa: BLE001 - a node logs and carries on
+                self._prepared = None
+                self.counters.warn("controller_failures", f"episode {ep.episode_id}: "
+                                   f"prepare: {type(e).__name__}: {e}")
+        goal_stamp = Time(sec=ep.stamp[0], nanosec=ep.stamp[1])
+        self.pub_ready.publish(convert.ready_msg(ep.episode_id, goal_stamp,
+                                                 self.get_clock().now().to_msg(),
+                                                 self.config.frame_id))
 
     def _publish_reference(self, ep: Episode) -> None:
         """The followed episode's reference on reference_trajectory (once)."""

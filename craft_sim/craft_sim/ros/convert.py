@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from case_msgs.msg import (Action, Counters, EpisodeGoal, EpisodeResult, Observation,
-                           ReferenceTrajectory, Waypoint, WorldState)
+from case_msgs.msg import (Action, AgentReady, Counters, EpisodeGoal, EpisodeResult,
+                           Observation, ReferenceTrajectory, Waypoint, WorldState)
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
@@ -117,8 +117,8 @@ def action_from_msg(msg: Action) -> tuple[int, int, int]:
 # --- episode goal and result ---------------------------------------------------------------
 def goal_msg(episode_id: int, tasks: Sequence[str], goal_image: np.ndarray,
              expert_length: int, stamp: Time | None = None,
-             frame_id: str = FRAME_ID) -> EpisodeGoal:
-    return EpisodeGoal(header=header(stamp, frame_id), episode_id=episode_id,
+             frame_id: str = FRAME_ID, seed: int = 0) -> EpisodeGoal:
+    return EpisodeGoal(header=header(stamp, frame_id), episode_id=episode_id, seed=int(seed),
                        tasks=list(tasks), goal_image=obs_to_image(goal_image, stamp, frame_id),
                        expert_length=expert_length)
 
@@ -135,6 +135,13 @@ def goal_from_msg(msg: EpisodeGoal) -> tuple[int, tuple[str, ...], np.ndarray, i
                          f"solution of {list(tasks)}), got {int(msg.expert_length)}")
     return (int(msg.episode_id), tasks, image_to_obs(msg.goal_image, "EpisodeGoal.goal_image"),
             int(msg.expert_length))
+
+
+def ready_msg(episode_id: int, goal_stamp: Time, stamp: Time | None = None,
+              frame_id: str = FRAME_ID) -> AgentReady:
+    """The policy's word that it is ready for the episode of the goal stamped `goal_stamp`."""
+    return AgentReady(header=header(stamp, frame_id), episode_id=episode_id,
+                      goal_stamp=goal_stamp)
 
 
 def result_msg(episode_id: int, success: bool, steps: int, tasks: Sequence[str], reason: str,

@@ -10,12 +10,12 @@ standard ``/diagnostics``.
 
 QoS: everything is RELIABLE. The per-step topics (observation, its image, the state,
 action, waypoint) are VOLATILE with depth 10, as a publisher with default QoS offers.
-Only the per-episode messages (goal, reference, result) are latched (TRANSIENT_LOCAL), so
-that a node started late gets the running episode's goal. ``subscribe`` makes
-subscriptions that match both kinds of publisher: a VOLATILE one (it matches any reliable
-publisher, a plain ``ros2 topic pub`` included) and, for a latched topic, also a
-TRANSIENT_LOCAL one (it gets the latched history); a message delivered by both is passed on
-once.
+Only the per-episode messages (goal, reference, result, the policy's agent_ready) are
+latched (TRANSIENT_LOCAL), so that a node started late gets the running episode's goal.
+``subscribe`` makes subscriptions that match both kinds of publisher: a VOLATILE one (it
+matches any reliable publisher, a plain ``ros2 topic pub`` included) and, for a latched
+topic, also a TRANSIENT_LOCAL one (it gets the latched history); a message delivered by
+both is passed on once.
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
-from case_msgs.msg import (Action, Counters, EpisodeGoal, EpisodeResult, Observation,
-                           ReferenceTrajectory, Waypoint, WorldState)
+from case_msgs.msg import (Action, AgentReady, Counters, EpisodeGoal, EpisodeResult,
+                           Observation, ReferenceTrajectory, Waypoint, WorldState)
 from case_msgs.srv import GetEpisodeResult, GetReference, GetWaypoint, ResetEpisode
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.callback_groups import CallbackGroup
@@ -58,6 +58,7 @@ EPISODE_RESULT = "craft/episode_result"
 ACTION = "craft/action"
 WAYPOINT = "craft/waypoint"
 REFERENCE_TRAJECTORY = "craft/reference_trajectory"
+AGENT_READY = "craft/agent_ready"
 COUNTERS = "~/counters"  # each node's own (private name: <node>/counters)
 DIAGNOSTICS = "/diagnostics"  # the standard topic (absolute, as diagnostic_updater's)
 # Service names.
@@ -91,6 +92,9 @@ TOPICS: dict[str, Topic] = {
     WAYPOINT: Topic(Waypoint, DEFAULT, "policy_node", "the waypoint R_I, R_T used at step t"),
     REFERENCE_TRAJECTORY: Topic(ReferenceTrajectory, LATCHED, "policy_node",
                                 "the reference R_0..R_T of the current episode"),
+    AGENT_READY: Topic(AgentReady, LATCHED, "policy_node",
+                       "ready for an episode (its reference in hand): sim_node then "
+                       "publishes its first observation"),
     "sim_node/counters": Topic(Counters, DEFAULT, "sim_node", "diagnostics counters"),
     "reference_server/counters": Topic(Counters, DEFAULT, "reference_server",
                                        "diagnostics counters"),

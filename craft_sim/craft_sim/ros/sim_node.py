@@ -10,6 +10,14 @@ the latched ``craft/episode_goal`` and ``craft/episode_result``; its counters on
 ``craft/get_episode_result`` (case_msgs/GetEpisodeResult: its own record of a finished
 episode, which a runner checks an ``episode_result`` message against). Names and QoS:
 ``interface.py``; see docs/ros.md.
+
+The step-0 handshake: while a node publishes ``craft/agent_ready`` (case_msgs/AgentReady:
+the policy node does), a reset publishes the goal and holds the episode's first
+observation until an AgentReady naming that episode (its id and the goal's stamp) arrives,
+so that the policy has its reference before the clock of step 0 starts. It never waits
+longer than ``agent_ready_timeout``: then it logs, counts ``ready_timeouts`` and publishes
+the observation anyway. An action for the held episode is refused (``future_step``): its
+observation has not been published.
 """
 
 from __future__ import annotations
@@ -19,8 +27,9 @@ import time
 from time import time_ns
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import Any
 
-from case_msgs.msg import Action, EpisodeResult
+from case_msgs.msg import Action, AgentReady, EpisodeResult
 from case_msgs.srv import GetEpisodeResult, ResetEpisode
 from rclpy.node import Node
 
@@ -59,6 +68,10 @@ class SimNodeConfig:
                                          "current step's state and observation are published "
                                          "again (the same messages: a policy started or "
                                          "restarted mid-episode gets the step); 0: never")
+    agent_ready_timeout: float = param(2.0, "seconds an episode's first observation waits "
+                                            "for craft/agent_ready naming the episode (only "
+                                            "while a node publishes agent_ready); then it "
+                                            "is published anyway; 0: never wait")
     frame_id: str = param("craft_world", "frame_id of the headers")
 
     def __post_init__(self) -> None:
@@ -78,6 +91,9 @@ class SimNodeConfig:
                              f"got {self.default_split!r}")
         if self.max_map_tries < 1:
             raise ValueError(f"parameter max_map_tries must be >= 1, got {self.max_map_tries}")
+        if not self.agent_ready_timeout >= 0:
+            raise ValueError(f"parameter agent_ready_timeout must be >= 0 (0: never wait), "
+                             f"got {self.agent_ready_timeout}")
         if not self.republish_period >= 0:
             raise ValueError(f"parameter republish_period must be >= 0 (0: never), got "
                              f"{self.republish_period}")
@@ -97,7 +113,8 @@ class SimNode(Node):
         self.session = SimSession(self.config.episode_settings(), self.config.seed)
         self.counters = CounterBoard(self, ("actions", "episodes_started", "episodes_finished",
                                             "episodes_succeeded", "resets_refused",
-                                            "unsolvable_maps", "republished_steps")
+                                            "unsolvable_maps", "republished_steps",
+                                            "ready_timeouts")
                                      + REJECTIONS,
                                      what="simulator")
         self.pub_obs = ifc.publisher(self, ifc.OBSERVATION)
@@ -107,6 +124,11 @@ class SimNode(Node):
         self.pub_result = ifc.publisher(self, ifc.EPISODE_RESULT)
         self.pub_human = None
         ifc.subscribe(self, ifc.ACTION, self._on_action)
+        ifc.subscribe(self, ifc.AGENT_READY, self._on_ready)
+        # The held first observation (episode id, the goal's stamp, the observation) while
+        # it waits for agent_ready, and the timer that ends the wait.
+        self._held: tuple[int, tuple[int, int], Any] | None = None
+        self._held_timer = None
         self.create_service(ResetEpisode, ifc.RESET_EPISODE, self._on_reset)
         self.records: OrderedDict[int, EpisodeResult] = OrderedDict()
         self.create_service(GetEpisodeResult, ifc.GET_EPISODE_RESULT, self._on_get_result)
@@ -177,14 +199,52 @@ class SimNode(Node):
             self.counters.inc("unsolvable_maps", start.unsolvable_maps)
         self.counters.inc("episodes_started")
         stamp, fid = self._stamp(), self.config.frame_id
-        self.pub_goal.publish(convert.goal_msg(start.episode_id, start.tasks, start.goal_image,
-                                               start.expert_length, stamp, fid))
-        self._publish_step(start.obs, 0, False)
+        goal = convert.goal_msg(start.episode_id, start.tasks, start.goal_image,
+                                start.expert_length, stamp, fid, seed=start.seed)
+        self._cancel_hold()
+        wait = self.config.agent_ready_timeout
+        if wait > 0 and self.count_publishers(ifc.AGENT_READY) > 0:
+            # Held before the goal goes out, so that no ready can come before the hold.
+            self._step_msgs = ()
+            self._held = (start.episode_id, (stamp.sec, stamp.nanosec), start.obs)
+            self._held_timer = self.create_timer(wait, self._ready_timed_out)
+            self.pub_goal.publish(goal)
+        else:
+            self.pub_goal.publish(goal)
+            self._publish_step(start.obs, 0, False)
         message = (f"episode {start.episode_id}: tasks {list(start.tasks)} ({start.split}), "
                    f"seed {start.seed}, expert length {start.expert_length}, step limit "
                    f"{start.step_limit}")
         self.get_logger().info(message)
         return True, message, start.episode_id, start.step_limit
+
+    # --- the step-0 handshake -------------------------------------------------------------
+    def _on_ready(self, msg: AgentReady) -> None:
+        held = self._held
+        # Another episode's ready (an earlier one, latched; another simulator's) is no
+        # answer to this hold.
+        if held is not None and (int(msg.episode_id), int(msg.goal_stamp.sec),
+                                 int(msg.goal_stamp.nanosec)) == (held[0], *held[1]):
+            self._release_first_step()
+
+    def _ready_timed_out(self) -> None:
+        if self._held is not None:
+            self.counters.warn("ready_timeouts", (
+                f"episode {self._held[0]}: no craft/agent_ready for it within "
+                f"{self.config.agent_ready_timeout:g} s: its first observation goes out now"))
+            self._release_first_step()
+        self._cancel_hold()
+
+    def _release_first_step(self) -> None:
+        obs = self._held[2]
+        self._cancel_hold()
+        self._publish_step(obs, 0, False)
+
+    def _cancel_hold(self) -> None:
+        if self._held_timer is not None:
+            self.destroy_timer(self._held_timer)
+            self._held_timer = None
+        self._held = None
 
     def _publish_step(self, obs, step: int, done: bool) -> None:
         s, stamp, fid = self.session, self._stamp(), self.config.frame_id
@@ -249,6 +309,10 @@ class SimNode(Node):
     def _on_action(self, msg: Action) -> None:
         received = time_ns()
         try:
+            if self._held is not None and int(msg.episode_id) == self._held[0]:
+                raise Rejected("future_step", f"action for step {int(msg.step)} of episode "
+                                              f"{int(msg.episode_id)}, whose first observation "
+                                              "is held for agent_ready (not published yet)")
             action = self.session.check(int(msg.episode_id), int(msg.step), int(msg.action))
         except Rejected as r:
             self.counters.warn(r.kind, f"rejected action {int(msg.action)}: {r}")
