@@ -3,9 +3,13 @@ the same policy on the same episodes in one process.
 
 For each policy (``expert``: policy_node's privileged planner; ``network``: the CASE agent,
 progress ``latent``, greedy), three fresh processes are started with ``ros2 run``
-(reference_server, sim_node, policy_node: the nodes of craft_sim.ros.system) and
-``ros2 run case_agent run_episodes`` plays --episodes episodes (seeds --seed, --seed + 1,
-...; tasks sampled by the simulator from --split). A probe node in this process subscribes
+(reference_server, sim_node, policy_node: one pair of craft_sim.ros.system.pairs, under
+/pair0) and ``ros2 run case_agent run_episodes`` plays --episodes episodes (seeds --seed,
+--seed + 1, ...; tasks sampled by the simulator from --split). With ``--pairs N`` the same
+episodes are then played again on 2, ..., N pairs (each its own three processes under
+/pair0, /pair1, ...) by one ``run_episodes --pairs n``, which spreads them over the pairs;
+the report gives their aggregate steps/s and whether every episode's result is the one of
+1 pair. A probe node in this process subscribes
 to ``craft/observation`` and ``craft/action`` and measures:
 
 - **step latency**: for every step t, the time from the simulator's stamp on observation
@@ -16,14 +20,14 @@ to ``craft/observation`` and ``craft/action`` and measures:
   waypoint from the reference it holds, the expert plan or the network's forward pass; no
   service call), delivery back. All processes
   share the system clock. Also given: the policy's own stamp on the action minus the
-  observation stamp (without the way back);
-  The latency of step 0 includes the policy's wait for the episode's reference
-  (get_reference), so it is given apart too, with the steps after it;
+  observation stamp (without the way back). Step 0 is given apart (p50, p99), with the
+  steps after it: sim_node holds observation 0 until the policy says it has the episode's
+  reference (``craft/agent_ready``), so step 0 should take as long as the others;
 - **ROS loop steps/s**: the steps of all episodes over the sum of their durations
   (stamp of the last observation minus stamp of observation 0): actions taken per second
   while an episode runs, the sim -> policy -> sim cycle;
-- **run steps/s**: run_episodes' own figure (steps over the wall time of the episodes,
-  resets, goals and references included).
+- **run steps/s**: run_episodes' own figure (steps over the wall time of the run, resets,
+  goals and references included; with several pairs: all pairs together).
 
 In-process: the same episodes (the core SimSession with the simulator's settings and
 seeds, so the same maps; the network agent gets the reference the server served, made
@@ -39,7 +43,7 @@ names. The policy node uses torch_threads 1, and so does the in-process agent.
     source scripts/ros_env.sh
     python bench/bench_ros.py [--policies expert network] [--episodes-expert 40]
                               [--episodes-network 10] [--seed 0] [--split test]
-                              [--checkpoint PATH] [--out runs/bench_ros.json]
+                              [--checkpoint PATH] [--pairs 2] [--out runs/bench_ros.json]
 
 A table goes to stderr; JSON to stdout (and to --out FILE).
 """
@@ -64,9 +68,9 @@ from craft_sim.ros import system
 from ros_procs import ROOT, SpinningNode, load_average, own_domain_id, ros2
 
 DEFAULT_CHECKPOINT = ROOT / "case_agent" / "checkpoints" / "default.pt"
-TARGET_STEPS_PER_S = 200.0
-TARGET_P99_MS = 10.0
-REFERENCE_SEED = 0  # policy_node's default: episode e gets reference seed 0 + e
+TARGET_STEPS_PER_S = 400.0  # one pair (issue 11)
+TARGET_P99_MS = 5.0  # from step 0 on
+REFERENCE_SEED = 0  # policy_node's default: an episode of seed s gets reference seed 0 + s
 K = 4
 
 
@@ -103,56 +107,70 @@ def make_checkpoint(given: str | None, tmp: Path) -> tuple[Path, str]:
 
 # --- through ROS ---------------------------------------------------------------------------
 def run_ros(policy: str, args: argparse.Namespace, checkpoint: Path | None,
-            tmp: Path) -> dict[str, Any]:
+            tmp: Path, pairs: int = 1) -> dict[str, Any]:
+    """The episodes through ROS on `pairs` simulator + policy pairs (system.pairs: each
+    with its reference server, under /pair0 ...), driven by one run_episodes."""
     from case_msgs.msg import Action, Observation
-    from case_msgs.srv import GetReference, GetWaypoint, ResetEpisode
+    from case_msgs.srv import GetReference, ResetEpisode
     from craft_sim.ros import interface as ifc
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    logs = tmp / f"logs_{policy}"
+    logs = tmp / f"logs_{policy}_{pairs}"
     logs.mkdir()
     params: dict[str, Any] = {"mode": policy, "k": K}
     if policy == "network":
         params.update(checkpoint=checkpoint, progress_mode="latent", greedy=True,
                       torch_threads=1)
-    procs = [system.node("reference_server").start(logs), system.node("sim_node").start(logs),
-             system.node("policy_node", **params).start(logs)]
+    namespaces = [system.pair_namespace(i) for i in range(pairs)]
+    # --no-ready-wait: the step-0 handshake off (the code before it, for a before/after).
+    sim = {"agent_ready_timeout": 0.0} if args.no_ready_wait else {}
+    procs = system.start(system.pairs(pairs, policy_node=params, sim_node=sim), logs)
     probe = SpinningNode(f"bench_probe_{os.getpid()}")
-    obs: dict[tuple[int, int], int] = {}
-    acts: dict[tuple[int, int], tuple[int, int]] = {}
+    # (namespace, episode id, step) -> stamp of the observation; -> (arrival, stamp) of
+    # the action.
+    obs: dict[tuple[str, int, int], int] = {}
+    acts: dict[tuple[str, int, int], tuple[int, int]] = {}
     deep = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10_000,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 
-    def on_obs(msg: Observation) -> None:
-        obs[(int(msg.episode_id), int(msg.step))] = stamp_ns(msg.header.stamp)
+    def on_obs(ns: str, msg: Observation) -> None:
+        obs[(ns, int(msg.episode_id), int(msg.step))] = stamp_ns(msg.header.stamp)
 
-    def on_action(msg: Action) -> None:
-        acts[(int(msg.episode_id), int(msg.step))] = (time.time_ns(),
-                                                      stamp_ns(msg.header.stamp))
+    def on_action(ns: str, msg: Action) -> None:
+        acts[(ns, int(msg.episode_id), int(msg.step))] = (time.time_ns(),
+                                                          stamp_ns(msg.header.stamp))
 
     node = probe.node
-    node.create_subscription(Observation, ifc.OBSERVATION, on_obs, deep)
-    node.create_subscription(Action, ifc.ACTION, on_action, deep)
+    for ns in namespaces:
+        node.create_subscription(Observation, f"{ns}/{ifc.OBSERVATION}",
+                                 lambda m, ns=ns: on_obs(ns, m), deep)
+        node.create_subscription(Action, f"{ns}/{ifc.ACTION}",
+                                 lambda m, ns=ns: on_action(ns, m), deep)
     try:
         t_start = time.monotonic()
-        for srv, name in ((ResetEpisode, ifc.RESET_EPISODE), (GetReference, ifc.GET_REFERENCE),
-                          (GetWaypoint, ifc.GET_WAYPOINT)):
-            cli = node.create_client(srv, name)
-            if not cli.wait_for_service(timeout_sec=60):
-                raise RuntimeError(f"{name} not available: " + procs[1].log()[-2000:])
-        deadline = time.monotonic() + 60
-        while (node.count_publishers(ifc.ACTION) < 1
-               or node.count_subscribers(ifc.OBSERVATION) < 2):
-            if time.monotonic() > deadline or not procs[2].alive():
-                raise RuntimeError("policy_node not up: " + procs[2].log()[-2000:])
-            time.sleep(0.05)
+        for ns in namespaces:
+            for srv, name in ((ResetEpisode, ifc.RESET_EPISODE),
+                              (GetReference, ifc.GET_REFERENCE)):
+                cli = node.create_client(srv, f"{ns}/{name}")
+                if not cli.wait_for_service(timeout_sec=60):
+                    raise RuntimeError(f"{ns}/{name} not available: "
+                                       + procs[f"{ns[1:]}_sim_node"].log()[-2000:])
+            policy_proc = procs[f"{ns[1:]}_policy_node"]
+            deadline = time.monotonic() + 60
+            while (node.count_publishers(f"{ns}/{ifc.ACTION}") < 1
+                   or node.count_subscribers(f"{ns}/{ifc.OBSERVATION}") < 2):
+                if time.monotonic() > deadline or not policy_proc.alive():
+                    raise RuntimeError(f"{ns} policy_node not up: "
+                                       + policy_proc.log()[-2000:])
+                time.sleep(0.05)
         time.sleep(0.5)  # let the publishers match the probe
         startup_s = time.monotonic() - t_start
-        summary_path = tmp / f"summary_{policy}.json"
+        summary_path = tmp / f"summary_{policy}_{pairs}.json"
         n = args.episodes_expert if policy == "expert" else args.episodes_network
         cmd = [ros2(), "run", "case_agent", "run_episodes", "--episodes", str(n), "--seed",
-               str(args.seed), "--split", args.split, "--summary", str(summary_path)]
+               str(args.seed), "--split", args.split, "--summary", str(summary_path),
+               "--pairs", str(pairs)]
         t0 = time.monotonic()
         run = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout)
         wall = time.monotonic() - t0
@@ -163,34 +181,38 @@ def run_ros(policy: str, args: argparse.Namespace, checkpoint: Path | None,
         time.sleep(0.3)  # the last actions on their way to the probe
     finally:
         probe.close()
-        codes = [p.stop() for p in procs]
+        codes = system.stop(procs)
     latency, later, first, policy_side, missing = [], [], [], [], 0
     loop_steps, loop_ns = 0, 0
     for ep in summary["episodes"]:
+        ns = ep.get("namespace", namespaces[0])
         eid, steps = ep["episode_id"], ep["steps"]
         for t in range(steps):
-            if (eid, t) not in obs or (eid, t) not in acts:
+            if (ns, eid, t) not in obs or (ns, eid, t) not in acts:
                 missing += 1
                 continue
-            recv, act_stamp = acts[(eid, t)]
-            latency.append((recv - obs[(eid, t)]) / 1e6)
+            recv, act_stamp = acts[(ns, eid, t)]
+            latency.append((recv - obs[(ns, eid, t)]) / 1e6)
             (first if t == 0 else later).append(latency[-1])
-            policy_side.append((act_stamp - obs[(eid, t)]) / 1e6)
-        if (eid, 0) in obs and (eid, steps) in obs:
+            policy_side.append((act_stamp - obs[(ns, eid, t)]) / 1e6)
+        if (ns, eid, 0) in obs and (ns, eid, steps) in obs:
             loop_steps += steps
-            loop_ns += obs[(eid, steps)] - obs[(eid, 0)]
+            loop_ns += obs[(ns, eid, steps)] - obs[(ns, eid, 0)]
     return {
+        "pairs": pairs,
         "episodes": summary["n_episodes"], "successes": summary["n_success"],
         "steps": summary["total_steps"],
         "seeds_tasks_steps": [(e["seed"], e["tasks"], e["steps"], e["success"])
                               for e in summary["episodes"]],
         "episode_ids": [e["episode_id"] for e in summary["episodes"]],
+        # Per pair: while an episode runs (summed over the pairs' episodes).
         "loop_steps_per_s": round(loop_steps / (loop_ns / 1e9), 1) if loop_ns else None,
+        # All pairs together: run_episodes' steps over its wall time.
         "run_steps_per_s": summary["steps_per_s"],
         "run_wall_s": round(wall, 2), "startup_s": round(startup_s, 2),
         "latency": percentiles(latency), "policy_side_latency": percentiles(policy_side),
-        # Step 0 also waits for the episode's reference (get_reference: the server makes
-        # an expert demo of the task list), the steps after it do not.
+        # Step 0 apart: sim_node holds observation 0 until the policy has the episode's
+        # reference (craft/agent_ready), so its latency should be that of the others.
         "latency_step_0": percentiles(first), "latency_steps_1_on": percentiles(later),
         "steps_not_seen_by_probe": missing, "policy_parameters": summary["policy"],
         "exit_codes": codes, "command": " ".join(cmd),
@@ -218,7 +240,7 @@ def run_in_process(policy: str, ros: dict[str, Any], checkpoint: Path | None,
         start = session.reset(seed=seed, split=split)
         assert list(start.tasks) == list(tasks), (start.tasks, tasks)
         if policy == "network":
-            ref = make_reference(start.tasks, REFERENCE_SEED + eid, 0)
+            ref = make_reference(start.tasks, REFERENCE_SEED + start.seed, 0)
             agent.begin_episode(start.obs, start.goal_image, ref.frames,
                                 expert_length=start.expert_length)
         else:
@@ -249,8 +271,17 @@ def main() -> int:
     p.add_argument("--checkpoint", help="network checkpoint (default: default.pt, else "
                                         "random weights)")
     p.add_argument("--timeout", type=float, default=600.0, help="seconds per run_episodes")
+    p.add_argument("--pairs", type=int, default=1, metavar="N",
+                   help="also run the same episodes on 2 .. N simulator + policy pairs "
+                        "(one run_episodes --pairs n each) and report their aggregate "
+                        "steps/s (default 1)")
+    p.add_argument("--no-ready-wait", action="store_true",
+                   help="sim_node agent_ready_timeout 0: observation 0 is not held for the "
+                        "policy's agent_ready (step 0 as before the handshake)")
     p.add_argument("--out", type=Path)
     args = p.parse_args()
+    if args.pairs < 1:
+        p.error(f"--pairs must be >= 1, got {args.pairs}")
     domain = own_domain_id()
     report: dict[str, Any] = {
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
@@ -273,19 +304,31 @@ def main() -> int:
             report["results"][policy] = {"ros": ros, "in_process": local,
                                          "ratio_ros_to_in_process": ratio,
                                          "load_average_after": load_average()}
+            for n in range(2, args.pairs + 1):
+                more = run_ros(policy, args, checkpoint, tmp, pairs=n)
+                # The same episodes, whichever pair played each: the same results.
+                more["same_results_as_1_pair"] = (more["seeds_tasks_steps"]
+                                                  == ros["seeds_tasks_steps"])
+                more["load_average_after"] = load_average()
+                report["results"][policy].setdefault("more_pairs", {})[str(n)] = more
     report["machine"]["load_average_at_end"] = load_average()
-    lines = ["| policy | ROS loop steps/s | run steps/s | p50 ms | p99 ms | p99 ms t>=1 "
-             "| step 0 p50 ms | in-process steps/s | ratio | episodes (success) |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+    lines = ["| policy | pairs | ROS loop steps/s (per pair) | run steps/s (all pairs) | "
+             "p50 ms | p99 ms | p99 ms t>=1 | step 0 p50 / p99 ms | in-process steps/s | "
+             "ratio | episodes (success) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for policy, r in report["results"].items():
-        ros, lat = r["ros"], r["ros"]["latency"]
-        lines.append(f"| {policy} | {ros['loop_steps_per_s']} | {ros['run_steps_per_s']} | "
-                     f"{lat['p50_ms']} | {lat['p99_ms']} | "
-                     f"{ros['latency_steps_1_on']['p99_ms']} | "
-                     f"{ros['latency_step_0']['p50_ms']} | "
-                     f"{r['in_process']['loop_steps_per_s']} | "
-                     f"{r['ratio_ros_to_in_process']} | {ros['episodes']} "
-                     f"({ros['successes']}), {ros['steps']} steps |")
+        runs = [(r["ros"], r)] + [(m, None) for m in r.get("more_pairs", {}).values()]
+        for ros, first in runs:
+            lat, s0 = ros["latency"], ros["latency_step_0"]
+            same = "" if first else (", same results as 1 pair" if
+                                     ros["same_results_as_1_pair"] else ", RESULTS DIFFER")
+            lines.append(
+                f"| {policy} | {ros['pairs']} | {ros['loop_steps_per_s']} | "
+                f"{ros['run_steps_per_s']} | {lat['p50_ms']} | {lat['p99_ms']} | "
+                f"{ros['latency_steps_1_on']['p99_ms']} | {s0['p50_ms']} / {s0['p99_ms']} | "
+                + (f"{first['in_process']['loop_steps_per_s']} | "
+                   f"{first['ratio_ros_to_in_process']} | " if first else " | | ")
+                + f"{ros['episodes']} ({ros['successes']}), {ros['steps']} steps{same} |")
     print("\n".join(lines), file=sys.stderr)
     print(f"load average: start {report['machine']['load_average_at_start']}, end "
           f"{report['machine']['load_average_at_end']}", file=sys.stderr)

@@ -10,6 +10,13 @@ success per episode and overall, where the bags are, and a GIF of one episode.
 
     python scripts/main_job.py [--episodes 6] [--seed 0] [--out runs/main_job]
                                [--checkpoint case_agent/checkpoints/default.pt]
+
+Evaluation at scale: ``--pairs N`` starts N simulator + policy pairs (each with its
+reference server and, unless ``--no-bags``, its recorder, under /pair0 ... /pair<N-1>:
+craft_sim.ros.system.pairs) and one ``run_episodes --pairs N`` spreads the episodes over
+them, e.g. the 700-episode evaluation on every core of a 2-core machine:
+
+    python scripts/main_job.py --pairs 2 --episodes 700 --no-bags --timeout 3600
 """
 
 from __future__ import annotations
@@ -33,16 +40,18 @@ ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CHECKPOINT = ROOT / "case_agent" / "checkpoints" / "default.pt"
 
 
-def episode_gif(bag: Path, path: Path, fps: float = 6.0) -> int:
-    """Render one recorded episode's observations as the human view, into a GIF."""
+def episode_gif(bag: Path, path: Path, fps: float = 6.0, namespace: str = "") -> int:
+    """Render one recorded episode's observations as the human view, into a GIF (topics
+    under `namespace`, e.g. /pair0, for a pair's recorder)."""
     from craft_sim.bags import read_bag
     from craft_sim.decode import decode_frames, frame_world
     from craft_sim.files import atomic_path
     from craft_sim.human_view import draw_world
 
     images, tasks = [], ()
-    for m in read_bag(bag, ["/craft/observation", "/craft/episode_goal"]):
-        if m.topic == "/craft/episode_goal":
+    goal_topic = f"{namespace}/craft/episode_goal"
+    for m in read_bag(bag, [f"{namespace}/craft/observation", goal_topic]):
+        if m.topic == goal_topic:
             tasks = tuple(m.msg.tasks)
             continue
         img = m.msg.image
@@ -65,10 +74,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=ROOT / "runs" / "main_job")
     p.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
     p.add_argument("--greedy", action="store_true", help="argmax actions (default: sampled)")
-    p.add_argument("--timeout", type=float, default=150.0, help="seconds for all episodes")
+    p.add_argument("--timeout", type=float, default=150.0,
+                   help="seconds for one episode's result")
+    p.add_argument("--pairs", type=int, default=1,
+                   help="simulator + policy pairs played on at once (default 1: the system "
+                        "in the root namespace)")
+    p.add_argument("--no-bags", dest="bags", action="store_false",
+                   help="no bag recorder (and no GIF)")
     a = p.parse_args(argv)
     if a.episodes < 1:
         p.error(f"--episodes must be >= 1, got {a.episodes}")
+    if a.pairs < 1:
+        p.error(f"--pairs must be >= 1, got {a.pairs}")
     if not a.checkpoint.is_file():
         print(f"error: checkpoint {a.checkpoint} not found (see case_agent/checkpoints/)",
               file=sys.stderr)
@@ -87,11 +104,21 @@ def main(argv: list[str] | None = None) -> int:
     env = dict(os.environ)
     env.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))  # away from others' runs
     # The system's nodes; only what differs from their defaults is given here.
-    specs = system.system(
-        sim_node={"seed": a.seed},
-        policy_node={} if a.checkpoint == DEFAULT_CHECKPOINT and not a.greedy else
-        {"checkpoint": str(a.checkpoint), "greedy": a.greedy},
-        bag_recorder={"out_dir": str(bags)})
+    policy = ({} if a.checkpoint == DEFAULT_CHECKPOINT and not a.greedy else
+              {"checkpoint": str(a.checkpoint), "greedy": a.greedy})
+    recorder = ("bag_recorder",) if a.bags else ()
+    if a.pairs == 1:
+        specs = system.system(["sim_node", "reference_server", "policy_node", *recorder],
+                              sim_node={"seed": a.seed}, policy_node=policy,
+                              bag_recorder={"out_dir": str(bags)})
+        where: list[str] = []
+    else:
+        # One recorder per pair, each into its own folder (episode ids repeat per pair).
+        specs = [spec.with_(out_dir=str(bags / spec.namespace.strip("/")))
+                 if spec.name == "bag_recorder" else spec
+                 for spec in system.pairs(a.pairs, [*system.PAIR_NODES, *recorder],
+                                          policy_node=policy)]
+        where = ["--pairs", str(a.pairs)]
     procs = system.start(specs, logs, env)
     summary_path = out / "summary.json"
     rc = 1
@@ -99,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         runner = subprocess.run(
             ["ros2", "run", "case_agent", "run_episodes", "--episodes", str(a.episodes),
              "--split", "test", "--seed", str(a.seed), "--summary", str(summary_path),
-             "--timeout", str(a.timeout)], env=env, cwd=ROOT)
+             "--timeout", str(a.timeout), *where], env=env, cwd=ROOT)
         rc = runner.returncode
     finally:
         time.sleep(1.0)  # let the recorder close the last episode's bag
@@ -111,22 +138,31 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: run_episodes failed (exit {rc}); logs in {logs}", file=sys.stderr)
         return 1
     summary = json.loads(summary_path.read_text())
-    bag_dirs = sorted(b for b in bags.iterdir() if b.is_dir() and not b.name.endswith(
-        ".partial")) if bags.exists() else []
-    print(f"\n{len(bag_dirs)} bags in {bags}:")
-    for b in bag_dirs:
-        print(f"  {b}")
+    # Bags: in bags/ (one pair) or bags/pair<i>/ (several).
+    folders = [bags] if a.pairs == 1 else [bags / system.pair_namespace(i).strip("/")
+                                          for i in range(a.pairs)]
+    bag_dirs = sorted(b for f in folders if f.exists() for b in f.iterdir()
+                      if b.is_dir() and not b.name.endswith(".partial"))
+    if a.bags:
+        print(f"\n{len(bag_dirs)} bags in {bags}:")
+        for b in bag_dirs[:20]:
+            print(f"  {b}")
+        if len(bag_dirs) > 20:
+            print(f"  ... and {len(bag_dirs) - 20} more")
     gif = out / "episode.gif"
     if bag_dirs:
-        # Show a successful episode when there is one.
-        won = [e["episode_id"] for e in summary["episodes"] if e.get("success")]
-        shown = next((b for b in bag_dirs for i in won if b.name.endswith(f"_{i:06d}")),
+        # Show a successful episode when there is one (its pair's folder, its id).
+        won = [(e.get("namespace", "").strip("/"), e["episode_id"])
+               for e in summary["episodes"] if e.get("success")]
+        shown = next((b for b in bag_dirs for ns, i in won
+                      if b.name.endswith(f"_{i:06d}") and (not ns or b.parent.name == ns)),
                      bag_dirs[0])
-        n = episode_gif(shown, gif)
+        n = episode_gif(shown, gif, namespace="" if a.pairs == 1 else f"/{shown.parent.name}")
         print(f"GIF of {shown.name} ({n} frames): {gif}")
     print(f"summary: {summary_path}")
     print(f"overall success: {summary['n_success']}/{summary['n_episodes']} unseen-task "
-          f"episodes; {time.monotonic() - t0:.0f} s in all")
+          f"episodes on {a.pairs} pair{'s' if a.pairs > 1 else ''} "
+          f"({summary['steps_per_s']} steps/s); {time.monotonic() - t0:.0f} s in all")
     return 0
 
 

@@ -12,6 +12,15 @@ line; then the overall success rate. ``--summary`` gets a JSON summary, written 
 (a temporary file in the same folder, then a rename). The policy node's mode and progress
 parameters go into the summary, so that a run that used the privileged N says so.
 
+Evaluation at scale: with ``--pairs N`` (or ``--namespaces /a /b ...``) one run_episodes
+drives N simulator + policy pairs at once, each under its namespace (``/pair0`` ...,
+started from ``craft_sim.ros.system.pairs``): each pair takes the next episode as soon as
+its last one has its result. Episode i has seed ``--seed`` + i whichever pair plays it,
+and the policy names its reference by the episode's seed, so the per-episode results are
+those of one pair (tested); the summary lists them in episode order with their namespace.
+
+    ros2 run case_agent run_episodes --pairs 2 --episodes 700 --split test --seed 0
+
 Exit status: 0 when every episode ran to a result (successful or not), 1 when one was
 refused or timed out or the simulator was not there, 2 for bad arguments.
 """
@@ -22,8 +31,9 @@ import argparse
 import os
 import sys
 import time
-from pathlib import Path
+from collections import deque
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import rclpy
@@ -32,6 +42,7 @@ from case_msgs.srv import GetEpisodeResult, ResetEpisode
 from craft_sim.files import atomic_write_json
 from craft_sim.ros import convert
 from craft_sim.ros import interface as ifc
+from craft_sim.ros.system import pair_namespace
 from rcl_interfaces.srv import GetParameters
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -71,7 +82,25 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                         "action")
     p.add_argument("--policy-node", default="policy_node",
                    help="node whose parameters go into the summary (default policy_node)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--namespaces", nargs="+", metavar="NS",
+                       help="play on the simulator + policy pairs under these namespaces "
+                            "at once (default: the one in this node's namespace)")
+    where.add_argument("--pairs", type=int, metavar="N",
+                       help="play on N pairs under /pair0 ... /pair<N-1> (as "
+                            "craft_sim.ros.system.pairs starts them)")
     args = p.parse_args(argv)
+    if args.pairs is not None and args.pairs < 1:
+        p.error(f"--pairs must be >= 1, got {args.pairs}")
+    if args.namespaces is not None:
+        bad = [ns for ns in args.namespaces
+               if not ns.startswith("/") or (len(ns) > 1 and ns.endswith("/"))]
+        if bad or len(set(args.namespaces)) != len(args.namespaces):
+            p.error(f"--namespaces must be distinct absolute namespaces such as /pair0, got "
+                    f"{args.namespaces}")
+    if len(namespaces(args)) > 1 and args.seed == -1:
+        p.error("several pairs need --seed >= 0: with -1 each simulator would play its own "
+                "next seeds, the same ones on every pair")
     if args.episodes < 1:
         p.error("--episodes must be >= 1")
     if args.seed < -1:
@@ -81,6 +110,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     if args.base_timeout <= 0 or args.step_timeout <= 0:
         p.error("--base-timeout and --step-timeout must be > 0")
     return args
+
+
+def namespaces(args: argparse.Namespace) -> list[str]:
+    """The pairs' namespaces ("": this node's own)."""
+    if args.pairs is not None:
+        return [pair_namespace(i) for i in range(args.pairs)]
+    return list(args.namespaces) if args.namespaces else [""]
 
 
 def episode_timeout(args: argparse.Namespace, step_limit: int) -> float:
@@ -93,26 +129,172 @@ def episode_timeout(args: argparse.Namespace, step_limit: int) -> float:
     return args.base_timeout + args.step_timeout * step_limit
 
 
-class Runner:
-    def __init__(self, node: Node, args: argparse.Namespace) -> None:
-        self.node, self.args = node, args
+class Pair:
+    """One simulator (with its policy) under a namespace: its clients, the results it
+    publishes and the episode it is running (a small state machine that Runner.run advances
+    without blocking, so that every pair runs at once)."""
+
+    def __init__(self, node: Node, namespace: str) -> None:
+        self.namespace = namespace
         self.results: dict[int, EpisodeResult] = {}
-        self.forged = 0  # episode_result messages that the simulator's record contradicts
         # VOLATILE: the results of this run's episodes, not the history of earlier ones.
-        node.create_subscription(EpisodeResult, ifc.EPISODE_RESULT, self._on_result,
-                                 ifc.reader_qos(ifc.EPISODE_RESULT))
-        self.reset = node.create_client(ResetEpisode, ifc.RESET_EPISODE)
-        self.record = node.create_client(GetEpisodeResult, ifc.GET_EPISODE_RESULT)
+        node.create_subscription(EpisodeResult, _name(namespace, ifc.EPISODE_RESULT),
+                                 self._on_result, ifc.reader_qos(ifc.EPISODE_RESULT))
+        self.reset = node.create_client(ResetEpisode, _name(namespace, ifc.RESET_EPISODE))
+        self.record = node.create_client(GetEpisodeResult,
+                                         _name(namespace, ifc.GET_EPISODE_RESULT))
+        self.episode: dict[str, Any] | None = None  # the one running here
+        self.state = "idle"  # idle, resetting, running, verifying
+        self.future: Any = None
+        self.deadline = 0.0
+        self.claimed: EpisodeResult | None = None
+        self.verify_deadline = 0.0
 
     def _on_result(self, msg: EpisodeResult) -> None:
         self.results[int(msg.episode_id)] = msg
 
-    def verified(self, eid: int, msg: EpisodeResult) -> dict[str, Any] | None:
-        """The result of episode `eid` from the simulator's own record when `msg` (an
+
+def _name(namespace: str, name: str) -> str:
+    """`name` (relative) under `namespace` ("" or "/x": the node's own namespace then)."""
+    return f"{namespace.rstrip('/')}/{name}" if namespace else name
+
+
+class Runner:
+    """Plays --episodes over the pairs of --namespaces (one: this node's namespace): each
+    pair takes the next episode as soon as its last one has its result, so N pairs run N
+    episodes at once. Episode i has seed --seed + i on whichever pair plays it."""
+
+    def __init__(self, node: Node, args: argparse.Namespace) -> None:
+        self.node, self.args = node, args
+        self.forged = 0  # episode_result messages that the simulator's record contradicts
+        self.pairs = [Pair(node, ns) for ns in namespaces(args)]
+
+    def log(self, text: str) -> None:
+        print(text, flush=True)
+
+    def spin_until(self, done: Callable[[], bool], timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while not done():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            rclpy.spin_once(self.node, timeout_sec=min(left, 0.05))
+        return True
+
+    def wait_ready(self) -> str | None:
+        a, n = self.args, self.node
+        for pair in self.pairs:
+            where = f" in {pair.namespace}" if pair.namespace else ""
+            for client in (pair.reset, pair.record):
+                if not client.wait_for_service(timeout_sec=a.wait):
+                    return (f"{client.srv_name} is not available after {a.wait:g} s (is "
+                            f"sim_node running{where}?)")
+            result = _name(pair.namespace, ifc.EPISODE_RESULT)
+            if not self.spin_until(lambda: n.count_publishers(result) > 0, a.wait):
+                return f"nothing publishes {result} after {a.wait:g} s"
+            obs = _name(pair.namespace, ifc.OBSERVATION)
+            action = _name(pair.namespace, ifc.ACTION)
+            if a.wait_agent and not self.spin_until(
+                    lambda: n.count_subscribers(obs) > 0 and n.count_publishers(action) > 0,
+                    a.wait):
+                return (f"no agent (a node subscribed to {obs} and publishing {action}) after "
+                        f"{a.wait:g} s (is policy_node running{where}?)")
+        return None
+
+    def call(self, client: Any, request: Any, timeout: float) -> Any:
+        future = client.call_async(request)
+        if not self.spin_until(future.done, timeout):
+            client.remove_pending_request(future)
+            return None
+        return future.result()
+
+    def policy_parameters(self, namespace: str = "") -> dict[str, Any]:
+        service = _name(namespace, f"{self.args.policy_node}/get_parameters")
+        client = self.node.create_client(GetParameters, service)
+        try:
+            if not client.wait_for_service(timeout_sec=2.0):
+                return {}
+            res = self.call(client, GetParameters.Request(names=list(POLICY_PARAMS)), 2.0)
+            if res is None:
+                return {}
+            return {name: parameter_value_to_python(v)
+                    for name, v in zip(POLICY_PARAMS, res.values) if v.type != 0}
+        finally:
+            self.node.destroy_client(client)
+
+    # --- one pair's episode, step by step (never blocking) ------------------------------
+    def start(self, pair: Pair, i: int) -> None:
+        a = self.args
+        seed = a.seed + i if a.seed >= 0 else -1
+        pair.episode = {"index": i, "seed": seed, "t0": time.monotonic()}
+        if len(self.pairs) > 1:
+            pair.episode["namespace"] = pair.namespace
+        pair.future = pair.reset.call_async(ResetEpisode.Request(
+            tasks=list(a.tasks), seed=seed, split=a.split))
+        pair.state, pair.deadline = "resetting", time.monotonic() + 30.0
+
+    def advance(self, pair: Pair) -> dict[str, Any] | None:
+        """Move `pair` on when what it waits for came (or its deadline passed); its
+        episode's record once that episode is over."""
+        ep, now = pair.episode, time.monotonic()
+        if pair.state == "resetting":
+            if not pair.future.done():
+                if now < pair.deadline:
+                    return None
+                pair.reset.remove_pending_request(pair.future)
+                return self.finish(pair, {"ok": False, "success": False,
+                                          "reason": "reset timed out"})
+            res = pair.future.result()
+            if not res.accepted:
+                return self.finish(pair, {"ok": False, "success": False,
+                                          "reason": f"reset refused: {res.message}"})
+            ep.update(episode_id=int(res.episode_id), started=res.message)
+            ep["timeout"] = episode_timeout(self.args, int(res.step_limit))
+            pair.state, pair.deadline = "running", now + ep["timeout"]
+        if pair.state == "running":
+            claimed = pair.results.pop(ep["episode_id"], None)
+            if claimed is None:
+                if now < pair.deadline:
+                    return None
+                return self.finish(pair, {"ok": False, "success": False,
+                                          "reason": f"no result within {ep['timeout']:g} s"})
+            pair.claimed = claimed
+            pair.future = pair.record.call_async(
+                GetEpisodeResult.Request(episode_id=ep["episode_id"]))
+            pair.state, pair.verify_deadline = "verifying", now + 10.0
+        if pair.state == "verifying":
+            if not pair.future.done():
+                if now < pair.verify_deadline:
+                    return None
+                pair.record.remove_pending_request(pair.future)
+                result = self.verified(ep["episode_id"], pair.claimed, None)
+            else:
+                result = self.verified(ep["episode_id"], pair.claimed, pair.future.result())
+            if result is None:  # not the simulator's: wait on for its own
+                pair.state = "running"
+                return None
+            return self.finish(pair, {
+                "ok": result["reason"] in ("success", "step_limit"),
+                "success": result["success"], "steps": result["steps"],
+                "tasks": result["tasks"], "reason": result["reason"]})
+        return None
+
+    def finish(self, pair: Pair, outcome: dict[str, Any]) -> dict[str, Any]:
+        ep = pair.episode
+        t0 = ep.pop("t0")
+        ep.pop("timeout", None)
+        ep.update(outcome)
+        if "steps" in outcome or "episode_id" in ep:
+            ep["wall_s"] = round(time.monotonic() - t0, 3)
+        pair.episode, pair.state, pair.future, pair.claimed = None, "idle", None, None
+        return ep
+
+    def verified(self, eid: int, msg: EpisodeResult,
+                 res: GetEpisodeResult.Response | None) -> dict[str, Any] | None:
+        """The result of episode `eid` from the simulator's own record `res` when `msg` (an
         episode_result message) agrees with it; None (counted, logged) when the simulator
         has no result of that episode yet: the message was not its."""
         claimed = convert.result_to_dict(msg)
-        res = self.call(self.record, GetEpisodeResult.Request(episode_id=eid), 10.0)
         if res is None:
             self.log(f"run_episodes: no answer from get_episode_result for episode {eid}: "
                      "taking the episode_result message unchecked")
@@ -131,119 +313,71 @@ class Runner:
                      "taking the record")
         return record
 
-    def log(self, text: str) -> None:
-        print(text, flush=True)
-
-    def spin_until(self, done: Callable[[], bool], timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
-        while not done():
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return False
-            rclpy.spin_once(self.node, timeout_sec=min(left, 0.05))
-        return True
-
-    def wait_ready(self) -> str | None:
-        a = self.args
-        for client in (self.reset, self.record):
-            if not client.wait_for_service(timeout_sec=a.wait):
-                return (f"{client.srv_name} is not available after {a.wait:g} s (is sim_node "
-                        "running?)")
-        n = self.node
-        if not self.spin_until(lambda: n.count_publishers(ifc.EPISODE_RESULT) > 0, a.wait):
-            return f"nothing publishes episode_result after {a.wait:g} s"
-        if a.wait_agent and not self.spin_until(
-                lambda: n.count_subscribers(ifc.OBSERVATION) > 0
-                and n.count_publishers(ifc.ACTION) > 0, a.wait):
-            return (f"no agent (a node subscribed to observation and publishing action) after "
-                    f"{a.wait:g} s (is policy_node running?)")
-        return None
-
-    def call(self, client: Any, request: Any, timeout: float) -> Any:
-        future = client.call_async(request)
-        if not self.spin_until(future.done, timeout):
-            client.remove_pending_request(future)
-            return None
-        return future.result()
-
-    def policy_parameters(self) -> dict[str, Any]:
-        client = self.node.create_client(GetParameters, f"{self.args.policy_node}/get_parameters")
-        try:
-            if not client.wait_for_service(timeout_sec=2.0):
-                return {}
-            res = self.call(client, GetParameters.Request(names=list(POLICY_PARAMS)), 2.0)
-            if res is None:
-                return {}
-            return {name: parameter_value_to_python(v)
-                    for name, v in zip(POLICY_PARAMS, res.values) if v.type != 0}
-        finally:
-            self.node.destroy_client(client)
-
-    def run_one(self, i: int) -> dict[str, Any]:
-        a = self.args
-        seed = a.seed + i if a.seed >= 0 else -1
-        record: dict[str, Any] = {"index": i, "seed": seed}
+    def play(self) -> list[dict[str, Any]]:
+        """Every episode, spread over the pairs; the records in episode order."""
+        n = self.args.episodes
+        todo, done = deque(range(n)), {}
         t0 = time.monotonic()
-        res = self.call(self.reset, ResetEpisode.Request(tasks=list(a.tasks), seed=seed,
-                                                         split=a.split), 30.0)
-        if res is None:
-            return {**record, "ok": False, "success": False, "reason": "reset timed out"}
-        if not res.accepted:
-            return {**record, "ok": False, "success": False,
-                    "reason": f"reset refused: {res.message}"}
-        eid = int(res.episode_id)
-        record.update(episode_id=eid, started=res.message)
-        timeout = episode_timeout(a, int(res.step_limit))
-        deadline = time.monotonic() + timeout
-        result = None
-        while result is None:
-            if not self.spin_until(lambda: eid in self.results, deadline - time.monotonic()):
-                return {**record, "ok": False, "success": False,
-                        "reason": f"no result within {timeout:g} s",
-                        "wall_s": round(time.monotonic() - t0, 3)}
-            result = self.verified(eid, self.results.pop(eid))
-        wall = time.monotonic() - t0
-        return {**record, "ok": result["reason"] in ("success", "step_limit"),
-                "success": result["success"], "steps": result["steps"],
-                "tasks": result["tasks"], "reason": result["reason"],
-                "wall_s": round(wall, 3)}
+        while len(done) < n:
+            for pair in self.pairs:
+                if pair.state == "idle" and todo:
+                    self.start(pair, todo.popleft())
+                ep = self.advance(pair)
+                if ep is not None:
+                    done[ep["index"]] = ep
+                    self.report(ep, len(done))
+                    if pair.state == "idle" and todo:
+                        self.start(pair, todo.popleft())
+            rclpy.spin_once(self.node, timeout_sec=0.05)
+        self.wall_s = time.monotonic() - t0
+        return [done[i] for i in range(n)]
+
+    def report(self, ep: dict[str, Any], finished: int) -> None:
+        n = self.args.episodes
+        where = f" on {ep['namespace']}" if "namespace" in ep else ""
+        if ep.get("steps") is not None:
+            self.log(f"episode {ep['index'] + 1}/{n} (id {ep['episode_id']}{where}, seed "
+                     f"{ep['seed']}): {'SUCCESS' if ep['success'] else 'failure'} "
+                     f"({ep['reason']}) in {ep['steps']} steps, tasks {ep['tasks']}, "
+                     f"{ep['wall_s']:.2f} s ({finished}/{n} done)")
+        else:
+            self.log(f"episode {ep['index'] + 1}/{n}{where}: {ep['reason']}")
 
     def run(self) -> tuple[int, dict[str, Any]]:
         problem = self.wait_ready()
         if problem is not None:
             self.log(f"run_episodes: {problem}")
             return 1, {"error": problem, "episodes": []}
-        policy = self.policy_parameters()
-        episodes = []
-        for i in range(self.args.episodes):
-            ep = self.run_one(i)
-            episodes.append(ep)
-            if ep.get("steps") is not None:
-                self.log(f"episode {i + 1}/{self.args.episodes} (id {ep['episode_id']}, seed "
-                         f"{ep['seed']}): {'SUCCESS' if ep['success'] else 'failure'} "
-                         f"({ep['reason']}) in {ep['steps']} steps, tasks {ep['tasks']}, "
-                         f"{ep['wall_s']:.2f} s")
-            else:
-                self.log(f"episode {i + 1}/{self.args.episodes}: {ep['reason']}")
+        pair_policies = [self.policy_parameters(p.namespace) for p in self.pairs]
+        policy = pair_policies[0]
+        if any(other != policy for other in pair_policies[1:]):
+            self.log(f"run_episodes: warning: the pairs' policies differ: {pair_policies}")
+        episodes = self.play()
         n_ok = sum(e["success"] for e in episodes)
         steps = sum(e.get("steps", 0) for e in episodes)
-        wall = sum(e.get("wall_s", 0.0) for e in episodes)
         summary = {
             "episodes": episodes,
             "n_episodes": len(episodes),
             "n_success": n_ok,
             "success_rate": n_ok / len(episodes),
             "total_steps": steps,
-            "steps_per_s": round(steps / wall, 1) if wall > 0 else None,
+            # Pairs run at once: the steps over the run's wall time (resets, goals and
+            # references included), all pairs together.
+            "steps_per_s": round(steps / self.wall_s, 1) if self.wall_s > 0 else None,
+            "wall_s": round(self.wall_s, 3),
+            "namespaces": [p.namespace for p in self.pairs],
             "split": self.args.split, "tasks": list(self.args.tasks), "seed": self.args.seed,
             "policy": policy,
             "forged_results": self.forged,
             # Expert mode, and network mode with progress 'oracle', use the PRIVILEGED N.
-            "privileged": policy.get("mode") == "expert"
-                          or policy.get("progress_mode") == "oracle",
+            "privileged": any(p.get("mode") == "expert" or p.get("progress_mode") == "oracle"
+                              for p in pair_policies),
         }
+        if len(self.pairs) > 1:
+            summary["pair_policies"] = pair_policies
         self.log(f"success {n_ok}/{len(episodes)} ({100.0 * n_ok / len(episodes):.1f}%), "
                  f"{steps} steps, {summary['steps_per_s']} steps/s"
+                 + (f" over {len(self.pairs)} pairs" if len(self.pairs) > 1 else "")
                  + (f", policy {policy}" if policy else ""))
         rc = 0 if all(e["ok"] for e in episodes) else 1
         return rc, summary

@@ -7,6 +7,8 @@ nodes from it (``NodeSpec.start``: ``ros2 run PKG EXE --ros-args ...`` through
     SYSTEM                       # the whole system, the defaults of each node
     node("policy_node", mode="expert", k=4)           # one node, parameters changed
     system(policy_node={"mode": "expert"}, bag_recorder={"out_dir": "runs/x"})
+    pairs(2)                     # evaluation at scale: 2 x (reference server, sim, policy)
+                                 # under /pair0 and /pair1 (run_episodes --pairs 2)
 
 Imports no rclpy (it only builds command lines); run it in the ROS 2 environment
 (``source scripts/ros_env.sh``).
@@ -61,6 +63,13 @@ class NodeSpec:
             out += ["-p", f"{k}:={param_text(v)}"]
         return ["--ros-args", *out] if out else []
 
+    @property
+    def label(self) -> str:
+        """Its name among the started processes and for its log: the node name, after the
+        namespace when it has one (``pair0_sim_node``), so that pairs do not collide."""
+        ns = self.namespace.strip("/").replace("/", "_")
+        return f"{ns}_{self.name}" if ns else self.name
+
     def command(self) -> list[str]:
         """The ``ros2 run`` command line (without ``ros2``)."""
         return ["run", self.package, self.executable, *self.ros_args()]
@@ -68,8 +77,8 @@ class NodeSpec:
     def start(self, log_dir: str | Path, env: dict[str, str] | None = None,
               log_name: str | None = None) -> NodeProcess:
         """``ros2 run`` this node in the background, its output in
-        ``<log_dir>/<log_name or name>.log``."""
-        return NodeProcess(log_dir, log_name or self.name, self.package, self.executable,
+        ``<log_dir>/<log_name or label>.log``."""
+        return NodeProcess(log_dir, log_name or self.label, self.package, self.executable,
                            *self.ros_args(), env=env)
 
 
@@ -122,14 +131,39 @@ def system(only: Iterable[str] | None = None, namespace: str | None = None,
             for n in NODES if n in names]
 
 
+def pair_namespace(i: int) -> str:
+    """The namespace of pair i (``/pair0``, ...): run_episodes --pairs finds them here."""
+    if i < 0:
+        raise ValueError(f"pair index must be >= 0, got {i}")
+    return f"/pair{i}"
+
+
+PAIR_NODES = ("reference_server", "sim_node", "policy_node")
+
+
+def pairs(n: int, only: Iterable[str] = PAIR_NODES,
+          **parameters: Mapping[str, Any]) -> list[NodeSpec]:
+    """`n` copies of the system's nodes (`only`: by default a reference server, a simulator
+    and a policy, no recorder), copy i under ``pair_namespace(i)``, each node with the
+    parameters given for it by name: what ``run_episodes --pairs n`` plays on, one pair per
+    core. Topics and services are relative, so nothing of one pair reaches another."""
+    if n < 1:
+        raise ValueError(f"pairs: n must be >= 1, got {n}")
+    return [spec for i in range(n)
+            for spec in system(only, namespace=pair_namespace(i), **parameters)]
+
+
 def start(specs: Iterable[NodeSpec], log_dir: str | Path,
           env: dict[str, str] | None = None) -> dict[str, NodeProcess]:
-    """Start each node (in order); name -> process. A start that fails stops the ones
-    started before it."""
+    """Start each node (in order); label (its name, after its namespace) -> process. A
+    start that fails stops the ones started before it."""
     procs: dict[str, NodeProcess] = {}
     try:
         for spec in specs:
-            procs[spec.name] = spec.start(log_dir, env)
+            if spec.label in procs:
+                raise ValueError(f"two nodes labelled {spec.label!r}: give one another "
+                                 "name or namespace")
+            procs[spec.label] = spec.start(log_dir, env)
     except BaseException:
         stop(procs)
         raise

@@ -1,0 +1,127 @@
+"""Evaluation at scale through ROS: two simulator + policy pairs (craft_sim.ros.system.pairs,
+under /pair0 and /pair1) driven by one run_episodes give every episode exactly the result,
+and the actions, of one pair playing them all; and nothing of one pair reaches the other.
+
+The policies are the product's default: the network with the shipped checkpoint, sampled
+actions (the sampler restarts from each episode's seed), reference of the episode's seed.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from collections import defaultdict
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from case_msgs.msg import Action
+from case_msgs.srv import ResetEpisode
+from craft_sim.ros import interface as ifc
+from craft_sim.ros import system
+from craft_sim.ros.sim_node import REJECTIONS
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ros_helpers import NodeProcess, Probe, ros2
+
+EPISODES, SEED = 5, 40
+SIM = {"min_tasks": 1, "max_tasks": 2}  # limit 90 steps
+KEEP_ALL = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+NAMESPACES = [system.pair_namespace(i) for i in range(2)]
+
+
+@pytest.fixture(scope="module")
+def probe() -> Iterator[Probe]:
+    p = Probe("pairs_probe")
+    yield p
+    p.close()
+
+
+@pytest.fixture(scope="module")
+def pairs(tmp_path_factory, probe) -> Iterator[dict[str, NodeProcess]]:
+    logs = tmp_path_factory.mktemp("pairs_logs")
+    procs = system.start(system.pairs(2, sim_node=SIM, policy_node={"torch_threads": 1}),
+                         logs)
+    try:
+        for ns in NAMESPACES:
+            probe.client(ResetEpisode, f"{ns}/{ifc.RESET_EPISODE}", 30)
+            probe.spin_until(lambda ns=ns: probe.node.count_publishers(
+                f"{ns}/{ifc.ACTION}") >= 1, 60, f"the policy of {ns}")
+        yield procs
+    finally:
+        codes = system.stop(procs)
+    assert codes == {label: 0 for label in procs}, codes
+
+
+@pytest.fixture(scope="module")
+def actions(probe, pairs) -> dict[tuple[str, int], list[tuple[int, int]]]:
+    """(namespace, episode id) -> [(step, action)] as published by that pair's policy."""
+    got: dict[tuple[str, int], list[tuple[int, int]]] = defaultdict(list)
+    for ns in NAMESPACES:
+        probe.node.create_subscription(
+            Action, f"{ns}/{ifc.ACTION}",
+            lambda m, ns=ns: got[(ns, int(m.episode_id))].append((int(m.step),
+                                                                  int(m.action))),
+            KEEP_ALL)
+    probe.spin_for(1.0)  # let the publishers match the probe
+    return got
+
+
+def run(probe: Probe, tmp_path: Path, name: str, *where: str) -> dict:
+    summary = tmp_path / f"{name}.json"
+    runner = subprocess.Popen(
+        [ros2(), "run", "case_agent", "run_episodes", "--episodes", str(EPISODES), "--seed",
+         str(SEED), "--summary", str(summary), *where], stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True)
+    try:
+        probe.spin_until(lambda: runner.poll() is not None, 240, f"run_episodes {where}")
+    finally:
+        if runner.poll() is None:
+            runner.kill()
+    out = runner.stdout.read()
+    assert runner.returncode == 0, out
+    probe.spin_for(0.5)  # the last actions on their way to the probe
+    return json.loads(summary.read_text())
+
+
+def played(ep: dict, ns: str, actions: dict) -> list[int]:
+    steps = sorted(actions[(ns, ep["episode_id"])])
+    assert [t for t, _ in steps] == list(range(ep["steps"])), (ns, ep)
+    return [a for _, a in steps]
+
+
+def test_two_pairs_give_the_results_of_one_pair_and_stay_apart(pairs, probe, actions,
+                                                                tmp_path):
+    one = run(probe, tmp_path, "one", "--namespaces", NAMESPACES[0])
+    two = run(probe, tmp_path, "two", "--pairs", "2")
+    assert two["namespaces"] == NAMESPACES and two["n_episodes"] == EPISODES
+    assert [e["seed"] for e in two["episodes"]] == list(range(SEED, SEED + EPISODES))
+    # Both pairs played: episodes with other ids than on one pair (each simulator counts its
+    # own), the same episodes.
+    assert {e["namespace"] for e in two["episodes"]} == set(NAMESPACES)
+    for a, b in zip(one["episodes"], two["episodes"]):
+        where = f"episode {a['index']} (seed {a['seed']}, tasks {a['tasks']})"
+        same = ("seed", "tasks", "success", "steps", "reason")
+        assert {k: a[k] for k in same} == {k: b[k] for k in same}, (where, a, b)
+        assert played(a, NAMESPACES[0], actions) == played(b, b["namespace"], actions), where
+    # Sampled actions, so the test says something about the sampler: more than one action.
+    assert len({x for key in actions for _, x in actions[key]}) >= 3
+
+    # Apart: every node on one pair's topics is that pair's (or the probe), and no
+    # simulator refused an action or policy ignored a message of another episode.
+    for ns in NAMESPACES:
+        for topic in (ifc.OBSERVATION, ifc.ACTION, ifc.EPISODE_GOAL, ifc.AGENT_READY):
+            name = f"{ns}/{topic}"
+            infos = (probe.node.get_publishers_info_by_topic(name)
+                     + probe.node.get_subscriptions_info_by_topic(name))
+            others = {(i.node_namespace, i.node_name) for i in infos
+                      if i.node_namespace != ns and i.node_name != "pairs_probe"}
+            assert not others, (name, others)
+        sim = probe.counters(f"{ns}/sim_node")
+        policy = probe.counters(f"{ns}/policy_node")
+        probe.spin_until(lambda: sim() and policy(), 10, f"the counters of {ns}")
+        assert {k: sim()[k] for k in (*REJECTIONS, "ready_timeouts")} == dict.fromkeys(
+            (*REJECTIONS, "ready_timeouts"), 0), (ns, sim())
+        assert (policy()["other_episode"], policy()["ignored_goals"]) == (0, 0), policy()
