@@ -49,7 +49,7 @@ from ros_helpers import NodeProcess, Probe, node, ros2
 MODES = ("latent", "reference", "oracle")
 K = 4
 SEEDS = (325, 326, 327)  # with this checkpoint: one success (seed 326) and two failures
-REFERENCE_SEED = 1  # the episode of seed s gets reference seed 1 + s (317, 318, 319)
+REFERENCE_SEED = 1  # the episode of seed s gets reference seed 1 + s (326, 327, 328)
 SIM_PARAMS = {"min_tasks": 1, "max_tasks": 2}  # sampled lists, limit 90 steps
 TO_ROOT = tuple(f"{name}:=/{name}" for name in ("craft/get_reference", "craft/get_waypoint"))
 # The probe keeps everything: a deep volatile history, compatible with every publisher.
