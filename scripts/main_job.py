@@ -16,7 +16,7 @@ reference server and, unless ``--no-bags``, its recorder, under /pair0 ... /pair
 craft_sim.ros.system.pairs) and one ``run_episodes --pairs N`` spreads the episodes over
 them, e.g. the 700-episode evaluation on every core of a 2-core machine:
 
-    python scripts/main_job.py --pairs 2 --episodes 700 --no-bags --timeout 3600
+    python scripts/main_job.py --pairs 2 --episodes 700 --no-bags
 """
 
 from __future__ import annotations

@@ -52,6 +52,38 @@ def test_unknown_nodes_and_values_are_refused_by_name():
         system.node("sim_node", seed={"a": 1}).ros_args()
 
 
+def test_pairs_are_the_pair_nodes_under_their_namespaces_with_labels_apart(tmp_path):
+    specs = system.pairs(2, policy_node={"mode": "expert"})
+    assert [(s.namespace, s.name) for s in specs] == [
+        (ns, n) for ns in ("/pair0", "/pair1")
+        for n in ("sim_node", "reference_server", "policy_node")]
+    assert [s.label for s in specs[:3]] == ["pair0_sim_node", "pair0_reference_server",
+                                            "pair0_policy_node"]
+    assert specs[5].command() == ["run", "case_agent", "policy_node", "--ros-args", "-r",
+                                  "__ns:=/pair1", "-p", "mode:=expert"]
+    assert system.node("sim_node").label == "sim_node"
+    with pytest.raises(ValueError, match="n must be >= 1"):
+        system.pairs(0)
+    # Two nodes of one label would share a log and a key: refused before anything starts.
+    with pytest.raises(ValueError, match="two nodes labelled 'pair0_sim_node'"):
+        system.start([specs[0], specs[0]], tmp_path)
+
+
+def test_run_episodes_arguments_for_several_pairs():
+    from case_agent.ros.run_episodes import namespaces, parse_args
+
+    assert namespaces(parse_args([])) == [""]  # the runner's own namespace
+    assert namespaces(parse_args(["--pairs", "3", "--seed", "0"])) == ["/pair0", "/pair1",
+                                                                      "/pair2"]
+    assert namespaces(parse_args(["--namespaces", "/a", "/b/c", "--seed", "5"])) == [
+        "/a", "/b/c"]
+    for bad in (["--pairs", "0"], ["--pairs", "2"],  # several pairs need --seed >= 0
+                ["--namespaces", "a", "--seed", "0"], ["--namespaces", "/a", "/a"],
+                ["--pairs", "2", "--namespaces", "/a", "--seed", "0"]):
+        with pytest.raises(SystemExit):
+            parse_args(bad)
+
+
 
 def _qos_label(qos) -> str:
     for label, known in (("default", interface.DEFAULT), ("latched", interface.LATCHED),
