@@ -30,7 +30,7 @@ from typing import Literal
 import tyro
 
 from case_agent.evaluate import EvalConfig
-from case_agent.train import LR_SCHEDULES, PRECISIONS
+from case_agent.train import LR_SCHEDULES, PRECISIONS, logged_scalars
 from craft_sim.files import atomic_path, atomic_write_bytes
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -168,8 +168,6 @@ def _read_json(path: Path) -> dict | None:
 def train_accuracy(run_dir: Path, last: int = 25) -> float | None:
     """Mean training accuracy over the last `last` logged batches (TensorBoard
     `train/accuracy`, one batch every log_every steps)."""
-    from case_agent.train import logged_scalars
-
     by_step = logged_scalars(run_dir, "train/accuracy")
     values = [by_step[s] for s in sorted(by_step)[-last:]]
     return statistics.mean(values) if values else None

@@ -19,9 +19,9 @@ from .model import CaseModel, ModelConfig
 from .policy import PROGRESS_MODES
 
 FORMAT_VERSION = 1
-# The policy of a checkpoint that records neither k nor a progress mode: the k every run
-# was trained with before TrainConfig.k existed, and the only mode that uses nothing
-# privileged.
+# The policy of a checkpoint that records no policy and no training k (one saved outside
+# training): training's default k (the paper's), and latent, the mode that uses nothing
+# privileged (the one every reported evaluation used).
 LEGACY_K = 4
 LEGACY_PROGRESS = "latent"
 
