@@ -87,21 +87,14 @@ def recording(make_actor, log: dict[int, list[int]]):
 
 
 # --- the episodes ----------------------------------------------------------------------
-def same_episode(a: Episode, b: Episode) -> bool:
-    return (a.tasks == b.tasks and a.layout == b.layout and np.array_equal(a.goal, b.goal)
-            and np.array_equal(a.expert_actions, b.expert_actions)
-            and np.array_equal(a.reference, b.reference)
-            and np.array_equal(a.reference_actions, b.reference_actions))
-
-
 def test_make_episodes_is_deterministic(episodes: list[Episode]) -> None:
     again = make_episodes(EvalConfig(episodes=14, sizes=SIZES, seed=123))
-    assert len(again) == 14 and all(same_episode(a, b) for a, b in zip(episodes, again))
+    assert len(again) == 14 and all(a.same_as(b) for a, b in zip(episodes, again))
     # Episode i does not depend on how many episodes are made, nor on the batch size.
     fewer = make_episodes(EvalConfig(episodes=3, sizes=SIZES, seed=123, batch=2))
-    assert all(same_episode(a, b) for a, b in zip(episodes, fewer))
+    assert all(a.same_as(b) for a, b in zip(episodes, fewer))
     other = make_episodes(EvalConfig(episodes=14, sizes=SIZES, seed=124))
-    assert not any(same_episode(a, b) for a, b in zip(episodes, other))
+    assert not any(a.same_as(b) for a, b in zip(episodes, other))
 
 
 def test_episodes_use_unseen_tasks_and_another_map(episodes: list[Episode]) -> None:

@@ -91,13 +91,6 @@ def data_fingerprint(directory: Path) -> str:
     return h.hexdigest()
 
 
-def same_episode(a: Episode, b: Episode) -> bool:
-    return (a.tasks == b.tasks and a.layout == b.layout and np.array_equal(a.goal, b.goal)
-            and np.array_equal(a.expert_actions, b.expert_actions)
-            and np.array_equal(a.reference, b.reference)
-            and np.array_equal(a.reference_actions, b.reference_actions))
-
-
 # --- compatibility ---------------------------------------------------------------------
 @pytest.mark.parametrize("seed,reference", sorted(EVAL_FINGERPRINTS))
 def test_evaluation_episodes_are_the_published_ones(seed: int, reference: str) -> None:
@@ -132,7 +125,7 @@ def test_session_store_and_evaluation_agree_for_the_same_seed() -> None:
     for i, e in enumerate(episodes):
         assert (e.seed, e.index) == (seed, i)
         # The list given with the episode's key rebuilds the episode it was drawn in.
-        assert same_episode(make_episode(e.tasks, seed, i), e)
+        assert make_episode(e.tasks, seed, i).same_as(e)
         start = session.reset(tasks=e.tasks, seed=seed, index=i)
         assert session.env.layout() == e.layout and start.tasks == e.tasks
         np.testing.assert_array_equal(start.goal_image, e.goal)
@@ -143,13 +136,13 @@ def test_session_store_and_evaluation_agree_for_the_same_seed() -> None:
         np.testing.assert_array_equal(ref.actions, e.reference_actions)
     # A sampled reset draws the same episode as evaluation: key (seed, 0), size 2, test.
     sampled = SimSession(EpisodeSettings(min_tasks=2, max_tasks=2, default_split=TEST))
-    assert same_episode(sampled.reset(seed=seed).episode, episodes[0])
+    assert sampled.reset(seed=seed).episode.same_as(episodes[0])
     # And the reference server rebuilds a simulator's episode from its list and seed.
     for seed in (0, 1, 316):
         start = SimSession(EpisodeSettings(min_tasks=1, max_tasks=4)).reset(seed=seed)
         ref, _ = store.get(start.tasks, seed)
         np.testing.assert_array_equal(ref.frames, start.episode.reference)
-        assert same_episode(make_episode(start.tasks, seed), start.episode)
+        assert make_episode(start.tasks, seed).same_as(start.episode)
         ref_again = make_reference(start.tasks, seed, 0)
         np.testing.assert_array_equal(ref_again.frames, ref.frames)
 
@@ -160,7 +153,7 @@ def test_an_episode_is_frozen_and_rebuilt_from_its_key() -> None:
         e.tasks = ("ChopTree",)  # type: ignore[misc]
     assert (e.seed, e.index, e.reference_map) == (5, 0, OWN_MAP)
     again = make_episode(e.tasks, e.seed, e.index, reference_map=e.reference_map)
-    assert same_episode(again, e)
+    assert again.same_as(e)
     # The own-map diagnostic's reference is the own solution.
     np.testing.assert_array_equal(e.reference_actions, e.expert_actions)
     assert e.T == e.expert_length and len(e.reference) == e.T + 1

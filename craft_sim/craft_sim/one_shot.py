@@ -147,6 +147,15 @@ class Episode:
     def T(self) -> int:
         return len(self.reference_actions)
 
+    def same_as(self, other: Episode) -> bool:
+        """The same episode: list, map, goal, expert solution and reference (whatever key
+        or route built it)."""
+        return (self.tasks == other.tasks and self.layout == other.layout
+                and np.array_equal(self.goal, other.goal)
+                and np.array_equal(self.expert_actions, other.expert_actions)
+                and np.array_equal(self.reference, other.reference)
+                and np.array_equal(self.reference_actions, other.reference_actions))
+
 
 def _build(rng: np.random.Generator, tasks: tuple[str, ...], seed: int, index: int,
            reference_map: str, max_tries: int) -> Episode:
