@@ -232,3 +232,11 @@ def test_a_planner_failure_refuses_the_reset(monkeypatch: pytest.MonkeyPatch) ->
     assert session.current is first and session.episode_id == 1
     with pytest.raises(ExpertFailure):  # evaluation and the data engine are not hiding it
         sample_episode(4, 0, 2)
+
+
+def test_a_list_the_rebuild_would_not_find_is_said(monkeypatch: pytest.MonkeyPatch) -> None:
+    # With no draws looked through, make_episode could not rebuild a drawn episode.
+    monkeypatch.setattr(one_shot, "TASK_DRAWS_SKIPPED", 0)
+    with pytest.raises(RuntimeError, match=r"seed 4, index 2: the list \[.*\] took more than "
+                       r"0 draws; make_episode would not rebuild"):
+        sample_episode(4, 2, 3, TEST)
