@@ -189,7 +189,7 @@ def test_oracle_needs_the_expert_lengths(episodes: list[Episode]) -> None:
     agent = Agent(lively_model(), k=4, progress="oracle")
     with pytest.raises(ValueError, match="expert lengths"):
         agent.begin_episode(initial_obs(e), e.goal, e.reference)
-    with pytest.raises(ValueError, match="one entry per episode"):
+    with pytest.raises(ValueError, match="one each per episode"):
         BatchPolicy(lively_model(), k=4).begin(initial_obs(e)[None], e.goal[None],
                                                  [e.reference, e.reference])
     with pytest.raises(ValueError, match="at least 2 frames"):
