@@ -22,9 +22,11 @@ observation t + 1) is cut into:
 - ``sim: step``            the check and SimSession.step (world step and render)
 - ``sim: to stamp``        from there to the next observation's stamp (counters, state)
 
-Step 0 (after a reset: the wait for the reference and the agent's begin) is reported
-apart; the table is of steps >= 1. Also measured in this process: rclpy serialisation and
-deserialisation of each per-step message, and ``Agent.act_and_waypoint`` alone.
+Step 0 is reported apart (sim_node holds observation 0 until the policy's
+``craft/agent_ready``: the policy then holds the reference and has prepared the agent, so
+only ``Agent.start_episode`` is left on step 0's path); the table is of steps >= 1. Also
+measured in this process: rclpy serialisation and deserialisation of each per-step
+message, ``Agent.act_and_waypoint`` alone, and ``begin_episode`` and its two halves.
 
     source scripts/ros_env.sh
     python bench/profile_ros_step.py [--episodes 10] [--executors single events multi]
@@ -182,11 +184,19 @@ def in_process() -> dict[str, Any]:
     t0 = time.perf_counter_ns()
     agent.begin_episode(start.obs, start.goal_image, ref.frames, start.expert_length)
     begin_ms = (time.perf_counter_ns() - t0) / 1e6
+    # Its two halves: before observation 0 (at agent_ready) and on it.
+    t0 = time.perf_counter_ns()
+    agent.prepare_episode(start.goal_image, ref.frames, start.expert_length)
+    t1 = time.perf_counter_ns()
+    agent.start_episode(start.obs)
+    prepare_ms, start_ms = (t1 - t0) / 1e6, (time.perf_counter_ns() - t1) / 1e6
     t0 = time.perf_counter_ns()
     make_reference(start.tasks, start.episode_id + 1, 0)
     reference_ms = (time.perf_counter_ns() - t0) / 1e6
     return {"messages": out, "agent_act_and_waypoint": pct(times),
             "agent_begin_episode_ms": round(begin_ms, 3),
+            "agent_prepare_episode_ms": round(prepare_ms, 3),
+            "agent_start_episode_ms": round(start_ms, 3),
             "make_reference_ms": round(reference_ms, 3),
             "reference_frames": len(ref.frames)}
 

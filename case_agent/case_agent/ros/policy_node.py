@@ -153,6 +153,7 @@ class Episode:
     last_stamp: tuple[int, int] = (0, 0)  # of the last observation answered
     begun: bool = False
     finished: bool = False  # its last observation (done) came
+    announce: bool = False  # followed, "episode e: tasks ..." not logged yet
 
     @property
     def key(self) -> tuple[int, int, int]:
@@ -336,9 +337,9 @@ class PolicyNode(Node):
         for k in [k for k in self.states if k[0] != ep.episode_id]:
             del self.states[k]
         self.counters.inc("episodes")
-        self.get_logger().info(f"episode {ep.episode_id}: tasks {list(ep.tasks)}")
-        # Its reference, when it came before the episode was followed, goes out after the
-        # first action (_act): a large message, off the path of step 0.
+        # Logged, and its reference (when it came before the episode was followed)
+        # published, after the first action (_act): off the path of step 0.
+        ep.announce = True
 
     def _forget(self, ep: Episode) -> None:
         self.goals.pop(ep.key, None)
@@ -410,6 +411,9 @@ class PolicyNode(Node):
         self.pub_action.publish(convert.action_msg(ep.episode_id, t, action, stamp, fid))
         published = time.time_ns()
         self._publish_reference(ep)  # once per episode (see _follow)
+        if ep.announce:
+            ep.announce = False
+            self.get_logger().info(f"episode {ep.episode_id}: tasks {list(ep.tasks)}")
         if index is not None:
             images = ep.reference_images
             self.pub_waypoint.publish(convert.waypoint_msg(
