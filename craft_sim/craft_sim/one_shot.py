@@ -33,9 +33,9 @@ from .tasks import parse_tasks, sample_tasks
 from .world import World, sample_world
 
 MAX_MAP_TRIES = 1000  # maps drawn for one list before it is given up (NoSolvableMap)
-# How many of the stream's list draws a given list is looked for among. Evaluation's
-# drawn lists are found within 60 draws (21,000 episodes of sizes 2..8 on the test split);
-# a list not found leaves the stream where it was.
+# How many of the stream's list draws a given list is looked for among; a list not found
+# leaves the stream where it was. A drawn test-split list took at most 57 draws in
+# episodes 0..2999 of seed 10000 at each size 2..8 (sample_split_tasks, fraction 0.2).
 TASK_DRAWS_SKIPPED = 1000
 OTHER_MAP, OWN_MAP = "other_map", "own_map"
 SPLITS = ("", TRAIN, TEST)
