@@ -46,7 +46,9 @@ class TrainConfig:
     data: str = "data/small"  # a folder of scripts/generate_data.py
     # The network trained (its fields are flags of their own, not --model.*).
     model: ModelConfig = field(default_factory=ModelConfig)
-    k: int = 4  # waypoint lookahead: I = min(t + k, T) in training
+    # Waypoint lookahead of the training samples, I = min(p + k, T) (craft_sim.waypoint);
+    # the trained policy's k too (recorded in its checkpoints).
+    k: int = 4
     seed: int = 0  # the initial weights and the data stream
     samples: int = 200_000  # the sample budget: steps = ceil(samples / batch_size)
     batch_size: int = 256
