@@ -14,7 +14,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -22,7 +22,8 @@ import tyro
 from tqdm import tqdm
 
 from craft_sim.dataset import (FORMAT_VERSION, GenerationConfig, chunk_name, code_version,
-                               generate_chunk, read_chunk, summarize, write_chunk)
+                               config_dict, generate_chunk, meta_dict, read_chunk,
+                               summarize, write_chunk)
 from craft_sim.files import atomic_write_json
 
 
@@ -61,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     identity = {"format_version": FORMAT_VERSION, "code_version": code_version(),
-                "config": {**asdict(config), "sizes": list(config.sizes)}}
+                "config": config_dict(config)}
     ident_path = out / "config.json"
     if ident_path.exists():
         previous = json.loads(ident_path.read_text())
@@ -101,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     elapsed = time.perf_counter() - t0
 
     meta = summarize(out, config)
-    atomic_write_json(out / "meta.json", asdict(meta))
+    atomic_write_json(out / "meta.json", meta_dict(meta))
     size_mb = sum(p.stat().st_size for p in out.glob("[!.]*.npz")) / 1e6  # not temporaries
     print(f"wrote {out}: {config.n_train} train + {config.n_test} test pairs, "
           f"{size_mb:.1f} MB, {elapsed:.1f} s for {len(todo)} new chunks")
@@ -110,6 +111,10 @@ def main(argv: list[str] | None = None) -> int:
             per_size.items(), key=lambda kv: int(kv[0]))))
     print("  unsolvable maps detected and resampled, per size: "
           + ", ".join(f"{s}: {n}" for s, n in meta.unsolvable_maps.items()))
+    if meta.perturbations:
+        print(f"  DART noise {config.noise}: {meta.perturbations['perturbed_steps']} steps "
+              f"perturbed, {meta.perturbations['refused_perturbations']} perturbations "
+              "refused (they left the list unsolvable)")
     return 0
 
 

@@ -81,3 +81,49 @@ def test_remaining_tasks_counts_events_since_the_start():
     plan = solve(world, tasks)
     assert remaining_tasks(tasks, world, world) == tuple(sorted(tasks))
     assert remaining_tasks(tasks, world, plan.world) == ()
+
+
+def test_a_noisy_data_set_perturbs_only_the_training_pairs_own_demos(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from craft_sim.dataset import PairData, read_chunk, read_meta
+
+    root = Path(__file__).resolve().parent.parent
+
+    def generate(out: Path, *flags: str) -> None:
+        proc = subprocess.run([sys.executable, str(root / "scripts" / "generate_data.py"),
+                               "--out", str(out), "--n-train", "30", "--n-test", "6",
+                               "--chunk-pairs", "30", "--workers", "1", *flags],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+
+    generate(tmp_path / "clean")
+    generate(tmp_path / "noisy", "--noise", "0.3")
+    # Clean data keeps the identity it had before the field existed.
+    assert "noise" not in json.loads((tmp_path / "clean" / "config.json").read_text())["config"]
+    assert json.loads((tmp_path / "noisy" / "config.json").read_text())["config"]["noise"] == 0.3
+    meta = read_meta(tmp_path / "noisy")
+    assert meta.perturbations["perturbed_steps"] > 30
+    assert read_meta(tmp_path / "clean").perturbations == {}
+    # The test split is the same; in training the lists, the maps and R are the same.
+    for name in ("test-00000.npz",):
+        a, b = read_chunk(tmp_path / "clean" / name), read_chunk(tmp_path / "noisy" / name)
+        assert all(np.array_equal(a[k], b[k]) for k in a)
+    clean, noisy = PairData(tmp_path / "clean"), PairData(tmp_path / "noisy")
+    assert len(clean) == len(noisy) == 30
+    changed = 0
+    for p in range(30):
+        assert clean.tasks(p) == noisy.tasks(p)
+        np.testing.assert_array_equal(clean.frames(2 * p + 1), noisy.frames(2 * p + 1))
+        np.testing.assert_array_equal(clean.frames(2 * p)[0], noisy.frames(2 * p)[0])
+        changed += not np.array_equal(clean.demo_actions(2 * p), noisy.demo_actions(2 * p))
+    assert changed > 20
+    # A rerun into the noisy folder with another noise is refused, naming the change.
+    proc = subprocess.run([sys.executable, str(root / "scripts" / "generate_data.py"),
+                           "--out", str(tmp_path / "noisy"), "--n-train", "30", "--n-test",
+                           "6", "--chunk-pairs", "30", "--workers", "1", "--noise", "0.1"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "another configuration" in proc.stderr

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +34,7 @@ import numpy as np
 
 from .bags import BagReadError, find_bags, read_bag
 from .files import atomic_write_json
-from .dataset import (FORMAT_VERSION, Meta, _pack, chunk_name, code_version,
+from .dataset import (FORMAT_VERSION, Meta, _pack, chunk_name, code_version, meta_dict,
                       write_chunk)
 from .decode import decode_frames, frame_world
 from .demos import Demo
@@ -289,7 +289,7 @@ def write_dataset(out: str | Path, conversion: Conversion, test_fraction: float 
     meta = Meta(FORMAT_VERSION, code_version(), config, counts,
                 {str(s): 0 for s in sizes}, chunks, held)
     atomic_write_json(out / "bags.json", conversion.report)
-    atomic_write_json(out / "meta.json", asdict(meta))
+    atomic_write_json(out / "meta.json", meta_dict(meta))
     return meta
 
 

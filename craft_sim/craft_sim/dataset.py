@@ -22,6 +22,7 @@ import numpy as np
 from .demos import Demo, record, render_frames
 from .files import atomic_path
 from .one_shot import solvable_pair
+from .perturbed_demos import perturbed_demo
 from .rules import RULES_PATH
 from .split import TEST, TRAIN, sample_split_tasks, split_of
 from .tasks import SKILLS
@@ -30,6 +31,9 @@ from .waypoint import waypoint_index
 FORMAT_VERSION = 1
 CHUNK_KEYS = ("codes", "agent", "holding", "hunger", "actions", "demo_start", "demo_length",
               "pair_tasks", "pair_size", "unsolvable")
+# Written only by a generation with DART noise (GenerationConfig.noise > 0): per chunk, the
+# steps where a random action was executed and the perturbations refused as unsolvable.
+NOISE_KEYS = ("perturbed_steps", "refused_perturbations")
 NO_ACTION = 255  # the action slot of a demo's last frame
 
 
@@ -49,8 +53,14 @@ class GenerationConfig:
     test_fraction: float = 0.2
     seed: int = 0
     chunk_pairs: int = 1000
+    # DART noise (craft_sim.perturbed_demos): the probability that the expert of a
+    # training pair's own-map demo U executes a random action at a step (its label kept).
+    # The reference demos R, the maps and the test split stay as with noise 0.
+    noise: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.noise < 1.0:
+            raise ValueError(f"noise must be a probability in [0, 1), got {self.noise}")
         if self.n_train < 0 or self.n_test < 0:
             raise ValueError("n_train and n_test must be >= 0")
         if not self.sizes or any(not 1 <= s <= 16 for s in self.sizes):
@@ -82,16 +92,31 @@ def generate_chunk(config: GenerationConfig, split: str, index: int,
     tasks_counts = np.zeros((n_pairs, len(SKILLS)), dtype=np.uint8)
     sizes = np.zeros(n_pairs, dtype=np.uint8)
     unsolvable = np.zeros(17, dtype=np.int64)  # per size
+    noisy = config.noise > 0 and split == TRAIN
+    # The noise has a stream of its own, so the maps and lists are those of noise 0.
+    noise_rng = np.random.default_rng(np.random.SeedSequence(
+        config.seed, spawn_key=(split_id, index, 1)))
+    perturbed = refused = 0
     for p in range(n_pairs):
         size = int(config.sizes[rng.integers(0, len(config.sizes))])
         tasks = sample_split_tasks(rng, size, split, config.test_fraction)
-        for solved in solvable_pair(rng, tasks):  # U then R: the maps of an episode
+        for j, solved in enumerate(solvable_pair(rng, tasks)):  # U then R: one episode's maps
             unsolvable[size] += solved.unsolvable
-            demos.append(record(solved.world, tasks, solved.plan.actions))
+            if noisy and j == 0:
+                demo = perturbed_demo(noise_rng, solved.world, tasks, config.noise)
+                perturbed += demo.perturbed
+                refused += demo.refused
+                demos.append(demo.demo)
+            else:
+                demos.append(record(solved.world, tasks, solved.plan.actions))
         sizes[p] = size
         for name in tasks:
             tasks_counts[p, SKILLS.index(name)] += 1
-    return _pack(demos, tasks_counts, sizes, unsolvable)
+    arrays = _pack(demos, tasks_counts, sizes, unsolvable)
+    if noisy:
+        arrays.update(perturbed_steps=np.int64(perturbed),
+                      refused_perturbations=np.int64(refused))
+    return arrays
 
 
 def _pack(demos: Sequence[Demo], tasks_counts: np.ndarray, sizes: np.ndarray,
@@ -132,6 +157,7 @@ def read_chunk(path: Path) -> dict[str, np.ndarray]:
             if missing:
                 raise ValueError(f"{path}: chunk is missing arrays {missing}")
             arrays = {k: z[k] for k in CHUNK_KEYS}
+            arrays.update({k: z[k] for k in NOISE_KEYS if k in z.files})
     except ValueError as e:
         if str(path) in str(e):
             raise
@@ -169,6 +195,17 @@ class Meta:
     unsolvable_maps: dict[str, int] = field(default_factory=dict)  # size -> n resampled
     chunks: dict[str, list[str]] = field(default_factory=dict)
     test_multisets: dict[str, list[list[str]]] = field(default_factory=dict)
+    # DART noise only: NOISE_KEYS summed over the training chunks.
+    perturbations: dict[str, int] = field(default_factory=dict)
+
+
+def meta_dict(meta: Meta) -> dict[str, Any]:
+    """meta.json's content. A clean data set's has no perturbations entry, as before the
+    field existed."""
+    d = asdict(meta)
+    if not d["perturbations"]:
+        del d["perturbations"]
+    return d
 
 
 def read_meta(directory: Path) -> Meta:
@@ -196,22 +233,30 @@ def summarize(directory: Path, config: GenerationConfig) -> Meta:
     counts: dict[str, dict[str, int]] = {TRAIN: {}, TEST: {}}
     unsolvable = np.zeros(17, dtype=np.int64)
     chunks: dict[str, list[str]] = {TRAIN: [], TEST: []}
+    perturbations = {k: 0 for k in NOISE_KEYS} if config.noise > 0 else {}
     for split, index, _ in config.chunks():
         name = chunk_name(split, index)
         arrays = read_chunk(directory / name)
         chunks[split].append(name)
+        for k in perturbations:
+            perturbations[k] += int(arrays.get(k, 0))
         for s in arrays["pair_size"].tolist():
             counts[split][str(s)] = counts[split].get(str(s), 0) + 1
         unsolvable += arrays["unsolvable"]
     held = {str(s): sorted(list(m) for m in test_multisets(s, config.test_fraction))
             for s in config.sizes}
-    return Meta(FORMAT_VERSION, code_version(), _config_dict(config), counts,
-                {str(s): int(unsolvable[s]) for s in config.sizes}, chunks, held)
+    return Meta(FORMAT_VERSION, code_version(), config_dict(config), counts,
+                {str(s): int(unsolvable[s]) for s in config.sizes}, chunks, held,
+                perturbations)
 
 
-def _config_dict(config: GenerationConfig) -> dict[str, Any]:
+def config_dict(config: GenerationConfig) -> dict[str, Any]:
+    """The configuration as data sets record it (config.json, meta.json). Noise 0 is left
+    out, so clean data made before the field existed keeps its identity."""
     d = asdict(config)
     d["sizes"] = list(config.sizes)
+    if d["noise"] == 0.0:
+        del d["noise"]
     return d
 
 
