@@ -142,8 +142,7 @@ def test_set_parameters_is_one_at_a_time_and_atomically_is_all_or_none(nodes, pr
 def test_the_policy_node_with_no_parameters_runs_the_network_with_the_shipped_checkpoint(
         nodes, probe):
     got = get(probe, "product/policy_node", "mode", "checkpoint", "progress_mode")
-    # k and progress_mode unset (-1, ''): the checkpoint's (tests/test_ros_policy_defaults.py)
-    assert got["mode"][1] == "network" and got["progress_mode"][1] == ""
+    assert got["mode"][1] == "network" and got["progress_mode"][1] == "latent"
     assert got["checkpoint"][1] == str(REPO / "case_agent" / "checkpoints" / "default.pt")
     nodes["product"].wait_log("ready: mode network, k 4, progress latent, checkpoint "
                               f"{REPO / 'case_agent' / 'checkpoints' / 'default.pt'}", 60)
@@ -165,7 +164,7 @@ def test_start_up_only_parameters_are_read_only_in_their_descriptors(nodes, prob
     # rclpy refuses a change of one (the node is not asked): SetParameters says why.
     (r,) = set_each(probe, "policy_node", ("k", 7))
     assert not r.successful and "read-only parameter: k" in r.reason, r.reason
-    assert get(probe, "policy_node", "k")["k"][1] == -1  # unset: expert mode uses 4
+    assert get(probe, "policy_node", "k")["k"][1] == 4
 
 
 def get_names(probe: Probe, node_name: str) -> list[str]:

@@ -55,7 +55,8 @@ from craft_sim.ros import interface as ifc
 from craft_sim.ros.calls import ServiceCaller
 from craft_sim.ros.diagnostics import CounterBoard
 from craft_sim.ros.spin import spin_node
-from craft_sim.ros.params import ConfigError, ConfigUpdater, declare_config, param
+from craft_sim.ros.params import (ConfigError, ConfigUpdater, declare_config, given_value,
+                                  param)
 from craft_sim.ros.profile import StepProfile
 from craft_sim.session import Reference
 from craft_sim.waypoint import waypoint_index
@@ -67,9 +68,6 @@ from ..controllers import ExpertController, NetworkController
 # The shipped checkpoint (a missing file: network mode refuses to start, saying so).
 DEFAULT_CHECKPOINT = str(Path(__file__).resolve().parents[2] / "checkpoints" / "default.pt")
 MODES = ("expert", "network")
-# The k of expert mode, which has no checkpoint to take it from (case_agent.checkpoint's
-# LEGACY_K, not imported: it pulls in torch, which expert mode need not load).
-EXPERT_K = 4
 # case_agent.policy.PROGRESS_MODES (not imported: it pulls in torch, which expert mode needs
 # not load; tests/test_ros_policy_params.py checks that the two agree).
 PROGRESS_MODES = ("oracle", "reference", "latent")
@@ -83,13 +81,14 @@ class PolicyNodeConfig:
     mode: str = param("network", "'network' (the CASE agent of `checkpoint`) or 'expert' "
                                  "(privileged planner on craft/state)", read_only=True)
     checkpoint: str = param(DEFAULT_CHECKPOINT, "checkpoint of network mode", read_only=True)
-    # -1 and '': the policy the checkpoint records (its trained k and progress mode).
-    k: int = param(-1, "waypoint lookahead: I = min(p + k, T); -1: the checkpoint's "
-                       "(the k it was trained with; 4 in expert mode)", read_only=True)
-    progress_mode: str = param("", "network mode: how the agent finds its progress "
-                                   "('latent', 'reference' or 'oracle' = PRIVILEGED N; '': "
-                                   "the checkpoint's, latent where it records none; checked "
-                                   "in expert mode too)", read_only=True)
+    # In network mode k and progress_mode default to the policy the checkpoint records
+    # (recorded_policy), so that the parameters say what the node uses.
+    k: int = param(4, "waypoint lookahead: I = min(p + k, T) (network mode: default the "
+                      "checkpoint's, its trained k)", read_only=True)
+    progress_mode: str = param("latent", "network mode: how the agent finds its progress "
+                                         "('latent', 'reference' or 'oracle' = PRIVILEGED N;"
+                                         " default the checkpoint's; checked in expert mode "
+                                         "too)", read_only=True)
     # Sampled by default, as in every reported evaluation: argmax repeats a mistake in the
     # same state: the shipped checkpoint drops from 0.529 to 0.331 (docs/diagnostics.md).
     greedy: bool = param(False, "network mode: argmax actions (else sampled)", read_only=True)
@@ -104,11 +103,11 @@ class PolicyNodeConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"parameter mode must be one of {list(MODES)}, got {self.mode!r}")
-        if self.progress_mode not in ("", *PROGRESS_MODES):
+        if self.progress_mode not in PROGRESS_MODES:
             raise ValueError(f"parameter progress_mode must be one of {list(PROGRESS_MODES)}, "
-                             f"got {self.progress_mode!r} ('': the checkpoint's)")
-        if self.k < -1:
-            raise ValueError(f"parameter k must be >= 0 (-1: the checkpoint's), got {self.k}")
+                             f"got {self.progress_mode!r}")
+        if self.k < 0:
+            raise ValueError(f"parameter k must be >= 0, got {self.k}")
         if self.torch_threads < 0:
             raise ValueError(f"parameter torch_threads must be >= 0, got {self.torch_threads}")
         if self.reference_seed < 0:
@@ -117,6 +116,23 @@ class PolicyNodeConfig:
         for name in ("service_timeout", "retry_period"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"parameter {name} must be > 0, got {getattr(self, name)}")
+
+
+def recorded_policy(node: Node) -> dict[str, Any]:
+    """Network mode's defaults of k and progress_mode: the policy its checkpoint records
+    (case_agent.checkpoint.policy_defaults: the trained k and progress mode; latent where it
+    records none). Expert mode, or a checkpoint that cannot be read (NetworkController then
+    says why): the dataclass's defaults. The command line's values still win."""
+    if (given_value(node, "mode") or PolicyNodeConfig.mode) != "network":
+        return {}
+    path = given_value(node, "checkpoint") or PolicyNodeConfig.checkpoint
+    try:
+        from ..checkpoint import load_checkpoint, policy_defaults  # torch: network mode only
+
+        recorded = policy_defaults(load_checkpoint(path), path)
+    except (ValueError, TypeError, ImportError):
+        return {}
+    return {"k": recorded.k, "progress_mode": recorded.progress}
 
 
 @dataclass
@@ -176,20 +192,16 @@ def guarded(method: Callable[..., None]) -> Callable[..., None]:
 class PolicyNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("policy_node", **kwargs)
-        self.config = declare_config(self, PolicyNodeConfig)
+        self.config = declare_config(self, PolicyNodeConfig, recorded_policy(self))
         c = self.config
         if c.mode == "network":
             try:
-                self.controller: Any = NetworkController(
-                    c.checkpoint, None if c.k < 0 else c.k, c.progress_mode or None,
-                    c.greedy, c.torch_threads)
+                self.controller: Any = NetworkController(c.checkpoint, c.k, c.progress_mode,
+                                                         c.greedy, c.torch_threads)
             except (FileNotFoundError, ValueError, ImportError) as e:
                 raise ConfigError(f"mode network: {e}") from None
-            # The parameters, or where they are unset the checkpoint's recorded policy.
-            self.k, self.progress = self.controller.k, self.controller.progress
         else:
             self.controller = ExpertController()
-            self.k, self.progress = (EXPERT_K if c.k < 0 else c.k), c.progress_mode or "latent"
         self.counters = CounterBoard(self, (
             "observations", "actions", "episodes", "references", "bad_observation",
             "bad_goal", "bad_state", "bad_reference", "reference_failures",
@@ -215,8 +227,8 @@ class PolicyNode(Node):
         self._order = 0
         self.create_timer(0.05, self._tick, callback_group=group)
         self.profile = StepProfile("policy_node")  # CRAFT_ROS_PROFILE: per-step timestamps
-        self.get_logger().info(f"ready: mode {c.mode}, k {self.k}"
-                               + (f", progress {self.progress}, checkpoint {c.checkpoint}"
+        self.get_logger().info(f"ready: mode {c.mode}, k {c.k}"
+                               + (f", progress {c.progress_mode}, checkpoint {c.checkpoint}"
                                   if c.mode == "network" else ""))
 
     def _apply_config(self, config: PolicyNodeConfig) -> None:
@@ -378,7 +390,7 @@ class PolicyNode(Node):
             return
 
     def _act(self, ep: Episode, obs: Step) -> None:
-        ref, t, k = ep.reference, obs.step, self.k
+        ref, t, k = ep.reference, obs.step, self.config.k
         started = time.time_ns()
         index: int | None
         try:

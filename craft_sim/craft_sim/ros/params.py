@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import typing
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, TypeVar
 
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
@@ -82,16 +82,34 @@ def _as_double(p: Parameter) -> Parameter:
     return Parameter(p.name, Parameter.Type.DOUBLE, float(p.value))
 
 
-def declare_config(node: Node, cls: type[C]) -> C:
+def given_value(node: Node, name: str) -> Any | None:
+    """The value given for a parameter on the command line (``-p name:=value``), before
+    the parameter is declared (to make another parameter's default from it); None when
+    none was given."""
+    overrides = getattr(node, "_parameter_overrides", None)  # rclpy keeps them there
+    if not isinstance(overrides, dict) or name not in overrides:
+        return None
+    return overrides[name].value
+
+
+def declare_config(node: Node, cls: type[C], defaults: Mapping[str, Any] | None = None
+                   ) -> C:
     """Declare one parameter per field of `cls` and return the config they give.
-    ConfigError when a value has the wrong type or the dataclass refuses it."""
+    defaults: this node's defaults of some fields, in place of the dataclass's (a default
+    that follows another parameter; the command line still wins). ConfigError when a value
+    has the wrong type or the dataclass refuses it."""
     types = _field_types(cls)
+    defaults = dict(defaults or {})
+    unknown = sorted(set(defaults) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+        raise TypeError(f"{cls.__name__}: defaults for no field: {unknown}")
     values = {}
     # The command line's values (rclpy keeps them in this dict until a parameter is
     # declared): an integer given for a float field is that float.
     overrides = getattr(node, "_parameter_overrides", None)
     for f in dataclasses.fields(cls):
         ptype = types[f.name]
+        default = defaults.get(f.name, f.default)
         if (ptype == Parameter.Type.DOUBLE and isinstance(overrides, dict)
                 and f.name in overrides
                 and overrides[f.name].type_ == Parameter.Type.INTEGER):
@@ -106,10 +124,10 @@ def declare_config(node: Node, cls: type[C]) -> C:
                 try:
                     value = node.get_parameter(f.name).value
                 except ParameterUninitializedException:
-                    value = list(f.default)
+                    value = list(default)
                     node.set_parameters([Parameter(f.name, ptype, value)])
             else:
-                value = node.declare_parameter(f.name, f.default, desc).value
+                value = node.declare_parameter(f.name, default, desc).value
             if _read_only(f):
                 # Read-only from now on (set after the default: a read-only parameter cannot
                 # be set at all once declared).
