@@ -1,0 +1,143 @@
+#!/usr/bin/env python3
+"""What the held-out per-step errors are: for each expert state of the held-out sample
+(case_agent.heldout, the states TensorBoard's heldout/accuracy is measured on) where the
+model's argmax action differs from the expert's, replan with the expert after each of the
+two actions and compare how many steps the rest of the list then takes.
+
+An error is *as good* when the model's action leaves no longer a plan than the expert's
+own (the expert's label is one of several equally short ways on: a tie the image cannot
+break), *worse by n* when the rest takes n more steps, *fatal* when the list can no longer
+be done. So "accuracy counting ties" is the figure a perfect imitator of the expert's
+choices among equals would not need to reach.
+
+    python scripts/heldout_errors.py --checkpoint case_agent/checkpoints/default.pt
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+
+from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
+from case_agent.heldout import HELDOUT_SEED
+from case_agent.model import CaseModel, cpv_todo, to_input, waypoint_embedding
+from craft_sim.dataset import PairData
+from craft_sim.decode import frame_world
+from craft_sim.expert import ExpertFailure, Unsolvable, solve
+from craft_sim.perturbed_demos import remaining_tasks
+from craft_sim.rules import RULES
+from craft_sim.split import TEST
+from craft_sim.world import World
+
+
+@dataclass(frozen=True)
+class HeldOutErrorsCommand:
+    """What the held-out per-step errors are (scripts/heldout_errors.py)"""
+
+    checkpoint: Path  # the model
+    data: str = "data/paper"  # its data (the test split's expert states)
+    states: int = 4096  # as train.py's --heldout-states
+    threads: int = 1
+    out: Path | None = None  # also write the figures as JSON here
+
+
+@torch.no_grad()
+def argmax_actions(model: CaseModel, batch: dict[str, np.ndarray], chunk: int = 512
+                   ) -> np.ndarray:
+    out = []
+    for lo in range(0, len(batch["action"]), chunk):
+        x = {k: to_input(torch.from_numpy(batch[k][lo:lo + chunk]))
+             for k in ("U0", "Ut", "UN", "R0", "RI", "RT")}
+        if model.config.is_cpv:
+            plan = cpv_todo(model.encode_pairs(x["R0"], x["RT"]),
+                            model.encode_pairs(x["U0"], x["Ut"]))
+        else:
+            plan = waypoint_embedding(model.encode_pairs(x["Ut"], x["UN"]),
+                                      model.encode_pairs(x["RI"], x["RT"]))
+        out.append(model.logits(plan, x["Ut"]).argmax(1).numpy())
+    return np.concatenate(out)
+
+
+def demo_world(data: PairData, demo: int, t: int) -> tuple[World, World]:
+    """The world at a demo's start and after its first t (expert) actions, with events."""
+    s = int(data.demo_start[demo])
+    start = frame_world(data.codes[s], data.agent[s], data.holding[s], data.hunger[s])
+    w = start.copy()
+    for a in data.actions[s:s + t]:
+        w.step(int(a))
+    if not np.array_equal(w.agent, data.agent[s + t]):
+        raise ValueError(f"demo {demo}: replaying its actions does not give frame {t}")
+    return start, w
+
+
+def rest_length(start: World, now: World, tasks: tuple[str, ...], action: int) -> float:
+    """Steps the expert needs for the rest of the list after `action` (inf: not doable)."""
+    w = now.copy()
+    w.step(action)
+    left = remaining_tasks(tasks, start, w)
+    if not left:
+        return 0.0
+    try:
+        return float(len(solve(w, left).actions))
+    except (Unsolvable, ExpertFailure):
+        return float("inf")
+
+
+def main(argv: list[str] | None = None) -> int:
+    cmd = tyro.cli(HeldOutErrorsCommand, args=argv, prog="scripts/heldout_errors.py",
+                   description=__doc__.splitlines()[0])
+    torch.set_num_threads(cmd.threads)
+    payload = load_checkpoint(cmd.checkpoint)
+    model = model_from_checkpoint(payload, cmd.checkpoint).eval()
+    k = int(payload["train_config"]["k"])
+    data = PairData(cmd.data, TEST)
+    # The very states of HeldOutStates (same seed, same draw).
+    rng = np.random.default_rng(np.random.SeedSequence(HELDOUT_SEED))
+    idx = data.sample_indices(rng, cmd.states, k)
+    batch = data.batch(idx)
+    predicted = argmax_actions(model, batch)
+    wrong = np.flatnonzero(predicted != batch["action"])
+    kinds: Counter = Counter()
+    confusions: Counter = Counter()
+    for i in wrong:
+        pair, t = int(idx["pair"][i]), int(idx["t"][i])
+        tasks = data.tasks(pair)
+        start, now = demo_world(data, 2 * pair, t)
+        label, mine = int(batch["action"][i]), int(predicted[i])
+        want = rest_length(start, now, tasks, label)
+        got = rest_length(start, now, tasks, mine)
+        if got == float("inf"):
+            kinds["fatal"] += 1
+        elif got <= want:
+            kinds["as good"] += 1
+        else:
+            kinds[f"worse by {min(int(got - want), 4)}{'+' if got - want >= 4 else ''}"] += 1
+        confusions[(RULES.actions[label], RULES.actions[mine])] += 1
+    n = cmd.states
+    accuracy = 1 - len(wrong) / n
+    figures = {
+        "checkpoint": str(cmd.checkpoint), "states": n, "accuracy": accuracy,
+        "errors": len(wrong), "kinds": dict(kinds),
+        "accuracy_counting_ties": accuracy + kinds["as good"] / n,
+        "confusions": {f"{a}->{b}": c for (a, b), c in confusions.most_common(8)},
+    }
+    print(f"held-out states: {n}; argmax accuracy {accuracy:.4f} ({len(wrong)} errors)")
+    for kind, count in sorted(kinds.items()):
+        print(f"  {kind}: {count} ({count / n:.4f} of all states)")
+    print(f"accuracy counting ties: {figures['accuracy_counting_ties']:.4f}")
+    print("most common (expert -> model): " + ", ".join(
+        f"{k}: {v}" for k, v in figures["confusions"].items()))
+    if cmd.out is not None:
+        cmd.out.write_text(json.dumps(figures, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

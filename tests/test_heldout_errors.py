@@ -1,0 +1,76 @@
+"""scripts/heldout_errors.py: it classifies exactly the held-out errors that
+HeldOutStates counts (the same states), and its replanning sees ties."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
+from case_agent.heldout import HeldOutStates
+from case_agent.train import TrainConfig, train
+from craft_sim.expert import Unsolvable, solve
+from craft_sim.rules import RULES
+from craft_sim.tasks import sample_tasks
+from craft_sim.world import sample_world
+
+ROOT = Path(__file__).resolve().parent.parent
+spec = importlib.util.spec_from_file_location("heldout_errors",
+                                              ROOT / "scripts" / "heldout_errors.py")
+heldout_errors = importlib.util.module_from_spec(spec)
+sys.modules["heldout_errors"] = heldout_errors
+spec.loader.exec_module(heldout_errors)
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # see tests/conftest.py
+
+
+def test_the_errors_are_heldout_accuracy_s_and_each_is_classified(tmp_path: Path) -> None:
+    data = tmp_path / "tiny"
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "generate_data.py"),
+                           "--out", str(data), "--n-train", "30", "--n-test", "20",
+                           "--chunk-pairs", "30", "--workers", "1"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    train(TrainConfig.from_dict(dict(
+        data=str(data), variant="case_ci", samples=256, batch_size=64, channels=(4, 4, 4),
+        embed_dim=16, runs_dir=str(tmp_path / "runs"), name="t", threads=1,
+        progress_bar=False)))
+    model_path = tmp_path / "runs" / "t" / "model.pt"
+    out = tmp_path / "errors.json"
+    assert heldout_errors.main(["--checkpoint", str(model_path), "--data", str(data),
+                                "--states", "200", "--out", str(out)]) == 0
+    figures = json.loads(out.read_text())
+    model = model_from_checkpoint(load_checkpoint(model_path)).eval()
+    want = HeldOutStates(str(data), 200, 4).evaluate(model)["accuracy"]
+    assert figures["accuracy"] == pytest.approx(want, abs=1e-6)
+    assert sum(figures["kinds"].values()) == figures["errors"] > 0
+
+
+def test_rest_length_counts_the_steps_left_and_a_wrong_way() -> None:
+    data_world = None
+    rng = np.random.default_rng(5)
+    while data_world is None:
+        tasks = sample_tasks(rng, 2)
+        w = sample_world(rng, tasks)
+        try:
+            plan = solve(w, tasks)
+        except Unsolvable:
+            continue
+        data_world = w
+    first = plan.actions[0]
+    n = len(plan.actions)
+    assert heldout_errors.rest_length(data_world, data_world, tasks, first) <= n - 1
+    # Moving back where the plan came from after its first move costs two steps.
+    back = {"up": "down", "down": "up", "left": "right", "right": "left"}
+    name = RULES.actions[first]
+    if name in back:
+        after = data_world.copy()
+        after.step(first)
+        undo = RULES.actions.index(back[name])
+        assert heldout_errors.rest_length(data_world, after, tasks, undo) >= n - 1
