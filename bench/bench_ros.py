@@ -4,12 +4,12 @@ the same policy on the same episodes in one process.
 For each policy (``expert``: policy_node's privileged planner; ``network``: the CASE agent,
 progress ``latent``, greedy), three fresh processes are started with ``ros2 run``
 (reference_server, sim_node, policy_node: one pair of craft_sim.ros.system.pairs, under
-/pair0) and ``ros2 run case_agent run_episodes`` plays --episodes episodes (seeds --seed,
---seed + 1, ...; tasks sampled by the simulator from --split). With ``--pairs N`` the same
-episodes are then played again on 2, ..., N pairs (each its own three processes under
-/pair0, /pair1, ...) by one ``run_episodes --pairs n``, which spreads them over the pairs;
-the report gives their aggregate steps/s and whether every episode's result is the one of
-1 pair. A probe node in this process subscribes
+/pair0) and ``ros2 run case_agent run_episodes`` plays --episodes episodes (keys
+(--seed, 0), (--seed, 1), ...: batch evaluation's episodes of that seed, from --split).
+With ``--pairs N`` the same episodes are then played again on 2, ..., N pairs (each its
+own three processes under /pair0, /pair1, ...) by one ``run_episodes --pairs n``, which
+spreads them over the pairs; the report gives their aggregate steps/s and whether every
+episode's result is the one of 1 pair. A probe node in this process subscribes
 to ``craft/observation`` and ``craft/action`` and measures:
 
 - **step latency**: for every step t, the time from the simulator's stamp on observation
@@ -70,7 +70,7 @@ from ros_procs import ROOT, SpinningNode, load_average, own_domain_id, ros2
 DEFAULT_CHECKPOINT = ROOT / "case_agent" / "checkpoints" / "default.pt"
 TARGET_STEPS_PER_S = 400.0  # one pair (issue 11)
 TARGET_P99_MS = 5.0  # from step 0 on
-REFERENCE_SEED = 0  # policy_node's default: an episode of seed s gets reference seed 0 + s
+REFERENCE_SEED = 0  # policy_node's default: episode (s, i) gets the reference of (0 + s, i)
 K = 4
 
 
@@ -236,11 +236,13 @@ def run_in_process(policy: str, ros: dict[str, Any], checkpoint: Path | None,
         expert = ExpertController()
     session = SimSession(EpisodeSettings())  # sim_node's defaults
     loop_s, steps_all, per_step, same = 0.0, 0, [], True
-    for (seed, tasks, ros_steps, _), eid in zip(ros["seeds_tasks_steps"], ros["episode_ids"]):
-        start = session.reset(seed=seed, split=split)
+    for i, ((seed, tasks, ros_steps, _), eid) in enumerate(zip(ros["seeds_tasks_steps"],
+                                                                ros["episode_ids"])):
+        # Episode i of the run: key (seed, i) (run_episodes --seed), the list it played.
+        start = session.reset(tasks=tasks, seed=seed, index=i, split=split)
         assert list(start.tasks) == list(tasks), (start.tasks, tasks)
         if policy == "network":
-            ref = make_reference(start.tasks, REFERENCE_SEED + start.seed, 0)
+            ref = make_reference(start.tasks, REFERENCE_SEED + start.seed, start.index)
             agent.begin_episode(start.obs, start.goal_image, ref.frames,
                                 expert_length=start.expert_length)
         else:

@@ -240,3 +240,62 @@ def test_a_list_the_rebuild_would_not_find_is_said(monkeypatch: pytest.MonkeyPat
     with pytest.raises(RuntimeError, match=r"seed 4, index 2: the list \[.*\] took more than "
                        r"0 draws; make_episode would not rebuild"):
         sample_episode(4, 2, 3, TEST)
+
+
+def test_a_reset_with_an_evaluations_key_size_and_split_is_that_evaluations_episode() -> None:
+    """What run_episodes --seed S asks of the simulator for episode i (key (S, i), size
+    evaluation_size(sizes, i), the split) is make_episodes' episode i, and the reference
+    of its list with that key is the evaluation's reference."""
+    config = EvalConfig(episodes=9, seed=777)  # more episodes than sizes: the cycle wraps
+    episodes = make_episodes(config)
+    assert [len(e.tasks) for e in episodes] == [2, 3, 4, 5, 6, 7, 8, 2, 3]
+    assert config.sizes == one_shot.EVAL_SIZES
+    # A session whose own sampled sizes and default list would give other episodes.
+    session = SimSession(EpisodeSettings(min_tasks=1, max_tasks=1,
+                                         default_tasks=("ChopTree",)))
+    store = ReferenceStore(capacity=16, first_id=1)
+    for i, e in enumerate(episodes):
+        start = session.reset(seed=777, index=i, split=TEST,
+                              size=one_shot.evaluation_size(config.sizes, i))
+        assert (start.seed, start.index) == (777, i)
+        assert start.episode.same_as(e), i
+        ref, _ = store.get(start.tasks, 777, index=i)
+        assert (ref.seed, ref.index) == (777, i)
+        np.testing.assert_array_equal(ref.frames, e.reference)
+    # Index 0 is not index 1: the key names the episode.
+    assert not session.reset(seed=777, index=0, size=3, split=TEST).episode.same_as(
+        session.reset(seed=777, index=1, size=3, split=TEST).episode)
+    # A size overrides the default list; without one the default list is played.
+    assert len(session.reset(seed=1, size=4).tasks) == 4
+    assert session.reset(seed=1).tasks == ("ChopTree",)
+
+
+def test_a_reset_refuses_a_bad_size_and_changes_nothing() -> None:
+    session = SimSession(EpisodeSettings())
+    start = session.reset(seed=3)
+    for kwargs, match in (({"size": 17}, r"size must be in 1\.\.16"),
+                          ({"size": -1}, r"size must be in 1\.\.16"),
+                          ({"tasks": ("ChopTree", "EatBread"), "size": 3},
+                           r"size 3 given with the 2 tasks"),
+                          ({"index": -2}, "index must be >= 0")):
+        with pytest.raises(ValueError, match=match):
+            session.reset(seed=4, **kwargs)
+        assert session.current is start and session.episode_id == start.episode_id
+    # The size of the given list is no contradiction.
+    assert session.reset(tasks=("ChopTree", "EatBread"), seed=4, size=2).tasks == (
+        "ChopTree", "EatBread")
+
+
+def test_evaluation_sizes_cycle_and_key_seeds_are_apart() -> None:
+    assert [one_shot.evaluation_size((2, 5), i) for i in range(5)] == [2, 5, 2, 5, 2]
+    with pytest.raises(ValueError, match="at least one"):
+        one_shot.evaluation_size((), 0)
+    with pytest.raises(ValueError, match="index must be >= 0"):
+        one_shot.evaluation_size((2,), -1)
+    seeds = {one_shot.key_seed(s, i, stream) for s in (0, 1) for i in (0, 1, 2)
+             for stream in (one_shot.SIZE_STREAM, one_shot.SAMPLER_STREAM)}
+    assert len(seeds) == 12 and all(0 <= x < 2**32 for x in seeds)
+    assert one_shot.key_seed(5, 3, one_shot.SAMPLER_STREAM) == one_shot.key_seed(
+        5, 3, one_shot.SAMPLER_STREAM)
+    with pytest.raises(ValueError, match="stream >= 1"):
+        one_shot.key_seed(5, 3, 0)  # streams are numbered from 1

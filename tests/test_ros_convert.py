@@ -87,6 +87,9 @@ def test_goal_message_and_unknown_tasks():
     ep, tasks, goal, n = convert.goal_from_msg(msg)
     assert (ep, tasks, n) == (2, ("ChopTree", "EatBread"), 17)
     np.testing.assert_array_equal(goal, obs)
+    assert (msg.seed, msg.index) == (0, 0)  # a plain episode's key
+    keyed = convert.goal_msg(2, ("EatBread",), obs, 17, seed=40, index=6)
+    assert (keyed.seed, keyed.index) == (40, 6)  # the key of episode 6 of seed 40
     msg.tasks = ["ChopTree", "Fly"]
     with pytest.raises(ValueError, match="unknown skill 'Fly'"):
         convert.goal_from_msg(msg)
@@ -100,12 +103,13 @@ def test_goal_message_and_unknown_tasks():
 
 def test_reference_round_trip_and_checks():
     frames = np.stack([_obs(s) for s in range(3)])
-    ref = Reference(9, 4, ("EatBread",), frames, np.array([1, 2], np.uint8))
+    ref = Reference(9, 4, ("EatBread",), frames, np.array([1, 2], np.uint8), index=5)
     msg = convert.reference_msg(ref)
     assert isinstance(msg, ReferenceTrajectory) and len(msg.frames) == 3
     back = convert.reference_from_msg(deserialize_message(serialize_message(msg),
                                                           ReferenceTrajectory))
-    assert (back.reference_id, back.seed, back.tasks, back.T) == (9, 4, ("EatBread",), 2)
+    assert (back.reference_id, back.seed, back.index, back.tasks, back.T) == (
+        9, 4, 5, ("EatBread",), 2)
     np.testing.assert_array_equal(back.frames, frames)
     np.testing.assert_array_equal(back.actions, [1, 2])
     msg.actions = bytes([1])

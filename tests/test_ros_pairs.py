@@ -3,7 +3,8 @@ under /pair0 and /pair1) driven by one run_episodes give every episode exactly t
 and the actions, of one pair playing them all; and nothing of one pair reaches the other.
 
 The policies are the product's default: the network with the shipped checkpoint, sampled
-actions (the sampler restarts from each episode's seed), reference of the episode's seed.
+actions (the sampler restarts from a seed of each episode's key), reference of the
+episode's key.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from ros_helpers import NodeProcess, Probe, ros2
 
 EPISODES, SEED = 5, 40
 SIM = {"min_tasks": 1, "max_tasks": 2}  # limit 90 steps
+SIZES = ("--sizes", "1", "2", "--split", "")  # short lists of any split: limit 90 steps
 KEEP_ALL = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
@@ -73,7 +75,7 @@ def run(probe: Probe, tmp_path: Path, name: str, *where: str) -> dict:
     summary = tmp_path / f"{name}.json"
     runner = subprocess.Popen(
         [ros2(), "run", "case_agent", "run_episodes", "--episodes", str(EPISODES), "--seed",
-         str(SEED), "--summary", str(summary), *where], stdout=subprocess.PIPE,
+         str(SEED), *SIZES, "--summary", str(summary), *where], stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, text=True)
     try:
         probe.spin_until(lambda: runner.poll() is not None, 240, f"run_episodes {where}")
@@ -97,13 +99,16 @@ def test_two_pairs_give_the_results_of_one_pair_and_stay_apart(pairs, probe, act
     one = run(probe, tmp_path, "one", "--namespaces", NAMESPACES[0])
     two = run(probe, tmp_path, "two", "--pairs", "2")
     assert two["namespaces"] == NAMESPACES and two["n_episodes"] == EPISODES
-    assert [e["seed"] for e in two["episodes"]] == list(range(SEED, SEED + EPISODES))
+    # Episode i is the one of key (SEED, i) (batch evaluation's episode i of seed SEED).
+    assert [(e["seed"], e["index"]) for e in two["episodes"]] == [
+        (SEED, i) for i in range(EPISODES)]
+    assert [len(e["tasks"]) for e in two["episodes"]] == [1, 2, 1, 2, 1]
     # Both pairs played: episodes with other ids than on one pair (each simulator counts its
     # own), the same episodes.
     assert {e["namespace"] for e in two["episodes"]} == set(NAMESPACES)
     for a, b in zip(one["episodes"], two["episodes"]):
         where = f"episode {a['index']} (seed {a['seed']}, tasks {a['tasks']})"
-        same = ("seed", "tasks", "success", "steps", "reason")
+        same = ("seed", "index", "tasks", "success", "steps", "reason")
         assert {k: a[k] for k in same} == {k: b[k] for k in same}, (where, a, b)
         assert played(a, NAMESPACES[0], actions) == played(b, b["namespace"], actions), where
     # Sampled actions, so the test says something about the sampler: more than one action.

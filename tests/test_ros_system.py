@@ -113,3 +113,25 @@ def test_the_docs_table_of_topics_and_services_is_the_interface_table():
     for name, (srv, server, _) in interface.SERVICES.items():
         expect[name] = ("service", _type_name(srv), "", server)
     assert rows == expect
+
+
+def test_run_episodes_asks_for_the_episodes_of_batch_evaluation():
+    """Episode i of run_episodes --seed S is reset with key (S, i), batch evaluation's size
+    sizes[i % len(sizes)] and split (EvalConfig's defaults unless given)."""
+    from case_agent.ros.run_episodes import episode_request, parse_args
+
+    def asked(*argv: str, n: int = 9) -> list[tuple]:
+        a = parse_args(list(argv))
+        return [(r.seed, r.index, r.size, r.split, list(r.tasks))
+                for r in (episode_request(a, i) for i in range(n))]
+
+    assert asked("--seed", "7") == [(7, i, 2 + i % 7, "test", []) for i in range(9)]
+    assert asked("--seed", "7", "--sizes", "3", "0", "--split", "train", n=3) == [
+        (7, 0, 3, "train", []), (7, 1, 0, "train", []), (7, 2, 3, "train", [])]
+    # A given list: its key, no size; --seed -1: the simulator's next seed, index 0.
+    assert asked("--seed", "7", "--tasks", "ChopTree", n=2) == [
+        (7, 0, 0, "test", ["ChopTree"]), (7, 1, 0, "test", ["ChopTree"])]
+    assert asked(n=2) == [(-1, 0, 2, "test", []), (-1, 0, 3, "test", [])]
+    for bad in (["--sizes", "17"], ["--sizes", "-1"], ["--sizes"]):
+        with pytest.raises(SystemExit):
+            parse_args(bad)

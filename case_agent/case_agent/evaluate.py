@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 
 from craft_sim import CraftConfig, VecConfig, VecCraftEnv
-from craft_sim.one_shot import OTHER_MAP, OWN_MAP, Episode, sample_episode
+from craft_sim.one_shot import (EVAL_SIZES, OTHER_MAP, OWN_MAP, Episode, evaluation_size,
+                                sample_episode)
 from craft_sim.split import TEST, TRAIN
 
 from .policy import PRIVILEGED_MODES, PROGRESS_MODES, BatchPolicy
@@ -27,7 +28,7 @@ from .policy import PRIVILEGED_MODES, PROGRESS_MODES, BatchPolicy
 @dataclass(frozen=True)
 class EvalConfig:
     episodes: int = 1000
-    sizes: tuple[int, ...] = (2, 3, 4, 5, 6, 7, 8)
+    sizes: tuple[int, ...] = EVAL_SIZES  # cycled: episode i has sizes[i % len(sizes)]
     split: str = TEST
     test_fraction: float = 0.2
     seed: int = 10_000  # apart from training seeds
@@ -69,9 +70,11 @@ def training_test_fraction(payload: dict[str, Any]) -> float | None:
 
 def make_episodes(config: EvalConfig) -> list[Episode]:
     """The evaluation episodes, a function of the config only: episode i is the one-shot
-    episode of key (config.seed, i) with a list of size sizes[i % len(sizes)] drawn from the
-    split (craft_sim.one_shot, the builder the ROS nodes and the data engine use too)."""
-    return [sample_episode(config.seed, i, config.sizes[i % len(config.sizes)], config.split,
+    episode of key (config.seed, i) with a list of size sizes[i % len(sizes)]
+    (one_shot.evaluation_size) drawn from the split (craft_sim.one_shot, the builder the ROS
+    nodes and the data engine use too). ``run_episodes --seed S`` through ROS plays these
+    very episodes (docs/ros.md)."""
+    return [sample_episode(config.seed, i, evaluation_size(config.sizes, i), config.split,
                            config.test_fraction, reference_map=config.reference)
             for i in range(config.episodes)]
 

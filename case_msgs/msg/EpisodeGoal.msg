@@ -1,10 +1,13 @@
 # The start of an episode (latched: TRANSIENT_LOCAL, depth 1, on `episode_goal`).
 std_msgs/Header header
 uint32 episode_id
-# The episode's seed (ResetEpisode.seed, or the simulator's next one): its map is drawn
-# from it. The policy names its reference map by it (reference_seed + seed; drawn apart
-# from the episode's map), so an episode gets the same reference in any simulator.
+# The episode's key (seed, index) (craft_sim.one_shot): its seed (ResetEpisode.seed, or the
+# simulator's next one) and its index under that seed (ResetEpisode.index). Its list and
+# maps are drawn from the key's stream. The policy asks for the reference of key
+# (reference_seed + seed, index) (the episode's own with reference_seed 0, as in batch
+# evaluation), so an episode gets the same reference in any simulator.
 int64 seed
+uint32 index
 # The task multiset, sorted (craft_sim.tasks.parse_tasks).
 string[] tasks
 # U_N: the last frame of an expert solution in this episode's own map (rgb8, 33 x 30).

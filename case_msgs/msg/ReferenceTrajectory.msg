@@ -6,8 +6,10 @@ uint32 episode_id
 # Assigned by the reference server; 0 is never used. Valid until that server forgets it
 # (restart or LRU eviction): GetWaypoint then answers ok=false.
 uint32 reference_id
-# The seed of the reference map (GetReference's seed, or the one the server drew for -1).
+# The key of the episode it is the reference of: GetReference's seed (or the one the
+# server drew for -1) and index.
 int64 seed
+uint32 index
 string[] tasks
 # T+1 frames R_0..R_T (rgb8, 33 x 30 each).
 sensor_msgs/Image[] frames

@@ -13,8 +13,17 @@ episode ``index``). The stream gives, in order, the task list (when it is drawn)
 map (resampled until solvable), then the reference map (the same). A list that is *given*
 is first looked for among the stream's own draws of lists of its size (``skip_task_draw``):
 so a list drawn from an episode's stream and the same list given with the same key build
-the same episode, and a server that is handed only (tasks, seed) rebuilds the episode a
-simulator drew.
+the same episode, and a server that is handed only (tasks, seed, index) rebuilds the
+episode a simulator drew.
+
+An evaluation of seed S over list sizes `sizes` plays the keys (S, 0), (S, 1), ...: episode
+i has a list of size ``evaluation_size(sizes, i)`` (the sizes cycled). Batch evaluation
+(``make_episodes``) and a ROS evaluation (``run_episodes --seed S``, which resets the
+simulator with each key and size) play the same episodes so.
+
+A key also names streams apart from its episode's (``key_seed``): the size of a list a
+simulator samples (SIZE_STREAM) and the seed a policy restarts its action sampler from
+(SAMPLER_STREAM).
 """
 
 from __future__ import annotations
@@ -39,6 +48,10 @@ MAX_MAP_TRIES = 1000  # maps drawn for one list before it is given up (NoSolvabl
 TASK_DRAWS_SKIPPED = 1000
 OTHER_MAP, OWN_MAP = "other_map", "own_map"
 SPLITS = ("", TRAIN, TEST)
+EVAL_SIZES = (2, 3, 4, 5, 6, 7, 8)  # the list sizes an evaluation cycles through by default
+# Streams of a key apart from its episode's: spawn key (index, stream).
+SIZE_STREAM = 1  # a sampled list's size (SimSession)
+SAMPLER_STREAM = 2  # a policy's action sampler (the policy node)
 
 
 class NoSolvableMap(ValueError):
@@ -104,6 +117,26 @@ def episode_rng(seed: int, index: int = 0) -> np.random.Generator:
     if seed < 0 or index < 0:
         raise ValueError(f"an episode's seed and index must be >= 0, got {seed}, {index}")
     return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(index),)))
+
+
+def evaluation_size(sizes: Sequence[int], index: int) -> int:
+    """The list size of episode `index` of an evaluation over `sizes`: they are cycled,
+    episode i has sizes[i % len(sizes)]."""
+    if not sizes:
+        raise ValueError("sizes must name at least one task-list size")
+    if index < 0:
+        raise ValueError(f"an episode's index must be >= 0, got {index}")
+    return int(sizes[index % len(sizes)])
+
+
+def key_seed(seed: int, index: int, stream: int) -> int:
+    """A 32-bit seed of key (seed, index)'s stream `stream` (SIZE_STREAM, SAMPLER_STREAM):
+    apart from the episode's own stream and from every other key's."""
+    if seed < 0 or index < 0 or stream < 1:
+        raise ValueError(f"key_seed needs seed, index >= 0 and stream >= 1, got {seed}, "
+                         f"{index}, {stream}")
+    sequence = np.random.SeedSequence(int(seed), spawn_key=(int(index), int(stream)))
+    return int(sequence.generate_state(1)[0])
 
 
 def skip_task_draw(rng: np.random.Generator, tasks: Sequence[str]) -> bool:

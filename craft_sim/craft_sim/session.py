@@ -2,8 +2,9 @@
 (``SimSession``) and the reference server's store (``ReferenceStore``).
 
 Both build their episodes with ``one_shot`` (the builder evaluation uses): a reset with
-seed s and the reference of its list with seed s are the map and the reference of one
-episode, the one ``make_episodes`` draws for key (s, 0) when its list is the same.
+key (seed s, index i) and the reference of its list with the same key are the map and the
+reference of one episode, the one ``make_episodes`` draws as episode i of seed s when the
+list is the same; a reset with the list's size and split draws that very list.
 
 The nodes (``ros/sim_node.py``, ``ros/reference_server.py``) only turn messages into calls
 of these classes and their results back into messages (``ros/convert.py``). This core
@@ -23,14 +24,14 @@ import numpy as np
 
 from .env import CraftConfig, CraftEnv, check_action
 from .expert import ExpertFailure
-from .one_shot import SPLITS, Episode, make_episode, sample_episode
+from .one_shot import SIZE_STREAM, SPLITS, Episode, make_episode, sample_episode
 from .rules import RULES
 from .split import split_of
 from .tasks import parse_tasks
 from .waypoint import waypoint_index
 
 UINT32_MAX = 2**32 - 1
-SIZE_STREAM = 1  # spawn key (index, SIZE_STREAM): a sampled list's size, apart from the rest
+MAX_LIST_SIZE = RULES.step_limits[-1][0]  # the most skills the rules have a step limit for
 
 
 class Rejected(Exception):
@@ -66,6 +67,11 @@ class EpisodeStart:
     @property
     def seed(self) -> int:
         return int(self.episode.seed)
+
+    @property
+    def index(self) -> int:
+        """With seed: the episode's key."""
+        return int(self.episode.index)
 
     @property
     def tasks(self) -> tuple[str, ...]:
@@ -132,40 +138,52 @@ class SimSession:
         return self.env.steps
 
     # --- reset -----------------------------------------------------------------------------
-    def _episode(self, tasks: Sequence[str], split: str, seed: int, index: int) -> Episode:
+    def _episode(self, tasks: Sequence[str], split: str, seed: int, index: int,
+                 size: int) -> Episode:
         s, tries = self.settings, self.settings.max_map_tries
         if tasks:
             canon = parse_tasks(tasks)
+            if size and size != len(canon):
+                raise ValueError(f"size {size} given with the {len(canon)} tasks "
+                                 f"{list(canon)}: give 0 or their number")
             if split and split_of(canon, s.test_fraction) != split:
                 raise ValueError(f"tasks {list(canon)} belong to the "
                                  f"{split_of(canon, s.test_fraction)!r} split, not {split!r}")
             return make_episode(canon, seed, index, max_tries=tries)
-        if s.default_tasks and not split:
+        if s.default_tasks and not split and not size:
             return make_episode(s.default_tasks, seed, index, max_tries=tries)
-        # The size from a stream of its own: the episode's stream then holds what it holds
-        # in evaluation (the list, the maps), so a sampled reset equals make_episodes'
-        # episode of the same key and size.
-        sizes = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index,
-                                                                              SIZE_STREAM)))
-        size = int(sizes.integers(s.min_tasks, s.max_tasks + 1))
+        if not size:
+            # The size from a stream of its own: the episode's stream then holds what it
+            # holds in evaluation (the list, the maps), so a sampled reset equals
+            # make_episodes' episode of the same key and size.
+            sizes = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(
+                index, SIZE_STREAM)))
+            size = int(sizes.integers(s.min_tasks, s.max_tasks + 1))
         return sample_episode(seed, index, size, split, s.test_fraction, max_tries=tries)
 
     def reset(self, tasks: Sequence[str] = (), seed: int = -1, split: str = "",
-              index: int = 0) -> EpisodeStart:
-        """Start the next episode: the one-shot episode of key (seed, index). ValueError
-        (nothing changes) for a bad request: an unknown skill, a bad split, a seed < -1,
-        no solvable map (one_shot.NoSolvableMap), an expert failure. The caller ends a
-        running episode first (``end("reset")``)."""
+              index: int = 0, size: int = 0) -> EpisodeStart:
+        """Start the next episode: the one-shot episode of key (seed, index), of `tasks`
+        or else of a list drawn from the key's stream: of `size` skills (0: drawn per key
+        from min_tasks..max_tasks) from `split` (or the default split); so with episode i's
+        key, size and split of an evaluation it is that evaluation's episode i
+        (``make_episodes``). ValueError (nothing changes) for a bad request: an unknown
+        skill, a bad split, a seed < -1, a negative index, a size out of 0..MAX_LIST_SIZE
+        or not that of `tasks`, no solvable map (one_shot.NoSolvableMap), an expert
+        failure. The caller ends a running episode first (``end("reset")``)."""
         if split not in SPLITS:
             raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
         if seed < -1:
             raise ValueError(f"seed must be >= 0, or -1 for the next seed; got {seed}")
         if index < 0:
             raise ValueError(f"index must be >= 0, got {index}")
+        if not 0 <= size <= MAX_LIST_SIZE:
+            raise ValueError(f"size must be in 1..{MAX_LIST_SIZE} (0: drawn from min_tasks.."
+                             f"max_tasks), got {size}")
         split = split or self.settings.default_split
         use_seed = self.next_seed if seed == -1 else int(seed)
         try:
-            episode = self._episode(tasks, split, use_seed, index)
+            episode = self._episode(tasks, split, use_seed, int(index), int(size))
         except ExpertFailure as e:  # a planner bug: this reset is refused, the node goes on
             raise ValueError(f"the expert failed on seed {use_seed}, index {index}: "
                              f"{e}") from e
@@ -240,6 +258,7 @@ class Reference:
     tasks: tuple[str, ...]
     frames: np.ndarray  # (T+1, 33, 30, 3) uint8: R_0..R_T
     actions: np.ndarray  # (T,) uint8
+    index: int = 0  # with seed: the key of the episode it is the reference of
     # What a server derives from it once (e.g. its messages); dropped with it.
     extras: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
@@ -255,7 +274,7 @@ def make_reference(tasks: Sequence[str], seed: int, reference_id: int,
     list and seed plays in)."""
     episode = make_episode(tasks, seed, index)
     return Reference(reference_id, int(seed), episode.tasks, episode.reference,
-                     episode.reference_actions.astype(np.uint8))
+                     episode.reference_actions.astype(np.uint8), int(index))
 
 
 class ReferenceStore:

@@ -2,9 +2,10 @@
 
 Subscribes to ``craft/episode_goal`` (latched), ``craft/observation`` and, in expert mode,
 ``craft/state`` (PRIVILEGED). When an episode's goal arrives it asks ``craft/get_reference``
-for an expert reference of the episode's task list in another map (seed
-``reference_seed`` + the episode's seed, ``EpisodeGoal.seed``: the same reference in any
-simulator, whatever its episode ids); at each step it computes its waypoint itself from that
+for an expert reference of the episode's task list in another map (key
+(``reference_seed`` + the episode's seed, its index), ``EpisodeGoal.seed`` and ``index``:
+with reference_seed 0 the episode's own reference, as in batch evaluation, and the same in
+any simulator, whatever its episode ids); at each step it computes its waypoint itself from that
 reference (network mode: the agent's progress mode; expert mode: the PRIVILEGED N) and
 publishes the ``craft/action`` answering the observation and, for recording, the
 ``craft/waypoint`` it used and the episode's ``craft/reference_trajectory`` (with its
@@ -17,7 +18,7 @@ its controller for it (network mode: the reference's embeddings, unless another 
 is still being played) and publishes ``craft/agent_ready`` (case_msgs/AgentReady: the
 episode id and the goal's stamp); sim_node holds the episode's first observation until
 then (at most its ``agent_ready_timeout``). In network mode the sampler restarts from the
-episode's seed at each episode, so an episode's sampled actions do not depend on which
+episode's key at each episode, so an episode's sampled actions do not depend on which
 simulator played it or what was played before.
 
 Which episode it plays: the simulator's current one. A goal is followed once an observation
@@ -50,6 +51,7 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from case_msgs.msg import EpisodeGoal, Observation, ReferenceTrajectory, WorldState
 from case_msgs.srv import GetReference
+from craft_sim.one_shot import SAMPLER_STREAM, key_seed
 from craft_sim.ros import convert
 from craft_sim.ros import interface as ifc
 from craft_sim.ros.calls import ServiceCaller
@@ -94,8 +96,10 @@ class PolicyNodeConfig:
     greedy: bool = param(False, "network mode: argmax actions (else sampled)", read_only=True)
     torch_threads: int = param(1, "network mode: torch intra-op threads (0: torch's "
                                   "default, one per core)", read_only=True)
-    reference_seed: int = param(0, "the reference map of an episode with seed s "
-                                   "(EpisodeGoal.seed) has seed reference_seed + s")
+    reference_seed: int = param(0, "the reference of the episode of key (s, i) "
+                                   "(EpisodeGoal.seed, index) is that of key "
+                                   "(reference_seed + s, i); 0: the episode's own (as in "
+                                   "batch evaluation)")
     service_timeout: float = param(2.0, "seconds to wait for a service answer")
     retry_period: float = param(0.5, "seconds between tries while a service fails")
     frame_id: str = param("craft_world", "frame_id of the headers")
@@ -155,6 +159,7 @@ class Episode:
     goal_image: np.ndarray
     expert_length: int  # PRIVILEGED N
     seed: int  # the episode's (EpisodeGoal.seed): names its reference map, seeds sampling
+    index: int  # with seed the episode's key (EpisodeGoal.index)
     reference: Reference | None = None
     reference_images: list = field(default_factory=list)  # R_0..R_T as Image messages
     reference_msg: ReferenceTrajectory | None = None  # published once it is followed
@@ -170,6 +175,11 @@ class Episode:
     begun: bool = False
     finished: bool = False  # its last observation (done) came
     announce: bool = False  # followed, "episode e: tasks ..." not logged yet
+
+    @property
+    def sampler_seed(self) -> int:
+        """The seed the network's sampler restarts from: one per key (one_shot.key_seed)."""
+        return key_seed(self.seed, self.index, SAMPLER_STREAM)
 
     @property
     def key(self) -> tuple[int, int, int]:
@@ -250,7 +260,7 @@ class PolicyNode(Node):
             return
         self._order += 1
         ep = Episode(episode_id, convert.stamp_of(msg), self._order, tasks, goal, n,
-                     int(msg.seed))
+                     int(msg.seed), int(msg.index))
         self.goals[key] = ep
         for old in [k for k, g in self.goals.items() if g is not self.episode]:
             if len(self.goals) <= GOALS_KEPT:
@@ -407,7 +417,7 @@ class PolicyNode(Node):
                         self.controller.start(obs.image)
                     else:  # not prepared before its first observation (see _ready)
                         self.controller.begin(obs.image, ep.goal_image, ref.frames,
-                                              ep.expert_length, sample_seed=ep.seed)
+                                              ep.expert_length, sample_seed=ep.sampler_seed)
                     self._prepared = None
                     ep.begun = True
                 n = self.controller.n_estimate(t)
@@ -445,7 +455,8 @@ class PolicyNode(Node):
         seed = self.config.reference_seed + ep.seed
         ep.reference_pending = True
         ep.reference_tries += 1
-        self.get_reference.call(GetReference.Request(tasks=list(ep.tasks), seed=seed),
+        self.get_reference.call(GetReference.Request(tasks=list(ep.tasks), seed=seed,
+                                                     index=ep.index),
                                 lambda r, ep=ep: self._on_reference(ep, r),
                                 lambda why, ep=ep: self._reference_failed(ep, why))
 
@@ -514,7 +525,7 @@ class PolicyNode(Node):
                 and (current is None or current is ep or current.finished)):
             try:
                 self.controller.prepare(ep.goal_image, ep.reference.frames, ep.expert_length,
-                                        sample_seed=ep.seed)
+                                        sample_seed=ep.sampler_seed)
                 self._prepared = ep
             except Exception as e:  # noqa: BLE001 - a node logs and carries on
                 self._prepared = None

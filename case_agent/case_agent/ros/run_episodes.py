@@ -1,11 +1,17 @@
 """``ros2 run case_agent run_episodes``: run episodes through the ROS nodes and report.
 
-    ros2 run case_agent run_episodes --episodes 20 --split test --seed 0 \\
-        --summary runs/x.json
+    ros2 run case_agent run_episodes --episodes 20 --seed 0 --summary runs/x.json
 
-For each episode it calls ``reset_episode`` (seed ``--seed`` + i, or the simulator's next
-seed when ``--seed`` is -1), waits for that episode's ``episode_result`` (by default for
-``--base-timeout`` + ``--step-timeout`` x the episode's step limit), checks it against the
+A ROS evaluation with seed S is the batch evaluation with seed S: episode i is the one-shot
+episode of key (S, i) with a list of SIZES[i % len(SIZES)] skills (``--sizes``) from
+``--split`` (craft_sim.one_shot.evaluation_size; the defaults are those of
+case_agent.evaluate.EvalConfig: sizes 2..8, the test split), which
+``make_episodes(EvalConfig(seed=S, episodes=n))`` plays as its episode i (tested through
+ROS in tests/test_ros_equivalence.py). For each episode it calls ``reset_episode`` with
+that key, size and split (``--tasks``: that list with the key; ``--seed -1``: the
+simulator's next seed, index 0, not an evaluation's episodes), waits for that episode's
+``episode_result`` (by default for ``--base-timeout`` + ``--step-timeout`` x the
+episode's step limit), checks it against the
 simulator's own record (``get_episode_result``: a result message from anyone else, e.g. a
 replayed bag or a hand-written publisher, is counted, named and ignored), and prints one
 line; then the overall success rate. ``--summary`` gets a JSON summary, written atomically
@@ -15,11 +21,11 @@ parameters go into the summary, so that a run that used the privileged N says so
 Evaluation at scale: with ``--pairs N`` (or ``--namespaces /a /b ...``) one run_episodes
 drives N simulator + policy pairs at once, each under its namespace (``/pair0`` ...,
 started from ``craft_sim.ros.system.pairs``): each pair takes the next episode as soon as
-its last one has its result. Episode i has seed ``--seed`` + i whichever pair plays it,
-and the policy names its reference by the episode's seed, so the per-episode results are
+its last one has its result. Episode i has key (``--seed``, i) whichever pair plays it,
+and the policy names its reference by the episode's key, so the per-episode results are
 those of one pair (tested); the summary lists them in episode order with their namespace.
 
-    ros2 run case_agent run_episodes --pairs 2 --episodes 700 --split test --seed 0
+    ros2 run case_agent run_episodes --pairs 2 --episodes 700 --seed 0
 
 Exit status: 0 when every episode ran to a result (successful or not), 1 when one was
 refused or timed out or the simulator was not there, 2 for bad arguments.
@@ -40,9 +46,12 @@ import rclpy
 from case_msgs.msg import EpisodeResult
 from case_msgs.srv import GetEpisodeResult, ResetEpisode
 from craft_sim.files import atomic_write_json
+from craft_sim.one_shot import EVAL_SIZES, evaluation_size
 from craft_sim.ros import convert
 from craft_sim.ros import interface as ifc
 from craft_sim.ros.system import pair_namespace
+from craft_sim.session import MAX_LIST_SIZE
+from craft_sim.split import TEST
 from rcl_interfaces.srv import GetParameters
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -60,13 +69,20 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="ros2 run case_agent run_episodes",
                                 description="Run episodes through sim_node and report.")
     p.add_argument("--episodes", type=int, default=1, help="number of episodes (default 1)")
-    p.add_argument("--split", default="", choices=["", "train", "test"],
-                   help="sample each episode's tasks from this split (default: sim_node's "
-                        "defaults)")
+    p.add_argument("--split", default=TEST, choices=["", "train", "test"],
+                   help="draw each episode's tasks from this split (default: test, as "
+                        "batch evaluation; '': sim_node's default split)")
+    p.add_argument("--sizes", type=int, nargs="+", default=list(EVAL_SIZES), metavar="N",
+                   help="episode i has a list of SIZES[i %% len(SIZES)] skills, as batch "
+                        "evaluation's --sizes (default: "
+                        f"{' '.join(map(str, EVAL_SIZES))}); 0: drawn by sim_node from its "
+                        "min_tasks..max_tasks")
     p.add_argument("--tasks", nargs="+", default=[], metavar="SKILL",
-                   help="the task list of every episode (instead of sampling)")
+                   help="the task list of every episode (instead of drawing one)")
     p.add_argument("--seed", type=int, default=-1,
-                   help="episode i gets seed SEED + i; -1: sim_node's next seeds (default)")
+                   help="episode i is the episode of key (SEED, i), batch evaluation's "
+                        "episode i of seed SEED; -1: sim_node's next seeds, index 0, not "
+                        "an evaluation's episodes (default)")
     p.add_argument("--summary", type=Path, help="write a JSON summary here (atomically)")
     p.add_argument("--timeout", type=float, default=None,
                    help="seconds to wait for one episode's result (default: --base-timeout "
@@ -105,6 +121,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         p.error("--episodes must be >= 1")
     if args.seed < -1:
         p.error("--seed must be >= 0, or -1")
+    if any(not 0 <= s <= MAX_LIST_SIZE for s in args.sizes):
+        p.error(f"--sizes must be in 1..{MAX_LIST_SIZE} (0: drawn by sim_node), got "
+                f"{args.sizes}")
     if (args.timeout is not None and args.timeout <= 0) or args.wait < 0:
         p.error("--timeout must be > 0 and --wait >= 0")
     if args.base_timeout <= 0 or args.step_timeout <= 0:
@@ -159,10 +178,20 @@ def _name(namespace: str, name: str) -> str:
     return f"{namespace.rstrip('/')}/{name}" if namespace else name
 
 
+def episode_request(args: argparse.Namespace, i: int) -> ResetEpisode.Request:
+    """The reset of episode i: key (--seed, i) (--seed -1: the simulator's next seed, index
+    0), a list of --sizes[i % len] skills from --split, or --tasks; so with --seed S it is
+    batch evaluation's episode i of seed S (make_episodes)."""
+    seeded = args.seed >= 0
+    return ResetEpisode.Request(
+        tasks=list(args.tasks), seed=args.seed if seeded else -1, index=i if seeded else 0,
+        size=0 if args.tasks else evaluation_size(args.sizes, i), split=args.split)
+
+
 class Runner:
     """Plays --episodes over the pairs of --namespaces (one: this node's namespace): each
     pair takes the next episode as soon as its last one has its result, so N pairs run N
-    episodes at once. Episode i has seed --seed + i on whichever pair plays it."""
+    episodes at once. Episode i has key (--seed, i) on whichever pair plays it."""
 
     def __init__(self, node: Node, args: argparse.Namespace) -> None:
         self.node, self.args = node, args
@@ -224,13 +253,13 @@ class Runner:
 
     # --- one pair's episode, step by step (never blocking) ------------------------------
     def start(self, pair: Pair, i: int) -> None:
-        a = self.args
-        seed = a.seed + i if a.seed >= 0 else -1
-        pair.episode = {"index": i, "seed": seed, "t0": time.monotonic()}
+        request = episode_request(self.args, i)
+        # "index": the episode's place in this run (and, with a seed, its key's index).
+        pair.episode = {"index": i, "seed": int(request.seed), "size": int(request.size),
+                        "t0": time.monotonic()}
         if len(self.pairs) > 1:
             pair.episode["namespace"] = pair.namespace
-        pair.future = pair.reset.call_async(ResetEpisode.Request(
-            tasks=list(a.tasks), seed=seed, split=a.split))
+        pair.future = pair.reset.call_async(request)
         pair.state, pair.deadline = "resetting", time.monotonic() + 30.0
 
     def advance(self, pair: Pair) -> dict[str, Any] | None:
@@ -336,8 +365,10 @@ class Runner:
         n = self.args.episodes
         where = f" on {ep['namespace']}" if "namespace" in ep else ""
         if ep.get("steps") is not None:
-            self.log(f"episode {ep['index'] + 1}/{n} (id {ep['episode_id']}{where}, seed "
-                     f"{ep['seed']}): {'SUCCESS' if ep['success'] else 'failure'} "
+            key = (f"key ({ep['seed']}, {ep['index']})" if ep["seed"] >= 0
+                   else "the simulator's seed")
+            self.log(f"episode {ep['index'] + 1}/{n} (id {ep['episode_id']}{where}, "
+                     f"{key}): {'SUCCESS' if ep['success'] else 'failure'} "
                      f"({ep['reason']}) in {ep['steps']} steps, tasks {ep['tasks']}, "
                      f"{ep['wall_s']:.2f} s ({finished}/{n} done)")
         else:
@@ -367,6 +398,7 @@ class Runner:
             "wall_s": round(self.wall_s, 3),
             "namespaces": [p.namespace for p in self.pairs],
             "split": self.args.split, "tasks": list(self.args.tasks), "seed": self.args.seed,
+            "sizes": [] if self.args.tasks else list(self.args.sizes),
             "policy": policy,
             "forged_results": self.forged,
             # Expert mode, and network mode with progress 'oracle', use the PRIVILEGED N.

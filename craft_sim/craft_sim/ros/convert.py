@@ -117,9 +117,11 @@ def action_from_msg(msg: Action) -> tuple[int, int, int]:
 # --- episode goal and result ---------------------------------------------------------------
 def goal_msg(episode_id: int, tasks: Sequence[str], goal_image: np.ndarray,
              expert_length: int, stamp: Time | None = None,
-             frame_id: str = FRAME_ID, seed: int = 0) -> EpisodeGoal:
+             frame_id: str = FRAME_ID, seed: int = 0, index: int = 0) -> EpisodeGoal:
+    """(seed, index): the episode's key."""
     return EpisodeGoal(header=header(stamp, frame_id), episode_id=episode_id, seed=int(seed),
-                       tasks=list(tasks), goal_image=obs_to_image(goal_image, stamp, frame_id),
+                       index=int(index), tasks=list(tasks),
+                       goal_image=obs_to_image(goal_image, stamp, frame_id),
                        expert_length=expert_length)
 
 
@@ -164,7 +166,7 @@ def reference_msg(ref: Reference, stamp: Time | None = None, frame_id: str = FRA
     answer)."""
     msg = ReferenceTrajectory(header=header(stamp, frame_id), episode_id=episode_id,
                               reference_id=ref.reference_id, seed=ref.seed,
-                              tasks=list(ref.tasks))
+                              index=ref.index, tasks=list(ref.tasks))
     msg.frames = (frames if frames is not None
                   else [obs_to_image(f, stamp, frame_id) for f in ref.frames])
     msg.actions = np.asarray(ref.actions, dtype=np.uint8).tobytes()
@@ -184,7 +186,8 @@ def reference_from_msg(msg: ReferenceTrajectory) -> Reference:
         raise ValueError(f"ReferenceTrajectory: action {int(actions.max())} is not in "
                          f"0..{len(RULES.actions) - 1}")
     return Reference(int(msg.reference_id), int(msg.seed),
-                     tasks_from_msg(msg.tasks, "ReferenceTrajectory.tasks"), frames, actions)
+                     tasks_from_msg(msg.tasks, "ReferenceTrajectory.tasks"), frames, actions,
+                     int(msg.index))
 
 
 def waypoint_msg(episode_id: int, reference_id: int, t: int, n_estimate: int, k: int,

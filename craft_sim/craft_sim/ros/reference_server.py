@@ -1,9 +1,9 @@
 """``ros2 run craft_sim reference_server``: expert reference trajectories and CASE waypoints.
 
 Serves ``craft/get_reference`` (case_msgs/GetReference: the reference of the one-shot
-episode of a task list and seed, ``craft_sim.one_shot``, an expert demo in another map than
-that episode's own, i.e. than a sim_node reset with that list and seed plays in; cached by
-(tasks, seed) with an id) and ``craft/get_waypoint``
+episode of a task list and key (seed, index), ``craft_sim.one_shot``, an expert demo in
+another map than that episode's own, i.e. than a sim_node reset with that list and key
+plays in; cached by (tasks, seed, index) with an id) and ``craft/get_waypoint``
 (case_msgs/GetWaypoint: R_I and R_T of a cached reference, I = waypoint_index(t,
 n_estimate, T, k)). The cache is an LRU of ``cache_size`` references; an id it no longer
 holds (or one from before a restart) is answered ok=false, and the client asks for the
@@ -72,7 +72,7 @@ class ReferenceServer(Node):
                           response: GetReference.Response) -> GetReference.Response:
         try:
             tasks = convert.tasks_from_msg(request.tasks, "GetReference.tasks")
-            ref, cached = self.store.get(tasks, int(request.seed))
+            ref, cached = self.store.get(tasks, int(request.seed), int(request.index))
         except (ValueError, ExpertFailure) as e:
             response.ok, response.message = False, str(e)
             self.counters.warn("bad_reference_request", str(e))
@@ -82,7 +82,8 @@ class ReferenceServer(Node):
                                     frames=self._frames(ref))
         response.ok = True
         response.message = (f"reference {ref.reference_id}: tasks {list(ref.tasks)}, seed "
-                            f"{ref.seed}, T {ref.T}" + (" (cached)" if cached else ""))
+                            f"{ref.seed}, index {ref.index}, T {ref.T}"
+                            + (" (cached)" if cached else ""))
         response.reference = msg
         if not cached:
             self.get_logger().info(response.message)

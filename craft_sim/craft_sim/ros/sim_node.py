@@ -165,7 +165,8 @@ class SimNode(Node):
         try:
             tasks = convert.tasks_from_msg(request.tasks, "ResetEpisode.tasks")
             ok, message, episode_id, limit = self._reset(tasks, int(request.seed),
-                                                         request.split)
+                                                         request.split, int(request.index),
+                                                         int(request.size))
         except ValueError as e:
             ok, message, episode_id, limit = False, str(e), self.session.episode_id, 0
             self.counters.warn("resets_refused", message)
@@ -187,12 +188,12 @@ class SimNode(Node):
                                 f"than the last {RESULT_RECORDS} results)")
         return response
 
-    def _reset(self, tasks: tuple[str, ...], seed: int,
-               split: str) -> tuple[bool, str, int, int]:
+    def _reset(self, tasks: tuple[str, ...], seed: int, split: str, index: int = 0,
+               size: int = 0) -> tuple[bool, str, int, int]:
         # A refused reset changes nothing (SimSession.reset raises before it changes
         # anything): the running episode goes on. Else that episode ends as "reset".
         previous = self.session.result("reset") if self.session.active else None
-        start = self.session.reset(tasks, seed, split)
+        start = self.session.reset(tasks, seed, split, index, size)
         if previous is not None:
             self._publish_result(previous)
         if start.unsolvable_maps:
@@ -200,7 +201,8 @@ class SimNode(Node):
         self.counters.inc("episodes_started")
         stamp, fid = self._stamp(), self.config.frame_id
         goal = convert.goal_msg(start.episode_id, start.tasks, start.goal_image,
-                                start.expert_length, stamp, fid, seed=start.seed)
+                                start.expert_length, stamp, fid, seed=start.seed,
+                                index=start.index)
         self._cancel_hold()
         wait = self.config.agent_ready_timeout
         if wait > 0 and self.count_publishers(ifc.AGENT_READY) > 0:
@@ -213,8 +215,8 @@ class SimNode(Node):
             self.pub_goal.publish(goal)
             self._publish_step(start.obs, 0, False)
         message = (f"episode {start.episode_id}: tasks {list(start.tasks)} ({start.split}), "
-                   f"seed {start.seed}, expert length {start.expert_length}, step limit "
-                   f"{start.step_limit}")
+                   f"seed {start.seed}, index {start.index}, expert length "
+                   f"{start.expert_length}, step limit {start.step_limit}")
         self.get_logger().info(message)
         return True, message, start.episode_id, start.step_limit
 
