@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Latency of one `Agent.act` (a batch of one, what the policy node does per step) with 1
+"""Latency of one `NetworkPolicy.act` (a batch of one, what the policy node does per step) with 1
 thread against torch's default number of threads, in the same run, blocks interleaved.
 
     python bench/bench_agent.py --checkpoint case_agent/checkpoints/default.pt --steps 300
@@ -15,13 +15,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from case_agent.agent import DEFAULT_CHECKPOINT, Agent
 from case_agent.evaluate import EvalConfig, make_episodes
+from case_agent.network_policy import NetworkPolicy
+from case_agent.policy import DEFAULT_CHECKPOINT
 from craft_sim import CraftEnv
 from craft_sim.files import atomic_write_json
 
 
-def time_block(agent: Agent, episodes: list, steps: int) -> list[float]:
+def time_block(agent: NetworkPolicy, episodes: list, steps: int) -> list[float]:
     """Seconds per act over `steps` steps of the agent playing the episodes in turn."""
     out: list[float] = []
     env = CraftEnv()
@@ -30,10 +31,10 @@ def time_block(agent: Agent, episodes: list, steps: int) -> list[float]:
         e = episodes[i % len(episodes)]
         i += 1
         obs, _ = env.reset(options={"tasks": list(e.tasks), "layout": e.layout})
-        agent.begin_episode(obs, e.goal, e.reference)
+        agent.begin([e], obs[None])
         for t in range(60):
             t0 = time.perf_counter()
-            action = agent.act(obs, t)
+            action = int(agent.act(obs[None], t)[0][0])
             out.append(time.perf_counter() - t0)
             obs, _, terminated, truncated, _ = env.step(action)
             if terminated or truncated or len(out) >= steps:
@@ -51,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.steps < 1 or a.repeats < 1:
         p.error("--steps and --repeats must be >= 1")
     try:
-        agent = Agent.from_checkpoint(a.checkpoint, progress="latent", seed=0)
+        agent = NetworkPolicy.from_checkpoint(a.checkpoint, progress="latent", seed=0)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

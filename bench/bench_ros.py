@@ -31,10 +31,10 @@ to ``craft/observation`` and ``craft/action`` and measures:
 
 In-process: the same episodes (the core SimSession with the simulator's settings and
 seeds, so the same maps; the network agent gets the reference the server served, made
-again by ``craft_sim.session.make_reference``) played by the same controller class the
-node uses (``case_agent.controllers``: ExpertController from the state dict, or
-case_agent.agent.Agent), timed over the stepping loop only (resets and references left
-out), the 33x30 observation rendered each step; then the ratio ROS / in-process.
+again by ``craft_sim.session.make_reference``) played by the same policy class the node
+uses (``case_agent.expert_policy.ExpertPolicy`` from the state dict, or
+case_agent.network_policy.NetworkPolicy), timed over the stepping loop only (resets and
+references left out), the 33x30 observation rendered each step; then the ratio ROS / in-process.
 
 Network checkpoint: --checkpoint, else case_agent/checkpoints/default.pt if it exists, else
 a random-weights model of the default size (ModelConfig(), torch seed 0), which the report
@@ -226,14 +226,14 @@ def run_in_process(policy: str, ros: dict[str, Any], checkpoint: Path | None,
 
     if policy == "network":
         import torch
-        from case_agent.agent import Agent
+        from case_agent.network_policy import NetworkPolicy
 
         torch.set_num_threads(1)
-        agent = Agent.from_checkpoint(checkpoint, k=K, progress="latent", greedy=True)
+        agent = NetworkPolicy.from_checkpoint(checkpoint, k=K, progress="latent", greedy=True)
     else:
-        from case_agent.controllers import ExpertController
+        from case_agent.expert_policy import ExpertPolicy
 
-        expert = ExpertController()
+        expert = ExpertPolicy(K)
     session = SimSession(EpisodeSettings())  # sim_node's defaults
     loop_s, steps_all, per_step, same = 0.0, 0, [], True
     for i, ((seed, tasks, ros_steps, _), eid) in enumerate(zip(ros["seeds_tasks_steps"],
@@ -243,15 +243,18 @@ def run_in_process(policy: str, ros: dict[str, Any], checkpoint: Path | None,
         assert list(start.tasks) == list(tasks), (start.tasks, tasks)
         if policy == "network":
             ref = make_reference(start.tasks, REFERENCE_SEED + start.seed, start.index)
-            agent.begin_episode(start.obs, start.goal_image, ref.frames,
-                                expert_length=start.expert_length)
+            agent.prepare(start.goal_image[None], [ref.frames], np.array([start.expert_length]))
+            agent.start(start.obs[None])
         else:
-            expert.reset()
+            expert.begin([start.episode], start.obs[None])
         o, t = start.obs, 0
         t0 = time.perf_counter()
         while session.active:
             s0 = time.perf_counter()
-            a = agent.act(o, t) if policy == "network" else expert.act(session.state())[0]
+            if policy == "network":
+                a = int(agent.act(o[None], t)[0][0])
+            else:
+                a = int(expert.act(o[None], t, states=[session.state()])[0][0])
             o = session.step(a).obs
             per_step.append((time.perf_counter() - s0) * 1e3)
             t += 1

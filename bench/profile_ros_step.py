@@ -24,9 +24,9 @@ observation t + 1) is cut into:
 
 Step 0 is reported apart (sim_node holds observation 0 until the policy's
 ``craft/agent_ready``: the policy then holds the reference and has prepared the agent, so
-only ``Agent.start_episode`` is left on step 0's path); the table is of steps >= 1. Also
+only ``NetworkPolicy.start`` is left on step 0's path); the table is of steps >= 1. Also
 measured in this process: rclpy serialisation and deserialisation of each per-step
-message, ``Agent.act_and_waypoint`` alone, and ``begin_episode`` and its two halves.
+message, ``NetworkPolicy.act`` alone, and ``begin`` and its two halves (prepare, start).
 
     source scripts/ros_env.sh
     python bench/profile_ros_step.py [--episodes 10] [--executors single events multi]
@@ -140,9 +140,9 @@ def profile_run(kind: str, episodes: int, seed: int, tmp: Path) -> dict[str, Any
 
 
 def in_process() -> dict[str, Any]:
-    """rclpy (de)serialisation of each per-step message and one Agent.act_and_waypoint."""
+    """rclpy (de)serialisation of each per-step message and one NetworkPolicy.act."""
     import torch
-    from case_agent.agent import Agent
+    from case_agent.network_policy import NetworkPolicy
     from case_msgs.msg import Action, Observation, Waypoint, WorldState
     from craft_sim.ros import convert
     from craft_sim.session import EpisodeSettings, SimSession, make_reference
@@ -174,21 +174,24 @@ def in_process() -> dict[str, Any]:
             ser.append((t1 - t0) / 1e6)
         out[name] = {"bytes": len(raw), "serialize": pct(ser), "deserialize": pct(de)}
     torch.set_num_threads(1)
-    agent = Agent.from_checkpoint(CHECKPOINT, k=4, progress="latent", greedy=True)
-    agent.begin_episode(start.obs, start.goal_image, ref.frames, start.expert_length)
+    agent = NetworkPolicy.from_checkpoint(CHECKPOINT, k=4, progress="latent", greedy=True)
+    goal, frames, n = start.goal_image[None], [ref.frames], np.array([start.expert_length])
+    agent.prepare(goal, frames, n)
+    agent.start(start.obs[None])
     times = []
     for t in range(500):
         t0 = time.perf_counter_ns()
-        agent.act_and_waypoint(start.obs, t)
+        agent.act(start.obs[None], t)
         times.append((time.perf_counter_ns() - t0) / 1e6)
     t0 = time.perf_counter_ns()
-    agent.begin_episode(start.obs, start.goal_image, ref.frames, start.expert_length)
+    agent.prepare(goal, frames, n)
+    agent.start(start.obs[None])
     begin_ms = (time.perf_counter_ns() - t0) / 1e6
     # Its two halves: before observation 0 (at agent_ready) and on it.
     t0 = time.perf_counter_ns()
-    agent.prepare_episode(start.goal_image, ref.frames, start.expert_length)
+    agent.prepare(goal, frames, n)
     t1 = time.perf_counter_ns()
-    agent.start_episode(start.obs)
+    agent.start(start.obs[None])
     prepare_ms, start_ms = (t1 - t0) / 1e6, (time.perf_counter_ns() - t1) / 1e6
     t0 = time.perf_counter_ns()
     make_reference(start.tasks, start.episode_id + 1, 0)
@@ -239,7 +242,7 @@ def main() -> int:
     for name, m in ip["messages"].items():
         print(f"{name}: {m['bytes']} bytes, serialize p50 {m['serialize']['p50_ms']} ms, "
               f"deserialize p50 {m['deserialize']['p50_ms']} ms", file=sys.stderr)
-    print(f"Agent.act_and_waypoint p50 {ip['agent_act_and_waypoint']['p50_ms']} ms, p99 "
+    print(f"NetworkPolicy.act p50 {ip['agent_act_and_waypoint']['p50_ms']} ms, p99 "
           f"{ip['agent_act_and_waypoint']['p99_ms']} ms; begin_episode "
           f"{ip['agent_begin_episode_ms']} ms ({ip['reference_frames']} frames); "
           f"make_reference {ip['make_reference_ms']} ms", file=sys.stderr)

@@ -21,8 +21,9 @@ import torch
 import tyro
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
-from case_agent.evaluate import EvalConfig, make_episodes, policy_actor
-from case_agent.policy import PROGRESS_MODES, BatchPolicy
+from case_agent.evaluate import EvalConfig, make_episodes
+from case_agent.network_policy import NetworkPolicy
+from case_agent.policy import PROGRESS_MODES
 from craft_sim import CraftConfig, VecConfig, VecCraftEnv
 from craft_sim.rules import RULES
 from craft_sim.tasks import required_events
@@ -52,18 +53,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     eps = make_episodes(config)
-    policy = BatchPolicy(model, k=recorded.k, progress=progress, seed=a.seed)
+    policy = NetworkPolicy(model, k=recorded.k, progress=progress, seed=a.seed)
     env = VecCraftEnv(VecConfig(num_envs=len(eps), env=CraftConfig()))
     obs, _ = env.reset(options=[{"tasks": list(e.tasks), "layout": e.layout} for e in eps])
-    policy_actor(policy)(eps, obs)  # begins the episodes
+    policy.begin(eps, obs)
+    reference_end = np.array([e.T for e in eps])
     t, actions, cells, at_end = 0, [], [], np.zeros(len(eps))
     while not env.done.all():
         rows = np.flatnonzero(~env.done)
         step = np.full(len(eps), -1)
-        logits, idx = policy.logits(obs[rows], t, rows)
-        step[rows] = policy.choose(logits, obs[rows])
+        step[rows], idx = policy.act(obs[rows], t, rows)
         if idx is not None:  # CASE: count the steps whose waypoint is the reference's end
-            at_end[rows] += idx == policy.T[rows]
+            at_end[rows] += idx == reference_end[rows]
         actions.append(step)
         cells.append(env.agent.copy())
         obs, _, _, _, _ = env.step(np.maximum(step, 0))

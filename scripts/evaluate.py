@@ -19,10 +19,11 @@ import torch
 import tyro
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
-from case_agent.evaluate import (EvalConfig, expert_replay_actor, format_table, make_episodes,
-                                 policy_actor, run_episodes, summarize,
-                                 training_test_fraction)
-from case_agent.policy import LOOKAHEADS, BatchPolicy
+from case_agent.evaluate import (EvalConfig, format_table, make_episodes, run_episodes,
+                                 summarize, training_test_fraction)
+from case_agent.expert_policy import ExpertPolicy
+from case_agent.network_policy import NetworkPolicy
+from case_agent.policy import LOOKAHEADS, Policy
 from craft_sim.files import atomic_write_json
 
 
@@ -33,7 +34,9 @@ class EvaluateCommand:
     records (its trained k, its progress mode, the split it was trained on)."""
 
     checkpoint: Path | None = None  # the agent's checkpoint (or --expert-replay)
-    expert_replay: bool = False  # replay the expert's own solutions instead of a model
+    # Play the PRIVILEGED expert (it plans from the world state) instead of a model: it
+    # replays each episode's own solution, which checks the harness.
+    expert_replay: bool = False
     # The episodes and how they are played (case_agent.evaluate.EvalConfig).
     evaluation: EvalConfig = field(default_factory=EvalConfig)
     k: int | None = None  # waypoint lookahead (default: the checkpoint's trained k)
@@ -85,24 +88,24 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(a.threads)
     config = a.evaluation
     extra: dict[str, Any] = {}
+    policy: Policy
     if payload is None:
-        make_actor = expert_replay_actor
+        policy = ExpertPolicy()
         extra["actor"] = "expert replay"
     else:
         try:
-            policy = BatchPolicy(model, k=a.k, progress=config.progress, greedy=config.greedy,
-                                 seed=config.seed, plan_source=a.plan_source,
-                                 mask_noop=a.mask_noop, lookahead=a.lookahead)
+            policy = NetworkPolicy(model, k=a.k, progress=config.progress, greedy=config.greedy,
+                                   seed=config.seed, plan_source=a.plan_source,
+                                   mask_noop=a.mask_noop, lookahead=a.lookahead)
         except ValueError as e:
             return fail(str(e))
-        make_actor = policy_actor(policy)
         extra.update(checkpoint=str(a.checkpoint), variant=model.config.variant, k=a.k,
                      plan_source=policy.plan_source if model.config.is_cpv else None,
                      mask_noop=a.mask_noop, lookahead=a.lookahead)
     t0 = time.perf_counter()
     episodes = make_episodes(config)
     t1 = time.perf_counter()
-    result = run_episodes(episodes, make_actor, batch=config.batch)
+    result = run_episodes(episodes, policy, batch=config.batch)
     t2 = time.perf_counter()
     extra.update(seconds_episodes=round(t1 - t0, 2), seconds_rollout=round(t2 - t1, 2))
     summary = summarize(result, config, extra)

@@ -21,9 +21,9 @@ import torch
 import tyro
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
-from case_agent.evaluate import (EvalConfig, make_episodes, policy_actor, run_episodes,
-                                 summarize, training_test_fraction)
-from case_agent.policy import BatchPolicy
+from case_agent.evaluate import (EvalConfig, make_episodes, run_episodes, summarize,
+                                 training_test_fraction)
+from case_agent.network_policy import NetworkPolicy
 from craft_sim.files import atomic_path, atomic_write_json
 
 
@@ -47,8 +47,9 @@ def evaluate_snapshot(path: Path, episodes_config: EvalConfig, cache: dict) -> d
     if key not in cache:
         cache[key] = make_episodes(episodes_config)
     k = policy_defaults(payload, path).k
-    policy = BatchPolicy(model, k=k, progress=episodes_config.progress, seed=episodes_config.seed)
-    result = run_episodes(cache[key], policy_actor(policy), batch=episodes_config.batch)
+    policy = NetworkPolicy(model, k=k, progress=episodes_config.progress,
+                           seed=episodes_config.seed)
+    result = run_episodes(cache[key], policy, batch=episodes_config.batch)
     summary = summarize(result, episodes_config, {
         "checkpoint": str(path), "samples": int(path.stem.split("_")[1]),
         "train_seconds": float(payload.get("train_seconds", 0.0)), "k": k})

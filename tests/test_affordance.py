@@ -50,7 +50,7 @@ def test_a_policy_with_mask_noop_never_picks_a_noop() -> None:
     import torch
 
     from case_agent.model import CaseModel, ModelConfig
-    from case_agent.policy import BatchPolicy
+    from case_agent.network_policy import NetworkPolicy
 
     torch.manual_seed(0)
     model = CaseModel(ModelConfig(variant="case_ci", embed_dim=8, hidden=8))
@@ -61,9 +61,10 @@ def test_a_policy_with_mask_noop_never_picks_a_noop() -> None:
                                            "hunger": 1.0}, "tasks": ["EatBread"]})
     frames = np.stack([obs, obs])
     for greedy in (True, False):
-        plain = BatchPolicy(model, k=1, progress="reference", greedy=greedy)
-        masked = BatchPolicy(model, k=1, progress="reference", greedy=greedy, mask_noop=True)
+        plain = NetworkPolicy(model, k=1, progress="reference", greedy=greedy)
+        masked = NetworkPolicy(model, k=1, progress="reference", greedy=greedy, mask_noop=True)
         for p in (plain, masked):
-            p.begin(obs[None], obs[None], [frames])
-        assert plain.act(obs[None], 0)[0] == LEFT  # off the grid: changes nothing
-        assert masked.act(obs[None], 0)[0] not in (LEFT, PICKUP, DROP)
+            p.prepare(obs[None], [frames])
+            p.start(obs[None])
+        assert plain.act(obs[None], 0)[0][0] == LEFT  # off the grid: changes nothing
+        assert masked.act(obs[None], 0)[0][0] not in (LEFT, PICKUP, DROP)

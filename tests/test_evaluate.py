@@ -1,6 +1,7 @@
-"""One-shot evaluation (case_agent.evaluate, case_agent.policy) and the single-episode Agent
-(case_agent.agent): the episodes, the harness checked by replaying the expert, model runs
-in every progress mode, Agent == BatchPolicy, and scripts/evaluate.py."""
+"""One-shot evaluation (case_agent.evaluate) with the policies (case_agent.policy's
+interface: the NetworkPolicy, the ExpertPolicy): the episodes, the harness checked by the
+expert, model runs in every progress mode, a batch of one (the policy node's) == the
+batch, and scripts/evaluate.py."""
 
 from __future__ import annotations
 
@@ -16,12 +17,13 @@ import numpy as np
 import pytest
 import torch
 
-from case_agent.agent import Agent
 from case_agent.checkpoint import save_checkpoint
-from case_agent.evaluate import (EvalConfig, Episode, expert_replay_actor, format_table,
-                                 make_episodes, policy_actor, run_episodes, summarize)
+from case_agent.evaluate import (EvalConfig, Episode, format_table, make_episodes, run_episodes,
+                                 summarize)
+from case_agent.expert_policy import ExpertPolicy
 from case_agent.model import CaseModel, ModelConfig
-from case_agent.policy import PROGRESS_MODES, BatchPolicy
+from case_agent.network_policy import NetworkPolicy
+from case_agent.policy import PROGRESS_MODES, Policy
 from craft_sim import CraftConfig, CraftEnv
 from craft_sim.rules import RULES
 from craft_sim.split import TEST, TRAIN, split_of
@@ -72,18 +74,26 @@ def replay(e: Episode) -> list[np.ndarray]:
     return out
 
 
-def recording(make_actor, log: dict[int, list[int]]):
-    """Wraps make_actor to record the actions of each episode (by its batch row)."""
-    def make(eps: Sequence[Episode], first_obs: np.ndarray):
-        act = make_actor(eps, first_obs)
+class Idle(Policy):
+    """Always action 0 (a move off the grid or into a wall changes little): a policy that
+    does nothing useful."""
 
-        def recorded(obs: np.ndarray, t: int, rows: np.ndarray) -> np.ndarray:
-            actions = act(obs, t, rows)
-            for r, a in zip(rows.tolist(), actions.tolist()):
-                log.setdefault(r, []).append(int(a))
-            return actions
-        return recorded
-    return make
+    needs_state = False
+
+    def prepare(self, goals, references, expert_lengths=None, sample_seed=None) -> None:
+        pass
+
+    def start(self, first_obs: np.ndarray) -> None:
+        pass
+
+    def act(self, obs, t, rows=None, states=None):
+        return np.zeros(len(obs), dtype=np.int64), None
+
+    def n_estimate(self, row: int = 0) -> int:
+        return 0
+
+    def problems(self) -> list[str]:
+        return []
 
 
 # --- the episodes ----------------------------------------------------------------------
@@ -123,20 +133,28 @@ def test_config_checks() -> None:
         with pytest.raises(ValueError):
             EvalConfig(**bad)
     with pytest.raises(ValueError, match="progress"):
-        BatchPolicy(lively_model(), k=4, progress="nope")
+        NetworkPolicy(lively_model(), k=4, progress="nope")
     with pytest.raises(ValueError, match="k must be"):
-        BatchPolicy(lively_model(), k=-1)
+        NetworkPolicy(lively_model(), k=-1)
     with pytest.raises(ValueError, match="plan_source"):
-        BatchPolicy(lively_model("cpv_full"), k=4, plan_source="nope")
+        NetworkPolicy(lively_model("cpv_full"), k=4, plan_source="nope")
+    with pytest.raises(ValueError, match="k must be"):
+        ExpertPolicy(k=-1)
 
 
 # --- the harness -----------------------------------------------------------------------
-def test_expert_replay_succeeds_everywhere(episodes: list[Episode]) -> None:
+def test_the_expert_replays_its_own_solutions_everywhere(episodes: list[Episode]) -> None:
+    """The expert policy, planning from the PRIVILEGED world states, takes exactly each
+    episode's own expert solution (what --expert-replay reports)."""
     config = EvalConfig(episodes=14, sizes=SIZES, seed=123, progress="reference")
-    result = run_episodes(episodes, expert_replay_actor, batch=5)  # several batches
+    expert = ExpertPolicy()
+    result = run_episodes(episodes, expert, batch=5)  # several batches
     assert result["success"].all()
     assert np.array_equal(result["steps"], [e.expert_length for e in episodes])
     assert np.array_equal(result["size"], [len(e.tasks) for e in episodes])
+    for e, taken in zip(episodes, result["actions"]):
+        np.testing.assert_array_equal(taken, e.expert_actions)
+    assert expert.plans == 14  # one plan each: every state was the predicted one
     summary = summarize(result, config, {"actor": "expert replay"})
     assert summary["success"] == 1.0 and summary["episodes"] == 14
     assert summary["privileged"] is False and summary["actor"] == "expert replay"
@@ -149,12 +167,37 @@ def test_expert_replay_succeeds_everywhere(episodes: list[Episode]) -> None:
     assert "| all | 14 | 1.000 |" in table and "PRIVILEGED" not in table
 
 
+def test_the_expert_reports_the_waypoint_of_its_expert_length(episodes: list[Episode]
+                                                              ) -> None:
+    e = episodes[3]
+    expert = ExpertPolicy(k=2)
+    with pytest.raises(RuntimeError, match="begin"):
+        expert.act(initial_obs(e)[None], 0, states=[{}])
+    with pytest.raises(ValueError, match="expert lengths"):
+        expert.prepare(e.goal[None], [e.reference])
+    expert.begin([e], initial_obs(e)[None])
+    assert expert.n_estimate(0) == e.expert_length
+    with pytest.raises(ValueError, match="world state"):
+        expert.act(initial_obs(e)[None], 0)
+    frames = replay(e)
+    env = CraftEnv(CraftConfig())
+    env.reset(options={"tasks": list(e.tasks), "layout": e.layout})
+    for t in range(e.expert_length):
+        state = {"step": t, "tasks": list(e.tasks), "layout": env.layout(),
+                 "events": dict(zip(RULES.events, env.world.events))}
+        actions, idx = expert.act(frames[t][None], t, states=[state])
+        assert actions.tolist() == [e.expert_actions[t]]
+        assert idx.tolist() == [waypoint_index(t, e.expert_length, e.T, 2)]
+        env.step(int(actions[0]))
+    assert env.success and expert.problems() == []
+
+
 def test_run_episodes_stops_at_the_step_limit(episodes: list[Episode]) -> None:
-    """An actor that does nothing useful fails every episode, at the size's step limit."""
-    result = run_episodes(episodes[:7], lambda eps, obs: lambda o, t, rows: np.zeros(
-        len(rows), dtype=np.int64))
+    """A policy that does nothing useful fails every episode, at the size's step limit."""
+    result = run_episodes(episodes[:7], Idle())
     assert not result["success"].any()
     assert result["steps"].tolist() == [RULES.step_limit(s) for s in SIZES]
+    assert [len(a) for a in result["actions"]] == result["steps"].tolist()
     summary = summarize(result, EvalConfig(episodes=7))
     assert summary["success"] == 0.0 and summary["mean_success_length"] is None
     assert all(row["mean_success_length"] is None for row in summary["per_size"].values())
@@ -168,8 +211,8 @@ def test_run_episodes_stops_at_the_step_limit(episodes: list[Episode]) -> None:
 def test_model_evaluation_end_to_end(episodes: list[Episode], variant: str,
                                      progress: str) -> None:
     config = EvalConfig(episodes=7, sizes=SIZES, seed=123, progress=progress, greedy=False)
-    policy = BatchPolicy(lively_model(variant), k=4, progress=progress, greedy=False, seed=0)
-    result = run_episodes(episodes[:7], policy_actor(policy), batch=4)
+    policy = NetworkPolicy(lively_model(variant), k=4, progress=progress, greedy=False, seed=0)
+    result = run_episodes(episodes[:7], policy, batch=4)
     assert result["success"].dtype == bool and len(result["success"]) == 7
     assert (result["steps"] >= 1).all()
     assert (result["steps"] <= [RULES.step_limit(s) for s in SIZES]).all()
@@ -183,154 +226,166 @@ def test_model_evaluation_end_to_end(episodes: list[Episode], variant: str,
 
 def test_oracle_needs_the_expert_lengths(episodes: list[Episode]) -> None:
     e = episodes[0]
-    policy = BatchPolicy(lively_model(), k=4, progress="oracle")
+    policy = NetworkPolicy(lively_model(), k=4, progress="oracle")
     with pytest.raises(ValueError, match="expert lengths"):
-        policy.begin(initial_obs(e)[None], e.goal[None], [e.reference])
-    agent = Agent(lively_model(), k=4, progress="oracle")
-    with pytest.raises(ValueError, match="expert lengths"):
-        agent.begin_episode(initial_obs(e), e.goal, e.reference)
+        policy.prepare(e.goal[None], [e.reference])
     with pytest.raises(ValueError, match="one each per episode"):
-        BatchPolicy(lively_model(), k=4).begin(initial_obs(e)[None], e.goal[None],
-                                                 [e.reference, e.reference])
+        NetworkPolicy(lively_model(), k=4).prepare(e.goal[None], [e.reference, e.reference])
     with pytest.raises(ValueError, match="at least 2 frames"):
-        BatchPolicy(lively_model(), k=4).begin(initial_obs(e)[None], e.goal[None],
-                                                 [e.reference[:1]])
+        NetworkPolicy(lively_model(), k=4).prepare(e.goal[None], [e.reference[:1]])
 
 
-# --- Agent == BatchPolicy --------------------------------------------------------------
-def make_agents(model: CaseModel, eps: Sequence[Episode], progress: str, k: int = 4
-                ) -> list[Agent]:
-    agents = []
+# --- a batch of one == the batch -------------------------------------------------------
+def single_policies(model: CaseModel, eps: Sequence[Episode], progress: str, k: int = 4,
+                    **kwargs: Any) -> list[NetworkPolicy]:
+    """One policy per episode, begun on it alone (as the policy node does)."""
+    singles = []
     for e in eps:
-        agent = Agent(model, k=k, progress=progress, greedy=True)
-        agent.begin_episode(initial_obs(e), e.goal, e.reference, e.expert_length)
-        agents.append(agent)
-    return agents
+        policy = NetworkPolicy(model, k=k, progress=progress, greedy=True, **kwargs)
+        policy.begin([e], initial_obs(e)[None])
+        singles.append(policy)
+    return singles
+
+
+class Checking(Policy):
+    """Plays the expert (so the states are varied) and checks, at each step, that the
+    network batch's actions and waypoints are those of a batch of one per episode."""
+
+    needs_state = True
+
+    def __init__(self, model: CaseModel, progress: str) -> None:
+        self.model, self.progress = model, progress
+        self.expert = ExpertPolicy()
+        self.batch = NetworkPolicy(model, k=4, progress=progress, greedy=True)
+        self.seen: set[int] = set()
+        self.checked = 0
+
+    def prepare(self, goals, references, expert_lengths=None, sample_seed=None) -> None:
+        for p in (self.expert, self.batch):
+            p.prepare(goals, references, expert_lengths, sample_seed)
+        self.singles = [NetworkPolicy(self.model, k=4, progress=self.progress, greedy=True)
+                        for _ in goals]
+        for i, p in enumerate(self.singles):
+            p.prepare(goals[i:i + 1], [references[i]], expert_lengths[i:i + 1])
+        self.references, self.lengths = references, expert_lengths
+
+    def start(self, first_obs: np.ndarray) -> None:
+        for p in (self.expert, self.batch):
+            p.start(first_obs)
+        for i, p in enumerate(self.singles):
+            p.start(first_obs[i:i + 1])
+
+    def act(self, obs, t, rows=None, states=None):
+        together, idx = self.batch.act(obs, t, rows)
+        logits, logits_idx = self.batch.logits(obs, t, rows)
+        for j, r in enumerate(rows.tolist()):
+            one, one_idx = self.singles[r].act(obs[j:j + 1], t)
+            one_logits, _ = self.singles[r].logits(obs[j:j + 1], t)
+            assert one[0] == together[j], (r, t)
+            torch.testing.assert_close(one_logits[0], logits[j], rtol=1e-5, atol=1e-5)
+            if self.model.config.is_cpv:
+                assert idx is None and one_idx is None
+            else:
+                assert one_idx[0] == idx[j] == logits_idx[j]
+                if self.progress != "latent":
+                    n = self.lengths[r] if self.progress == "oracle" else None
+                    T = len(self.references[r]) - 1
+                    assert idx[j] == waypoint_index(t, T if n is None else n, T, 4)
+            self.seen.add(int(one[0]))
+            self.checked += 1
+        return self.expert.act(obs, t, rows, states)
+
+    def n_estimate(self, row: int = 0) -> int:
+        return self.batch.n_estimate(row)
+
+    def problems(self) -> list[str]:
+        return self.expert.problems()
 
 
 @pytest.mark.parametrize("variant", ("case_ci_l", "case", "cpv_full"))
 @pytest.mark.parametrize("progress", PROGRESS_MODES)
-def test_agent_equals_batch_policy_on_expert_states(episodes: list[Episode], variant: str,
-                                                    progress: str) -> None:
-    """Along the expert's own trajectories (varied states), each step: Agent.act ==
-    BatchPolicy over all episodes (row by row) == BatchPolicy with a batch of one; the
-    logits agree too, and act_with_waypoint(R_I, R_T) == act."""
+def test_a_batch_of_one_equals_the_batch_on_expert_states(episodes: list[Episode],
+                                                          variant: str, progress: str) -> None:
+    """Along the expert's own trajectories (varied states), each step: the network over
+    all episodes (row by row) == a batch of one per episode, actions, logits and the
+    waypoint index returned (the one the logits used)."""
     model = lively_model(variant)
     eps = episodes[:5]
-    agents = make_agents(model, eps, progress)
-    batch = BatchPolicy(model, k=4, progress=progress, greedy=True)
-    singles = [BatchPolicy(model, k=4, progress=progress, greedy=True) for _ in eps]
-    seen_actions: set[int] = set()
-    checked = [0]
-
-    def make(eps_: Sequence[Episode], first_obs: np.ndarray):
-        batch.begin(first_obs, np.stack([e.goal for e in eps_]), [e.reference for e in eps_],
-                    np.array([e.expert_length for e in eps_]))
-        for i, e in enumerate(eps_):
-            singles[i].begin(first_obs[i:i + 1], e.goal[None], [e.reference],
-                             np.array([e.expert_length]))
-        replay_act = expert_replay_actor(eps_, first_obs)
-
-        def act(obs: np.ndarray, t: int, rows: np.ndarray) -> np.ndarray:
-            together = batch.act(obs, t, rows)
-            logits, idx = batch.logits(obs, t, rows)
-            for j, r in enumerate(rows.tolist()):
-                one = singles[r].act(obs[j:j + 1], t)
-                one_logits, one_idx = singles[r].logits(obs[j:j + 1], t)
-                a = agents[r].act(obs[j], t)
-                assert a == one[0] == together[j], (r, t)
-                torch.testing.assert_close(one_logits[0], logits[j], rtol=1e-5, atol=1e-5)
-                if model.config.is_cpv:
-                    assert idx is None and one_idx is None
-                    assert agents[r].act_with_waypoint(obs[j], eps_[r].reference[0],
-                                                       eps_[r].reference[-1]) == a
-                else:
-                    i = agents[r].waypoint_index(t, obs[j])
-                    assert i == one_idx[0] == idx[j]
-                    if progress != "latent":
-                        assert i == waypoint_index(t, singles[r].N[0], len(eps_[r].reference)
-                                                   - 1, 4)
-                    ref = eps_[r].reference
-                    assert agents[r].act_with_waypoint(obs[j], ref[i], ref[-1]) == a
-                seen_actions.add(a)
-                checked[0] += 1
-            return replay_act(obs, t, rows)
-        return act
-
-    result = run_episodes(eps, make)
+    checking = Checking(model, progress)
+    result = run_episodes(eps, checking)
     assert result["success"].all()
-    assert checked[0] == sum(e.expert_length for e in eps)
-    assert len(seen_actions) >= 2  # the model's choice does depend on the state
+    assert checking.checked == sum(e.expert_length for e in eps)
+    assert len(checking.seen) >= 2  # the model's choice does depend on the state
 
 
 @pytest.mark.parametrize("progress", PROGRESS_MODES)
-def test_agent_episodes_equal_batched_evaluation(episodes: list[Episode],
-                                                 progress: str) -> None:
-    """Closed loop: an Agent acting alone in CraftEnv takes the same actions as the batched
-    evaluation of several episodes, and as a batch of one."""
+def test_one_episode_alone_equals_batched_evaluation(episodes: list[Episode],
+                                                     progress: str) -> None:
+    """Closed loop: a policy playing one episode alone in CraftEnv (as the node does)
+    takes the same actions as the batched evaluation of several episodes, and as a batch
+    of one."""
     model = lively_model()
     eps = [e for e in episodes if len(e.tasks) <= 4]
-    batched: dict[int, list[int]] = {}
-    result = run_episodes(eps, recording(policy_actor(BatchPolicy(
-        model, k=4, progress=progress, greedy=True)), batched))
+    result = run_episodes(eps, NetworkPolicy(model, k=4, progress=progress, greedy=True))
+    batched = [a.tolist() for a in result["actions"]]
     for r, e in enumerate(eps):
-        agent = make_agents(model, [e], progress)[0]
+        policy = single_policies(model, [e], progress)[0]
         env = CraftEnv(CraftConfig())
         obs, _ = env.reset(options={"tasks": list(e.tasks), "layout": e.layout})
         own, t, done = [], 0, False
         while not done:
-            a = agent.act(obs, t)
+            a = int(policy.act(obs[None], t)[0][0])
             own.append(a)
             obs, _, terminated, truncated, _ = env.step(a)
             t += 1
             done = terminated or truncated
         assert own == batched[r], (r, e.tasks)
         assert env.success == bool(result["success"][r]) and t == result["steps"][r]
-    assert len({a for actions in batched.values() for a in actions}) >= 2
-    single: dict[int, list[int]] = {}
-    run_episodes(eps[:2], recording(policy_actor(BatchPolicy(
-        model, k=4, progress=progress, greedy=True)), single), batch=1)
-    # batch=1 restarts the row numbers in every batch: episode 1 is row 0 again.
-    assert single[0] == batched[0] + batched[1]
+    assert len({a for actions in batched for a in actions}) >= 2
+    single = run_episodes(eps[:2], NetworkPolicy(model, k=4, progress=progress, greedy=True),
+                          batch=1)
+    assert [a.tolist() for a in single["actions"]] == batched[:2]
     # Sampling (not greedy): the same seed draws the same actions for one episode.
     e = eps[0]
-    sampled: dict[int, list[int]] = {}
-    run_episodes([e], recording(policy_actor(BatchPolicy(
-        model, k=4, progress=progress, greedy=False, seed=7)), sampled))
-    agent = Agent(model, k=4, progress=progress, greedy=False, seed=7)
-    agent.begin_episode(initial_obs(e), e.goal, e.reference, e.expert_length)
+    sampled = run_episodes([e], NetworkPolicy(model, k=4, progress=progress, greedy=False,
+                                              seed=7))["actions"][0].tolist()
+    alone = NetworkPolicy(model, k=4, progress=progress, greedy=False, seed=7)
+    alone.begin([e], initial_obs(e)[None])
     env = CraftEnv(CraftConfig())
     obs, _ = env.reset(options={"tasks": list(e.tasks), "layout": e.layout})
-    for t, want in enumerate(sampled[0]):
-        a = agent.act(obs, t)
+    for t, want in enumerate(sampled):
+        a = int(alone.act(obs[None], t)[0][0])
         assert a == want, t
         obs, *_ = env.step(a)
-    assert len(set(sampled[0])) >= 2
+    assert len(set(sampled)) >= 2
 
 
-def test_agent_basics(tmp_path: Path, episodes: list[Episode]) -> None:
+def test_network_policy_basics(tmp_path: Path, episodes: list[Episode]) -> None:
     model = lively_model()
-    agent = Agent(model, k=3, progress="reference")
-    assert agent.k == 3 and agent.progress == "reference"
+    policy = NetworkPolicy(model, k=3, progress="reference")
+    assert policy.k == 3 and policy.progress == "reference" and not policy.needs_state
     e = episodes[0]
-    with pytest.raises(RuntimeError, match="begin_episode"):
-        agent.act(initial_obs(e), 0)
-    agent.begin_episode(initial_obs(e), e.goal, e.reference)
-    assert agent.n_estimate(0) == agent.reference_length == len(e.reference) - 1
-    assert agent.waypoint_index(0, initial_obs(e)) == min(3, len(e.reference) - 1)
-    oracle = make_agents(model, [e], "oracle")[0]
-    assert oracle.n_estimate(0) == e.expert_length
+    with pytest.raises(RuntimeError, match="begin"):
+        policy.act(initial_obs(e)[None], 0)
+    with pytest.raises(RuntimeError, match="prepare"):
+        policy.start(initial_obs(e)[None])
+    policy.begin([e], initial_obs(e)[None])
+    assert policy.n_estimate(0) == len(e.reference) - 1
+    assert policy.act(initial_obs(e)[None], 0)[1].tolist() == [min(3, len(e.reference) - 1)]
+    assert policy.problems() == []
+    assert single_policies(model, [e], "oracle")[0].n_estimate(0) == e.expert_length
+    assert single_policies(model, [e], "latent")[0].n_estimate(0) == 0  # uses no N
     # From a checkpoint: k defaults to the training run's; a bad path names the file.
     path = tmp_path / "m.pt"
     save_checkpoint(path, model, train_config={"k": 2})
-    assert Agent.from_checkpoint(path).k == 2
-    assert Agent.from_checkpoint(path, k=5, progress="latent").k == 5
+    assert NetworkPolicy.from_checkpoint(path).k == 2
+    assert NetworkPolicy.from_checkpoint(path, k=5, progress="latent").k == 5
     with pytest.raises(ValueError, match="nope.pt"):
-        Agent.from_checkpoint(tmp_path / "nope.pt")
-    cpv = Agent(lively_model("cpv_full"))
-    cpv.begin_episode(initial_obs(e), e.goal, e.reference)
-    with pytest.raises(ValueError, match="CPV"):
-        cpv.waypoint_index(0, initial_obs(e))
+        NetworkPolicy.from_checkpoint(tmp_path / "nope.pt")
+    cpv = NetworkPolicy(lively_model("cpv_full"), k=4)
+    cpv.begin([e], initial_obs(e)[None])
+    actions, idx = cpv.act(initial_obs(e)[None], 0)
+    assert idx is None and actions.shape == (1,)  # CPV uses no waypoint
 
 
 # --- scripts/evaluate.py ---------------------------------------------------------------
@@ -393,17 +448,17 @@ def test_the_cited_evaluate_commands_parse_as_before() -> None:
     assert cmd.out == Path("x/e.json")
 
 
-def test_the_agent_defaults_to_the_policy_the_checkpoint_records(tmp_path: Path) -> None:
+def test_the_network_defaults_to_the_policy_the_checkpoint_records(tmp_path: Path) -> None:
     path = tmp_path / "m.pt"
     save_checkpoint(path, lively_model("case"), train_config={"k": 1},
                     policy={"k": 3, "progress": "reference"})
-    agent = Agent.from_checkpoint(path)
+    agent = NetworkPolicy.from_checkpoint(path)
     assert (agent.k, agent.progress) == (3, "reference")
-    agent = Agent.from_checkpoint(path, k=0, progress="oracle")  # given: they win
+    agent = NetworkPolicy.from_checkpoint(path, k=0, progress="oracle")  # given: they win
     assert (agent.k, agent.progress) == (0, "oracle")
     old = tmp_path / "old.pt"  # from before the policy record: its trained k, latent
     save_checkpoint(old, lively_model("case"), train_config={"k": 2})
-    agent = Agent.from_checkpoint(old)
+    agent = NetworkPolicy.from_checkpoint(old)
     assert (agent.k, agent.progress) == (2, "latent")
 
 

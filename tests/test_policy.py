@@ -1,4 +1,4 @@
-"""case_agent.policy.BatchPolicy at test time, with a known additive encoder
+"""case_agent.network_policy.NetworkPolicy at test time, with a known additive encoder
 g(a, b) = phi(b) - phi(a): the plan fed to the policy is W = g(U_t, U_N) - g(R_I, R_T) for
 CASE, CPV's to-do from the reference or from the own goal, and the latent progress p is
 the reference frame that matches the agent's state."""
@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from case_agent.model import CaseModel, ModelConfig, to_input
-from case_agent.policy import BatchPolicy
+from case_agent.network_policy import NetworkPolicy
 from craft_sim import OBS_SHAPE
 
 EMBED = 8
@@ -35,7 +35,7 @@ class Additive:
         return second.flatten(1) @ self.proj - first.flatten(1) @ self.proj
 
 
-def policy_with_plans(variant: str, **kwargs: object) -> tuple[BatchPolicy, Additive, list]:
+def policy_with_plans(variant: str, **kwargs: object) -> tuple[NetworkPolicy, Additive, list]:
     torch.manual_seed(0)
     model = CaseModel(ModelConfig(variant=variant, embed_dim=EMBED, hidden=16))
     enc = Additive()
@@ -43,7 +43,7 @@ def policy_with_plans(variant: str, **kwargs: object) -> tuple[BatchPolicy, Addi
     plans: list[torch.Tensor] = []
     real = model.logits
     model.logits = lambda plan, current: plans.append(plan.clone()) or real(plan, current)
-    return BatchPolicy(model, **kwargs), enc, plans
+    return NetworkPolicy(model, **kwargs), enc, plans
 
 
 @pytest.mark.parametrize("progress", ("reference", "latent"))
@@ -51,7 +51,8 @@ def test_case_plan_is_w_with_the_waypoint_of_the_rule(progress: str) -> None:
     ref = frames(12, 1)  # R_0..R_T, T = 11
     u0, obs, goal = frames(1, 2), frames(1, 3), frames(1, 4)
     policy, enc, plans = policy_with_plans("case_ci", k=3, progress=progress)
-    policy.begin(u0, goal, [ref])
+    policy.prepare(goal, [ref])
+    policy.start(u0)
     t = 4
     _, idx = policy.logits(obs, t)
     if progress == "reference":  # N = T: p = t, I = t + k
@@ -67,7 +68,8 @@ def test_latent_progress_finds_the_matching_reference_frame(k: int) -> None:
     closest to g(R_t, R_T): p = t, so I = min(t + k, T)."""
     ref = frames(10, 5)
     policy, _, _ = policy_with_plans("case", k=k, progress="latent")
-    policy.begin(ref[:1], ref[-1:], [ref])
+    policy.prepare(ref[-1:], [ref])
+    policy.start(ref[:1])
     for t in range(len(ref)):
         _, idx = policy.logits(ref[t:t + 1], 0)  # the step count is ignored in latent mode
         assert idx.tolist() == [min(t + k, 9)], t
@@ -78,7 +80,8 @@ def test_cpv_plans_from_the_reference_or_from_the_own_goal(plan_source: str) -> 
     ref = frames(7, 6)
     u0, obs, goal = frames(1, 7), frames(1, 8), frames(1, 9)
     policy, enc, plans = policy_with_plans("cpv_full", k=4, plan_source=plan_source)
-    policy.begin(u0, goal, [ref])
+    policy.prepare(goal, [ref])
+    policy.start(u0)
     policy.logits(obs, 2)
     whole = (enc.phi(ref[-1:]) - enc.phi(ref[:1]) if plan_source == "reference"
              else enc.phi(goal) - enc.phi(u0))
@@ -102,7 +105,8 @@ def test_latent_lookahead_skips_reference_frames_where_nothing_moves() -> None:
     fixed, _, _ = policy_with_plans("case", k=2, progress="latent")
     latent, _, _ = policy_with_plans("case", k=2, progress="latent", lookahead="latent")
     for policy in (fixed, latent):
-        policy.begin(ref[:1], ref[-1:], [ref])
+        policy.prepare(ref[-1:], [ref])
+        policy.start(ref[:1])
     assert fixed.logits(ref[:1], 0)[1].tolist() == [2]
     assert latent.logits(ref[:1], 0)[1].tolist() == [4]
     # Where every frame differs, it stays ahead of p and within the reference.

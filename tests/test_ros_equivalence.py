@@ -2,17 +2,18 @@
 
 Two `ros2 run` processes per progress mode (sim_node and policy_node in its default
 network mode, greedy, in their own namespace; one reference_server for all) play three
-episodes driven by run_episodes with fixed seeds, in each progress mode (oracle,
-reference, latent). The test process records what went over the wire (the goals, the
-first observation and state of each episode, the references the policy got, every action
-and waypoint, the results) and replays the same episodes in-process, twice: a CraftEnv
-with case_agent.agent.Agent (one episode at a time, as the node does), and
-case_agent.evaluate.run_episodes with a BatchPolicy (the evaluation harness, all three
-episodes in one batch). The action sequences and the success of every episode must be
-identical, and the waypoint the node published at each step must be the one the agent
-used there (its index, and R_I, R_T from the reference the node got), with no get_waypoint
-call to the server. It also checks that the core's SimSession and make_reference reproduce
-the simulator's seeded episodes and the served references.
+episodes driven by run_episodes with a fixed seed (the keys (326, 0), (326, 1), (326, 2)),
+in each progress mode (oracle, reference, latent). The test process records what went over
+the wire (the goals, the first observation and state of each episode, the references the
+policy got, every action and waypoint, the results) and replays the same episodes
+in-process, twice: a CraftEnv
+with case_agent.network_policy.NetworkPolicy on a batch of one (one episode at a time, as the
+node does), and case_agent.evaluate.run_episodes with the same policy class (the evaluation
+harness, all three episodes in one batch). The action sequences and the success of every
+episode must be identical, and the waypoint the node published at each step must be the
+one the policy used there (its index, and R_I, R_T from the reference the node got), with
+no get_waypoint call to the server. It also checks that the core's SimSession and
+make_reference reproduce the simulator's seeded episodes and the served references.
 
 The checkpoint is a fixed-seed random model whose policy layers are rescaled on a few
 expert frames (each unit centred and of unit spread there), so that its greedy actions
@@ -29,11 +30,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from case_agent.agent import Agent
 from case_agent.checkpoint import load_model, save_checkpoint
-from case_agent.evaluate import Episode, policy_actor, run_episodes
+from case_agent.evaluate import Episode, run_episodes
 from case_agent.model import CaseModel, ModelConfig, to_input
-from case_agent.policy import BatchPolicy
+from case_agent.network_policy import NetworkPolicy
 from case_msgs.msg import (Action, EpisodeGoal, EpisodeResult, Observation, ReferenceTrajectory,
                            Waypoint, WorldState)
 from craft_sim.env import CraftConfig, CraftEnv
@@ -48,9 +48,10 @@ from ros_helpers import NodeProcess, Probe, node, ros2
 
 MODES = ("latent", "reference", "oracle")
 K = 4
-SEEDS = (325, 326, 327)  # with this checkpoint: one success (seed 326) and two failures
-REFERENCE_SEED = 1  # the episode of seed s gets reference seed 1 + s (326, 327, 328)
-SIM_PARAMS = {"min_tasks": 1, "max_tasks": 2}  # sampled lists, limit 90 steps
+SEED, EPISODES = 326, 3  # with this checkpoint: one success (index 0) and two failures
+RUN_SIZES = (1, 2)  # lists of 1, 2, 1 skills (run_episodes --sizes), limit 90 steps
+REFERENCE_SEED = 1  # episode (s, i) gets the reference of key (1 + s, i)
+SIM_PARAMS = {"min_tasks": 1, "max_tasks": 2}
 TO_ROOT = tuple(f"{name}:=/{name}" for name in ("craft/get_reference", "craft/get_waypoint"))
 # The probe keeps everything: a deep volatile history, compatible with every publisher.
 KEEP_ALL = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000,
@@ -147,8 +148,9 @@ def record_ros_run(probe: Probe, mode: str, tmp_path: Path) -> tuple[dict, dict[
     log = tmp_path / "run_episodes.log"
     with open(log, "w") as out:
         runner = subprocess.Popen(
-            [ros2(), "run", "case_agent", "run_episodes", "--episodes", str(len(SEEDS)),
-             "--seed", str(SEEDS[0]), "--summary", str(summary_path), "--timeout", "60",
+            [ros2(), "run", "case_agent", "run_episodes", "--episodes", str(EPISODES),
+             "--seed", str(SEED), "--sizes", *map(str, RUN_SIZES), "--split", "",
+             "--summary", str(summary_path), "--timeout", "60",
              "--ros-args", "-r", f"__ns:={ns}"], stdout=out, stderr=subprocess.STDOUT)
     try:
         probe.spin_until(lambda: runner.poll() is not None, 120, "run_episodes to finish")
@@ -157,14 +159,14 @@ def record_ros_run(probe: Probe, mode: str, tmp_path: Path) -> tuple[dict, dict[
             runner.kill()
     assert runner.returncode == 0, log.read_text()
     summary = json.loads(summary_path.read_text())
-    probe.spin_until(lambda: len(results) >= len(SEEDS), 10, "every episode_result")
+    probe.spin_until(lambda: len(results) >= EPISODES, 10, "every episode_result")
     probe.spin_for(0.2)
 
-    by_seed = {int(r.seed): convert.reference_from_msg(r) for r in refs}
+    by_episode = {int(r.episode_id): convert.reference_from_msg(r) for r in refs}
     episodes = {}
     for goal in goals:
         eid, tasks, goal_image, n = convert.goal_from_msg(goal)
-        seed = int(goal.seed)
+        seed, index = int(goal.seed), int(goal.index)
         obs = [m for m in first_obs if m.episode_id == eid]
         state = [s for s in first_state if s["episode_id"] == eid]
         assert len(obs) == 1 and len(state) == 1, (eid, len(obs), len(state))
@@ -177,7 +179,7 @@ def record_ros_run(probe: Probe, mode: str, tmp_path: Path) -> tuple[dict, dict[
         episodes[eid] = {"tasks": tasks, "goal": goal_image, "expert_length": n,
                          "first_obs": convert.image_to_obs(obs[0].image),
                          "layout": state[0]["layout"], "tasks_state": state[0]["tasks"],
-                         "reference": by_seed[REFERENCE_SEED + seed], "seed": seed,
+                         "reference": by_episode[eid], "seed": seed, "index": index,
                          "actions": [a for _, a in acts], "result": result,
                          "waypoints": wps}
     return summary, episodes
@@ -185,18 +187,19 @@ def record_ros_run(probe: Probe, mode: str, tmp_path: Path) -> tuple[dict, dict[
 
 def rollout_agent(checkpoint: Path, mode: str, ep: dict
                   ) -> tuple[list[int], bool, int, list[int]]:
-    """One episode in-process: CraftEnv from the sim's layout, the Agent of the node; the
-    actions, success, steps and the waypoint index used at each step."""
+    """One episode in-process: CraftEnv from the sim's layout, the node's policy on a batch
+    of one; the actions, success, steps and the waypoint index used at each step."""
     env = CraftEnv(CraftConfig())
     obs, _ = env.reset(options={"tasks": list(ep["tasks"]), "layout": ep["layout"]})
     np.testing.assert_array_equal(obs, ep["first_obs"])
-    agent = Agent.from_checkpoint(checkpoint, k=K, progress=mode, greedy=True)
-    agent.begin_episode(obs, ep["goal"], ep["reference"].frames,
-                        expert_length=ep["expert_length"])
+    policy = NetworkPolicy.from_checkpoint(checkpoint, k=K, progress=mode, greedy=True)
+    policy.prepare(ep["goal"][None], [ep["reference"].frames], np.array([ep["expert_length"]]))
+    policy.start(obs[None])
     actions, indices, done, t = [], [], False, 0
     while not done:
-        indices.append(agent.waypoint_index(t, obs))
-        a = agent.act(obs, t)
+        taken, used = policy.act(obs[None], t)
+        a = int(taken[0])
+        indices.append(int(used[0]))
         actions.append(a)
         obs, _, terminated, truncated, _ = env.step(a)
         done, t = terminated or truncated, t + 1
@@ -205,27 +208,15 @@ def rollout_agent(checkpoint: Path, mode: str, ep: dict
 
 def rollout_evaluation(checkpoint: Path, mode: str, eps: list[dict]
                        ) -> tuple[list[list[int]], dict[str, np.ndarray]]:
-    """The same episodes through case_agent.evaluate (one batch, BatchPolicy)."""
+    """The same episodes through case_agent.evaluate (one batch)."""
     episodes = [Episode(ep["tasks"], ep["layout"], ep["goal"],
                         np.asarray(solve(World.from_layout(ep["layout"]), ep["tasks"]).actions,
                                    dtype=np.int64),
                         ep["reference"].frames, ep["reference"].actions.astype(np.int64))
                 for ep in eps]
-    policy = BatchPolicy(load_model(checkpoint), k=K, progress=mode, greedy=True)
-    taken: list[list[int]] = [[] for _ in eps]
-    make = policy_actor(policy)
-
-    def make_recording(batch, first_obs):
-        act = make(batch, first_obs)
-
-        def recording(obs, t, rows):
-            out = act(obs, t, rows)
-            for r, a in zip(rows, out):
-                taken[r].append(int(a))
-            return out
-        return recording
-
-    result = run_episodes(episodes, make_recording, batch=len(episodes))
+    policy = NetworkPolicy(load_model(checkpoint), k=K, progress=mode, greedy=True)
+    result = run_episodes(episodes, policy, batch=len(episodes))
+    taken = [a.tolist() for a in result["actions"]]
     return taken, result
 
 
@@ -236,20 +227,22 @@ def test_ros_and_in_process_give_the_same_episodes(mode, stacks, probe, checkpoi
     assert summary["policy"]["mode"] == "network"
     assert summary["policy"]["progress_mode"] == mode and summary["policy"]["greedy"] is True
     assert summary["privileged"] is (mode == "oracle")
-    assert [e["seed"] for e in summary["episodes"]] == list(SEEDS)
+    assert [(e["seed"], e["index"]) for e in summary["episodes"]] == [
+        (SEED, i) for i in range(EPISODES)]
     assert sorted(episodes) == [e["episode_id"] for e in summary["episodes"]]
 
     # The core reproduces the simulator's seeded episodes and the served references.
     session = SimSession(EpisodeSettings(min_tasks=1, max_tasks=2))
-    for seed, (eid, ep) in zip(SEEDS, sorted(episodes.items())):
-        start = session.reset(seed=seed)
+    for i, (eid, ep) in enumerate(sorted(episodes.items())):
+        start = session.reset(seed=SEED, index=i, size=RUN_SIZES[i % len(RUN_SIZES)])
         assert start.tasks == ep["tasks"] == ep["tasks_state"]
         assert start.expert_length == ep["expert_length"]
         assert session.env.layout() == ep["layout"]
         np.testing.assert_array_equal(start.goal_image, ep["goal"])
-        assert ep["seed"] == seed  # the goal says the episode's seed
+        assert (ep["seed"], ep["index"]) == (SEED, i)  # the goal says the episode's key
         served = ep["reference"]
-        again = make_reference(ep["tasks"], REFERENCE_SEED + seed, 0)
+        assert (served.seed, served.index) == (REFERENCE_SEED + SEED, i)
+        again = make_reference(ep["tasks"], REFERENCE_SEED + SEED, i)
         np.testing.assert_array_equal(again.frames, served.frames)
         np.testing.assert_array_equal(again.actions, served.actions)
 
@@ -258,7 +251,7 @@ def test_ros_and_in_process_give_the_same_episodes(mode, stacks, probe, checkpoi
     for i, ep in enumerate(eps):
         ros = ep["result"]
         actions, success, steps, indices = rollout_agent(checkpoint, mode, ep)
-        where = f"{mode}, seed {SEEDS[i]}, tasks {list(ep['tasks'])}"
+        where = f"{mode}, key ({SEED}, {i}), tasks {list(ep['tasks'])}"
         assert ep["actions"] == actions, f"{where}: ROS {ep['actions']} vs agent {actions}"
         # The waypoint published is the one used, from the reference the node holds.
         wps, ref = ep["waypoints"], ep["reference"]

@@ -459,8 +459,8 @@ def test_bad_startup_parameters_are_refused_with_a_clear_message(stack):
 
 
 def test_network_mode_runs_episodes_with_a_checkpoint(tmp_path, logs, stack):
-    # A randomly initialised model: the point is the plumbing (load, begin_episode, the
-    # served waypoint into act_with_waypoint), not success. Its own simulator in /net;
+    # A randomly initialised model: the point is the plumbing (load the checkpoint, begin
+    # the NetworkPolicy on each episode, act), not success. Its own simulator in /net;
     # the reference server of the root namespace.
     import torch
     from case_agent.checkpoint import save_checkpoint

@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import sys
 from collections.abc import Iterator
 
 import pytest
@@ -107,11 +108,21 @@ def test_a_bad_progress_mode_is_refused_in_expert_mode_too():
             "'reference', 'latent'], got 'bogus'") in out, out
 
 
-def test_progress_modes_agree_with_the_policy():
-    from case_agent.policy import PROGRESS_MODES
-    from case_agent.ros.policy_node import PROGRESS_MODES as NODE_MODES
-
-    assert NODE_MODES == PROGRESS_MODES
+def test_the_node_builds_the_policy_of_its_mode_and_expert_mode_never_loads_torch():
+    """One policy interface for both modes (case_agent.policy is torch-free): expert mode
+    gets the ExpertPolicy without importing torch, network mode the NetworkPolicy of the
+    shipped checkpoint."""
+    code = ("import sys\n"
+            "from case_agent.ros.policy_node import PolicyNodeConfig, make_policy\n"
+            "expert = make_policy(PolicyNodeConfig(mode='expert', k=3))\n"
+            "print(type(expert).__name__, expert.k, expert.needs_state, 'torch' in sys.modules)\n"
+            "net = make_policy(PolicyNodeConfig())\n"
+            "print(type(net).__name__, net.needs_state, 'torch' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[:2] == ["ExpertPolicy 3 True False",
+                                          "NetworkPolicy False True"]
 
 
 def test_set_parameters_is_one_at_a_time_and_atomically_is_all_or_none(nodes, probe):

@@ -1,11 +1,11 @@
 """The ROS-free logic behind the nodes: SimSession (sim_node), ReferenceStore
-(reference_server) and the policy node's ExpertController."""
+(reference_server) and the policy node's ExpertPolicy."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from case_agent.controllers import ExpertController, remaining_tasks
+from case_agent.expert_policy import ExpertPolicy, remaining_tasks
 from craft_sim.expert import solve
 from craft_sim.render import render_observation
 from craft_sim.session import EpisodeSettings, ReferenceStore, Rejected, SimSession
@@ -106,30 +106,41 @@ def test_reference_store_caches_evicts_and_serves_waypoints():
     assert not np.array_equal(sim.current.obs, r1.frames[0])
 
 
-def test_expert_controller_solves_from_the_published_state():
+def begun_expert(s: SimSession, k: int = 4) -> ExpertPolicy:
+    """An expert begun on the session's episode (a batch of one, as in the policy node)."""
+    expert = ExpertPolicy(k)
+    expert.begin([s.current.episode], s.current.obs[None])
+    return expert
+
+
+def expert_action(expert: ExpertPolicy, s: SimSession) -> int:
+    # The expert plans from the PRIVILEGED state; the image it is also given goes unused.
+    actions, _ = expert.act(s.current.obs[None], s.env.steps, states=[s.state()])
+    return int(actions[0])
+
+
+def test_expert_policy_solves_from_the_published_state():
     s = SimSession(EpisodeSettings())
     start = s.reset(seed=11)
-    ctl = ExpertController()
+    expert = begun_expert(s)
     steps = 0
     while s.active:
-        state = s.state()
-        action, problem = ctl.act(state)
-        assert problem == ""
-        s.step(action)
+        s.step(expert_action(expert, s))
+        assert expert.problems() == []
         steps += 1
     assert s.env.success and steps == start.expert_length
-    assert ctl.plans == 1  # the plan was kept: the states were the predicted ones
+    assert expert.plans == 1  # the plan was kept: the states were the predicted ones
 
 
-def test_expert_controller_replans_after_a_divergence():
+def test_expert_policy_replans_after_a_divergence():
     s = SimSession(EpisodeSettings())
     s.reset(tasks=["ChopTree", "EatBread"], seed=4)
-    ctl = ExpertController()
-    ctl.act(s.state())
+    expert = begun_expert(s)
+    expert_action(expert, s)
     s.step(5)  # not what the expert said (a drop with empty hands does nothing)
     while s.active:
-        s.step(ctl.act(s.state())[0])
-    assert s.env.success and ctl.plans >= 2
+        s.step(expert_action(expert, s))
+    assert s.env.success and expert.plans >= 2
 
 
 def test_remaining_tasks():

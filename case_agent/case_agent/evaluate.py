@@ -4,13 +4,14 @@ Each episode: a test multiset, a fresh map (solvable), the goal image U_N (the l
 of an expert solution in that map; nothing else of it is given to the agent, except its
 length N in the privileged 'oracle' progress mode), and one expert reference demo of the
 same multiset in a different map. All episodes step together in a VecCraftEnv with one
-forward pass per step.
+policy call per step (a case_agent.policy.Policy: the network, or the PRIVILEGED expert
+that checks the harness).
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -20,9 +21,10 @@ import numpy as np
 from craft_sim import CraftConfig, VecConfig, VecCraftEnv
 from craft_sim.one_shot import (EVAL_SIZES, OTHER_MAP, OWN_MAP, Episode, evaluation_size,
                                 sample_episode)
+from craft_sim.rules import RULES
 from craft_sim.split import TEST, TRAIN
 
-from .policy import PRIVILEGED_MODES, PROGRESS_MODES, BatchPolicy
+from .policy import PRIVILEGED_MODES, PROGRESS_MODES, Policy, State
 
 
 @dataclass(frozen=True)
@@ -79,47 +81,43 @@ def make_episodes(config: EvalConfig) -> list[Episode]:
             for i in range(config.episodes)]
 
 
-Actor = Callable[[np.ndarray, int, np.ndarray], np.ndarray]  # (obs, t, rows) -> actions
-
-
-def run_episodes(episodes: Sequence[Episode], make_actor: Callable[[Sequence[Episode],
-                 np.ndarray], Actor], batch: int = 1000) -> dict[str, np.ndarray]:
-    """Step the episodes to the end in batches; `make_actor(episodes, first_obs)` gives
-    the acting function of one batch. Returns per-episode success, steps, sizes."""
-    success, steps, sizes = [], [], []
+def run_episodes(episodes: Sequence[Episode], policy: Policy, batch: int = 1000
+                 ) -> dict[str, Any]:
+    """Step the episodes to the end with `policy` (case_agent.policy.Policy: begun on each
+    batch of episodes, then asked for the actions of the running ones each step; one that
+    needs_state is given their PRIVILEGED world states). Returns per-episode success,
+    steps, sizes and the actions taken (one array each)."""
+    success, steps, sizes, taken = [], [], [], []
     for start in range(0, len(episodes), batch):
         eps = list(episodes[start:start + batch])
         env = VecCraftEnv(VecConfig(num_envs=len(eps), env=CraftConfig()))
         obs, _ = env.reset(options=[{"tasks": list(e.tasks), "layout": e.layout} for e in eps])
-        actor = make_actor(eps, obs)
+        policy.begin(eps, obs)
+        actions_of: list[list[int]] = [[] for _ in eps]
         t = 0
         while not env.done.all():
             rows = np.flatnonzero(~env.done)
+            states = [world_state(env, r) for r in rows] if policy.needs_state else None
             actions = np.zeros(len(eps), dtype=np.int64)
-            actions[rows] = actor(obs[rows], t, rows)
+            actions[rows], _ = policy.act(obs[rows], t, rows, states)
+            for r in rows.tolist():
+                actions_of[r].append(int(actions[r]))
             obs, _, _, _, _ = env.step(actions)
             t += 1
         success.append(env.success.copy())
         steps.append(env.steps.copy())
         sizes.append(np.array([len(e.tasks) for e in eps]))
+        taken.extend(np.array(a, dtype=np.int64) for a in actions_of)
     return {"success": np.concatenate(success), "steps": np.concatenate(steps),
-            "size": np.concatenate(sizes)}
+            "size": np.concatenate(sizes), "actions": taken}
 
 
-def policy_actor(policy: BatchPolicy) -> Callable[[Sequence[Episode], np.ndarray], Actor]:
-    def make(eps: Sequence[Episode], first_obs: np.ndarray) -> Actor:
-        policy.begin(first_obs, np.stack([e.goal for e in eps]), [e.reference for e in eps],
-                     np.array([e.expert_length for e in eps]))
-        return lambda obs, t, rows: policy.act(obs, t, rows)
-    return make
-
-
-def expert_replay_actor(eps: Sequence[Episode], first_obs: np.ndarray) -> Actor:
-    """Replays each episode's own expert solution: checks the harness, not a model."""
-    def act(obs: np.ndarray, t: int, rows: np.ndarray) -> np.ndarray:
-        return np.array([eps[r].expert_actions[t] if t < eps[r].expert_length else 0
-                         for r in rows])
-    return act
+def world_state(env: VecCraftEnv, i: int) -> State:
+    """PRIVILEGED: episode i's world state, as craft_sim.session.SimSession.state gives it
+    (what the expert policy plans from)."""
+    return {"step": int(env.steps[i]), "tasks": list(env.tasks[i]),
+            "events": dict(zip(RULES.events, env.events[i].tolist())),
+            "layout": env.world(i).to_layout()}
 
 
 def summarize(result: dict[str, np.ndarray], config: EvalConfig,

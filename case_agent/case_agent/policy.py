@@ -1,185 +1,73 @@
-"""Acting with a trained model on a batch of episodes (evaluation) or on one (the ROS
-policy node, through agent.py): the same code, so both give the same actions.
+"""The policy: one interface for the trained network (``network_policy.NetworkPolicy``) and
+the expert teacher (``expert_policy.ExpertPolicy``), used alike by batch evaluation
+(``evaluate.run_episodes``), the ROS policy node and the scripts.
 
-Waypoint progress modes (how p in I = min(p + k, T) is found at test time):
-  oracle     p = round(t * T / N) with N = the length of an expert solution of the
-             episode's own map: PRIVILEGED (the agent is not given that solution);
-  reference  the same with N = T (assumes the agent is as fast as the reference);
-  latent     p = argmin_j || g(U_t, U_N) - g(R_j, R_T) ||: the reference frame whose
-             "what is left" embedding matches the agent's; uses nothing privileged.
+A policy plays B episodes at once (B = 1 in the node):
 
-Lookahead (how far ahead of p the waypoint is):
-  fixed      I = min(p + k, T), the paper's rule;
-  latent     k chosen per step (the paper's open question): I = the first j > p with
-             d_j >= d_p + delta, d_j = || g(U_t, U_N) - g(R_j, R_T) || and delta the mean
-             distance of the reference's own k-step moves || g(R_j, R_T) - g(R_j+k, R_T) ||
-             (T when there is none): a waypoint as far ahead in the embedding as k
-             reference steps are on average, however fast the reference moves there.
+    policy.begin(episodes, first_obs)        # one_shot.Episode each, their frames U_0
+    actions, indices = policy.act(obs, t, rows)   # the episodes `rows` at step t
+
+``begin`` is ``prepare`` (everything that needs no first frame: the reference's
+embeddings, most of the work, so that the node can do it when the goal arrives, before the
+step-0 handshake) then ``start`` (the first frames). ``act`` returns the actions and the
+waypoint index I each used (None for a policy without waypoints: a CPV model).
+
+Torch-free, so that the node's expert mode never loads torch.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
-import torch
-
-from craft_sim.affordance import noop_mask
-from craft_sim.waypoint import waypoint_index
-
-from .model import CaseModel, cpv_todo, to_input, waypoint_embedding
+from craft_sim.one_shot import Episode
 
 PROGRESS_MODES = ("oracle", "reference", "latent")
 LOOKAHEADS = ("fixed", "latent")
 PRIVILEGED_MODES = ("oracle",)
+# The shipped checkpoint: the policy node's default (network mode).
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "default.pt"
+
+State = dict[str, Any]  # the PRIVILEGED world state (craft_sim.session.SimSession.state)
 
 
-class BatchPolicy:
-    def __init__(self, model: CaseModel, k: int, progress: str = "latent",
-                 greedy: bool = False, seed: int = 0, plan_source: str | None = None,
-                 mask_noop: bool = False, lookahead: str = "fixed") -> None:
-        if lookahead not in LOOKAHEADS:
-            raise ValueError(f"lookahead must be one of {LOOKAHEADS}, got {lookahead!r}")
-        if progress not in PROGRESS_MODES:
-            raise ValueError(f"progress must be one of {PROGRESS_MODES}, got {progress!r}")
-        if k < 0:
-            raise ValueError(f"k must be >= 0, got {k}")
-        self.model = model.eval()
-        self.k = int(k)
-        self.progress = progress
-        self.lookahead = lookahead
-        self.greedy = greedy
-        self.mask_noop = mask_noop  # this project's option: see craft_sim.affordance
-        self.cpv = model.config.is_cpv
-        # CPV plans from the reference (cpv_full) or from the episode's own goal (cpv_goal).
-        if plan_source is None:
-            plan_source = "goal" if model.config.variant == "cpv_goal" else "reference"
-        if plan_source not in ("reference", "goal"):
-            raise ValueError(f"plan_source must be 'reference' or 'goal', got {plan_source!r}")
-        self.plan_source = plan_source
-        self.generator = torch.Generator().manual_seed(seed)
+class Policy(Protocol):
+    # act needs the PRIVILEGED world state of each episode (`states`): the expert does.
+    needs_state: bool
 
-    def begin(self, first_obs: np.ndarray, goals: np.ndarray,
-              references: Sequence[np.ndarray], expert_lengths: np.ndarray | None = None
-              ) -> None:
-        """Start B episodes: their first frames U_0, goal images U_N, reference frames
-        R_0..R_T (one array each) and, for the oracle mode only, the expert lengths N."""
-        if len(first_obs) != len(goals):
-            raise ValueError("begin: first_obs, goals and references must have one entry "
-                             "per episode")
-        self.prepare(goals, references, expert_lengths)
-        self.first_frames(first_obs)
-
-    @torch.no_grad()
-    def first_frames(self, first_obs: np.ndarray) -> None:
-        """The second half of begin: the episodes' first frames U_0 (after prepare)."""
-        if len(first_obs) != len(self.goal):
-            raise ValueError(f"first_frames: {len(first_obs)} frames for {len(self.goal)} "
-                             "prepared episodes")
-        self.u0 = to_input(torch.from_numpy(np.ascontiguousarray(first_obs)))
-        if self.cpv and self.plan_source == "goal":
-            self.whole = self.model.encode_pairs(self.u0, self.goal)
-
-    @torch.no_grad()
     def prepare(self, goals: np.ndarray, references: Sequence[np.ndarray],
-                expert_lengths: np.ndarray | None = None) -> None:
-        """The first half of begin, everything that needs no first frame (the reference
-        embeddings: most of begin's time), so that a node can do it before the episode's
-        first observation arrives; first_frames completes it."""
-        g = self.model.encode_pairs
-        b = len(goals)
-        if len(references) != b:
-            raise ValueError(f"prepare: {b} goals and {len(references)} references (one "
-                             "each per episode)")
-        self.goal = to_input(torch.from_numpy(np.ascontiguousarray(goals)))
-        self.T = np.array([len(r) - 1 for r in references], dtype=np.int64)
-        if np.any(self.T < 1):
-            raise ValueError("begin: every reference needs at least 2 frames")
-        if self.progress == "oracle":
-            if expert_lengths is None:
-                raise ValueError("progress mode 'oracle' needs the expert lengths N")
-            self.N = np.asarray(expert_lengths, dtype=np.int64)
-        else:
-            self.N = self.T.copy()
-        if self.cpv:
-            r0 = to_input(torch.from_numpy(np.stack([r[0] for r in references])))
-            rt = to_input(torch.from_numpy(np.stack([r[-1] for r in references])))
-            if self.plan_source == "reference":
-                self.whole = g(r0, rt)  # "goal": from U_0, in first_frames
-            return
-        # g(R_j, R_T) for every frame j of every reference, padded to (B, Tmax + 1, D).
-        frames = to_input(torch.from_numpy(np.concatenate(references)))
-        ends = torch.from_numpy(np.repeat(np.cumsum(self.T + 1) - 1, self.T + 1))
-        emb = torch.cat([g(frames[i:i + 4096], frames[ends[i:i + 4096]])
-                         for i in range(0, len(frames), 4096)])
-        t_max = int(self.T.max())
-        self.ref_emb = torch.zeros(b, t_max + 1, emb.shape[1])
-        self.ref_valid = torch.zeros(b, t_max + 1, dtype=torch.bool)
-        start = 0
-        for i, n in enumerate((self.T + 1).tolist()):
-            self.ref_emb[i, :n] = emb[start:start + n]
-            self.ref_valid[i, :n] = True
-            start += n
-        # The mean embedding distance of each reference's own k-step moves.
-        ahead = torch.from_numpy(np.minimum(np.arange(t_max + 1)[None, :] + self.k,
-                                            self.T[:, None]))
-        moves = (self.ref_emb - self.ref_emb[torch.arange(b)[:, None], ahead]).norm(dim=2)
-        inside = self.ref_valid & (torch.arange(t_max + 1)[None, :] < torch.from_numpy(
-            self.T)[:, None])
-        self.k_distance = (moves * inside).sum(1) / inside.sum(1).clamp(min=1)
+                expert_lengths: np.ndarray | None = None,
+                sample_seed: int | None = None) -> None:
+        """B episodes' goal images U_N (B, 33, 30, 3), reference frames R_0..R_T (one
+        array each) and PRIVILEGED expert lengths N (a policy that uses them says so).
+        sample_seed: a sampling policy restarts its sampler from it (None: it goes on)."""
+        ...
 
-    @torch.no_grad()
-    def waypoints(self, x: torch.Tensor, g_current: torch.Tensor, t: np.ndarray,
-                  rows: np.ndarray) -> np.ndarray:
-        d = None
-        if self.progress == "latent" or self.lookahead == "latent":
-            d = torch.cdist(g_current[:, None, :], self.ref_emb[rows])[:, 0]
-            d[~self.ref_valid[rows]] = float("inf")
-        if self.progress == "latent":
-            p = d.argmin(dim=1).numpy()
-        else:
-            p = np.asarray(waypoint_index(t, self.N[rows], self.T[rows], 0))
-        if self.lookahead == "fixed":
-            return np.minimum(p + self.k, self.T[rows])
-        j = torch.arange(d.shape[1])[None, :]
-        p_t = torch.from_numpy(np.asarray(p, dtype=np.int64))[:, None]
-        d_p = d.gather(1, p_t)
-        far = (j > p_t) & (d >= d_p + self.k_distance[rows][:, None]) & torch.isfinite(d)
-        first = torch.where(far, j, d.shape[1]).min(dim=1).values.numpy()
-        return np.minimum(first, self.T[rows])
+    def start(self, first_obs: np.ndarray) -> None:
+        """The prepared episodes' first frames U_0 (B, 33, 30, 3)."""
+        ...
 
-    @torch.no_grad()
-    def logits(self, obs: np.ndarray, t: np.ndarray | int, rows: np.ndarray | None = None
-               ) -> tuple[torch.Tensor, np.ndarray | None]:
-        """Logits for the episodes `rows` (default all) given their current frames
-        obs (len(rows), 33, 30, 3) at steps t. Also returns the waypoint indices I."""
-        if rows is None:
-            rows = np.arange(len(self.goal))
-        rows = np.asarray(rows)
-        t = np.broadcast_to(np.asarray(t, dtype=np.int64), rows.shape)
-        x = to_input(torch.from_numpy(np.ascontiguousarray(obs)))
-        g = self.model.encode_pairs
-        if self.cpv:
-            return self.model.logits(cpv_todo(self.whole[rows], g(self.u0[rows], x)), x), None
-        g_current = g(x, self.goal[rows])
-        idx = self.waypoints(x, g_current, t, rows)
-        w = waypoint_embedding(g_current, self.ref_emb[rows, torch.from_numpy(idx)])
-        return self.model.logits(w, x), idx
+    def act(self, obs: np.ndarray, t: np.ndarray | int, rows: np.ndarray | None = None,
+            states: Sequence[State] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """The actions (len(rows),) of the episodes `rows` (default all) given their
+        current frames obs at steps t, and the waypoint indices I they used (None: the
+        policy uses no waypoint)."""
+        ...
 
-    @torch.no_grad()
-    def act(self, obs: np.ndarray, t: np.ndarray | int, rows: np.ndarray | None = None
-            ) -> np.ndarray:
-        logits, _ = self.logits(obs, t, rows)
-        return self.choose(logits, obs)
+    def n_estimate(self, row: int = 0) -> int:
+        """The N of the waypoint rule p = round(t * T / N) that episode `row` uses (0 when
+        its progress does not come from N)."""
+        ...
 
-    def choose(self, logits: torch.Tensor, obs: np.ndarray) -> np.ndarray:
-        """Actions from logits: argmax or a sample; with mask_noop, never an action that
-        would leave the world unchanged (unless every action would)."""
-        if self.mask_noop:
-            mask = torch.from_numpy(noop_mask(obs))
-            mask[mask.all(dim=1)] = False
-            logits = logits.masked_fill(mask, float("-inf"))
-        if self.greedy:
-            return logits.argmax(dim=1).numpy()
-        probs = torch.softmax(logits, dim=1)
-        return torch.multinomial(probs, 1, generator=self.generator)[:, 0].numpy()
+    def problems(self) -> list[str]:
+        """Why a fallback action was taken, since the last call (then forgotten)."""
+        ...
+
+    def begin(self, episodes: Sequence[Episode], first_obs: np.ndarray,
+              sample_seed: int | None = None) -> None:
+        """prepare, then start, for one-shot episodes."""
+        self.prepare(np.stack([e.goal for e in episodes]), [e.reference for e in episodes],
+                     np.array([e.expert_length for e in episodes]), sample_seed)
+        self.start(first_obs)

@@ -14,12 +14,12 @@ asynchronous with a deadline and retried every ``retry_period`` while the server
 a refusal (``ok=false``) is retried a few times, then the episode is given up.
 
 Step 0 as fast as the others: once it holds the reference of a new goal, the node prepares
-its controller for it (network mode: the reference's embeddings, unless another episode
-is still being played) and publishes ``craft/agent_ready`` (case_msgs/AgentReady: the
-episode id and the goal's stamp); sim_node holds the episode's first observation until
-then (at most its ``agent_ready_timeout``). In network mode the sampler restarts from the
-episode's key at each episode, so an episode's sampled actions do not depend on which
-simulator played it or what was played before.
+its policy for it (``Policy.prepare``; network mode: the reference's embeddings), unless
+another episode is still being played, and publishes ``craft/agent_ready``
+(case_msgs/AgentReady: the episode id and the goal's stamp); sim_node holds the episode's
+first observation until then (at most its ``agent_ready_timeout``). In network mode the
+sampler restarts from the episode's key at each episode, so an episode's sampled actions
+do not depend on which simulator played it or what was played before.
 
 Which episode it plays: the simulator's current one. A goal is followed once an observation
 of it arrives (an observation belongs to the goal of its episode id with the latest stamp
@@ -31,9 +31,11 @@ does not stall the running episode. Every input is decoded inside a try; a bad o
 counted and logged (throttled) and the node carries on. Counters on ``~/counters``, health
 on ``/diagnostics``.
 
-Modes: ``network`` (the default: the product) runs case_agent.agent.Agent from
-``checkpoint`` (default: the shipped one); ``expert`` plans with craft_sim.expert from
-``craft/state`` (a privileged teacher, for tests and data).
+Modes: ``network`` (the default: the product) runs case_agent.network_policy.NetworkPolicy
+from ``checkpoint`` (default: the shipped one); ``expert`` runs
+case_agent.expert_policy.ExpertPolicy, which plans with craft_sim.expert from
+``craft/state`` (a privileged teacher, for tests and data). Both behind one interface
+(case_agent.policy.Policy), as in batch evaluation; the node is a thin adapter around it.
 """
 
 from __future__ import annotations
@@ -61,28 +63,25 @@ from craft_sim.ros.params import (ConfigError, ConfigUpdater, declare_config, gi
                                   param)
 from craft_sim.ros.profile import StepProfile
 from craft_sim.session import Reference
-from craft_sim.waypoint import waypoint_index
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 
-from ..controllers import ExpertController, NetworkController
+from ..expert_policy import ExpertPolicy
+from ..policy import DEFAULT_CHECKPOINT, PROGRESS_MODES, Policy
 
-# The shipped checkpoint (a missing file: network mode refuses to start, saying so).
-DEFAULT_CHECKPOINT = str(Path(__file__).resolve().parents[2] / "checkpoints" / "default.pt")
 MODES = ("expert", "network")
-# case_agent.policy.PROGRESS_MODES (not imported: it pulls in torch, which expert mode needs
-# not load; tests/test_ros_policy_params.py checks that the two agree).
-PROGRESS_MODES = ("oracle", "reference", "latent")
 REFERENCE_REFUSALS = 3  # get_reference answers ok=false this often: the episode is given up
 GOALS_KEPT = 8  # goals remembered (the followed one, newer ones not followed yet)
 
 
 @dataclass(frozen=True)
 class PolicyNodeConfig:
-    # The controller is built from these at start-up: read-only at run time.
+    # The policy is built from these at start-up: read-only at run time.
     mode: str = param("network", "'network' (the CASE agent of `checkpoint`) or 'expert' "
                                  "(privileged planner on craft/state)", read_only=True)
-    checkpoint: str = param(DEFAULT_CHECKPOINT, "checkpoint of network mode", read_only=True)
+    # The shipped checkpoint (a missing file: network mode refuses to start, saying so).
+    checkpoint: str = param(str(DEFAULT_CHECKPOINT), "checkpoint of network mode",
+                            read_only=True)
     # In network mode k and progress_mode default to the policy the checkpoint records
     # (recorded_policy), so that the parameters say what the node uses.
     k: int = param(4, "waypoint lookahead: I = min(p + k, T) (network mode: default the "
@@ -125,7 +124,7 @@ class PolicyNodeConfig:
 def recorded_policy(node: Node) -> dict[str, Any]:
     """Network mode's defaults of k and progress_mode: the policy its checkpoint records
     (case_agent.checkpoint.policy_defaults: the trained k and progress mode; latent where it
-    records none). Expert mode, or a checkpoint that cannot be read (NetworkController then
+    records none). Expert mode, or a checkpoint that cannot be read (make_policy then
     says why): the dataclass's defaults. The command line's values still win."""
     if (given_value(node, "mode") or PolicyNodeConfig.mode) != "network":
         return {}
@@ -204,14 +203,10 @@ class PolicyNode(Node):
         super().__init__("policy_node", **kwargs)
         self.config = declare_config(self, PolicyNodeConfig, recorded_policy(self))
         c = self.config
-        if c.mode == "network":
-            try:
-                self.controller: Any = NetworkController(c.checkpoint, c.k, c.progress_mode,
-                                                         c.greedy, c.torch_threads)
-            except (FileNotFoundError, ValueError, ImportError) as e:
-                raise ConfigError(f"mode network: {e}") from None
-        else:
-            self.controller = ExpertController()
+        try:
+            self.policy = make_policy(c)
+        except (FileNotFoundError, ValueError, ImportError) as e:
+            raise ConfigError(f"mode {c.mode}: {e}") from None
         self.counters = CounterBoard(self, (
             "observations", "actions", "episodes", "references", "bad_observation",
             "bad_goal", "bad_state", "bad_reference", "reference_failures",
@@ -220,13 +215,13 @@ class PolicyNode(Node):
         group = ReentrantCallbackGroup()
         ifc.subscribe(self, ifc.EPISODE_GOAL, self._on_goal, callback_group=group)
         ifc.subscribe(self, ifc.OBSERVATION, self._on_observation, callback_group=group)
-        if c.mode == "expert":
+        if self.policy.needs_state:
             ifc.subscribe(self, ifc.STATE, self._on_state, callback_group=group)
         self.pub_action = ifc.publisher(self, ifc.ACTION)
         self.pub_waypoint = ifc.publisher(self, ifc.WAYPOINT)
         self.pub_reference = ifc.publisher(self, ifc.REFERENCE_TRAJECTORY)
         self.pub_ready = ifc.publisher(self, ifc.AGENT_READY)
-        self._prepared: Episode | None = None  # the episode the controller is prepared for
+        self._prepared: Episode | None = None  # the episode the policy is prepared for
         self.get_reference = ServiceCaller(self, GetReference, ifc.GET_REFERENCE,
                                            c.service_timeout, group)
         ConfigUpdater(self, PolicyNodeConfig, lambda: self.config, self._apply_config)
@@ -354,8 +349,6 @@ class PolicyNode(Node):
                     f"it came before episode {ep.episode_id} started"))
             self._forget(old)
         self.episode, ep.followed = ep, True
-        if isinstance(self.controller, ExpertController):
-            self.controller.reset()
         for k in [k for k in self.states if k[0] != ep.episode_id]:
             del self.states[k]
         self.counters.inc("episodes")
@@ -390,7 +383,7 @@ class PolicyNode(Node):
         else:
             live.sort(key=lambda o: o.step)
         for obs in live:
-            if self.config.mode == "expert":
+            if self.policy.needs_state:
                 state = self.states.get((ep.episode_id, obs.step))
                 if state is None or state["stamp"] != obs.stamp:
                     # Not arrived yet, or one of a previous simulator run with the same
@@ -404,27 +397,23 @@ class PolicyNode(Node):
         started = time.time_ns()
         index: int | None
         try:
-            if self.config.mode == "expert":
-                # The expert is a privileged teacher: its waypoint (for recording) uses N.
-                n = max(ep.expert_length, 1)
-                index = int(waypoint_index(t, n, ref.T, k))
-                action, problem = self.controller.act(self.states[(ep.episode_id, t)])
-                if problem:
-                    self.counters.warn("expert_fallbacks", problem)
-            else:
-                if not ep.begun:
-                    if self._prepared is ep:
-                        self.controller.start(obs.image)
-                    else:  # not prepared before its first observation (see _ready)
-                        self.controller.begin(obs.image, ep.goal_image, ref.frames,
-                                              ep.expert_length, sample_seed=ep.sampler_seed)
-                    self._prepared = None
-                    ep.begun = True
-                n = self.controller.n_estimate(t)
-                action, index = self.controller.act(obs.image, t)
+            policy = self.policy
+            if not ep.begun:
+                if self._prepared is not ep:  # not prepared before its first observation
+                    self._prepare(ep)
+                policy.start(obs.image[None])
+                self._prepared = None
+                ep.begun = True
+            # The expert is a privileged teacher: it plans from the simulator's state.
+            states = [self.states[(ep.episode_id, t)]] if policy.needs_state else None
+            actions, indices = policy.act(obs.image[None], t, states=states)
+            action, index = int(actions[0]), None if indices is None else int(indices[0])
+            n = policy.n_estimate(0)
+            for problem in policy.problems():
+                self.counters.warn("expert_fallbacks", problem)
         except Exception as e:  # noqa: BLE001 - a node logs and carries on
             # Inputs are checked on arrival, so this is a bug: keep the episode moving.
-            action, index, n = ExpertController.FALLBACK_ACTION, None, 0
+            action, index, n = ExpertPolicy.FALLBACK_ACTION, None, 0
             self.counters.warn("controller_failures", f"episode {ep.episode_id} step {t}: "
                                                       f"{type(e).__name__}: {e}")
         computed = time.time_ns()
@@ -514,19 +503,24 @@ class PolicyNode(Node):
                                    f"{ref.reference_id} after {ep.reference_tries} tries")
         self._advance()
 
+    def _prepare(self, ep: Episode) -> None:
+        """The policy's work on `ep`'s goal and reference (a batch of one); the sampler
+        restarts from the episode's seed. The expert length N is PRIVILEGED: the network
+        uses it only in its 'oracle' mode."""
+        self.policy.prepare(ep.goal_image[None], [ep.reference.frames],
+                            np.array([ep.expert_length]), sample_seed=ep.sampler_seed)
+        self._prepared = ep
+
     def _ready(self, ep: Episode) -> None:
-        """Prepare the controller for `ep` (its reference just came) and tell the simulator
+        """Prepare the policy for `ep` (its reference just came) and tell the simulator
         that the episode's first observation can come (craft/agent_ready)."""
         current = self.episode
         # Only when no other episode is being played: a stray goal (another simulator) must
-        # not take the controller from the running episode (that one prepares at its first
+        # not take the policy from the running episode (that one prepares at its first
         # observation, as before).
-        if (self.config.mode == "network" and not ep.begun
-                and (current is None or current is ep or current.finished)):
+        if not ep.begun and (current is None or current is ep or current.finished):
             try:
-                self.controller.prepare(ep.goal_image, ep.reference.frames, ep.expert_length,
-                                        sample_seed=ep.sampler_seed)
-                self._prepared = ep
+                self._prepare(ep)
             except Exception as e:  # noqa: BLE001 - a node logs and carries on
                 self._prepared = None
                 self.counters.warn("controller_failures", f"episode {ep.episode_id}: "
@@ -541,6 +535,28 @@ class PolicyNode(Node):
         if ep.reference_msg is not None:
             self.pub_reference.publish(ep.reference_msg)
             ep.reference_msg = None
+
+
+def make_policy(config: PolicyNodeConfig) -> Policy:
+    """The policy of the node's mode: the expert (torch is not loaded), or the network of
+    `checkpoint` with torch's intra-op threads set to `torch_threads` (0: torch's default,
+    one per core; one by default: a batch of one gains nothing from more, and on a busy
+    machine more threads make each step much slower, waiting for each other)."""
+    if config.mode == "expert":
+        return ExpertPolicy(k=config.k)
+    path = Path(config.checkpoint)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"network mode needs a checkpoint, and {path} does not exist (train one with "
+            "scripts/train.py, or pass -p checkpoint:=PATH, or use -p mode:=expert)")
+    import torch  # torch and the model only in this mode
+
+    from ..network_policy import NetworkPolicy
+
+    if config.torch_threads > 0:
+        torch.set_num_threads(config.torch_threads)
+    return NetworkPolicy.from_checkpoint(path, k=config.k, progress=config.progress_mode,
+                                         greedy=config.greedy)
 
 
 def main(args: list[str] | None = None) -> int:
