@@ -574,3 +574,48 @@ def test_diagnose_script_reports_the_failures(tmp_path: Path) -> None:
                           capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert json.loads(proc.stdout)["progress"] == "reference"
+
+
+# --- the shipped checkpoint's evaluation, pinned ----------------------------------------
+# The per-episode actions of `scripts/evaluate.py --checkpoint case_agent/checkpoints/
+# default.pt --episodes 14 --threads 1` (and the flags below), recorded before the policy
+# redesign (issue 10: Agent / BatchPolicy / expert replay actor -> one Policy interface):
+# sha256 of json.dumps(per-episode action lists)[:16], successes, total steps. A change of
+# the policy code that changes a single action fails here.
+PINNED = {
+    "default": ({}, "4424f5221d1c0a67", 11, 1289),
+    "greedy": ({"greedy": True}, "18b5a373700eb016", 8, 1893),
+    "lookahead latent": ({"lookahead": "latent"}, "b6bee7ddf0823e97", 13, 829),
+    "oracle": ({"progress": "oracle"}, "6ef321a61b871a4c", 13, 868),
+    "expert": (None, "2dd0ddda23b77f6b", 14, 430),
+}
+
+
+@pytest.mark.parametrize("run", sorted(PINNED))
+def test_the_shipped_checkpoints_evaluation_is_unchanged(run: str) -> None:
+    import hashlib
+
+    from case_agent.checkpoint import load_checkpoint, policy_defaults
+    from case_agent.evaluate import training_test_fraction
+    from case_agent.policy import DEFAULT_CHECKPOINT
+
+    flags, digest, successes, steps = PINNED[run]
+    payload = load_checkpoint(DEFAULT_CHECKPOINT)
+    recorded = policy_defaults(payload, DEFAULT_CHECKPOINT)
+    flags = {} if flags is None else flags
+    # What scripts/evaluate.py does with these flags (its defaults: the checkpoint's).
+    config = EvalConfig(episodes=14, progress=flags.get("progress", recorded.progress),
+                        greedy=flags.get("greedy", False),
+                        test_fraction=training_test_fraction(payload))
+    if PINNED[run][0] is None:
+        policy: Policy = ExpertPolicy()
+    else:
+        policy = NetworkPolicy.from_checkpoint(DEFAULT_CHECKPOINT, k=recorded.k,
+                                               progress=config.progress, greedy=config.greedy,
+                                               seed=config.seed,
+                                               lookahead=flags.get("lookahead", "fixed"))
+    result = run_episodes(make_episodes(config), policy, batch=config.batch)
+    actions = [a.tolist() for a in result["actions"]]
+    got = hashlib.sha256(json.dumps(actions).encode()).hexdigest()[:16]
+    assert (got, int(result["success"].sum()), int(result["steps"].sum())) == (
+        digest, successes, steps)
