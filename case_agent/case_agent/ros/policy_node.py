@@ -150,7 +150,11 @@ class Step:
 
 
 @dataclass(eq=False)
-class Episode:
+class GoalTrack:
+    """What the node tracks of one episode's goal (its reference, its observations, where
+    it stands); not the one-shot episode itself (craft_sim.one_shot.Episode), of which the
+    node sees only the goal."""
+
     episode_id: int
     stamp: tuple[int, int]  # of its goal: a restarted simulator reuses ids, not stamps
     order: int  # arrival order of its goal
@@ -221,12 +225,12 @@ class PolicyNode(Node):
         self.pub_waypoint = ifc.publisher(self, ifc.WAYPOINT)
         self.pub_reference = ifc.publisher(self, ifc.REFERENCE_TRAJECTORY)
         self.pub_ready = ifc.publisher(self, ifc.AGENT_READY)
-        self._prepared: Episode | None = None  # the episode the policy is prepared for
+        self._prepared: GoalTrack | None = None  # the episode the policy is prepared for
         self.get_reference = ServiceCaller(self, GetReference, ifc.GET_REFERENCE,
                                            c.service_timeout, group)
         ConfigUpdater(self, PolicyNodeConfig, lambda: self.config, self._apply_config)
-        self.goals: OrderedDict[tuple[int, int, int], Episode] = OrderedDict()
-        self.episode: Episode | None = None  # the one followed
+        self.goals: OrderedDict[tuple[int, int, int], GoalTrack] = OrderedDict()
+        self.episode: GoalTrack | None = None  # the one followed
         self.orphans: OrderedDict[int, Step] = OrderedDict()  # observations before goals
         self.states: OrderedDict[tuple[int, int], dict] = OrderedDict()
         self._order = 0
@@ -254,7 +258,7 @@ class PolicyNode(Node):
             self.counters.warn("bad_goal", f"episode {int(msg.episode_id)}: {e}")
             return
         self._order += 1
-        ep = Episode(episode_id, convert.stamp_of(msg), self._order, tasks, goal, n,
+        ep = GoalTrack(episode_id, convert.stamp_of(msg), self._order, tasks, goal, n,
                      int(msg.seed), int(msg.index))
         self.goals[key] = ep
         for old in [k for k, g in self.goals.items() if g is not self.episode]:
@@ -302,7 +306,7 @@ class PolicyNode(Node):
         self._advance()
 
     # --- which episode -------------------------------------------------------------------
-    def _goal_of(self, obs: Step) -> Episode | None:
+    def _goal_of(self, obs: Step) -> GoalTrack | None:
         """The goal an observation belongs to: of its episode id, the latest stamp not
         after the observation's own."""
         mine = [g for g in self.goals.values()
@@ -339,7 +343,7 @@ class PolicyNode(Node):
         while len(ep.pending) > 16:
             del ep.pending[max(ep.pending)]
 
-    def _follow(self, ep: Episode) -> None:
+    def _follow(self, ep: GoalTrack) -> None:
         """Follow `ep` (the simulator's current episode): the goals before it that were never
         followed are counted as ignored and forgotten."""
         for old in [g for g in self.goals.values() if g is not ep and g.order < ep.order]:
@@ -356,7 +360,7 @@ class PolicyNode(Node):
         # published, after the first action (_act): off the path of step 0.
         ep.announce = True
 
-    def _forget(self, ep: Episode) -> None:
+    def _forget(self, ep: GoalTrack) -> None:
         self.goals.pop(ep.key, None)
         if self.episode is ep:
             self.episode = None
@@ -392,7 +396,7 @@ class PolicyNode(Node):
             self._act(ep, obs)
             return
 
-    def _act(self, ep: Episode, obs: Step) -> None:
+    def _act(self, ep: GoalTrack, obs: Step) -> None:
         ref, t, k = ep.reference, obs.step, self.config.k
         started = time.time_ns()
         index: int | None
@@ -440,7 +444,7 @@ class PolicyNode(Node):
         self.counters.inc("actions")
 
     # --- the reference -------------------------------------------------------------------
-    def _request_reference(self, ep: Episode) -> None:
+    def _request_reference(self, ep: GoalTrack) -> None:
         seed = self.config.reference_seed + ep.seed
         ep.reference_pending = True
         ep.reference_tries += 1
@@ -449,7 +453,7 @@ class PolicyNode(Node):
                                 lambda r, ep=ep: self._on_reference(ep, r),
                                 lambda why, ep=ep: self._reference_failed(ep, why))
 
-    def _reference_failed(self, ep: Episode, why: str) -> None:
+    def _reference_failed(self, ep: GoalTrack, why: str) -> None:
         ep.reference_pending = False
         if ep.key not in self.goals:
             return
@@ -460,7 +464,7 @@ class PolicyNode(Node):
         ep.retry_at = time.monotonic() + self.config.retry_period
 
     @guarded
-    def _on_reference(self, ep: Episode, response: GetReference.Response) -> None:
+    def _on_reference(self, ep: GoalTrack, response: GetReference.Response) -> None:
         ep.reference_pending = False
         if ep.key not in self.goals:
             self.counters.inc("stale_answers")
@@ -503,7 +507,7 @@ class PolicyNode(Node):
                                    f"{ref.reference_id} after {ep.reference_tries} tries")
         self._advance()
 
-    def _prepare(self, ep: Episode) -> None:
+    def _prepare(self, ep: GoalTrack) -> None:
         """The policy's work on `ep`'s goal and reference (a batch of one); the sampler
         restarts from the episode's seed. The expert length N is PRIVILEGED: the network
         uses it only in its 'oracle' mode."""
@@ -511,7 +515,7 @@ class PolicyNode(Node):
                             np.array([ep.expert_length]), sample_seed=ep.sampler_seed)
         self._prepared = ep
 
-    def _ready(self, ep: Episode) -> None:
+    def _ready(self, ep: GoalTrack) -> None:
         """Prepare the policy for `ep` (its reference just came) and tell the simulator
         that the episode's first observation can come (craft/agent_ready)."""
         current = self.episode
@@ -530,7 +534,7 @@ class PolicyNode(Node):
                                                  self.get_clock().now().to_msg(),
                                                  self.config.frame_id))
 
-    def _publish_reference(self, ep: Episode) -> None:
+    def _publish_reference(self, ep: GoalTrack) -> None:
         """The followed episode's reference on reference_trajectory (once)."""
         if ep.reference_msg is not None:
             self.pub_reference.publish(ep.reference_msg)
