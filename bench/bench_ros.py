@@ -242,7 +242,8 @@ def run_in_process(policy: str, ros: dict[str, Any], checkpoint: Path | None,
         start = session.reset(tasks=tasks, seed=seed, index=i, split=split)
         assert list(start.tasks) == list(tasks), (start.tasks, tasks)
         if policy == "network":
-            ref = make_reference(start.tasks, REFERENCE_SEED + start.seed, start.index)
+            ref = make_reference(start.tasks, REFERENCE_SEED + start.seed, 0,
+                                 index=start.index)
             agent.prepare(start.goal_image[None], [ref.frames], np.array([start.expert_length]))
             agent.start(start.obs[None])
         else:

@@ -2,7 +2,7 @@
 
 Two `ros2 run` processes per progress mode (sim_node and policy_node in its default
 network mode, greedy, in their own namespace; one reference_server for all) play three
-episodes driven by run_episodes with a fixed seed (the keys (326, 0), (326, 1), (326, 2)),
+episodes driven by run_episodes with a fixed seed (the keys (494, 0), (494, 1), (494, 2)),
 in each progress mode (oracle, reference, latent). The test process records what went over
 the wire (the goals, the first observation and state of each episode, the references the
 policy got, every action and waypoint, the results) and replays the same episodes
@@ -48,7 +48,7 @@ from ros_helpers import NodeProcess, Probe, node, ros2
 
 MODES = ("latent", "reference", "oracle")
 K = 4
-SEED, EPISODES = 326, 3  # with this checkpoint: one success (index 0) and two failures
+SEED, EPISODES = 494, 3  # with this checkpoint: one success (index 0, 6 steps), two failures
 RUN_SIZES = (1, 2)  # lists of 1, 2, 1 skills (run_episodes --sizes), limit 90 steps
 REFERENCE_SEED = 1  # episode (s, i) gets the reference of key (1 + s, i)
 SIM_PARAMS = {"min_tasks": 1, "max_tasks": 2}
@@ -242,7 +242,7 @@ def test_ros_and_in_process_give_the_same_episodes(mode, stacks, probe, checkpoi
         assert (ep["seed"], ep["index"]) == (SEED, i)  # the goal says the episode's key
         served = ep["reference"]
         assert (served.seed, served.index) == (REFERENCE_SEED + SEED, i)
-        again = make_reference(ep["tasks"], REFERENCE_SEED + SEED, i)
+        again = make_reference(ep["tasks"], REFERENCE_SEED + SEED, 0, index=i)
         np.testing.assert_array_equal(again.frames, served.frames)
         np.testing.assert_array_equal(again.actions, served.actions)
 
