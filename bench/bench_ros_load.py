@@ -6,8 +6,8 @@ Started with ``ros2 run`` (the nodes of craft_sim.ros.system): reference_server,
 policy_node (--policy, expert by default: the fastest) and, when craft_sim has the
 ``bag_recorder`` executable, the recorder (one bag per episode, --storage) into --bags
 (default: a temporary folder, removed at the end unless --keep-bags).
-``ros2 run case_agent run_episodes`` plays the episodes (seeds --seed + i, tasks from
---split), each with a --episode-timeout.
+``ros2 run case_agent run_episodes`` plays the episodes (keys (--seed, i), tasks from
+--split: batch evaluation's episodes of that seed), each with a --episode-timeout.
 
 Checks (each reported, exit status 1 if one fails):
 
