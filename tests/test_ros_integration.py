@@ -203,6 +203,13 @@ def test_reset_with_an_unknown_task_is_refused(stack, probe, results):
     res = probe.call(probe.client(ResetEpisode, "craft/reset_episode"),
                      ResetEpisode.Request(tasks=[], seed=-1, split="dev"))
     assert not res.accepted and "split must be" in res.message
+    # A size past the rules' step limits, or not that of the given list: refused too.
+    res = probe.call(probe.client(ResetEpisode, "craft/reset_episode"),
+                     ResetEpisode.Request(seed=3, index=2, size=17))
+    assert not res.accepted and "size must be in 1..16" in res.message
+    res = probe.call(probe.client(ResetEpisode, "craft/reset_episode"),
+                     ResetEpisode.Request(tasks=["ChopTree"], seed=3, size=2))
+    assert not res.accepted and "size 2 given with the 1 tasks" in res.message
     stack["sim"].wait_log("resets_refused: unknown skill 'FlyToMoon'")
     assert play_one(probe, results, ("ChopTree", "EatBread"), 3)["success"]
 
