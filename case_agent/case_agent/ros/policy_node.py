@@ -509,7 +509,7 @@ class PolicyNode(Node):
 
     def _prepare(self, ep: GoalTrack) -> None:
         """The policy's work on `ep`'s goal and reference (a batch of one); the sampler
-        restarts from the episode's seed. The expert length N is PRIVILEGED: the network
+        restarts from a seed of the episode's key. The expert length N is PRIVILEGED: the network
         uses it only in its 'oracle' mode."""
         self.policy.prepare(ep.goal_image[None], [ep.reference.frames],
                             np.array([ep.expert_length]), sample_seed=ep.sampler_seed)
