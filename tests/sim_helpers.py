@@ -2,13 +2,35 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from collections import Counter
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from craft_sim import CraftConfig, CraftEnv
+
+GENERATE_DATA = Path(__file__).resolve().parent.parent / "scripts" / "generate_data.py"
+
+
+def run_generate_data(out: Path, *flags: str, n_train: int = 60, n_test: int = 10,
+                      chunk_pairs: int = 30) -> subprocess.CompletedProcess:
+    """scripts/generate_data.py on one worker into `out` (tiny by default)."""
+    return subprocess.run([sys.executable, str(GENERATE_DATA), "--out", str(out),
+                           "--n-train", str(n_train), "--n-test", str(n_test),
+                           "--chunk-pairs", str(chunk_pairs), "--workers", "1", *flags],
+                          capture_output=True, text=True, timeout=120)
+
+
+def tiny_data(out: Path, *flags: str, **sizes: int) -> Path:
+    """A tiny data set made by scripts/generate_data.py (the test fails if it cannot be)."""
+    proc = run_generate_data(out, *flags, **sizes)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out
+
 
 UP, RIGHT, DOWN, LEFT, PICKUP, DROP = range(6)
 OBJECTS = ("rock", "hammer", "tree", "axe", "bread", "sticks", "house", "wheat")

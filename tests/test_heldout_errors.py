@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from sim_helpers import tiny_data
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.heldout import HeldOutStates
@@ -31,12 +31,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")  # see tests/conftest.py
 
 
 def test_the_errors_are_heldout_accuracy_s_and_each_is_classified(tmp_path: Path) -> None:
-    data = tmp_path / "tiny"
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "generate_data.py"),
-                           "--out", str(data), "--n-train", "30", "--n-test", "20",
-                           "--chunk-pairs", "30", "--workers", "1"],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    data = tiny_data(tmp_path / "tiny", n_train=30, n_test=20)
     train(TrainConfig.from_dict(dict(
         data=str(data), variant="case_ci", samples=256, batch_size=64, channels=(4, 4, 4),
         embed_dim=16, runs_dir=str(tmp_path / "runs"), name="t", threads=1,

@@ -1,8 +1,13 @@
 """DART-style perturbed demonstrations: labels stay the expert's, every recorded state can
 still be solved, and the last frame is a state where the whole list is done."""
 
+import json
+
 import numpy as np
 import pytest
+from sim_helpers import run_generate_data, tiny_data
+
+from craft_sim.dataset import PairData, read_chunk, read_meta
 
 from craft_sim.demos import record
 from craft_sim.expert import Unsolvable, solve
@@ -84,24 +89,8 @@ def test_remaining_tasks_counts_events_since_the_start():
 
 
 def test_a_noisy_data_set_perturbs_only_the_training_pairs_own_demos(tmp_path):
-    import json
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    from craft_sim.dataset import PairData, read_chunk, read_meta
-
-    root = Path(__file__).resolve().parent.parent
-
-    def generate(out: Path, *flags: str) -> None:
-        proc = subprocess.run([sys.executable, str(root / "scripts" / "generate_data.py"),
-                               "--out", str(out), "--n-train", "30", "--n-test", "6",
-                               "--chunk-pairs", "30", "--workers", "1", *flags],
-                              capture_output=True, text=True, timeout=120)
-        assert proc.returncode == 0, proc.stderr[-3000:]
-
-    generate(tmp_path / "clean")
-    generate(tmp_path / "noisy", "--noise", "0.3")
+    tiny_data(tmp_path / "clean", n_train=30, n_test=6)
+    tiny_data(tmp_path / "noisy", "--noise", "0.3", n_train=30, n_test=6)
     # Clean data keeps the identity it had before the field existed.
     assert "noise" not in json.loads((tmp_path / "clean" / "config.json").read_text())["config"]
     assert json.loads((tmp_path / "noisy" / "config.json").read_text())["config"]["noise"] == 0.3
@@ -122,8 +111,5 @@ def test_a_noisy_data_set_perturbs_only_the_training_pairs_own_demos(tmp_path):
         changed += not np.array_equal(clean.demo_actions(2 * p), noisy.demo_actions(2 * p))
     assert changed > 20
     # A rerun into the noisy folder with another noise is refused, naming the change.
-    proc = subprocess.run([sys.executable, str(root / "scripts" / "generate_data.py"),
-                           "--out", str(tmp_path / "noisy"), "--n-train", "30", "--n-test",
-                           "6", "--chunk-pairs", "30", "--workers", "1", "--noise", "0.1"],
-                          capture_output=True, text=True, timeout=120)
+    proc = run_generate_data(tmp_path / "noisy", "--noise", "0.1", n_train=30, n_test=6)
     assert proc.returncode == 2 and "another configuration" in proc.stderr

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from sim_helpers import tiny_data
 
 ROOT = Path(__file__).resolve().parent.parent
 spec = importlib.util.spec_from_file_location("sweep", ROOT / "scripts" / "sweep.py")
@@ -19,14 +19,9 @@ spec.loader.exec_module(sweep)
 
 
 @pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("sweep_data") / "tiny"
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "generate_data.py"),
-                           "--out", str(out), "--n-train", "40", "--n-test", "10",
-                           "--chunk-pairs", "20", "--workers", "1"],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return out
+def sweep_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tiny_data(tmp_path_factory.mktemp("sweep_data") / "tiny", n_train=40,
+                     chunk_pairs=20)
 
 
 def test_settings_change_one_flag_each_and_unknown_ones_are_refused() -> None:
@@ -42,10 +37,10 @@ def test_settings_change_one_flag_each_and_unknown_ones_are_refused() -> None:
     assert exit_.value.code == 2
 
 
-def test_a_tiny_sweep_trains_evaluates_tables_and_resumes(tiny_data: Path,
+def test_a_tiny_sweep_trains_evaluates_tables_and_resumes(sweep_data: Path,
                                                          tmp_path: Path) -> None:
     runs = tmp_path / "sweep"
-    argv = ["--data", str(tiny_data), "--runs", str(runs), "--samples", "64",
+    argv = ["--data", str(sweep_data), "--runs", str(runs), "--samples", "64",
             "--settings", "base", "b128", "--seeds", "0", "--jobs", "1",
             "--heldout-every", "0", "--episodes", "7",
             "--override", "channels", "4 4 4", "heldout-states", "16"]

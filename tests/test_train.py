@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from sim_helpers import tiny_data
 
 import case_agent.train as train_mod
 from case_agent.checkpoint import (FORMAT_VERSION, PolicyDefaults, load_checkpoint,
@@ -34,13 +35,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")  # see tests/conftest.py
 
 @pytest.fixture(scope="session")
 def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("train_data") / "tiny"
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "generate_data.py"),
-                           "--out", str(out), "--n-train", "60", "--n-test", "10",
-                           "--chunk-pairs", "30", "--workers", "1"],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return out
+    return tiny_data(tmp_path_factory.mktemp("train_data") / "tiny")
 
 
 def config(data_dir: Path, runs: Path, name: str, steps: int, **kw: Any) -> TrainConfig:
