@@ -31,9 +31,10 @@ from case_agent.model import CaseModel, cpv_todo, to_input, waypoint_embedding
 from craft_sim.dataset import PairData
 from craft_sim.decode import frame_world
 from craft_sim.expert import ExpertFailure, Unsolvable, solve
-from craft_sim.perturbed_demos import remaining_tasks
+from craft_sim.perturbed_demos import events_since
 from craft_sim.rules import RULES
 from craft_sim.split import TEST
+from craft_sim.tasks import remaining_tasks
 from craft_sim.world import World
 
 
@@ -81,7 +82,7 @@ def rest_length(start: World, now: World, tasks: tuple[str, ...], action: int) -
     """Steps the expert needs for the rest of the list after `action` (inf: not doable)."""
     w = now.copy()
     w.step(action)
-    left = remaining_tasks(tasks, start, w)
+    left = remaining_tasks(tasks, events_since(start, w))
     if not left:
         return 0.0
     try:

@@ -11,8 +11,8 @@ from craft_sim.dataset import PairData, read_chunk, read_meta
 
 from craft_sim.demos import record
 from craft_sim.expert import Unsolvable, solve
-from craft_sim.perturbed_demos import perturbed_demo, remaining_tasks
-from craft_sim.tasks import is_success, required_events, sample_tasks
+from craft_sim.perturbed_demos import events_since, perturbed_demo
+from craft_sim.tasks import is_success, remaining_tasks, required_events, sample_tasks
 from craft_sim.world import World, sample_world
 
 
@@ -63,7 +63,7 @@ def test_perturbed_states_are_solvable_and_end_in_success():
         # Every recorded state can still be solved, and its label is the expert's own
         # next action there unless a perturbation replaced it.
         for s in states[:-1]:
-            left = remaining_tasks(tasks, world, s)
+            left = remaining_tasks(tasks, events_since(world, s))
             assert left, "a state before the last has nothing left to do"
             solve(s, left)
         off = d.executed != d.demo.actions
@@ -84,8 +84,8 @@ def test_same_seed_same_demo_and_noise_is_checked():
 def test_remaining_tasks_counts_events_since_the_start():
     world, tasks = _episodes(4, 1)[0]
     plan = solve(world, tasks)
-    assert remaining_tasks(tasks, world, world) == tuple(sorted(tasks))
-    assert remaining_tasks(tasks, world, plan.world) == ()
+    assert remaining_tasks(tasks, events_since(world, world)) == tuple(sorted(tasks))
+    assert remaining_tasks(tasks, events_since(world, plan.world)) == ()
 
 
 def test_a_noisy_data_set_perturbs_only_the_training_pairs_own_demos(tmp_path):

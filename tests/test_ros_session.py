@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from case_agent.expert_policy import ExpertPolicy, remaining_tasks
+from case_agent.expert_policy import ExpertPolicy
 from craft_sim.expert import solve
 from craft_sim.render import render_observation
+from craft_sim.rules import RULES
 from craft_sim.session import EpisodeSettings, ReferenceStore, Rejected, SimSession
 from craft_sim.split import split_of
+from craft_sim.tasks import remaining_tasks
 from craft_sim.waypoint import waypoint_index
 from craft_sim.world import World
 
@@ -146,5 +148,6 @@ def test_expert_policy_replans_after_a_divergence():
 def test_remaining_tasks():
     events = {"tree_chopped": 1, "rock_broken": 0, "house_built": 0, "bread_made": 0,
               "bread_eaten": 3}
-    assert remaining_tasks(["ChopTree", "ChopTree", "EatBread", "ChopRock"], events) == (
+    done = [events[name] for name in RULES.events]
+    assert remaining_tasks(["ChopTree", "ChopTree", "EatBread", "ChopRock"], done) == (
         "ChopRock", "ChopTree")

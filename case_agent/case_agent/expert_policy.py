@@ -10,25 +10,16 @@ expert length N: I = waypoint_index(t, N, T, k).
 
 from __future__ import annotations
 
-from collections import Counter
 from collections.abc import Mapping, Sequence
 
 import numpy as np
 from craft_sim.expert import ExpertFailure, Unsolvable, solve
 from craft_sim.rules import RULES
+from craft_sim.tasks import remaining_tasks
 from craft_sim.waypoint import waypoint_index
 from craft_sim.world import World
 
 from .policy import Policy, State
-
-
-def remaining_tasks(tasks: Sequence[str], events: Mapping[str, int]) -> tuple[str, ...]:
-    """The skills of `tasks` not yet proven by the episode's event counts."""
-    left = []
-    for name, mult in sorted(Counter(tasks).items()):
-        done = int(events[RULES.events[RULES.skills[name].event]])
-        left.extend([name] * max(mult - done, 0))
-    return tuple(left)
 
 
 class ExpertPolicy(Policy):
@@ -86,7 +77,7 @@ class ExpertPolicy(Policy):
         plan = self._plan[row]
         if not (plan and self._expect[row] == layout):
             plan.clear()
-            left = remaining_tasks(state["tasks"], state["events"])
+            left = remaining_tasks(state["tasks"], [state["events"][e] for e in RULES.events])
             if left:
                 try:
                     plan.extend(solve(World.from_layout(layout), left).actions)

@@ -14,7 +14,6 @@ The two pitfalls of relabelling a learner's states are avoided by construction:
 
 from __future__ import annotations
 
-from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -22,7 +21,8 @@ import numpy as np
 
 from .demos import Demo, record
 from .expert import ExpertFailure, Unsolvable, solve
-from .rules import N_ACTIONS, RULES
+from .rules import N_ACTIONS
+from .tasks import remaining_tasks
 from .world import World
 
 
@@ -34,17 +34,9 @@ class PerturbedDemo:
     refused: int  # perturbations not executed because they left the list unsolvable
 
 
-def remaining_tasks(tasks: Sequence[str], start: World, now: World) -> tuple[str, ...]:
-    """The skills of `tasks` not yet done in `now`, counting events since `start`."""
-    done = Counter()
-    for name in tasks:
-        event = RULES.skills[name].event
-        done[name] = now.events[event] - start.events[event]
-    left = Counter(tasks)
-    out: list[str] = []
-    for name, mult in sorted(left.items()):
-        out.extend([name] * max(0, mult - done[name]))
-    return tuple(out)
+def events_since(start: World, now: World) -> list[int]:
+    """Event counts of `now` since `start` (RULES.events order)."""
+    return [n - s for n, s in zip(now.events, start.events)]
 
 
 def perturbed_demo(rng: np.random.Generator, world: World, tasks: Sequence[str],
@@ -73,7 +65,7 @@ def perturbed_demo(rng: np.random.Generator, world: World, tasks: Sequence[str],
         if action != label:
             trial = w.copy()
             trial.step(action)
-            left = remaining_tasks(tasks, world, trial)
+            left = remaining_tasks(tasks, events_since(world, trial))
             try:
                 new_plan = solve(trial, left).actions if left else []
             except (Unsolvable, ExpertFailure):

@@ -26,6 +26,15 @@ def parse_tasks(tasks: Iterable[str], field: str = "tasks") -> tuple[str, ...]:
     return tuple(sorted(out))
 
 
+def remaining_tasks(tasks: Sequence[str], done: Sequence[int]) -> tuple[str, ...]:
+    """The skills of `tasks` not done yet (sorted), given `done`: the event counts since the
+    episode started, indexed as RULES.events."""
+    left: list[str] = []
+    for name, mult in sorted(Counter(tasks).items()):
+        left.extend([name] * max(mult - int(done[RULES.skills[name].event]), 0))
+    return tuple(left)
+
+
 def minimum_counts(tasks: Sequence[str]) -> np.ndarray:
     """Per-type object counts a map needs at reset so that the whole list can be done."""
     mins = np.zeros(RULES.n_types, dtype=np.int64)
