@@ -11,7 +11,6 @@ import os
 import subprocess
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -27,6 +26,7 @@ from craft_sim.demos import record, render_frames
 from craft_sim.one_shot import expert_demo
 from craft_sim.ros import convert
 from craft_sim.recording import EpisodeBags, Message, RunBag, read_routing
+from craft_sim.session import Reference
 from craft_sim.split import split_of
 from craft_sim.world import World
 from rclpy.serialization import deserialize_message, serialize_message
@@ -549,8 +549,7 @@ def write_episode_bag(path: Path, episode_id: int, demo, reason: str = "success"
         if reference is not None:
             frames = render_frames(reference.codes, reference.agent, reference.holding,
                                    reference.hunger)
-            ref = SimpleNamespace(reference_id=99, seed=5, tasks=reference.tasks,
-                                  frames=frames, actions=reference.actions)
+            ref = Reference(99, 5, reference.tasks, frames, reference.actions)
             w.write("/craft/reference_trajectory", serialize_message(convert.reference_msg(ref)),
                     T0 + 1)
         w.write("/craft/episode_result", serialize_message(convert.result_msg(

@@ -128,9 +128,12 @@ def test_run_episodes_asks_for_the_episodes_of_batch_evaluation():
     assert asked("--seed", "7") == [(7, i, 2 + i % 7, "test", []) for i in range(9)]
     assert asked("--seed", "7", "--sizes", "3", "0", "--split", "train", n=3) == [
         (7, 0, 3, "train", []), (7, 1, 0, "train", []), (7, 2, 3, "train", [])]
-    # A given list: its key, no size; --seed -1: the simulator's next seed, index 0.
-    assert asked("--seed", "7", "--tasks", "ChopTree", n=2) == [
-        (7, 0, 0, "test", ["ChopTree"]), (7, 1, 0, "test", ["ChopTree"])]
+    # A given list: its key, no size, any split unless told; --seed -1: the simulator's
+    # next seed, index 0.
+    assert asked("--seed", "7", "--tasks", "EatBread", n=2) == [
+        (7, 0, 0, "", ["EatBread"]), (7, 1, 0, "", ["EatBread"])]
+    assert asked("--tasks", "ChopTree", "--split", "test", n=1) == [
+        (-1, 0, 0, "test", ["ChopTree"])]
     assert asked(n=2) == [(-1, 0, 2, "test", []), (-1, 0, 3, "test", [])]
     for bad in (["--sizes", "17"], ["--sizes", "-1"], ["--sizes"]):
         with pytest.raises(SystemExit):

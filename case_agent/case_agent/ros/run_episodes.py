@@ -7,11 +7,11 @@ episode of key (S, i) with a list of SIZES[i % len(SIZES)] skills (``--sizes``) 
 ``--split`` (craft_sim.one_shot.evaluation_size; the defaults are those of
 case_agent.evaluate.EvalConfig: sizes 2..8, the test split), which
 ``make_episodes(EvalConfig(seed=S, episodes=n))`` plays as its episode i (tested through
-ROS in tests/test_ros_equivalence.py). For each episode it calls ``reset_episode`` with
-that key, size and split (``--tasks``: that list with the key; ``--seed -1``: the
-simulator's next seed, index 0, not an evaluation's episodes), waits for that episode's
-``episode_result`` (by default for ``--base-timeout`` + ``--step-timeout`` x the
-episode's step limit), checks it against the
+ROS in tests/test_ros_evaluation.py). For each episode it calls ``reset_episode`` with
+that key, size and split (``--tasks``: that list with the key, of any split unless
+``--split`` is given; ``--seed -1``: the simulator's next seed, index 0, not an
+evaluation's episodes), waits for that episode's ``episode_result`` (by default for
+``--base-timeout`` + ``--step-timeout`` x the episode's step limit), checks it against the
 simulator's own record (``get_episode_result``: a result message from anyone else, e.g. a
 replayed bag or a hand-written publisher, is counted, named and ignored), and prints one
 line; then the overall success rate. ``--summary`` gets a JSON summary, written atomically
@@ -69,9 +69,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="ros2 run case_agent run_episodes",
                                 description="Run episodes through sim_node and report.")
     p.add_argument("--episodes", type=int, default=1, help="number of episodes (default 1)")
-    p.add_argument("--split", default=TEST, choices=["", "train", "test"],
+    p.add_argument("--split", default=None, choices=["", "train", "test"],
                    help="draw each episode's tasks from this split (default: test, as "
-                        "batch evaluation; '': sim_node's default split)")
+                        "batch evaluation; with --tasks: none, else the list must be of "
+                        "it; '': sim_node's default split)")
     p.add_argument("--sizes", type=int, nargs="+", default=list(EVAL_SIZES), metavar="N",
                    help="episode i has a list of SIZES[i %% len(SIZES)] skills, as batch "
                         "evaluation's --sizes (default: "
@@ -106,6 +107,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                        help="play on N pairs under /pair0 ... /pair<N-1> (as "
                             "craft_sim.ros.system.pairs starts them)")
     args = p.parse_args(argv)
+    if args.split is None:  # a given list is of whichever split it is, unless told
+        args.split = "" if args.tasks else TEST
     if args.pairs is not None and args.pairs < 1:
         p.error(f"--pairs must be >= 1, got {args.pairs}")
     if args.namespaces is not None:
