@@ -186,3 +186,48 @@ def get_names(probe: Probe, node_name: str) -> list[str]:
                      ListParameters.Request())
     return [n for n in res.result.names
             if n not in ("use_sim_time", "start_type_description_service")]
+
+
+def test_an_infinite_huge_or_out_of_range_value_is_refused_at_run_time(nodes, probe):
+    """Accepted once, these killed sim_node at its next reset (a timer of inf or 1e10 s
+    overflows int64 nanoseconds) or wrapped in a uint32 message field (max_steps in the
+    step_limit of ResetEpisode)."""
+    cases = {"sim_node": [("agent_ready_timeout", float("inf")),
+                          ("agent_ready_timeout", 1e10), ("republish_period", float("nan")),
+                          ("max_steps", 5_000_000_000)],
+             "policy_node": [("retry_period", float("inf")), ("service_timeout", float("inf")),
+                             ("service_timeout", 1e10)]}
+    for name, params in cases.items():
+        before = get(probe, name, *{n for n, _ in params})
+        for n, v in params:
+            (r,) = set_each(probe, name, (n, v))
+            assert not r.successful, (name, n, v)
+            assert r.reason.startswith(f"parameter {n} must be "), r.reason
+        assert get(probe, name, *{n for n, _ in params}) == before
+    nodes["sim"].wait_log("refused parameter change: parameter agent_ready_timeout must be "
+                          "finite and within +-86400 (seconds or a fraction), got inf")
+    nodes["sim"].wait_log("refused parameter change: parameter max_steps must be in [0, "
+                          "4294967295]")
+    assert nodes["sim"].alive() and nodes["policy"].alive()
+
+
+@pytest.mark.parametrize("package,name,value,message", [
+    ("craft_sim", "sim_node", "agent_ready_timeout:=1e10",
+     "parameter agent_ready_timeout must be finite and within +-86400"),
+    ("craft_sim", "sim_node", "max_steps:=5000000000",
+     "parameter max_steps must be in [0, 4294967295]"),
+    ("case_agent", "policy_node", "retry_period:=.inf",
+     "parameter retry_period must be finite and within +-86400")])
+def test_an_out_of_range_value_is_refused_at_start_up(package, name, value, message):
+    proc = subprocess.Popen([ros2(), "run", package, name, "--ros-args", "-p", "mode:=expert",
+                             "-p", value] if name == "policy_node" else
+                            [ros2(), "run", package, name, "--ros-args", "-p", value],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    try:
+        out, _ = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, _ = proc.communicate()
+    assert proc.returncode == 2, out
+    assert f"{name}: refused: {message}" in out, out

@@ -21,11 +21,20 @@ left it, with one result each (the standard ROS 2 semantics: a refused one does 
 the others); ``set_parameters_atomically`` checks them all together, as one new config,
 and sets all or none (use it for values that are only valid together, e.g. min_tasks and
 max_tasks).
+
+Every value is also checked here, at start-up and on set, after the dataclass's own checks,
+against the bounds that hold for every field of its type (``check_bounds``): a float must be
+finite and within +-``FLOAT_LIMIT`` (every float parameter is seconds or a fraction; an
+infinite or huge one overflows the int64 nanoseconds of a timer), an integer within
+[0, ``INT_LIMIT``] (the range of the uint32 message fields they fill: max_steps the
+step_limit of ResetEpisode, k the Waypoint's k...). A value out of them is refused with a
+message naming the parameter.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from collections.abc import Callable, Mapping
 from typing import Any, TypeVar
@@ -46,8 +55,26 @@ _TYPES = {
 }
 
 
+FLOAT_LIMIT = 86400.0  # s (one day): the largest float parameter value, either sign
+INT_LIMIT = 2**32 - 1  # the largest integer parameter value: that of a uint32 field
+
+
 class ConfigError(ValueError):
     """A parameter value the node refuses (the message names the parameter)."""
+
+
+def check_bounds(name: str, value: Any) -> None:
+    """ValueError naming the parameter when `value` is out of the bounds of every parameter
+    of its type: a float finite and within +-FLOAT_LIMIT, an integer within [0, INT_LIMIT]."""
+    if isinstance(value, bool):
+        return
+    if isinstance(value, float) and not (math.isfinite(value)
+                                         and abs(value) <= FLOAT_LIMIT):
+        raise ValueError(f"parameter {name} must be finite and within +-{FLOAT_LIMIT:g} "
+                         f"(seconds or a fraction), got {value!r}")
+    if isinstance(value, int) and not 0 <= value <= INT_LIMIT:
+        raise ValueError(f"parameter {name} must be in [0, {INT_LIMIT}] (the range of the "
+                         f"uint32 message fields parameters fill), got {value}")
 
 
 def param(default: Any, description: str, read_only: bool = False) -> Any:
@@ -139,7 +166,10 @@ def declare_config(node: Node, cls: type[C], defaults: Mapping[str, Any] | None 
                               f"{desc.description}): {e}") from None
         values[f.name] = _to_field(value, ptype)
     try:
-        return cls(**values)
+        config = cls(**values)  # the field's own checks first (their messages are finer)
+        for name, value in values.items():
+            check_bounds(name, value)
+        return config
     except ValueError as e:
         raise ConfigError(str(e)) from None
 
@@ -179,6 +209,8 @@ class ConfigUpdater:
             return SetParametersResult(successful=True)
         try:
             new = self.cls(**{**current, **changes})
+            for name, value in changes.items():
+                check_bounds(name, value)
         except ValueError as e:
             self.node.get_logger().warning(f"refused parameter change: {e}")
             return SetParametersResult(successful=False, reason=str(e))
