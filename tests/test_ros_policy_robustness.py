@@ -17,6 +17,7 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
+from builtin_interfaces.msg import Time
 from case_msgs.msg import (Action, EpisodeGoal, Observation, ReferenceTrajectory, Waypoint,
                            WorldState)
 from case_msgs.srv import GetReference
@@ -251,6 +252,52 @@ def test_a_flood_of_bad_states_is_counted_in_full_and_logged_throttled(sim, node
     nodes["policy"].wait_log("bad_state: 35 more not logged in 2 s")
     start = sim.begin(("EatBread",), seed=8)
     assert sim.play_out() and start.episode_id == sim.session.episode_id
+
+
+def forged_step(sim: ProbeSim, step: int, obs: np.ndarray, stamp) -> None:
+    """A well-formed state and observation of the running episode, of `step`, at `stamp`
+    (the state the simulator's current one with another step number)."""
+    state = sim.state_msg(stamp)
+    state.step = step
+    sim.state.publish(state)
+    sim.obs.publish(convert.observation_msg(sim.session.episode_id, step, obs, False, stamp))
+
+
+def test_an_observation_of_a_step_ahead_is_refused_and_the_episode_goes_on(sim, nodes):
+    """Once acted on, a step ahead (current + 5, or 2^32 - 1) made the policy drop every
+    real observation up to it as stale: the episode stalled for good."""
+    before = sim.policy_counters().get("unexpected_step", 0)
+    start = sim.begin(("ChopTree", "EatBread"), seed=9)
+    sim.step()
+    sim.step()
+    t = sim.session.step_count
+    for step in (t + 5, 2**32 - 1):
+        forged_step(sim, step, start.obs, sim.now())
+    sim.probe.spin_for(0.3)
+    assert sim.play_out(), "the episode did not go on after an observation of a step ahead"
+    assert start.episode_id == sim.session.episode_id
+    counted(sim, "unexpected_step", before, 2)
+    nodes["policy"].wait_log(f"unexpected_step: ignored the observation of episode "
+                             f"{start.episode_id} step {t + 5}: the next step is {t + 1}")
+
+
+def test_an_observation_stamped_in_the_future_is_refused_and_the_episode_goes_on(sim, nodes):
+    """The next step, but stamped 1000 s ahead: once acted on, every real observation after
+    it was older than the latest one answered, and dropped as stale."""
+    before = sim.policy_counters().get("future_stamp", 0)
+    start = sim.begin(("ChopTree", "EatBread"), seed=10)
+    sim.step()
+    t = sim.session.step_count
+    out = sim.session.step(sim.action_for(t))
+    now = sim.now()
+    forged_step(sim, out.step, out.obs, Time(sec=now.sec + 1000, nanosec=now.nanosec))
+    sim.probe.spin_for(0.3)
+    sim.publish_step(out.obs, out.step, out.done)  # the real one
+    assert not out.done
+    assert sim.play_out(), "the episode did not go on after an observation from the future"
+    counted(sim, "future_stamp", before)
+    nodes["policy"].wait_log(f"future_stamp: ignored the observation of episode "
+                             f"{start.episode_id} step {out.step}: stamped 1000")
 
 
 def test_the_node_logged_no_traceback(nodes):

@@ -27,9 +27,12 @@ not after its own; a restarted simulator reuses ids with new stamps), and only a
 than the one followed can take over. An observation of an episode without a goal, or of
 an older one, and a goal no observation followed, are counted (``other_episode``,
 ``ignored_goals``) and ignored: one stray message (a second simulator, a replayed bag)
-does not stall the running episode. Every input is decoded inside a try; a bad one is
-counted and logged (throttled) and the node carries on. Counters on ``~/counters``, health
-on ``/diagnostics``.
+does not stall the running episode. Within it, each step is answered once, in order: an
+observation of a step beyond the next one (``unexpected_step``) or stamped more than
+``STAMP_AHEAD_LIMIT`` s after the node's clock (``future_stamp``) is counted and ignored,
+since acted on it would make every real one after it stale. Every input is decoded inside
+a try; a bad one is counted and logged (throttled) and the node carries on. Counters on
+``~/counters``, health on ``/diagnostics``.
 
 Modes: ``network`` (the default: the product) runs case_agent.network_policy.NetworkPolicy
 from ``checkpoint`` (default: the shipped one); ``expert`` runs
@@ -72,6 +75,9 @@ from ..policy import DEFAULT_CHECKPOINT, PROGRESS_MODES, Policy
 MODES = ("expert", "network")
 REFERENCE_REFUSALS = 3  # get_reference answers ok=false this often: the episode is given up
 GOALS_KEPT = 8  # goals remembered (the followed one, newer ones not followed yet)
+# s an observation's stamp may be ahead of this node's clock (clock skew between machines);
+# one further ahead is refused: as "latest" it would make every real one after it stale.
+STAMP_AHEAD_LIMIT = 5.0
 
 
 @dataclass(frozen=True)
@@ -215,7 +221,8 @@ class PolicyNode(Node):
             "observations", "actions", "episodes", "references", "bad_observation",
             "bad_goal", "bad_state", "bad_reference", "reference_failures",
             "reference_refused", "stale_answers", "expert_fallbacks", "controller_failures",
-            "other_episode", "ignored_goals", "callback_errors"), what=f"policy ({c.mode})")
+            "other_episode", "ignored_goals", "unexpected_step", "future_stamp",
+            "callback_errors"), what=f"policy ({c.mode})")
         group = ReentrantCallbackGroup()
         ifc.subscribe(self, ifc.EPISODE_GOAL, self._on_goal, callback_group=group)
         ifc.subscribe(self, ifc.OBSERVATION, self._on_observation, callback_group=group)
@@ -284,8 +291,15 @@ class PolicyNode(Node):
                                                   f"{e}")
             return
         self.counters.inc("observations")
-        self._take(Step(episode_id, step, done, image, convert.stamp_of(msg), received,
-                        time.time_ns()))
+        stamp = convert.stamp_of(msg)
+        ahead = (stamp[0] * 1_000_000_000 + stamp[1]
+                 - self.get_clock().now().nanoseconds) / 1e9
+        if ahead > STAMP_AHEAD_LIMIT:
+            self.counters.warn("future_stamp", (
+                f"ignored the observation of episode {episode_id} step {step}: stamped "
+                f"{ahead:.0f} s after this node's clock (at most {STAMP_AHEAD_LIMIT:g} s)"))
+            return
+        self._take(Step(episode_id, step, done, image, stamp, received, time.time_ns()))
         self._advance()
 
     @guarded
@@ -331,6 +345,13 @@ class PolicyNode(Node):
             return
         if ep is not current:
             self._follow(ep)
+        if ep.last_acted >= 0 and obs.step > ep.last_acted + 1:
+            # The simulator steps only on this node's actions: a step further ahead is not
+            # one of its own (acted on, it would make every real one up to it stale).
+            self.counters.warn("unexpected_step", (
+                f"ignored the observation of episode {obs.episode_id} step {obs.step}: the "
+                f"next step is {ep.last_acted + 1}"))
+            return
         if obs.done:
             ep.finished = True
             ep.pending = {t: o for t, o in ep.pending.items() if t > obs.step}
