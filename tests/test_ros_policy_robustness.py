@@ -218,6 +218,25 @@ def test_a_goal_with_an_empty_task_list_is_refused_and_counted(sim, nodes):
     assert sim.policy_counters().get("bad_goal", 0) == before + 1
 
 
+def test_stray_goals_published_right_after_the_real_one_do_not_evict_it(sim, nodes):
+    """Nine goals of other ids (another publisher) the moment the real goal arrives, before
+    its first observation: the policy kept 8 goals, protecting only the followed episode,
+    so the real goal was evicted and its episode never played."""
+    sim.begin(("EatBread",), seed=4)
+    assert sim.play_out()  # the policy follows an episode (finished) when the goals come
+    strays = sim.probe.publisher(EpisodeGoal, f"{NS}/craft/episode_goal", LATCHED)
+    s = sim.start = sim.session.reset(("ChopTree", "MakeBread"), 21)
+    sim.goal.publish(convert.goal_msg(s.episode_id, s.tasks, s.goal_image, s.expert_length,
+                                      sim.now(), seed=21))
+    for i in range(9):
+        strays.publish(convert.goal_msg(5000 + i, ("ChopTree",), s.goal_image, 5, sim.now(),
+                                        seed=i))
+    sim.probe.spin_for(0.5)
+    sim.publish_step(s.obs, 0)
+    assert sim.play_out(), "the real episode was not played after nine stray goals"
+    sim.probe.node.destroy_publisher(strays)
+
+
 def bad_state(sim: ProbeSim, row: int) -> WorldState:
     """A state of the running episode with the agent off the map (row >= 10)."""
     msg = sim.state_msg(sim.now())

@@ -27,7 +27,9 @@ not after its own; a restarted simulator reuses ids with new stamps), and only a
 than the one followed can take over. An observation of an episode without a goal, or of
 an older one, and a goal no observation followed, are counted (``other_episode``,
 ``ignored_goals``) and ignored: one stray message (a second simulator, a replayed bag)
-does not stall the running episode. Within it, each step is answered once, in order: an
+does not stall the running episode, and goals of other ids cannot evict the simulator's
+goal before its first observation (of the GOALS_KEPT goals kept, the followed one and the
+newest of each publisher are evicted last). Within it, each step is answered once, in order: an
 observation of a step beyond the next one (``unexpected_step``) or stamped more than
 ``STAMP_AHEAD_LIMIT`` s after the node's clock (``future_stamp``) is counted and ignored,
 since acted on it would make every real one after it stale. Every input is decoded inside
@@ -74,7 +76,7 @@ from ..policy import DEFAULT_CHECKPOINT, PROGRESS_MODES, Policy
 
 MODES = ("expert", "network")
 REFERENCE_REFUSALS = 3  # get_reference answers ok=false this often: the episode is given up
-GOALS_KEPT = 8  # goals remembered (the followed one, newer ones not followed yet)
+GOALS_KEPT = 8  # goals remembered (the followed one, newer ones not followed yet; _evict_goals)
 # s an observation's stamp may be ahead of this node's clock (clock skew between machines);
 # one further ahead is refused: as "latest" it would make every real one after it stale.
 STAMP_AHEAD_LIMIT = 5.0
@@ -184,6 +186,7 @@ class GoalTrack:
     begun: bool = False
     finished: bool = False  # its last observation (done) came
     announce: bool = False  # followed, "episode e: tasks ..." not logged yet
+    source: bytes = b""  # the gid of the goal's publisher (b"": not known)
 
     @property
     def sampler_seed(self) -> int:
@@ -193,6 +196,12 @@ class GoalTrack:
     @property
     def key(self) -> tuple[int, int, int]:
         return (self.episode_id, *self.stamp)
+
+
+def publisher_of(info: dict | None) -> bytes:
+    """The gid of a message's publisher, from rclpy's message info (b"" without one)."""
+    gid = (info or {}).get("publisher_gid") or {}
+    return bytes(gid.get("data", b""))
 
 
 def guarded(method: Callable[..., None]) -> Callable[..., None]:
@@ -253,7 +262,8 @@ class PolicyNode(Node):
 
     # --- inputs --------------------------------------------------------------------------
     @guarded
-    def _on_goal(self, msg: EpisodeGoal) -> None:
+    def _on_goal(self, msg: EpisodeGoal, info: dict) -> None:
+        """A goal; `info`: rclpy's message info (its publisher, see _evict_goals)."""
         key = (int(msg.episode_id), *convert.stamp_of(msg))
         if key in self.goals:
             return  # the latched goal again
@@ -266,12 +276,9 @@ class PolicyNode(Node):
             return
         self._order += 1
         ep = GoalTrack(episode_id, convert.stamp_of(msg), self._order, tasks, goal, n,
-                     int(msg.seed), int(msg.index))
+                       int(msg.seed), int(msg.index), source=publisher_of(info))
         self.goals[key] = ep
-        for old in [k for k, g in self.goals.items() if g is not self.episode]:
-            if len(self.goals) <= GOALS_KEPT:
-                break
-            self._forget(self.goals[old])
+        self._evict_goals()
         if self.episode is None:
             self._follow(ep)
         orphan = self.orphans.get(episode_id)
@@ -380,6 +387,21 @@ class PolicyNode(Node):
         # Logged, and its reference (when it came before the episode was followed)
         # published, after the first action (_act): off the path of step 0.
         ep.announce = True
+
+    def _evict_goals(self) -> None:
+        """At most GOALS_KEPT goals: the oldest never-followed ones go first, but never the
+        followed one nor the newest of each publisher (so that goals of other ids from
+        another publisher, e.g. nine of them right after the simulator's, cannot evict the
+        simulator's goal before its first observation comes); then, should every one left
+        be the newest of its publisher, the oldest of those but the goal just come."""
+        newest = {g.source: g for g in self.goals.values()}  # in arrival order: the last
+        protected = {id(self.episode), *(id(g) for g in newest.values())}
+        last = next(reversed(self.goals.values()))
+        for spare in (protected, {id(self.episode), id(last)}):
+            for g in [g for g in self.goals.values() if id(g) not in spare]:
+                if len(self.goals) <= GOALS_KEPT:
+                    return
+                self._forget(g)
 
     def _forget(self, ep: GoalTrack) -> None:
         self.goals.pop(ep.key, None)
