@@ -211,6 +211,13 @@ def test_reset_with_an_unknown_task_is_refused(stack, probe, results):
                      ResetEpisode.Request(tasks=["ChopTree"], seed=3, size=2))
     assert not res.accepted and "size 2 given with the 1 tasks" in res.message
     stack["sim"].wait_log("resets_refused: unknown skill 'FlyToMoon'")
+    # A list longer than any the rules know (once 100,000 names blocked sim_node ~60 s).
+    res = probe.call(probe.client(ResetEpisode, "craft/reset_episode"),
+                     ResetEpisode.Request(tasks=["ChopTree"] * 100_000, seed=3), 10)
+    assert not res.accepted and res.message == (
+        "ResetEpisode.tasks has 100000 skills: at most 16 (the largest task list the rules "
+        "have a step limit for)"), res.message
+    stack["sim"].wait_log("resets_refused: ResetEpisode.tasks has 100000 skills: at most 16")
     assert play_one(probe, results, ("ChopTree", "EatBread"), 3)["success"]
 
 

@@ -237,6 +237,28 @@ def test_stray_goals_published_right_after_the_real_one_do_not_evict_it(sim, nod
     sim.probe.node.destroy_publisher(strays)
 
 
+def test_a_goal_or_reference_request_with_too_many_tasks_is_refused_and_counted(sim, nodes):
+    """A goal of 100,000 tasks once made the policy send that get_reference itself (and the
+    server work on it for about a minute)."""
+    before = sim.policy_counters().get("bad_goal", 0)
+    refused_before = sim.ref_counters().get("bad_reference_request", 0)
+    start = sim.begin(("EatBread", "MakeBread"), seed=12)
+    sim.step()
+    huge = convert.goal_msg(start.episode_id + 1, ("ChopTree",) * 100_000, start.goal_image,
+                            5, sim.now())
+    sim.goal.publish(huge)
+    counted(sim, "bad_goal", before)
+    nodes["policy"].wait_log(f"bad_goal: episode {start.episode_id + 1}: EpisodeGoal.tasks "
+                             "has 100000 skills: at most 16")
+    assert sim.play_out()
+    assert sim.ref_counters().get("bad_reference_request", 0) == refused_before
+    cli = sim.probe.client(GetReference, f"{NS}/craft/get_reference")
+    res = sim.probe.call(cli, GetReference.Request(tasks=["ChopTree"] * 17, seed=1), 10)
+    assert not res.ok and res.message.startswith("GetReference.tasks has 17 skills: at most "
+                                                 "16"), res.message
+    counted(sim, "bad_reference_request", refused_before, node="ref")
+
+
 def bad_state(sim: ProbeSim, row: int) -> WorldState:
     """A state of the running episode with the agent off the map (row >= 10)."""
     msg = sim.state_msg(sim.now())

@@ -270,3 +270,23 @@ def test_config_and_overrides_are_exclusive() -> None:
 def test_config_integers_must_be_integers(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=f"config.{field} must be an integer"):
         CraftConfig(**{field: value})
+
+
+def test_a_task_list_longer_than_the_rules_know_is_refused_before_its_names_are_read():
+    """No size limit once: a reset, get_reference or goal with 100,000 skill names blocked
+    a node for about a minute."""
+    import time
+
+    from craft_sim.tasks import MAX_LIST_SIZE, parse_tasks
+
+    assert MAX_LIST_SIZE == 16  # the largest size with a step limit in the rules
+    assert len(parse_tasks(["ChopTree"] * 16)) == 16
+    for n in (17, 100_000):
+        t0 = time.monotonic()
+        with pytest.raises(ValueError, match=rf"^EpisodeGoal.tasks has {n} skills: at most "
+                                             r"16 \(the largest task list the rules have a "
+                                             r"step limit for\)$"):
+            parse_tasks(["ChopTree"] * (n - 1) + ["Fly"], "EpisodeGoal.tasks")
+        assert time.monotonic() - t0 < 0.1
+    with pytest.raises(ValueError, match="at most 16"):
+        CraftEnv(CraftConfig(tasks=("ChopTree",) * 17))

@@ -27,11 +27,10 @@ from .expert import ExpertFailure
 from .one_shot import SIZE_STREAM, SPLITS, Episode, make_episode, sample_episode
 from .rules import RULES
 from .split import split_of
-from .tasks import parse_tasks
+from .tasks import MAX_LIST_SIZE, parse_tasks
 from .waypoint import waypoint_index
 
 UINT32_MAX = 2**32 - 1
-MAX_LIST_SIZE = RULES.step_limits[-1][0]  # the most skills the rules have a step limit for
 
 
 class Rejected(Exception):

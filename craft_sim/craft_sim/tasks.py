@@ -10,14 +10,23 @@ import numpy as np
 from .rules import RULES
 
 SKILLS: tuple[str, ...] = tuple(RULES.skills)
+MAX_LIST_SIZE = RULES.step_limits[-1][0]  # the most skills the rules have a step limit for
 
 
 def parse_tasks(tasks: Iterable[str], field: str = "tasks") -> tuple[str, ...]:
-    """Validate a task list and return it as a sorted tuple (its canonical multiset form)."""
+    """Validate a task list and return it as a sorted tuple (its canonical multiset form).
+    ValueError naming `field` for a list of more than MAX_LIST_SIZE skills or an unknown
+    skill."""
     if isinstance(tasks, str):
         raise ValueError(f"{field} must be a list of skill names, got the string {tasks!r}")
     if not isinstance(tasks, Iterable):
         raise ValueError(f"{field} must be a list of skill names, got {tasks!r}")
+    tasks = tasks if isinstance(tasks, Sequence) else list(tasks)
+    if len(tasks) > MAX_LIST_SIZE:
+        # Before any name is read: a list from outside (a reset, get_reference, a goal) may
+        # be of any length.
+        raise ValueError(f"{field} has {len(tasks)} skills: at most {MAX_LIST_SIZE} (the "
+                         f"largest task list the rules have a step limit for)")
     out = []
     for name in tasks:
         if not isinstance(name, str) or name not in RULES.skills:
