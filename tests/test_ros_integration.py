@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from case_msgs.msg import Action, EpisodeGoal, EpisodeResult, Observation, WorldState
+from case_msgs.msg import (Action, Counters, EpisodeGoal, EpisodeResult, Observation,
+                           WorldState)
 from case_msgs.srv import GetReference, GetWaypoint, ResetEpisode
 from craft_sim.ros import convert
 from craft_sim.ros.interface import DEFAULT, LATCHED, qos_of
@@ -218,6 +219,16 @@ def test_reset_with_an_unknown_task_is_refused(stack, probe, results):
         "ResetEpisode.tasks has 100000 skills: at most 16 (the largest task list the rules "
         "have a step limit for)"), res.message
     stack["sim"].wait_log("resets_refused: ResetEpisode.tasks has 100000 skills: at most 16")
+    # A huge name is quoted truncated, in the answer and in the counters' last warning
+    # (once a 20 MB name went out in every counters message, twice a second).
+    counters = probe.collect(Counters, "sim_node/counters", DEFAULT)
+    res = probe.call(probe.client(ResetEpisode, "craft/reset_episode"),
+                     ResetEpisode.Request(tasks=["F" * 2_000_000], seed=3), 20)
+    assert not res.accepted and len(res.message) < 400, len(res.message)
+    assert "unknown skill 'FFFF" in res.message and "(2000000 characters)" in res.message
+    probe.spin_until(lambda: any("(2000000 characters)" in c.last_warning for c in counters),
+                     10, "the counters with the refusal")
+    assert max(len(c.last_warning) for c in counters) < 400
     assert play_one(probe, results, ("ChopTree", "EatBread"), 3)["success"]
 
 

@@ -290,3 +290,20 @@ def test_a_task_list_longer_than_the_rules_know_is_refused_before_its_names_are_
         assert time.monotonic() - t0 < 0.1
     with pytest.raises(ValueError, match="at most 16"):
         CraftEnv(CraftConfig(tasks=("ChopTree",) * 17))
+
+
+def test_a_refusal_quotes_a_huge_input_string_truncated():
+    """A 20 MB skill name was quoted whole in the refusal, which a node then re-sent as its
+    last warning twice a second (it grew by 200 MiB)."""
+    from craft_sim.rules import RULES
+    from craft_sim.tasks import parse_tasks
+
+    name = "F" * 20_000_000
+    for refuse in (lambda: parse_tasks([name]), lambda: parse_tasks(name),
+                   lambda: RULES.type_index(name)):
+        with pytest.raises(ValueError) as e:
+            refuse()
+        assert len(str(e.value)) < 400, len(str(e.value))
+        assert "'FFFFFFFF" in str(e.value) and "(20000000 characters)" in str(e.value)
+    with pytest.raises(ValueError, match=r"unknown skill 'Fly' in tasks"):
+        parse_tasks(["Fly"])  # a short one whole

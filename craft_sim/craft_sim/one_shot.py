@@ -39,6 +39,7 @@ from .expert import Plan, Unsolvable, solve
 from .render import render_observation
 from .split import TEST, TRAIN, sample_split_tasks
 from .tasks import parse_tasks, sample_tasks
+from .text import quoted
 from .world import World, sample_world
 
 MAX_MAP_TRIES = 1000  # maps drawn for one list before it is given up (NoSolvableMap)
@@ -107,7 +108,7 @@ def draw_tasks(rng: np.random.Generator, size: int, split: str = "",
                test_fraction: float = 0.2) -> tuple[str, ...]:
     """A list of `size` skills: from `split` ("train"/"test") or, with "", any list."""
     if split not in SPLITS:
-        raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
+        raise ValueError(f"split must be one of {list(SPLITS)}, got {quoted(split)}")
     if split:
         return sample_split_tasks(rng, size, split, test_fraction)
     return sample_tasks(rng, size)

@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from .text import quoted
+
 RULES_PATH = Path(__file__).with_name("data") / "rules.yaml"
 
 NOTHING = -1  # "holding nothing" / "no event" / "removed"
@@ -61,7 +63,7 @@ class Rules:
             return self.objects.index(name)
         except ValueError:
             raise ValueError(
-                f"unknown {field} {name!r}; expected one of {list(self.objects)}"
+                f"unknown {field} {quoted(name)}; expected one of {list(self.objects)}"
             ) from None
 
     def step_limit(self, n_skills: int) -> int:

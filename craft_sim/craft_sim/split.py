@@ -11,6 +11,7 @@ from functools import lru_cache
 import numpy as np
 
 from .tasks import SKILLS, parse_tasks
+from .text import quoted
 
 TRAIN, TEST = "train", "test"
 
@@ -46,7 +47,7 @@ def sample_split_tasks(rng: np.random.Generator, size: int, split: str,
                        test_fraction: float = 0.2) -> tuple[str, ...]:
     """Skills drawn with replacement, redrawn until the multiset belongs to `split`."""
     if split not in (TRAIN, TEST):
-        raise ValueError(f"split must be {TRAIN!r} or {TEST!r}, got {split!r}")
+        raise ValueError(f"split must be {TRAIN!r} or {TEST!r}, got {quoted(split)}")
     held_out = test_multisets(size, test_fraction)
     if split == TEST and not held_out:
         raise ValueError(f"no test multisets of size {size} at test_fraction {test_fraction}")

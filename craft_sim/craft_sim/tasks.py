@@ -8,6 +8,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 
 from .rules import RULES
+from .text import quoted
 
 SKILLS: tuple[str, ...] = tuple(RULES.skills)
 MAX_LIST_SIZE = RULES.step_limits[-1][0]  # the most skills the rules have a step limit for
@@ -18,9 +19,9 @@ def parse_tasks(tasks: Iterable[str], field: str = "tasks") -> tuple[str, ...]:
     ValueError naming `field` for a list of more than MAX_LIST_SIZE skills or an unknown
     skill."""
     if isinstance(tasks, str):
-        raise ValueError(f"{field} must be a list of skill names, got the string {tasks!r}")
+        raise ValueError(f"{field} must be a list of skill names, got the string {quoted(tasks)}")
     if not isinstance(tasks, Iterable):
-        raise ValueError(f"{field} must be a list of skill names, got {tasks!r}")
+        raise ValueError(f"{field} must be a list of skill names, got {quoted(tasks)}")
     tasks = tasks if isinstance(tasks, Sequence) else list(tasks)
     if len(tasks) > MAX_LIST_SIZE:
         # Before any name is read: a list from outside (a reset, get_reference, a goal) may
@@ -30,7 +31,8 @@ def parse_tasks(tasks: Iterable[str], field: str = "tasks") -> tuple[str, ...]:
     out = []
     for name in tasks:
         if not isinstance(name, str) or name not in RULES.skills:
-            raise ValueError(f"unknown skill {name!r} in {field}; expected one of {list(SKILLS)}")
+            raise ValueError(f"unknown skill {quoted(name)} in {field}; expected one of "
+                             f"{list(SKILLS)}")
         out.append(name)
     return tuple(sorted(out))
 

@@ -23,6 +23,7 @@ from ..env import check_action
 from ..render import OBS_SHAPE
 from ..rules import RULES
 from ..tasks import parse_tasks
+from ..text import quoted
 from ..world import World
 from ..session import Reference
 
@@ -56,7 +57,7 @@ def image_to_numpy(msg: Image, shape: tuple[int, int] | None = None,
     """An rgb8 Image as an (H, W, 3) uint8 array (a copy). `shape`: the (height, width) it
     must have."""
     if msg.encoding != ENCODING:
-        raise ValueError(f"{what}: encoding must be {ENCODING!r}, got {msg.encoding!r}")
+        raise ValueError(f"{what}: encoding must be {ENCODING!r}, got {quoted(msg.encoding)}")
     h, w = int(msg.height), int(msg.width)
     if shape is not None and (h, w) != tuple(shape):
         raise ValueError(f"{what}: size must be {shape[0]}x{shape[1]} (height x width), "

@@ -21,6 +21,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from std_msgs.msg import Header
 
+from ..text import clipped
 from . import convert
 from .interface import COUNTERS, DIAGNOSTICS, qos_of
 
@@ -77,6 +78,7 @@ class CounterBoard:
         """Count a rejection or problem, log it (throttled per name) and publish the counters
         (now when it was logged, else with the next periodic flush)."""
         self.values[name] += 1
+        message = clipped(message)  # whatever it quotes: a log line, re-sent in counters
         self.last_warning = f"{name}: {message}"
         now = self._warned_at = time.monotonic()
         w = self._windows.get(name)
