@@ -140,10 +140,15 @@ def record_ros_run(probe: Probe, mode: str, tmp_path: Path) -> tuple[dict, dict[
             first_state.append(state)
 
     probe.node.create_subscription(WorldState, f"{ns}/craft/state", on_state, KEEP_ALL)
-    probe.spin_until(lambda: probe.node.count_publishers(f"{ns}/craft/action") >= 1
-                     and probe.node.count_publishers(f"{ns}/craft/state") >= 1, 30,
-                     f"the nodes in {ns}")
-    probe.spin_for(0.5)  # let the publishers match the probe's new subscriptions
+
+    def matched() -> bool:
+        """Every probe subscription of this stack matched to its publisher: seen in the
+        graph is not enough (a loaded CI machine once lost a 6-step episode's actions)."""
+        subs = [s for s in probe.node.subscriptions if s.topic_name.startswith(f"{ns}/")]
+        return len(subs) == 7 and all(s.get_publisher_count() >= 1 for s in subs)
+
+    probe.spin_until(matched, 30, f"the probe's subscriptions in {ns} matched")
+    probe.spin_for(0.5)  # and the publishers' side of the match
     summary_path = tmp_path / "summary.json"
     log = tmp_path / "run_episodes.log"
     with open(log, "w") as out:
