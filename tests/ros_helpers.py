@@ -14,11 +14,16 @@ from typing import Any
 
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from craft_sim.ros.processes import NodeProcess, ros2, wait_for  # noqa: F401 (for the tests)
 from craft_sim.ros.system import node  # noqa: F401 (for the tests: the system's nodes)
 
 REPO = Path(__file__).resolve().parent.parent
+# A probe subscription that keeps every message of a test's run (reliable, deep history).
+KEEP_ALL = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
 
 
 class Probe:

@@ -42,9 +42,8 @@ from craft_sim.ros import convert
 from craft_sim.ros.interface import SERVICES
 from craft_sim.session import EpisodeSettings, SimSession, make_reference
 from craft_sim.world import World
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from ros_helpers import NodeProcess, Probe, node, ros2
+from ros_helpers import KEEP_ALL, NodeProcess, Probe, node, ros2
 
 MODES = ("latent", "reference", "oracle")
 K = 4
@@ -54,9 +53,6 @@ REFERENCE_SEED = 1  # episode (s, i) gets the reference of key (1 + s, i)
 SIM_PARAMS = {"min_tasks": 1, "max_tasks": 2}
 TO_ROOT = tuple(f"{name}:=/{name}" for name in ("craft/get_reference", "craft/get_waypoint"))
 # The probe keeps everything: a deep volatile history, compatible with every publisher.
-KEEP_ALL = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
 
 
 def varied_random_model(seed: int = 0, gain: float = 10.0) -> CaseModel:

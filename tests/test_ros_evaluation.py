@@ -26,18 +26,14 @@ from craft_sim.ros import convert
 from craft_sim.ros import interface as ifc
 from craft_sim.ros import system
 from craft_sim.rules import RULES
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from ros_helpers import NodeProcess, Probe, ros2
+from ros_helpers import KEEP_ALL, NodeProcess, Probe, ros2
 
 ROOT = Path(__file__).resolve().parents[1]
 CHECKPOINT = ROOT / "case_agent" / "checkpoints" / "default.pt"
 # EvalConfig's seed; with default.pt, greedy: 3 successes (sizes 2-4), 4 failures.
 SEED, EPISODES = 10_000, 7
 NAMESPACES = [system.pair_namespace(i) for i in range(2)]
-KEEP_ALL = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
 
 
 @pytest.fixture(scope="module")

@@ -21,16 +21,12 @@ from case_msgs.srv import ResetEpisode
 from craft_sim.ros import interface as ifc
 from craft_sim.ros import system
 from craft_sim.ros.sim_node import REJECTIONS
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from ros_helpers import NodeProcess, Probe, ros2
+from ros_helpers import KEEP_ALL, NodeProcess, Probe, ros2
 
 EPISODES, SEED = 5, 40
 SIM = {"min_tasks": 1, "max_tasks": 2}  # limit 90 steps
 SIZES = ("--sizes", "1", "2", "--split", "")  # short lists of any split: limit 90 steps
-KEEP_ALL = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
 NAMESPACES = [system.pair_namespace(i) for i in range(2)]
 
 

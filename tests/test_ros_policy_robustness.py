@@ -25,15 +25,11 @@ from craft_sim.ros import convert
 from craft_sim.ros.interface import DEFAULT, LATCHED
 from craft_sim.session import EpisodeSettings, EpisodeStart, SimSession
 from craft_sim.waypoint import waypoint_index
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from ros_helpers import NodeProcess, Probe, node
+from ros_helpers import KEEP_ALL, NodeProcess, Probe, node
 
 NS = "/pp"
 K = 4
-KEEP_ALL = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
 
 
 @pytest.fixture(scope="module")

@@ -18,13 +18,9 @@ from case_msgs.msg import Action, AgentReady, EpisodeGoal, Observation, Referenc
 from case_msgs.srv import ResetEpisode
 from craft_sim.ros import convert
 from craft_sim.ros import interface as ifc
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from ros_helpers import NodeProcess, Probe, node
+from ros_helpers import KEEP_ALL, NodeProcess, Probe, node
 
-KEEP_ALL = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
 HOLD = "/hold"  # a simulator that waits long (30 s) for the ready: the probe answers
 SHORT = "/short"  # one that waits 0.5 s: nobody answers
 PLAY = "/play"  # a simulator, a reference server and the real policy node
