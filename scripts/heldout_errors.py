@@ -27,7 +27,7 @@ import tyro
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.heldout import HELDOUT_SEED
-from case_agent.model import CaseModel, cpv_todo, to_input, waypoint_embedding
+from case_agent.model import FRAMES, CaseModel
 from craft_sim.dataset import PairData
 from craft_sim.decode import frame_world
 from craft_sim.expert import ExpertFailure, Unsolvable, solve
@@ -52,17 +52,11 @@ class HeldOutErrorsCommand:
 @torch.no_grad()
 def argmax_actions(model: CaseModel, batch: dict[str, np.ndarray], chunk: int = 512
                    ) -> np.ndarray:
+    """The model's argmax action for each state, scored as training's loss scores it."""
     out = []
     for lo in range(0, len(batch["action"]), chunk):
-        x = {k: to_input(torch.from_numpy(batch[k][lo:lo + chunk]))
-             for k in ("U0", "Ut", "UN", "R0", "RI", "RT")}
-        if model.config.is_cpv:
-            plan = cpv_todo(model.encode_pairs(x["R0"], x["RT"]),
-                            model.encode_pairs(x["U0"], x["Ut"]))
-        else:
-            plan = waypoint_embedding(model.encode_pairs(x["Ut"], x["UN"]),
-                                      model.encode_pairs(x["RI"], x["RT"]))
-        out.append(model.logits(plan, x["Ut"]).argmax(1).numpy())
+        part = {k: torch.from_numpy(batch[k][lo:lo + chunk]) for k in FRAMES}
+        out.append(model.batch_logits(part).argmax(1).numpy())
     return np.concatenate(out)
 
 

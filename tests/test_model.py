@@ -144,6 +144,27 @@ def test_cpv_plan_in_loss_is_the_todo(variant: str) -> None:
     torch.testing.assert_close(seen[0], want, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_batch_logits_are_what_loss_scores(variant: str) -> None:
+    """batch_logits (held-out scoring) gives per sample the logits of the variant's plan
+    built by hand from g, and loss's accuracy is their argmax against the labels."""
+    model = make_model(variant).eval()
+    batch = random_batch()
+    x = {k: to_input(batch[k]) for k in FRAMES}
+    g = model.encode_pairs
+    with torch.no_grad():
+        if model.config.is_cpv:
+            plan = cpv_todo(g(x["R0"], x["RT"]), g(x["U0"], x["Ut"]))
+        else:
+            plan = waypoint_embedding(g(x["Ut"], x["UN"]), g(x["RI"], x["RT"]))
+        want = model.logits(plan, x["Ut"] if model.config.uses_current_image else None)
+        got = model.batch_logits({k: v for k, v in batch.items() if k != "action"})
+        _, parts = model.loss(batch)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    accuracy = float((got.argmax(1) == batch["action"]).float().mean())
+    assert parts["accuracy"] == pytest.approx(accuracy)
+
+
 # --- losses ----------------------------------------------------------------------------
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_loss_parts_per_variant(variant: str) -> None:

@@ -21,6 +21,7 @@ Variants (``ModelConfig.variant``):
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from collections.abc import Callable
 from typing import Literal
 
 import torch
@@ -128,17 +129,18 @@ class CaseModel(nn.Module):
             return self.policy(torch.cat([self.f(current), plan], dim=1))
         return self.policy(plan)
 
-    # --- training ----------------------------------------------------------------------
-    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
-        """Total loss and its parts for a batch of uint8 frames (FRAMES) and `action`.
+    # --- batches of uint8 frames (training, held-out states) ------------------------
+    def batch_logits(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Per-sample action logits (fp32) for a batch of uint8 frames laid out as for
+        `loss` (no `action` needed): what `loss` scores, for callers that only score."""
+        return self._forward(batch)[0]
 
-        Ut, RI and action have one entry per sample (B); U0, UN, R0, RT one per pair of
-        demos (P), sample i belonging to pair ``group[i]``. Without ``group`` every frame
-        has one entry per sample (P = B). The assistive losses are means over pairs
-        (each pair weighs the same as when its samples are listed one by one), with the
-        next pair of the batch (a roll by one) as negative."""
+    def _forward(self, batch: dict[str, torch.Tensor]
+                 ) -> tuple[torch.Tensor, Callable[[tuple[str, str]], torch.Tensor],
+                            Callable[[tuple[str, str]], torch.Tensor], torch.Tensor]:
+        """Logits, g(pair) per sample, g(pair) per pair of demos, and `group`."""
         cfg = self.config
-        n_step = batch["action"].shape[0]
+        n_step = batch["Ut"].shape[0]
         group = batch.get("group")
         if group is None:
             group = torch.arange(n_step)
@@ -180,33 +182,48 @@ class CaseModel(nn.Module):
             start += n
         emb = self.encode_pairs(x[torch.cat(firsts)], x[torch.cat(seconds)]).float()
 
+        def per_pair(pair: tuple[str, str]) -> torch.Tensor:
+            """The pair's embedding as encoded (one row per sample or per pair of demos)."""
+            lo, hi, _ = spans[pair]
+            return emb[lo:hi]
+
         def g(pair: tuple[str, str]) -> torch.Tensor:
             """The pair's embedding for each sample."""
-            lo, hi, per_step = spans[pair]
-            return emb[lo:hi] if per_step else emb[lo:hi][group]
+            return per_pair(pair) if spans[pair][2] else per_pair(pair)[group]
 
         if cfg.is_cpv:
             plan = cpv_todo(g(("R0", "RT")), g(("U0", "Ut")))
         else:
             plan = waypoint_embedding(g(("Ut", "UN")), g(("RI", "RT")))
         logits = self.logits(plan, x[at["Ut"]] if "Ut" in at else None).float()
+        return logits, g, per_pair, group
+
+    # --- training ----------------------------------------------------------------------
+    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        """Total loss and its parts for a batch of uint8 frames (FRAMES) and `action`.
+
+        Ut, RI and action have one entry per sample (B); U0, UN, R0, RT one per pair of
+        demos (P), sample i belonging to pair ``group[i]``. Without ``group`` every frame
+        has one entry per sample (P = B). The assistive losses are means over pairs
+        (each pair weighs the same as when its samples are listed one by one), with the
+        next pair of the batch (a roll by one) as negative."""
+        cfg = self.config
+        logits, g, per_pair, group = self._forward(batch)
+        n_step, n_pair = batch["action"].shape[0], batch["U0"].shape[0]
         loss_a = F.cross_entropy(logits, batch["action"])
         parts = {"loss_a": float(loss_a.detach()),
                  "accuracy": float((logits.argmax(1) == batch["action"]).float().mean())}
         total = loss_a
         if cfg.uses_assistive_losses:
-            lo, hi, _ = spans[("U0", "UN")]
-            whole_u = emb[lo:hi]
-            lo, hi, _ = spans[("R0", "RT")]
-            whole_r = emb[lo:hi]
+            whole_u, whole_r = per_pair(("U0", "UN")), per_pair(("R0", "RT"))
             # Negatives: another pair of the batch (a roll by one).
             negative_u = whole_u.roll(1, 0)[group]
             loss_h = F.triplet_margin_loss(g(("U0", "Ut")) + g(("Ut", "UN")), whole_u[group],
                                            negative_u, margin=cfg.margin, reduction="none")
             # The mean over pairs of each pair's mean over its samples.
-            per_pair = torch.zeros(n_pair).index_add_(0, group, loss_h)
+            sums = torch.zeros(n_pair).index_add_(0, group, loss_h)
             count = torch.zeros(n_pair).index_add_(0, group, torch.ones(n_step))
-            loss_h = (per_pair[count > 0] / count[count > 0]).mean()
+            loss_h = (sums[count > 0] / count[count > 0]).mean()
             loss_p = F.triplet_margin_loss(whole_u, whole_r, whole_r.roll(1, 0),
                                            margin=cfg.margin)
             total = total + cfg.lambda_h * loss_h + cfg.lambda_p * loss_p
