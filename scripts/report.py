@@ -15,14 +15,9 @@ its checkpoint.
 from __future__ import annotations
 
 import json
-import math
-import os
 import statistics
-import subprocess
 import sys
 import threading
-import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -30,11 +25,12 @@ from typing import Literal
 import tyro
 
 from case_agent.evaluate import EvalConfig
+from case_agent.run_jobs import (PY, Deadline, evaluate_command, evaluation_current, run_pool,
+                                 run_script, single_thread_env, trained_to)
 from case_agent.train import LR_SCHEDULES, PRECISIONS, logged_scalars
 from craft_sim.files import atomic_path, atomic_write_bytes
 
 ROOT = Path(__file__).resolve().parent.parent
-PY = sys.executable
 
 # docs/results.md below this line is not the report's: kept when the report rewrites it.
 KEEP_MARKER = "<!-- report.py stops here; what follows is kept as it is -->"
@@ -107,23 +103,9 @@ def eval_path(run: Path, progress: str, plan_source: str | None) -> Path:
     return run / f"eval_{progress}{suffix}.json"
 
 
-def run(cmd: list[str], env: dict[str, str] | None = None) -> None:
-    print("$", " ".join(cmd), flush=True)
-    subprocess.run(cmd, check=True, cwd=ROOT, env=env, stdout=subprocess.DEVNULL)
-
-
 def finished(run_dir: Path, samples: int) -> bool:
-    """Trained to this budget (batch 256). A run made with a smaller --samples is extended
-    by training it again: at a constant rate that equals a run made with this budget."""
-    summary = run_dir / "train_summary.json"
-    if not (run_dir / "model.pt").exists() or not summary.exists():
-        return False
-    return json.loads(summary.read_text())["steps"] >= math.ceil(samples / 256)
-
-
-def fresh(evaluation: Path, run_dir: Path) -> bool:
-    """An evaluation made after its model was last written (else it is redone)."""
-    return evaluation.stat().st_mtime >= (run_dir / "model.pt").stat().st_mtime
+    """Trained to this budget (batch 256)."""
+    return trained_to(run_dir, samples)
 
 
 def protocol_command(given: list[str]) -> str:
@@ -188,7 +170,7 @@ def write_results(args: ReportConfig, jobs: list[Job], evals: list,
     for job, label, progress, plan in evals:
         run_dir = root / job.name
         path = eval_path(run_dir, progress, plan)
-        if path.exists() and finished(run_dir, args.samples) and fresh(path, run_dir):
+        if finished(run_dir, args.samples) and evaluation_current(path, run_dir):
             result = json.loads(path.read_text())
             rows.setdefault((label, progress, job.k), []).append((job.seed, result))
             done_evals.setdefault(job, []).append((label, progress, result))
@@ -391,46 +373,33 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     jobs, evals = protocol(args.seeds, args.k_seeds, args.ks)
-    t0 = time.monotonic()
-
-    def out_of_time() -> bool:
-        return args.max_minutes is not None and time.monotonic() - t0 > 60 * args.max_minutes
+    deadline = Deadline(args.max_minutes)
 
     if not args.write_only:
-        env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+        env = single_thread_env()
         lock = threading.Lock()
 
         def pipeline(job: Job) -> None:
             """Train one run (resuming if interrupted), then its evaluations."""
             run_dir = Path(args.runs) / job.name
-            if out_of_time():
-                return
             if not finished(run_dir, args.samples):
-                run([PY, "scripts/train.py", "--data", args.data, "--variant", job.variant,
-                     "--k", str(job.k), "--seed", str(job.seed), "--samples", str(args.samples),
-                     "--lr-schedule", args.lr_schedule, "--runs-dir", args.runs,
-                     "--precision", args.precision, "--heldout-every", str(args.heldout_every),
-                     "--threads", "1", "--no-progress-bar"], env)
+                run_script([PY, "scripts/train.py", "--data", args.data, "--variant",
+                            job.variant, "--k", str(job.k), "--seed", str(job.seed),
+                            "--samples", str(args.samples), "--lr-schedule", args.lr_schedule,
+                            "--runs-dir", args.runs, "--precision", args.precision,
+                            "--heldout-every", str(args.heldout_every), "--threads", "1",
+                            "--no-progress-bar"], ROOT, env)
             for ejob, _, progress, plan in evals:
-                if ejob != job or out_of_time():
+                if ejob != job or deadline.passed():
                     continue
                 path = eval_path(run_dir, progress, plan)
-                if path.exists() and fresh(path, run_dir):
-                    continue
-                cmd = [PY, "scripts/evaluate.py", "--checkpoint", str(run_dir / "model.pt"),
-                       "--episodes", str(args.episodes), "--seed", str(args.eval_seed),
-                       "--progress", progress, "--threads", "1", "--out", str(path)]
-                if plan:
-                    cmd += ["--plan-source", plan]
-                run(cmd, env)
+                if not evaluation_current(path, run_dir):
+                    run_script(evaluate_command(run_dir, path, args.episodes, args.eval_seed,
+                                                progress, plan), ROOT, env)
             with lock:
                 write_results(args, jobs, evals, given)
 
-        # Independent single-threaded runs side by side use 2 cores better than one run
-        # with 2 threads (measured: docs/benchmarks.md, training section).
-        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-            for future in [pool.submit(pipeline, job) for job in jobs]:
-                future.result()
+        run_pool(jobs, pipeline, args.jobs, deadline)
     write_results(args, jobs, evals, given)
     return 0
 

@@ -19,22 +19,18 @@ to runs/sweep/sweep.md and printed.
 from __future__ import annotations
 
 import json
-import math
-import os
 import statistics
-import subprocess
 import sys
-import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import tyro
 
+from case_agent.run_jobs import (PY, Deadline, evaluate_command, evaluation_current, run_pool,
+                                 run_script, single_thread_env, trained_to)
 from craft_sim.files import atomic_write_bytes
 
 ROOT = Path(__file__).resolve().parent.parent
-PY = sys.executable
 
 # The recipe's flags that every sweep run shares (the sample budget is the sweep's).
 BASE_FLAGS = {"variant": "case_ci", "channels": "32 64 128", "k": "4", "lr": "0.001",
@@ -85,11 +81,7 @@ def run_dir(config: SweepConfig, setting: str, seed: int) -> Path:
 
 
 def finished(path: Path, config: SweepConfig, setting: str) -> bool:
-    summary = path / "train_summary.json"
-    if not (path / "model.pt").exists() or not summary.exists():
-        return False
-    batch = int(flags(config, setting)["batch-size"])
-    return json.loads(summary.read_text())["steps"] >= math.ceil(config.samples / batch)
+    return trained_to(path, config.samples, int(flags(config, setting)["batch-size"]))
 
 
 def train_command(config: SweepConfig, setting: str, seed: int) -> list[str]:
@@ -102,21 +94,15 @@ def train_command(config: SweepConfig, setting: str, seed: int) -> list[str]:
     return cmd
 
 
-def _run(cmd: list[str], env: dict[str, str]) -> None:
-    print("$", " ".join(cmd), flush=True)
-    subprocess.run(cmd, check=True, cwd=ROOT, env=env, stdout=subprocess.DEVNULL)
-
-
 def pipeline(config: SweepConfig, setting: str, seed: int, env: dict[str, str]) -> None:
     """Train one run (resuming if interrupted), then evaluate it."""
     path = run_dir(config, setting, seed)
     if not finished(path, config, setting):
-        _run(train_command(config, setting, seed), env)
+        run_script(train_command(config, setting, seed), ROOT, env)
     out = path / "eval_latent.json"
-    if not out.exists() or out.stat().st_mtime < (path / "model.pt").stat().st_mtime:
-        _run([PY, "scripts/evaluate.py", "--checkpoint", str(path / "model.pt"),
-              "--episodes", str(config.episodes), "--seed", str(config.eval_seed),
-              "--progress", "latent", "--threads", "1", "--out", str(out)], env)
+    if not evaluation_current(out, path):
+        run_script(evaluate_command(path, out, config.episodes, config.eval_seed, "latent"),
+                   ROOT, env)
 
 
 def _read(path: Path) -> dict | None:
@@ -171,18 +157,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: no dataset at {config.data} (make it with scripts/generate_data.py)",
                   file=sys.stderr)
             return 2
-        env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
-        t0 = time.monotonic()
+        env = single_thread_env()
         todo = [(s, seed) for s in config.settings for seed in config.seeds]
-
-        def job(item: tuple[str, int]) -> None:
-            if config.max_minutes is not None and time.monotonic() - t0 > 60 * config.max_minutes:
-                return
-            pipeline(config, *item, env)
-
-        with ThreadPoolExecutor(max_workers=config.jobs) as pool:
-            for future in [pool.submit(job, item) for item in todo]:
-                future.result()
+        run_pool(todo, lambda item: pipeline(config, *item, env), config.jobs,
+                 Deadline(config.max_minutes))
     text = table(config)
     Path(config.runs).mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(Path(config.runs) / "sweep.md", text.encode())

@@ -29,21 +29,6 @@ def test_protocol_counts_and_no_duplicates() -> None:
     assert modes == {"oracle", "reference", "latent"}
 
 
-def test_a_run_is_finished_only_at_the_budget_and_evaluations_go_stale(tmp_path: Path) -> None:
-    run = tmp_path / "case_k4_s0"
-    run.mkdir()
-    assert not report.finished(run, 512)
-    (run / "model.pt").write_bytes(b"weights")
-    (run / "train_summary.json").write_text(json.dumps({"steps": 2}))
-    assert report.finished(run, 512) and not report.finished(run, 1024)
-    evaluation = run / "eval_latent.json"
-    evaluation.write_text("{}")
-    os.utime(evaluation, (1, 1))  # older than the model: redone
-    assert not report.fresh(evaluation, run)
-    os.utime(evaluation, None)
-    assert report.fresh(evaluation, run)
-
-
 def _fake_run(root: Path, name: str, steps: int, evals: dict[str, float]) -> None:
     """A finished run folder: a model, its summary and config, and evaluation files whose
     per-size success equals the overall one."""

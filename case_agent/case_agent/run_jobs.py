@@ -1,0 +1,85 @@
+"""The bookkeeping of a batch of training runs and their evaluations (scripts/report.py,
+scripts/sweep.py): when a run is trained to a budget, when an evaluation is current, and
+a pool that runs independent single-thread jobs side by side and starts no new one after
+a time limit. Everything is a subprocess of this repository's own scripts, so a batch
+interrupted anywhere resumes by running it again (train.py resumes from its checkpoint;
+finished runs and current evaluations are skipped)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import TypeVar
+
+PY = sys.executable
+
+T = TypeVar("T")
+
+
+def single_thread_env() -> dict[str, str]:
+    """The environment of a job that keeps to one core (its libraries' thread pools too)."""
+    return {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+
+
+def run_script(cmd: list[str], root: Path, env: dict[str, str] | None = None) -> None:
+    """Run one of the repository's commands from its root, echoed; its own output (progress
+    bars) is dropped, a failure raises CalledProcessError naming the command."""
+    print("$", " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True, cwd=root, env=env, stdout=subprocess.DEVNULL)
+
+
+def trained_to(run_dir: Path, samples: int, batch_size: int = 256) -> bool:
+    """The run's model exists and its training reached `samples` at this batch size. A run
+    made with a smaller budget is extended by training it again with the larger one."""
+    summary = run_dir / "train_summary.json"
+    if not (run_dir / "model.pt").exists() or not summary.exists():
+        return False
+    return json.loads(summary.read_text())["steps"] >= math.ceil(samples / batch_size)
+
+
+def evaluation_current(evaluation: Path, run_dir: Path) -> bool:
+    """The evaluation exists and was written after its run's model (else it is redone)."""
+    return (evaluation.exists()
+            and evaluation.stat().st_mtime >= (run_dir / "model.pt").stat().st_mtime)
+
+
+def evaluate_command(run_dir: Path, out: Path, episodes: int, seed: int, progress: str,
+                     plan_source: str | None = None) -> list[str]:
+    """scripts/evaluate.py on the run's model, one thread, the figures written to `out`."""
+    cmd = [PY, "scripts/evaluate.py", "--checkpoint", str(run_dir / "model.pt"),
+           "--episodes", str(episodes), "--seed", str(seed), "--progress", progress,
+           "--threads", "1", "--out", str(out)]
+    if plan_source:
+        cmd += ["--plan-source", plan_source]
+    return cmd
+
+
+class Deadline:
+    """`passed()` once `minutes` have gone by since it was made (never when None)."""
+
+    def __init__(self, minutes: float | None) -> None:
+        self.minutes, self.t0 = minutes, time.monotonic()
+
+    def passed(self) -> bool:
+        return self.minutes is not None and time.monotonic() - self.t0 > 60 * self.minutes
+
+
+def run_pool(items: Iterable[T], job: Callable[[T], None], workers: int,
+             deadline: Deadline) -> None:
+    """job(item) for each item, `workers` at a time (independent single-thread runs side by
+    side use 2 cores better than one run of 2 threads: docs/benchmarks.md, training); an item
+    not started before the deadline is skipped. The first failure is raised."""
+    def guarded(item: T) -> None:
+        if not deadline.passed():
+            job(item)
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        for future in [pool.submit(guarded, item) for item in items]:
+            future.result()

@@ -1,0 +1,91 @@
+"""case_agent.run_jobs: the bookkeeping report.py and sweep.py share."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import threading
+from pathlib import Path
+
+import pytest
+
+from case_agent.run_jobs import (Deadline, evaluate_command, evaluation_current, run_pool,
+                                 run_script, single_thread_env, trained_to)
+
+
+def make_run(path: Path, steps: int) -> Path:
+    path.mkdir(parents=True)
+    (path / "model.pt").write_bytes(b"weights")
+    (path / "train_summary.json").write_text(json.dumps({"steps": steps}))
+    return path
+
+
+def test_trained_to_counts_steps_at_the_runs_batch_size(tmp_path: Path) -> None:
+    run = make_run(tmp_path / "r", steps=4)
+    assert trained_to(run, 1024)  # 4 steps of 256
+    assert not trained_to(run, 1025)
+    assert trained_to(run, 512, batch_size=128) and not trained_to(run, 513, batch_size=128)
+    (run / "model.pt").unlink()
+    assert not trained_to(run, 1)
+    assert not trained_to(tmp_path / "missing", 1)
+
+
+def test_an_evaluation_older_than_its_model_is_not_current(tmp_path: Path) -> None:
+    run = make_run(tmp_path / "r", steps=1)
+    out = run / "eval_latent.json"
+    assert not evaluation_current(out, run)
+    out.write_text("{}")
+    model_time = (run / "model.pt").stat().st_mtime
+    os.utime(out, (model_time + 5, model_time + 5))
+    assert evaluation_current(out, run)
+    os.utime(out, (model_time - 5, model_time - 5))  # the model was retrained since
+    assert not evaluation_current(out, run)
+
+
+def test_evaluate_command_names_the_model_and_the_episodes(tmp_path: Path) -> None:
+    cmd = evaluate_command(tmp_path, tmp_path / "e.json", 7, 11, "latent", "goal")
+    assert cmd[1] == "scripts/evaluate.py"
+    text = " ".join(cmd)
+    assert f"--checkpoint {tmp_path / 'model.pt'}" in text
+    assert "--episodes 7 --seed 11 --progress latent --threads 1" in text
+    assert cmd[-2:] == ["--plan-source", "goal"]
+    assert "--plan-source" not in evaluate_command(tmp_path, tmp_path / "e", 7, 11, "fixed")
+
+
+def test_single_thread_env_and_run_script(tmp_path: Path) -> None:
+    env = single_thread_env()
+    assert env["OMP_NUM_THREADS"] == "1" and env["PATH"] == os.environ["PATH"]
+    run_script(["python", "-c", "import os; open('where', 'w').write(os.getcwd())"],
+               tmp_path, env)
+    assert (tmp_path / "where").read_text() == str(tmp_path)
+    with pytest.raises(subprocess.CalledProcessError):
+        run_script(["python", "-c", "raise SystemExit(3)"], tmp_path, env)
+
+
+def test_run_pool_runs_everything_side_by_side_and_raises_a_failure() -> None:
+    seen, lock = [], threading.Lock()
+    both_in = threading.Barrier(2, timeout=10)  # two workers really run at once
+
+    def job(item: int) -> None:
+        if item < 2:
+            both_in.wait()
+        with lock:
+            seen.append(item)
+
+    run_pool(range(5), job, 2, Deadline(None))
+    assert sorted(seen) == [0, 1, 2, 3, 4]
+
+    def failing(item: int) -> None:
+        if item == 1:
+            raise RuntimeError("job 1 failed")
+
+    with pytest.raises(RuntimeError, match="job 1 failed"):
+        run_pool(range(3), failing, 1, Deadline(None))
+
+
+def test_run_pool_starts_nothing_after_the_deadline() -> None:
+    seen = []
+    run_pool(range(3), seen.append, 1, Deadline(-1.0))  # already passed
+    assert seen == []
+    assert not Deadline(None).passed() and not Deadline(10.0).passed()
