@@ -8,15 +8,20 @@ skips when ROS is missing: the tests then fail, as a broken setup should.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from craft_sim.ros.processes import NodeProcess, ros2, wait_for  # noqa: F401 (for the tests)
+from case_msgs.srv import ResetEpisode
+from craft_sim.ros import interface as ifc
+from craft_sim.ros import system
 from craft_sim.ros.system import node  # noqa: F401 (for the tests: the system's nodes)
 
 REPO = Path(__file__).resolve().parent.parent
@@ -89,3 +94,35 @@ class Probe:
 
         box = self.collect(Counters, f"{node_ns_name}/counters", DEFAULT)
         return lambda: convert.counters_to_dict(box[-1]) if box else {}
+
+
+def probe_fixture(name: str) -> Any:
+    """A module-scoped `probe` fixture: one Probe node called `name` for the module's tests,
+    closed after the last of them. In a test module: ``probe = probe_fixture("x_probe")``."""
+    @pytest.fixture(scope="module")
+    def probe() -> Iterator[Probe]:
+        p = Probe(name)
+        yield p
+        p.close()
+    return probe
+
+
+@contextmanager
+def stopped_cleanly(procs: Mapping[str, NodeProcess]) -> Iterator[Mapping[str, NodeProcess]]:
+    """Yield the processes; afterwards SIGINT them all (the last started first) and check
+    that every one exited 0 (a node that crashed or hung in a test fails it here)."""
+    try:
+        yield procs
+    finally:
+        codes = system.stop(procs)
+    assert codes == {label: 0 for label in procs}, codes
+
+
+def wait_pairs_ready(probe: Probe, n: int) -> None:
+    """Until each of system.pairs(n)'s simulators serves resets and its policy publishes
+    actions."""
+    for i in range(n):
+        ns = system.pair_namespace(i)
+        probe.client(ResetEpisode, f"{ns}/{ifc.RESET_EPISODE}", 30)
+        probe.spin_until(lambda ns=ns: probe.node.count_publishers(
+            f"{ns}/{ifc.ACTION}") >= 1, 60, f"the policy of {ns}")

@@ -26,7 +26,7 @@ from craft_sim.decode import decode_frames, frame_world
 from craft_sim.ros.interface import DEFAULT, EPISODE_TOPICS
 from craft_sim.split import split_of
 
-from ros_helpers import REPO, NodeProcess, Probe, node, ros2, wait_for
+from ros_helpers import REPO, NodeProcess, node, probe_fixture, ros2, wait_for
 
 TASKS = ("ChopTree", "EatBread", "MakeBread")
 N_EPISODES = 4
@@ -38,11 +38,7 @@ def tmp(tmp_path_factory):
     return tmp_path_factory.mktemp("bags")
 
 
-@pytest.fixture(scope="module")
-def probe():
-    p = Probe("bags_probe")
-    yield p
-    p.close()
+probe = probe_fixture("bags_probe")
 
 
 @pytest.fixture(scope="module")

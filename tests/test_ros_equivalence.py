@@ -43,7 +43,7 @@ from craft_sim.ros.interface import SERVICES
 from craft_sim.session import EpisodeSettings, SimSession, make_reference
 from craft_sim.world import World
 
-from ros_helpers import KEEP_ALL, NodeProcess, Probe, node, ros2
+from ros_helpers import KEEP_ALL, NodeProcess, Probe, node, probe_fixture, ros2, stopped_cleanly
 
 MODES = ("latent", "reference", "oracle")
 K = 4
@@ -85,18 +85,14 @@ def checkpoint(tmp_path_factory) -> Path:
     return path
 
 
-@pytest.fixture(scope="module")
-def probe() -> Iterator[Probe]:
-    p = Probe("equivalence_probe")
-    yield p
-    p.close()
+probe = probe_fixture("equivalence_probe")
 
 
 @pytest.fixture(scope="module")
 def stacks(tmp_path_factory, checkpoint, probe) -> Iterator[dict[str, NodeProcess]]:
     logs = tmp_path_factory.mktemp("equivalence_logs")
     procs: dict[str, NodeProcess] = {}
-    try:
+    with stopped_cleanly(procs):
         procs["ref"] = node("reference_server").start(logs, log_name="eq_reference_server")
         for mode in MODES:
             ns = f"/eq_{mode}"
@@ -110,9 +106,6 @@ def stacks(tmp_path_factory, checkpoint, probe) -> Iterator[dict[str, NodeProces
         for name in ("craft/get_reference", "craft/get_waypoint"):
             probe.client(SERVICES[name][0], name, 30)
         yield procs
-    finally:
-        codes = {name: p.stop() for name, p in procs.items()}
-    assert codes == {name: 0 for name in procs}, codes
 
 
 

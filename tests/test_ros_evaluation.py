@@ -21,13 +21,13 @@ import numpy as np
 import pytest
 from case_agent.evaluate import EvalConfig, make_episodes
 from case_msgs.msg import EpisodeGoal, ReferenceTrajectory, WorldState
-from case_msgs.srv import ResetEpisode
 from craft_sim.ros import convert
 from craft_sim.ros import interface as ifc
 from craft_sim.ros import system
 from craft_sim.rules import RULES
 
-from ros_helpers import KEEP_ALL, NodeProcess, Probe, ros2
+from ros_helpers import (KEEP_ALL, NodeProcess, Probe, probe_fixture,
+                        ros2, stopped_cleanly, wait_pairs_ready)
 
 ROOT = Path(__file__).resolve().parents[1]
 CHECKPOINT = ROOT / "case_agent" / "checkpoints" / "default.pt"
@@ -36,26 +36,16 @@ SEED, EPISODES = 10_000, 7
 NAMESPACES = [system.pair_namespace(i) for i in range(2)]
 
 
-@pytest.fixture(scope="module")
-def probe() -> Iterator[Probe]:
-    p = Probe("evaluation_probe")
-    yield p
-    p.close()
+probe = probe_fixture("evaluation_probe")
 
 
 @pytest.fixture(scope="module")
 def pairs(tmp_path_factory, probe) -> Iterator[dict[str, NodeProcess]]:
     logs = tmp_path_factory.mktemp("evaluation_logs")
     procs = system.start(system.pairs(2, policy_node={"greedy": True}), logs)
-    try:
-        for ns in NAMESPACES:
-            probe.client(ResetEpisode, f"{ns}/{ifc.RESET_EPISODE}", 30)
-            probe.spin_until(lambda ns=ns: probe.node.count_publishers(
-                f"{ns}/{ifc.ACTION}") >= 1, 60, f"the policy of {ns}")
+    with stopped_cleanly(procs):
+        wait_pairs_ready(probe, len(NAMESPACES))
         yield procs
-    finally:
-        codes = system.stop(procs)
-    assert codes == {label: 0 for label in procs}, codes
 
 
 def wire(probe: Probe) -> dict[str, dict]:

@@ -30,7 +30,7 @@ from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
 
-from ros_helpers import NodeProcess, Probe, node, ros2, wait_for
+from ros_helpers import NodeProcess, node, probe_fixture, ros2, wait_for
 
 # The expert teacher (the policy node's default is the network), retrying fast.
 EXPERT = node("policy_node", mode="expert", service_timeout=1.0, retry_period=0.2)
@@ -41,11 +41,7 @@ def logs(tmp_path_factory):
     return tmp_path_factory.mktemp("ros_logs")
 
 
-@pytest.fixture(scope="module")
-def probe():
-    p = Probe("test_probe")
-    yield p
-    p.close()
+probe = probe_fixture("test_probe")
 
 
 @pytest.fixture(scope="module")

@@ -17,12 +17,12 @@ from pathlib import Path
 
 import pytest
 from case_msgs.msg import Action
-from case_msgs.srv import ResetEpisode
 from craft_sim.ros import interface as ifc
 from craft_sim.ros import system
 from craft_sim.ros.sim_node import REJECTIONS
 
-from ros_helpers import KEEP_ALL, NodeProcess, Probe, ros2
+from ros_helpers import (KEEP_ALL, NodeProcess, Probe, probe_fixture,
+                        ros2, stopped_cleanly, wait_pairs_ready)
 
 EPISODES, SEED = 5, 40
 SIM = {"min_tasks": 1, "max_tasks": 2}  # limit 90 steps
@@ -30,11 +30,7 @@ SIZES = ("--sizes", "1", "2", "--split", "")  # short lists of any split: limit 
 NAMESPACES = [system.pair_namespace(i) for i in range(2)]
 
 
-@pytest.fixture(scope="module")
-def probe() -> Iterator[Probe]:
-    p = Probe("pairs_probe")
-    yield p
-    p.close()
+probe = probe_fixture("pairs_probe")
 
 
 @pytest.fixture(scope="module")
@@ -42,15 +38,9 @@ def pairs(tmp_path_factory, probe) -> Iterator[dict[str, NodeProcess]]:
     logs = tmp_path_factory.mktemp("pairs_logs")
     procs = system.start(system.pairs(2, sim_node=SIM, policy_node={"torch_threads": 1}),
                          logs)
-    try:
-        for ns in NAMESPACES:
-            probe.client(ResetEpisode, f"{ns}/{ifc.RESET_EPISODE}", 30)
-            probe.spin_until(lambda ns=ns: probe.node.count_publishers(
-                f"{ns}/{ifc.ACTION}") >= 1, 60, f"the policy of {ns}")
+    with stopped_cleanly(procs):
+        wait_pairs_ready(probe, len(NAMESPACES))
         yield procs
-    finally:
-        codes = system.stop(procs)
-    assert codes == {label: 0 for label in procs}, codes
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,6 @@ parameters say what the node uses (run_episodes records them, and flags oracle m
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -15,7 +14,7 @@ from rclpy.parameter import parameter_value_to_python
 
 from case_agent.checkpoint import save_checkpoint
 from case_agent.model import CaseModel, ModelConfig
-from ros_helpers import Probe, node
+from ros_helpers import Probe, node, probe_fixture
 
 NS = "/pdefaults"
 
@@ -27,11 +26,7 @@ def checkpoint(path: Path, **extra: object) -> Path:
     return path
 
 
-@pytest.fixture(scope="module")
-def probe() -> Iterator[Probe]:
-    p = Probe("defaults_probe")
-    yield p
-    p.close()
+probe = probe_fixture("defaults_probe")
 
 
 def started(probe: Probe, tmp_path: Path, name: str, expect: str,

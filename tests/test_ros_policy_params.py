@@ -20,23 +20,19 @@ from rcl_interfaces.srv import (DescribeParameters, GetParameters, SetParameters
                                 SetParametersAtomically)
 from rclpy.parameter import Parameter, parameter_value_to_python
 
-from ros_helpers import REPO, NodeProcess, Probe, node, ros2
+from ros_helpers import REPO, NodeProcess, Probe, node, probe_fixture, ros2, stopped_cleanly
 
 NS = "/pparams"
 
 
-@pytest.fixture(scope="module")
-def probe() -> Iterator[Probe]:
-    p = Probe("params_probe")
-    yield p
-    p.close()
+probe = probe_fixture("params_probe")
 
 
 @pytest.fixture(scope="module")
 def nodes(tmp_path_factory, probe) -> Iterator[dict[str, NodeProcess]]:
     logs = tmp_path_factory.mktemp("params_logs")
     procs: dict[str, NodeProcess] = {}
-    try:
+    with stopped_cleanly(procs):
         # An integer for the double service_timeout, as `-p service_timeout:=3` gives.
         procs["policy"] = node("policy_node", namespace=NS, mode="expert", service_timeout=3,
                                retry_period=1).start(logs, log_name="params_policy")
@@ -47,9 +43,6 @@ def nodes(tmp_path_factory, probe) -> Iterator[dict[str, NodeProcess]]:
         for name in ("policy_node", "sim_node", "product/policy_node"):
             probe.client(GetParameters, f"{NS}/{name}/get_parameters", 60)
         yield procs
-    finally:
-        codes = {name: p.stop() for name, p in procs.items()}
-    assert codes == {name: 0 for name in procs}, codes
 
 
 def get(probe: Probe, node: str, *names: str) -> dict[str, tuple[int, object]]:

@@ -26,17 +26,13 @@ from craft_sim.ros.interface import DEFAULT, LATCHED
 from craft_sim.session import EpisodeSettings, EpisodeStart, SimSession
 from craft_sim.waypoint import waypoint_index
 
-from ros_helpers import KEEP_ALL, NodeProcess, Probe, node
+from ros_helpers import KEEP_ALL, NodeProcess, Probe, node, probe_fixture
 
 NS = "/pp"
 K = 4
 
 
-@pytest.fixture(scope="module")
-def probe() -> Iterator[Probe]:
-    p = Probe("policy_robustness_probe")
-    yield p
-    p.close()
+probe = probe_fixture("policy_robustness_probe")
 
 
 @pytest.fixture(scope="module")

@@ -19,18 +19,14 @@ from case_msgs.srv import ResetEpisode
 from craft_sim.ros import convert
 from craft_sim.ros import interface as ifc
 
-from ros_helpers import KEEP_ALL, NodeProcess, Probe, node
+from ros_helpers import KEEP_ALL, NodeProcess, Probe, node, probe_fixture
 
 HOLD = "/hold"  # a simulator that waits long (30 s) for the ready: the probe answers
 SHORT = "/short"  # one that waits 0.5 s: nobody answers
 PLAY = "/play"  # a simulator, a reference server and the real policy node
 
 
-@pytest.fixture(scope="module")
-def probe() -> Iterator[Probe]:
-    p = Probe("step0_probe")
-    yield p
-    p.close()
+probe = probe_fixture("step0_probe")
 
 
 @pytest.fixture(scope="module")
