@@ -22,7 +22,6 @@ A table goes to stderr; JSON to stdout (and to --out FILE when given).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import subprocess
@@ -35,7 +34,7 @@ from typing import Any
 import numpy as np
 
 import craft_sim
-from craft_sim.files import atomic_write_bytes
+from bench_output import emit
 from craft_sim.one_shot import expert_demo
 from craft_sim.expert import ExpertFailure, Unsolvable, solve
 from craft_sim.tasks import sample_tasks
@@ -177,10 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         result["engine"] = engine(args.engine_pairs, args.workers, args.chunk_pairs,
                                   args.project)
     print(table(result), file=sys.stderr)
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.out:
-        atomic_write_bytes(args.out, (text + "\n").encode())
+    emit(result, args.out)
     return 0
 
 

@@ -16,7 +16,6 @@ each figure is the median of the repeats.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -31,7 +30,7 @@ sys.path.insert(0, str(ROOT / "craft_sim"))
 sys.path.insert(0, str(ROOT / "case_agent"))
 from case_agent.model import FRAMES, CaseModel, ModelConfig  # noqa: E402
 from craft_sim import N_ACTIONS, OBS_SHAPE  # noqa: E402
-from craft_sim.files import atomic_write_bytes  # noqa: E402
+from bench_output import emit  # noqa: E402
 
 MODELS = {  # name -> ModelConfig
     "CASE+CI+L 16/32/64 (bench_train.py's)": ModelConfig(variant="case_ci_l",
@@ -119,10 +118,10 @@ def main(argv: list[str] | None = None) -> int:
     peak = {p: statistics.median(v) for p, v in peaks.items()}
     rows = []
     print(f"one thread; peak (1024^2 matmul): fp32 {peak['fp32']:.1f} GFLOP/s, "
-          f"bf16 {peak['bf16']:.1f} GFLOP/s")
+          f"bf16 {peak['bf16']:.1f} GFLOP/s", file=sys.stderr)
     print("| model | precision | GFLOP per sample | samples/s (1 thread) | GFLOP/s | "
-          "of the fp32 peak | of this precision's peak |")
-    print("|---|---|---:|---:|---:|---:|---:|")
+          "of the fp32 peak | of this precision's peak |", file=sys.stderr)
+    print("|---|---|---:|---:|---:|---:|---:|", file=sys.stderr)
     for (name, precision), times in seconds.items():
         s = statistics.median(times)
         rate = flops[name] / s / 1e9
@@ -134,11 +133,8 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
         print(f"| {name} | {precision} | {flops[name] / args.batch_size / 1e9:.4f} | "
               f"{row['samples_per_s']:,.0f} | {rate:.1f} | {row['of_fp32_peak']:.2f} | "
-              f"{row['of_own_peak']:.2f} |")
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(args.out, json.dumps(
-            {"peak_gflops": peak, "peak_repeats": peaks, "rows": rows}, indent=2).encode())
+              f"{row['of_own_peak']:.2f} |", file=sys.stderr)
+    emit({"peak_gflops": peak, "peak_repeats": peaks, "rows": rows}, args.out)
     return 0
 
 

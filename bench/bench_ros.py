@@ -63,7 +63,7 @@ from typing import Any
 
 import numpy as np
 
-from craft_sim.files import atomic_write_bytes
+from bench_output import emit
 from craft_sim.ros import system
 from ros_procs import ROOT, SpinningNode, load_average, own_domain_id, ros2
 
@@ -338,10 +338,7 @@ def main() -> int:
     print("\n".join(lines), file=sys.stderr)
     print(f"load average: start {report['machine']['load_average_at_start']}, end "
           f"{report['machine']['load_average_at_end']}", file=sys.stderr)
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.out:
-        atomic_write_bytes(args.out, (text + "\n").encode())
+    emit(report, args.out)
     return 0
 
 

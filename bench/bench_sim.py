@@ -18,7 +18,6 @@ A table goes to stderr; JSON to stdout (and to --out FILE when given).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -31,7 +30,7 @@ import gymnasium as gym
 import numpy as np
 
 import craft_sim
-from craft_sim.files import atomic_write_bytes
+from bench_output import emit
 from craft_sim import CraftEnv, VecConfig, VecCraftEnv
 
 TARGETS = {"single": 50_000.0, "single_gym_make": 50_000.0, "vec": 500_000.0}
@@ -141,11 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.batch < 1:
         parser.error(f"--batch must be >= 1, got {args.batch}")
     report = run(args.seconds, args.repeats, args.batch)
-    text = json.dumps(report, indent=2)
     print(_table(report), file=sys.stderr)
-    print(text)
-    if args.out:
-        atomic_write_bytes(args.out, (text + "\n").encode())
+    emit(report, args.out)
     return 0
 
 

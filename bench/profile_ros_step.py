@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from craft_sim.files import atomic_write_bytes
+from bench_output import emit
 from craft_sim.ros import system
 from craft_sim.ros.profile import ENV as PROFILE_ENV
 from craft_sim.ros.spin import EXECUTOR_ENV, EXECUTORS
@@ -248,10 +248,7 @@ def main() -> int:
           f"make_reference {ip['make_reference_ms']} ms", file=sys.stderr)
     print(f"load average: start {report['load_average_at_start']}, end "
           f"{report['load_average_at_end']}", file=sys.stderr)
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.out:
-        atomic_write_bytes(args.out, (text + "\n").encode())
+    emit(report, args.out)
     return 0
 
 
