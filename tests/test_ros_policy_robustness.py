@@ -180,6 +180,36 @@ def test_a_stray_goal_of_another_episode_does_not_stall_the_running_one(sim, nod
                              "['ChopRock'])")
 
 
+def test_a_goal_of_the_running_episode_from_another_process_does_not_take_it_over(sim, nodes):
+    """A well-formed goal with the running episode's id and a current stamp, published by
+    another process (its own DDS participant: a forger, a replayed bag), is noted and
+    ignored: the simulator's observations still belong to the simulator's goal, so the
+    episode keeps its reference and its waypoints and plays out."""
+    before = sim.policy_counters().get("foreign_goal", 0)
+    start = sim.begin(("ChopTree", "EatBread"), seed=8)
+    sim.step()
+    sim.step()
+    forger = Probe("policy_robustness_forger")
+    try:
+        pub = forger.publisher(EpisodeGoal, f"{NS}/craft/episode_goal", LATCHED)
+        forged = convert.goal_msg(start.episode_id, ("BuildHouse",), start.goal_image, 9,
+                                  forger.node.get_clock().now().to_msg())
+        pub.publish(forged)
+        forger.spin_for(0.3)
+        counted(sim, "foreign_goal", before)
+        assert sim.play_out(), "the episode did not go on after a forged goal of its id"
+    finally:
+        forger.close()
+    eid = start.episode_id
+    refs = [r for r in sim.references if r.episode_id == eid]
+    assert [tuple(r.tasks) for r in refs] == [start.tasks], [tuple(r.tasks) for r in refs]
+    sim.probe.spin_until(lambda: len([w for w in sim.waypoints if w.episode_id == eid])
+                         >= sim.session.step_count, 10, "every waypoint")
+    ids = {w.reference_id for w in sim.waypoints if w.episode_id == eid}
+    assert ids == {refs[0].reference_id}, ids
+    nodes["policy"].wait_log(f"a goal for the running episode {eid} from another participant")
+
+
 def test_a_stray_observation_of_another_episode_does_not_stall_the_running_one(sim, nodes):
     before = sim.policy_counters().get("other_episode", 0)
     start = sim.begin(("ChopTree", "EatBread"), seed=5)

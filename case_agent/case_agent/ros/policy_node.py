@@ -22,8 +22,10 @@ sampler restarts from the episode's key at each episode, so an episode's sampled
 do not depend on which simulator played it or what was played before.
 
 Which episode it plays: the simulator's current one. A goal is followed once an observation
-of it arrives (an observation belongs to the goal of its episode id with the latest stamp
-not after its own; a restarted simulator reuses ids with new stamps), and only a goal newer
+of it arrives (an observation belongs to the goal of its episode id, published by the same
+process as the observation, with the latest stamp not after its own; a restarted simulator
+reuses ids with new stamps; a goal of the running episode's id from another process is
+counted, ``foreign_goal``, and can never take it over), and only a goal newer
 than the one followed can take over. An observation of an episode without a goal, or of
 an older one, and a goal no observation followed, are counted (``other_episode``,
 ``ignored_goals``) and ignored: one stray message (a second simulator, a replayed bag)
@@ -153,6 +155,7 @@ class Step:
     done: bool
     image: np.ndarray
     stamp: tuple[int, int]  # of the observation's header
+    source: bytes = b""  # the DDS participant that published it (b"": not known)
     received: int = 0  # time.time_ns() at the callback's start (for StepProfile)
     decoded: int = 0  # and after the message was decoded
 
@@ -204,6 +207,17 @@ def publisher_of(info: dict | None) -> bytes:
     return bytes(gid.get("data", b""))
 
 
+# The first 12 bytes of a Fast DDS gid are its participant's GUID prefix: one per ROS
+# context, so every publisher of one simulator process shares it, and a stray publisher
+# in another process (a replayed bag, a second simulator, a forger) has its own.
+PARTICIPANT_BYTES = 12
+
+
+def same_participant(a: bytes, b: bytes) -> bool:
+    """Both published by one DDS participant (True where either is not known)."""
+    return not a or not b or a[:PARTICIPANT_BYTES] == b[:PARTICIPANT_BYTES]
+
+
 def guarded(method: Callable[..., None]) -> Callable[..., None]:
     """A callback that no input can end: an exception is counted (callback_errors) and
     logged (throttled), and the node carries on."""
@@ -230,8 +244,8 @@ class PolicyNode(Node):
             "observations", "actions", "episodes", "references", "bad_observation",
             "bad_goal", "bad_state", "bad_reference", "reference_failures",
             "reference_refused", "stale_answers", "expert_fallbacks", "controller_failures",
-            "other_episode", "ignored_goals", "unexpected_step", "future_stamp",
-            "callback_errors"), what=f"policy ({c.mode})")
+            "other_episode", "ignored_goals", "foreign_goal", "unexpected_step",
+            "future_stamp", "callback_errors"), what=f"policy ({c.mode})")
         group = ReentrantCallbackGroup()
         ifc.subscribe(self, ifc.EPISODE_GOAL, self._on_goal, callback_group=group)
         ifc.subscribe(self, ifc.OBSERVATION, self._on_observation, callback_group=group)
@@ -277,6 +291,14 @@ class PolicyNode(Node):
         self._order += 1
         ep = GoalTrack(episode_id, convert.stamp_of(msg), self._order, tasks, goal, n,
                        int(msg.seed), int(msg.index), source=publisher_of(info))
+        current = self.episode
+        if (current is not None and current.followed and current.episode_id == episode_id
+                and not same_participant(current.source, ep.source)):
+            # The running episode's id from another process: it can never be the goal of
+            # the simulator's observations (_goal_of), so it is only noted here.
+            self.counters.warn("foreign_goal", (
+                f"a goal for the running episode {episode_id} from another participant "
+                f"than its simulator: ignored (tasks {', '.join(tasks)})"))
         self.goals[key] = ep
         self._evict_goals()
         if self.episode is None:
@@ -289,7 +311,8 @@ class PolicyNode(Node):
         self._advance()
 
     @guarded
-    def _on_observation(self, msg: Observation) -> None:
+    def _on_observation(self, msg: Observation, info: dict) -> None:
+        """An observation; `info`: rclpy's message info (its publisher, see _goal_of)."""
         received = time.time_ns()
         try:
             episode_id, step, done, image = convert.observation_from_msg(msg)
@@ -306,7 +329,8 @@ class PolicyNode(Node):
                 f"ignored the observation of episode {episode_id} step {step}: stamped "
                 f"{ahead:.0f} s after this node's clock (at most {STAMP_AHEAD_LIMIT:g} s)"))
             return
-        self._take(Step(episode_id, step, done, image, stamp, received, time.time_ns()))
+        self._take(Step(episode_id, step, done, image, stamp, publisher_of(info), received,
+                        time.time_ns()))
         self._advance()
 
     @guarded
@@ -328,10 +352,13 @@ class PolicyNode(Node):
 
     # --- which episode -------------------------------------------------------------------
     def _goal_of(self, obs: Step) -> GoalTrack | None:
-        """The goal an observation belongs to: of its episode id, the latest stamp not
-        after the observation's own."""
+        """The goal an observation belongs to: of its episode id and published by the same
+        process (DDS participant) as the observation, the latest stamp not after the
+        observation's own. So a well-formed goal of the running episode's id from another
+        process (a forger, a replayed bag) never takes the episode over."""
         mine = [g for g in self.goals.values()
-                if g.episode_id == obs.episode_id and g.stamp <= obs.stamp]
+                if g.episode_id == obs.episode_id and g.stamp <= obs.stamp
+                and same_participant(g.source, obs.source)]
         return max(mine, key=lambda g: g.stamp) if mine else None
 
     def _take(self, obs: Step) -> None:
