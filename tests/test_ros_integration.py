@@ -419,6 +419,11 @@ def test_run_episodes_waits_about_as_long_as_the_step_limit_takes(tmp_path, stac
     assert episode_timeout(parse_args([]), 90) == 10.0 + 0.25 * 90
     assert episode_timeout(parse_args([]), 550) == 10.0 + 0.25 * 550
     assert episode_timeout(parse_args(["--timeout", "7"]), 550) == 7.0
+    # A key the messages cannot carry (int64 seed, uint32 index) is refused up front.
+    for bad in (["--seed", str(2**63)], ["--episodes", str(2**32 + 1), "--seed", "0"]):
+        with pytest.raises(SystemExit) as refused:
+            parse_args(bad)
+        assert refused.value.code == 2, bad
     t0 = time.monotonic()
     runner, out, summary = start_runner(tmp_path, "--episodes", "1", "--seed", "22",
                                         "--base-timeout", "0.5", "--step-timeout", "0.05")

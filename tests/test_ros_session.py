@@ -39,10 +39,18 @@ def test_reset_split_tasks_and_refusals():
     assert 2 <= len(start.tasks) <= 4
     for kwargs, problem in [({"tasks": ["ChopTree", "Fly"]}, "unknown skill 'Fly'"),
                             ({"split": "dev"}, "split must be"),
-                            ({"seed": -2}, "seed must be")]:
+                            ({"seed": -2}, "seed must be"),
+                            ({"seed": 2**63}, r"seed must be at most 9223372036854775807"),
+                            ({"seed": 0, "index": 2**32}, r"index must be in 0\.\.4294967295"),
+                            ({"seed": 0, "index": -1}, "index must be in")]:
         with pytest.raises(ValueError, match=problem):
             s.reset(**kwargs)
     assert s.episode_id == 1 and s.active  # a refused reset changes nothing
+    # The next seed (first_seed + resets with seed -1) must fit the messages' int64 too.
+    edge = SimSession(EpisodeSettings(min_tasks=1, max_tasks=1), first_seed=2**63 - 1)
+    assert edge.reset().seed == 2**63 - 1
+    with pytest.raises(ValueError, match=r"the next seed"):
+        edge.reset()
     # A split with no multiset of the drawn size is refused, not redrawn forever.
     small = SimSession(EpisodeSettings(min_tasks=1, max_tasks=1, test_fraction=0.95))
     with pytest.raises(ValueError, match="no training multisets of size 1"):

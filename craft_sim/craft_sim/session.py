@@ -31,6 +31,9 @@ from .tasks import MAX_LIST_SIZE, parse_tasks
 from .waypoint import waypoint_index
 
 UINT32_MAX = 2**32 - 1
+# An episode's key travels as int64 seed and uint32 index (case_msgs EpisodeGoal and
+# ResetEpisode): a key outside is refused here, not met as an error in a message setter.
+INT64_MAX = 2**63 - 1
 
 
 class Rejected(Exception):
@@ -167,20 +170,25 @@ class SimSession:
         from min_tasks..max_tasks) from `split` (or the default split); so with episode i's
         key, size and split of an evaluation it is that evaluation's episode i
         (``make_episodes``). ValueError (nothing changes) for a bad request: an unknown
-        skill, a bad split, a seed < -1, a negative index, a size out of 0..MAX_LIST_SIZE
-        or not that of `tasks`, no solvable map (one_shot.NoSolvableMap), an expert
-        failure. The caller ends a running episode first (``end("reset")``)."""
+        skill, a bad split, a seed < -1 or beyond int64, an index beyond 0..uint32, a
+        size out of 0..MAX_LIST_SIZE or not that of `tasks`, no solvable map
+        (one_shot.NoSolvableMap), an expert failure. The caller ends a running episode
+        first (``end("reset")``)."""
         if split not in SPLITS:
             raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
         if seed < -1:
             raise ValueError(f"seed must be >= 0, or -1 for the next seed; got {seed}")
-        if index < 0:
-            raise ValueError(f"index must be >= 0, got {index}")
+        if not 0 <= index <= UINT32_MAX:
+            raise ValueError(f"index must be in 0..{UINT32_MAX}, got {index}")
         if not 0 <= size <= MAX_LIST_SIZE:
             raise ValueError(f"size must be in 1..{MAX_LIST_SIZE} (0: drawn from min_tasks.."
                              f"max_tasks), got {size}")
         split = split or self.settings.default_split
         use_seed = self.next_seed if seed == -1 else int(seed)
+        if use_seed > INT64_MAX:
+            raise ValueError(f"seed must be at most {INT64_MAX} (an int64), got {use_seed}"
+                             + (" (the next seed: first_seed + resets with seed -1)"
+                                if seed == -1 else ""))
         try:
             episode = self._episode(tasks, split, use_seed, int(index), int(size))
         except ExpertFailure as e:  # a planner bug: this reset is refused, the node goes on
@@ -315,8 +323,8 @@ class ReferenceStore:
             raise ValueError(f"seed must be >= 0, or -1 for the next seed; got {seed}")
         if seed == -1:
             seed = int(self._seeds.integers(0, 2**31))
-        if index < 0:
-            raise ValueError(f"index must be >= 0, got {index}")
+        if not 0 <= index <= UINT32_MAX:
+            raise ValueError(f"index must be in 0..{UINT32_MAX}, got {index}")
         key = (canon, int(seed), int(index))
         ref = self._by_key.get(key)
         if ref is not None:

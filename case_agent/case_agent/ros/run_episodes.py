@@ -50,7 +50,7 @@ from craft_sim.one_shot import EVAL_SIZES, evaluation_size
 from craft_sim.ros import convert
 from craft_sim.ros import interface as ifc
 from craft_sim.ros.system import pair_namespace
-from craft_sim.session import MAX_LIST_SIZE
+from craft_sim.session import INT64_MAX, MAX_LIST_SIZE, UINT32_MAX
 from craft_sim.split import TEST
 from rcl_interfaces.srv import GetParameters
 from rclpy.executors import ExternalShutdownException
@@ -122,8 +122,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                 "next seeds, the same ones on every pair")
     if args.episodes < 1:
         p.error("--episodes must be >= 1")
-    if args.seed < -1:
-        p.error("--seed must be >= 0, or -1")
+    if not -1 <= args.seed <= INT64_MAX:
+        p.error(f"--seed must be in 0..{INT64_MAX} (an int64), or -1; got {args.seed}")
+    if args.episodes - 1 > UINT32_MAX:
+        p.error(f"--episodes must be at most {UINT32_MAX + 1} (episode i is index i, a "
+                f"uint32); got {args.episodes}")
     if any(not 0 <= s <= MAX_LIST_SIZE for s in args.sizes):
         p.error(f"--sizes must be in 1..{MAX_LIST_SIZE} (0: drawn by sim_node), got "
                 f"{args.sizes}")
