@@ -277,7 +277,7 @@ def test_a_reset_refuses_a_bad_size_and_changes_nothing() -> None:
                           ({"size": -1}, r"size must be in 1\.\.16"),
                           ({"tasks": ("ChopTree", "EatBread"), "size": 3},
                            r"size 3 given with the 2 tasks"),
-                          ({"index": -2}, "index must be >= 0")):
+                          ({"index": -2}, r"index must be in 0\.\.4294967295")):
         with pytest.raises(ValueError, match=match):
             session.reset(seed=4, **kwargs)
         assert session.current is start and session.episode_id == start.episode_id
