@@ -24,7 +24,7 @@ from typing import Literal
 
 import tyro
 
-from case_agent.evaluate import EvalConfig
+from case_agent.evaluate import EvalConfig, best_mean_std
 from case_agent.run_jobs import (PY, Deadline, evaluate_command, evaluation_current, run_pool,
                                  run_script, single_thread_env, trained_to)
 from case_agent.train import LR_SCHEDULES, PRECISIONS, logged_scalars
@@ -119,11 +119,6 @@ def protocol_command(given: list[str]) -> str:
         elif arg != "--write-only" and not arg.startswith("--max-minutes="):
             argv.append(arg)
     return " ".join(["python scripts/report.py", *argv])
-
-
-def best_mean_std(xs: list[float]) -> tuple[float, float, float]:
-    """(best, mean, sample standard deviation) of one figure over seeds."""
-    return max(xs), statistics.mean(xs), statistics.stdev(xs) if len(xs) > 1 else 0.0
 
 
 def data_description(data: str) -> tuple[str, str]:
@@ -394,8 +389,8 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 path = eval_path(run_dir, progress, plan)
                 if not evaluation_current(path, run_dir):
-                    run_script(evaluate_command(run_dir, path, args.episodes, args.eval_seed,
-                                                progress, plan), ROOT, env)
+                    run_script(evaluate_command(run_dir / "model.pt", path, args.episodes,
+                                                args.eval_seed, progress, plan), ROOT, env)
             with lock:
                 write_results(args, jobs, evals, given)
 

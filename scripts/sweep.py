@@ -101,8 +101,8 @@ def pipeline(config: SweepConfig, setting: str, seed: int, env: dict[str, str]) 
         run_script(train_command(config, setting, seed), ROOT, env)
     out = path / "eval_latent.json"
     if not evaluation_current(out, path):
-        run_script(evaluate_command(path, out, config.episodes, config.eval_seed, "latent"),
-                   ROOT, env)
+        run_script(evaluate_command(path / "model.pt", out, config.episodes, config.eval_seed,
+                                    "latent"), ROOT, env)
 
 
 def _read(path: Path) -> dict | None:

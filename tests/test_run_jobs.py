@@ -44,13 +44,14 @@ def test_an_evaluation_older_than_its_model_is_not_current(tmp_path: Path) -> No
 
 
 def test_evaluate_command_names_the_model_and_the_episodes(tmp_path: Path) -> None:
-    cmd = evaluate_command(tmp_path, tmp_path / "e.json", 7, 11, "latent", "goal")
+    cmd = evaluate_command(tmp_path / "model.pt", tmp_path / "e.json", 7, 11, "latent", "goal")
     assert cmd[1] == "scripts/evaluate.py"
     text = " ".join(cmd)
     assert f"--checkpoint {tmp_path / 'model.pt'}" in text
     assert "--episodes 7 --seed 11 --progress latent --threads 1" in text
     assert cmd[-2:] == ["--plan-source", "goal"]
-    assert "--plan-source" not in evaluate_command(tmp_path, tmp_path / "e", 7, 11, "fixed")
+    assert "--plan-source" not in evaluate_command(tmp_path / "m.pt", tmp_path / "e", 7, 11,
+                                                   "fixed")
 
 
 def test_single_thread_env_and_run_script(tmp_path: Path) -> None:

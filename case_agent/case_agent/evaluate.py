@@ -11,6 +11,7 @@ that checks the harness).
 from __future__ import annotations
 
 import json
+import statistics
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -138,6 +139,11 @@ def summarize(result: dict[str, np.ndarray], config: EvalConfig,
         "per_size": per_size,
         **(extra or {}),
     }
+
+
+def best_mean_std(xs: Sequence[float]) -> tuple[float, float, float]:
+    """(best, mean, sample standard deviation) of one figure over seeds."""
+    return max(xs), statistics.mean(xs), statistics.stdev(xs) if len(xs) > 1 else 0.0
 
 
 def format_table(summary: dict[str, Any]) -> str:

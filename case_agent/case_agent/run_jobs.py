@@ -44,16 +44,16 @@ def trained_to(run_dir: Path, samples: int, batch_size: int = 256) -> bool:
     return json.loads(summary.read_text())["steps"] >= math.ceil(samples / batch_size)
 
 
-def evaluation_current(evaluation: Path, run_dir: Path) -> bool:
-    """The evaluation exists and was written after its run's model (else it is redone)."""
+def evaluation_current(evaluation: Path, run_dir: Path, model: str = "model.pt") -> bool:
+    """The evaluation exists and was written after its model (else it is redone)."""
     return (evaluation.exists()
-            and evaluation.stat().st_mtime >= (run_dir / "model.pt").stat().st_mtime)
+            and evaluation.stat().st_mtime >= (run_dir / model).stat().st_mtime)
 
 
-def evaluate_command(run_dir: Path, out: Path, episodes: int, seed: int, progress: str,
+def evaluate_command(checkpoint: Path, out: Path, episodes: int, seed: int, progress: str,
                      plan_source: str | None = None) -> list[str]:
-    """scripts/evaluate.py on the run's model, one thread, the figures written to `out`."""
-    cmd = [PY, "scripts/evaluate.py", "--checkpoint", str(run_dir / "model.pt"),
+    """scripts/evaluate.py on a model, one thread, the figures written to `out`."""
+    cmd = [PY, "scripts/evaluate.py", "--checkpoint", str(checkpoint),
            "--episodes", str(episodes), "--seed", str(seed), "--progress", progress,
            "--threads", "1", "--out", str(out)]
     if plan_source:

@@ -1,0 +1,61 @@
+"""scripts/seed_table.py: the per-seed rows are evaluate.py's and HeldOutStates' figures,
+and the summary rows are their best / mean / std."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import statistics
+import sys
+from pathlib import Path
+
+import pytest
+from sim_helpers import tiny_data
+
+from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
+from case_agent.heldout import HeldOutStates
+from case_agent.train import TrainConfig, train
+
+ROOT = Path(__file__).resolve().parent.parent
+spec = importlib.util.spec_from_file_location("seed_table", ROOT / "scripts" / "seed_table.py")
+seed_table = importlib.util.module_from_spec(spec)
+sys.modules["seed_table"] = seed_table
+spec.loader.exec_module(seed_table)
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # see tests/conftest.py
+
+
+def test_rows_are_the_evaluations_and_the_summary_their_statistics(tmp_path: Path) -> None:
+    data = tiny_data(tmp_path / "tiny", n_train=30, n_test=20)
+    models = []
+    for seed in (0, 1):
+        train(TrainConfig.from_dict(dict(
+            data=str(data), variant="case_ci", samples=128, batch_size=64, seed=seed,
+            channels=(4, 4, 4), embed_dim=16, runs_dir=str(tmp_path / "runs"),
+            name=f"s{seed}", threads=1, progress_bar=False)))
+        models.append(tmp_path / "runs" / f"s{seed}" / "model.pt")
+    out, work = tmp_path / "table.json", tmp_path / "work"
+    argv = [*map(str, models), "--episodes", "14", "--data", str(data), "--heldout-states",
+            "100", "--work", str(work), "--out", str(out)]
+    assert seed_table.main(argv) == 0
+    table = json.loads(out.read_text())
+    for row, model in zip(table["rows"], models):
+        ev = json.loads((work / f"{model.parent.name}_eval_14_seed10000.json").read_text())
+        assert ev["episodes"] == 14 and row["success"] == ev["success"]
+        assert row["per_size"]["8"] == ev["per_size"]["8"]["success"]
+        net = model_from_checkpoint(load_checkpoint(model)).eval()
+        want = HeldOutStates(str(data), 100, 4).evaluate(net)["accuracy"]
+        assert row["heldout_accuracy"] == pytest.approx(want, abs=1e-6)
+    acc = [r["heldout_accuracy"] for r in table["rows"]]
+    best, mean, std = table["best_mean_std"]["heldout_accuracy"]
+    assert (best, mean) == (max(acc), pytest.approx(statistics.mean(acc)))
+    assert std == pytest.approx(statistics.stdev(acc))
+    # A second run reuses the kept evaluations (none is older than its model).
+    before = {p: p.stat().st_mtime for p in work.iterdir()}
+    assert seed_table.main(argv) == 0
+    assert {p: p.stat().st_mtime for p in work.iterdir()} == before
+
+
+def test_a_missing_checkpoint_is_named(tmp_path: Path, capsys) -> None:
+    assert seed_table.main([str(tmp_path / "nope.pt")]) == 2
+    assert "nope.pt" in capsys.readouterr().err
