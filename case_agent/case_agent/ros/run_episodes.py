@@ -27,6 +27,13 @@ those of one pair (tested); the summary lists them in episode order with their n
 
     ros2 run case_agent run_episodes --pairs 2 --episodes 700 --seed 0
 
+A pair whose simulator (the publisher of its observations) or policy (the publisher of its
+actions) has left the ROS graph for ``GONE_AFTER`` s ends its episode at once ("simulator
+gone", "policy gone") and plays no more; the other pairs take the rest, and with no pair
+left the episodes not played are recorded as such. Two publishers of one pair's
+observations (a second simulator in its namespace, whose resets and episodes would mix
+with the first's) are refused before the first episode.
+
 Exit status: 0 when every episode ran to a result (successful or not), 1 when one was
 refused or timed out or the simulator was not there, 2 for bad arguments.
 """
@@ -62,6 +69,9 @@ POLICY_PARAMS = ("mode", "progress_mode", "k", "greedy", "checkpoint", "referenc
                  "torch_threads")
 BASE_TIMEOUT = 10.0  # seconds: reset, goal, reference
 STEP_TIMEOUT = 0.25  # seconds per step of the limit (the ROS loop runs 200+ steps/s here)
+# seconds a pair's simulator or policy may be missing from the graph before its episode is
+# given up (the graph can lag a node's start or a restart by a moment)
+GONE_AFTER = 3.0
 RESULT_FIELDS = ("episode_id", "success", "steps", "tasks", "reason")
 
 
@@ -174,6 +184,10 @@ class Pair:
         self.deadline = 0.0
         self.claimed: EpisodeResult | None = None
         self.verify_deadline = 0.0
+        self.observation = _name(namespace, ifc.OBSERVATION)
+        self.action = _name(namespace, ifc.ACTION)
+        self.seen = time.monotonic()  # when its simulator and policy were last in the graph
+        self.gone: str | None = None  # why it plays no more
 
     def _on_result(self, msg: EpisodeResult) -> None:
         self.results[int(msg.episode_id)] = msg
@@ -227,8 +241,11 @@ class Runner:
             result = _name(pair.namespace, ifc.EPISODE_RESULT)
             if not self.spin_until(lambda: n.count_publishers(result) > 0, a.wait):
                 return f"nothing publishes {result} after {a.wait:g} s"
-            obs = _name(pair.namespace, ifc.OBSERVATION)
-            action = _name(pair.namespace, ifc.ACTION)
+            obs, action = pair.observation, pair.action
+            if n.count_publishers(obs) > 1:
+                return (f"{n.count_publishers(obs)} nodes publish {obs}: a second simulator"
+                        f"{where} would mix its resets and episodes with the first's (stop "
+                        "one, or give each its own namespace)")
             if a.wait_agent and not self.spin_until(
                     lambda: n.count_subscribers(obs) > 0 and n.count_publishers(action) > 0,
                     a.wait):
@@ -267,6 +284,7 @@ class Runner:
             pair.episode["namespace"] = pair.namespace
         pair.future = pair.reset.call_async(request)
         pair.state, pair.deadline = "resetting", time.monotonic() + 30.0
+        pair.seen = time.monotonic()
 
     def advance(self, pair: Pair) -> dict[str, Any] | None:
         """Move `pair` on when what it waits for came (or its deadline passed); its
@@ -314,6 +332,29 @@ class Runner:
                 "tasks": result["tasks"], "reason": result["reason"]})
         return None
 
+    def missing(self, pair: Pair) -> dict[str, Any] | None:
+        """Give up `pair`'s episode (and the pair) once its simulator or policy has been
+        gone from the graph for GONE_AFTER s: the outcome, or None while it is there."""
+        n, now = self.node, time.monotonic()
+        who = ("simulator" if n.count_publishers(pair.observation) == 0 else
+               "policy" if self.args.wait_agent and n.count_publishers(pair.action) == 0
+               else None)
+        if who is None:
+            pair.seen = now
+            return None
+        if now - pair.seen < GONE_AFTER:
+            return None
+        topic = pair.observation if who == "simulator" else pair.action
+        pair.gone = f"{who} gone"
+        if pair.state in ("resetting", "verifying"):  # no answer will come
+            client = pair.reset if pair.state == "resetting" else pair.record
+            client.remove_pending_request(pair.future)
+        where = f" in {pair.namespace}" if pair.namespace else ""
+        self.log(f"run_episodes: the {who}{where} has left the graph (nothing has published "
+                 f"{topic} for {GONE_AFTER:g} s): its episode is given up, it plays no more")
+        return {"ok": False, "success": False,
+                "reason": f"{who} gone (nothing published {topic} for {GONE_AFTER:g} s)"}
+
     def finish(self, pair: Pair, outcome: dict[str, Any]) -> dict[str, Any]:
         ep = pair.episode
         t0 = ep.pop("t0")
@@ -354,14 +395,24 @@ class Runner:
         todo, done = deque(range(n)), {}
         t0 = time.monotonic()
         while len(done) < n:
-            for pair in self.pairs:
+            live = [pair for pair in self.pairs if pair.gone is None]
+            if not live:  # every pair is gone: the rest cannot be played
+                for i in todo:
+                    done[i] = {"index": i, "ok": False, "success": False,
+                               "reason": "not played: no simulator and policy pair left"}
+                    self.report(done[i], len(done))
+                break
+            for pair in live:
                 if pair.state == "idle" and todo:
                     self.start(pair, todo.popleft())
                 ep = self.advance(pair)
+                if ep is None and pair.state != "idle":
+                    outcome = self.missing(pair)
+                    ep = self.finish(pair, outcome) if outcome is not None else None
                 if ep is not None:
                     done[ep["index"]] = ep
                     self.report(ep, len(done))
-                    if pair.state == "idle" and todo:
+                    if pair.state == "idle" and todo and pair.gone is None:
                         self.start(pair, todo.popleft())
             rclpy.spin_once(self.node, timeout_sec=0.05)
         self.wall_s = time.monotonic() - t0
