@@ -544,6 +544,27 @@ def test_run_goes_on_when_the_reference_server_is_killed_and_restarted(tmp_path,
     stack["ref"].wait_log("reference ")
 
 
+def test_a_burst_of_service_calls_is_answered_in_full(stack, probe):
+    """60 requests sent at once to each service (more than rclpy's default queue of 10 at
+    either end), from a client with the system's service QoS: every one gets its answer."""
+    from case_msgs.srv import GetEpisodeResult
+    from craft_sim.ros.interface import SERVICE_QOS
+
+    burst = 60
+    for srv, name, request in (
+            (GetEpisodeResult, "craft/get_episode_result",
+             GetEpisodeResult.Request(episode_id=10**6)),
+            (GetWaypoint, "craft/get_waypoint",
+             GetWaypoint.Request(reference_id=10**6, t=0, n_estimate=1, k=1))):
+        client = probe.node.create_client(srv, name, qos_profile=SERVICE_QOS)
+        probe.spin_until(client.service_is_ready, 10, f"service {name}")
+        futures = [client.call_async(request) for _ in range(burst)]
+        probe.spin_until(lambda: all(f.done() for f in futures), 20,
+                         f"{burst} answers from {name} "
+                         f"({sum(f.done() for f in futures)} so far)")
+        assert all(f.result() is not None for f in futures)
+
+
 def test_nodes_stop_cleanly_on_sigint_and_sigterm(stack):
     # ros2 run forwards the signal to the node; the node shuts down and exits 0.
     codes = {name: p.stop(signal.SIGTERM if name == "ref" else signal.SIGINT)
@@ -551,4 +572,5 @@ def test_nodes_stop_cleanly_on_sigint_and_sigterm(stack):
     assert codes == {name: 0 for name in stack}, codes
     for name, p in stack.items():
         assert "Traceback" not in p.log(), (name, p.log())
+
 

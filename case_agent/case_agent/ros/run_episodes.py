@@ -175,9 +175,11 @@ class Pair:
         # VOLATILE: the results of this run's episodes, not the history of earlier ones.
         node.create_subscription(EpisodeResult, _name(namespace, ifc.EPISODE_RESULT),
                                  self._on_result, ifc.reader_qos(ifc.EPISODE_RESULT))
-        self.reset = node.create_client(ResetEpisode, _name(namespace, ifc.RESET_EPISODE))
+        self.reset = node.create_client(ResetEpisode, _name(namespace, ifc.RESET_EPISODE),
+                                        qos_profile=ifc.SERVICE_QOS)
         self.record = node.create_client(GetEpisodeResult,
-                                         _name(namespace, ifc.GET_EPISODE_RESULT))
+                                         _name(namespace, ifc.GET_EPISODE_RESULT),
+                                         qos_profile=ifc.SERVICE_QOS)
         self.episode: dict[str, Any] | None = None  # the one running here
         self.state = "idle"  # idle, resetting, running, verifying
         self.future: Any = None

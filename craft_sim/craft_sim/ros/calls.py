@@ -16,6 +16,8 @@ from typing import Any
 from rclpy.callback_groups import CallbackGroup
 from rclpy.node import Node
 
+from .interface import SERVICE_QOS
+
 
 class ServiceCaller:
     def __init__(self, node: Node, srv_type: type, name: str, timeout: float,
@@ -23,7 +25,8 @@ class ServiceCaller:
         self.node = node
         self.name = name
         self.timeout = timeout
-        self.client = node.create_client(srv_type, name, callback_group=callback_group)
+        self.client = node.create_client(srv_type, name, callback_group=callback_group,
+                                         qos_profile=SERVICE_QOS)
         self._pending: dict[int, tuple[Any, float, Callable, Callable]] = {}
 
     @property

@@ -47,6 +47,9 @@ def _qos(depth: int, latched: bool) -> QoSProfile:
 DEFAULT = _qos(10, latched=False)  # rclpy's default: per-step messages and events
 LATCHED = _qos(1, latched=True)  # per-episode: the latest one is what counts
 RESULTS = _qos(10, latched=True)  # per-episode: the last results, for late subscribers
+# Services, both ends: a burst of requests (several runners, pairs, a flood) is queued,
+# not overwritten: with rclpy's default depth 10 a server answered 10 of a burst of 60.
+SERVICE_QOS = _qos(100, latched=False)
 
 # Topic names (relative: a node's namespace goes before them).
 OBSERVATION = "craft/observation"

@@ -21,7 +21,7 @@ from rclpy.node import Node
 from ..expert import ExpertFailure
 from . import convert
 from .diagnostics import CounterBoard
-from .interface import GET_REFERENCE, GET_WAYPOINT
+from .interface import GET_REFERENCE, GET_WAYPOINT, SERVICE_QOS
 from .spin import spin_node
 from .params import ConfigUpdater, declare_config, param
 from ..session import Reference, ReferenceStore
@@ -50,8 +50,10 @@ class ReferenceServer(Node):
                                             "waypoints", "bad_reference_request",
                                             "unknown_reference", "bad_waypoint_request"),
                                      what="references")
-        self.create_service(GetReference, GET_REFERENCE, self._on_get_reference)
-        self.create_service(GetWaypoint, GET_WAYPOINT, self._on_get_waypoint)
+        self.create_service(GetReference, GET_REFERENCE, self._on_get_reference,
+                            qos_profile=SERVICE_QOS)
+        self.create_service(GetWaypoint, GET_WAYPOINT, self._on_get_waypoint,
+                            qos_profile=SERVICE_QOS)
         ConfigUpdater(self, ReferenceServerConfig, lambda: self.config, self._apply_config)
         self.get_logger().info(f"ready: cache of {self.config.cache_size} references")
 

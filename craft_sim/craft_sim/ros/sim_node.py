@@ -129,9 +129,11 @@ class SimNode(Node):
         # it waits for agent_ready, and the timer that ends the wait.
         self._held: tuple[int, tuple[int, int], Any] | None = None
         self._held_timer = None
-        self.create_service(ResetEpisode, ifc.RESET_EPISODE, self._on_reset)
+        self.create_service(ResetEpisode, ifc.RESET_EPISODE, self._on_reset,
+                            qos_profile=ifc.SERVICE_QOS)
         self.records: OrderedDict[int, EpisodeResult] = OrderedDict()
-        self.create_service(GetEpisodeResult, ifc.GET_EPISODE_RESULT, self._on_get_result)
+        self.create_service(GetEpisodeResult, ifc.GET_EPISODE_RESULT, self._on_get_result,
+                            qos_profile=ifc.SERVICE_QOS)
         ConfigUpdater(self, SimNodeConfig, lambda: self.config, self._apply_config)
         self._apply_config(self.config)
         self._auto_timer = None
