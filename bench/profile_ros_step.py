@@ -29,8 +29,12 @@ measured in this process: rclpy serialisation and deserialisation of each per-st
 message, ``NetworkPolicy.act`` alone, and ``begin`` and its two halves (prepare, start).
 
     source scripts/ros_env.sh
-    python bench/profile_ros_step.py [--episodes 10] [--executors single events multi]
+    python bench/profile_ros_step.py [--episodes 10] [--executors default single multi]
                                      [--out runs/profile_ros_step.json]
+
+``--executors``: ``default`` is each node's own (sim_node events, the others single:
+craft_sim.ros.spin); another kind is set for every node through CRAFT_ROS_EXECUTOR
+(``events`` only for sim_node and reference_server: policy_node refuses it).
 """
 
 from __future__ import annotations
@@ -90,6 +94,8 @@ def read_lines(folder: Path, node: str) -> dict[tuple[int, int], dict[str, int]]
 def profile_run(kind: str, episodes: int, seed: int, tmp: Path) -> dict[str, Any]:
     folder = tmp / f"profile_{kind}"
     env = {**os.environ, PROFILE_ENV: str(folder), EXECUTOR_ENV: kind}
+    if kind == "default":
+        del env[EXECUTOR_ENV]
     params = {"checkpoint": CHECKPOINT, "progress_mode": "latent", "greedy": True,
               "torch_threads": 1}
     procs = system.start([system.node("reference_server"), system.node("sim_node"),
@@ -226,7 +232,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--executors", nargs="+", default=list(EXECUTORS), choices=EXECUTORS)
+    p.add_argument("--executors", nargs="+", default=["default", "single"],
+                   choices=["default", *EXECUTORS])
     p.add_argument("--out", type=Path)
     args = p.parse_args()
     report: dict[str, Any] = {"command": " ".join(["python", *sys.argv]),

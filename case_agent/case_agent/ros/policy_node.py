@@ -634,7 +634,8 @@ def make_policy(config: PolicyNodeConfig) -> Policy:
 
 
 def main(args: list[str] | None = None) -> int:
-    return spin_node(PolicyNode, "policy_node", args)
+    # Its goal and observation callbacks take the message info (the publisher's gid).
+    return spin_node(PolicyNode, "policy_node", args, message_info=True)
 
 
 if __name__ == "__main__":

@@ -44,6 +44,9 @@ from .profile import StepProfile
 from ..session import EpisodeSettings, Rejected, SimSession
 
 REJECTIONS = ("invalid_action", "no_episode", "wrong_episode", "stale_step", "future_step")
+# rclpy's EventsExecutor (craft_sim.ros.spin): no callback here takes the message info, and
+# it hands a message to its callback 4 times as fast as the SingleThreadedExecutor.
+EXECUTOR = "events"
 RESULT_RECORDS = 1000  # finished episodes whose results get_episode_result can answer for
 
 
@@ -350,7 +353,7 @@ class SimNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    return spin_node(SimNode, "sim_node", args)
+    return spin_node(SimNode, "sim_node", args, default=EXECUTOR)
 
 
 if __name__ == "__main__":

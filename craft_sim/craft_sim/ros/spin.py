@@ -1,10 +1,20 @@
 """The one `main()` shape of the package's nodes (as demo_nodes_py's): init, build the node
 (a refused parameter exits 2 with the reason), spin until Ctrl-C or shutdown, exit 0.
 
-The executor: ``CRAFT_ROS_EXECUTOR`` = ``single`` (rclpy's SingleThreadedExecutor, what
-``rclpy.spin`` uses; the default) or ``multi`` (MultiThreadedExecutor, 2 threads);
-``bench/profile_ros_step.py --executors`` compares them. (rclpy.experimental's
-EventsExecutor of these wheels never ran a service callback here: a reset was not answered.)
+The executor: each node has a default (``default``: sim_node ``events``, the others
+``single``); ``CRAFT_ROS_EXECUTOR`` = ``single`` (rclpy's SingleThreadedExecutor, what
+``rclpy.spin`` uses), ``multi`` (MultiThreadedExecutor, 2 threads) or ``events``
+(rclpy.experimental.EventsExecutor, in C++) overrides it for every node;
+``bench/profile_ros_step.py --executors`` and ``bench/ros_hop.py`` compare them.
+
+The EventsExecutor of these wheels (rclpy 9.1.2) has two defects, both reproduced with
+two bare nodes (``bench/ros_hop.py --check``): its ``spin()`` never runs a service callback
+(nor answers SIGINT or SIGTERM), while ``spin_once`` in a loop does, so it is spun that
+way here; and a subscription whose callback takes the message info (the publisher's gid)
+makes ``spin_once`` raise ``SystemError: null argument to internal routine``, so a node
+with such callbacks (``message_info=True``: policy_node) refuses ``events``. Where it
+works it pays: a 3 kB message there and back between two processes takes 0.10 ms at p50
+against 0.39 ms with SingleThreadedExecutor (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -21,7 +31,7 @@ from rclpy.node import Node
 from .params import ConfigError
 
 EXECUTOR_ENV = "CRAFT_ROS_EXECUTOR"
-EXECUTORS = ("single", "multi")
+EXECUTORS = ("single", "multi", "events")
 DEFAULT_EXECUTOR = "single"
 
 
@@ -30,14 +40,27 @@ def make_executor(kind: str) -> Executor:
         return SingleThreadedExecutor()
     if kind == "multi":
         return MultiThreadedExecutor(num_threads=2)
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor()
     raise ValueError(f"{EXECUTOR_ENV} must be one of {list(EXECUTORS)}, got {kind!r}")
 
 
-def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None) -> int:
-    kind = os.environ.get(EXECUTOR_ENV) or DEFAULT_EXECUTOR
+def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None,
+              default: str = DEFAULT_EXECUTOR, message_info: bool = False) -> int:
+    """Run the node `make` builds with its executor: `default`, unless CRAFT_ROS_EXECUTOR
+    names another. message_info: the node has callbacks that take the message info, which
+    the EventsExecutor cannot give (see above): it refuses ``events``."""
+    kind = os.environ.get(EXECUTOR_ENV) or default
     if kind not in EXECUTORS:
         print(f"{name}: refused: {EXECUTOR_ENV} must be one of {list(EXECUTORS)}, got "
               f"{kind!r}", file=sys.stderr)
+        return 2
+    if kind == "events" and message_info:
+        print(f"{name}: refused: {EXECUTOR_ENV}=events: its callbacks take the message "
+              "info, which rclpy's EventsExecutor cannot give (its spin_once raises "
+              "SystemError)", file=sys.stderr)
         return 2
     try:
         with rclpy.init(args=args):
@@ -49,8 +72,14 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
                 return 2
             executor = make_executor(kind)
             executor.add_node(node)
+            node.get_logger().info(f"executor: {kind}")
             try:
-                executor.spin()
+                if kind == "events":
+                    # Its spin() runs no service callback (and no signal handler): see above.
+                    while context.ok():
+                        executor.spin_once(timeout_sec=0.1)
+                else:
+                    executor.spin()
             except Exception:
                 # Ctrl-C between two waits: rclpy's signal handler shut the context down
                 # and the next wait fails with "context is not valid" (an RCLError), not
