@@ -37,6 +37,12 @@ from .checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
 from .model import CaseModel, cpv_todo, to_input, waypoint_embedding
 from .policy import DEFAULT_CHECKPOINT, LOOKAHEADS, PROGRESS_MODES, Policy, State
 
+# At most this many frames per act, the convolutions run without oneDNN (mkldnn): on a
+# handful of 33x30 frames its per-call cost is more than its speed-up (one frame, the
+# policy node's batch: 0.77 against 0.94 ms p50 per act; from 16 frames on oneDNN is 3x
+# faster; docs/benchmarks.md, issue 11).
+SMALL_BATCH = 4
+
 
 class NetworkPolicy(Policy):
     needs_state = False  # it sees what the agent sees: the images
@@ -193,9 +199,15 @@ class NetworkPolicy(Policy):
         """(actions, waypoint indices I) from one logits call: the I are the ones the
         actions came from (None for a CPV model, which uses no waypoint). `states` is
         not used: the network sees only the images."""
-        with torch.inference_mode():  # no autograd bookkeeping on the per-step path
-            logits, idx = self.logits(obs, t, rows)
-            return self._choose(logits, obs), idx
+        onednn = torch.backends.mkldnn.enabled
+        try:
+            if len(obs) <= SMALL_BATCH:
+                torch.backends.mkldnn.enabled = False
+            with torch.inference_mode():  # no autograd bookkeeping on the per-step path
+                logits, idx = self.logits(obs, t, rows)
+                return self._choose(logits, obs), idx
+        finally:
+            torch.backends.mkldnn.enabled = onednn
 
     def n_estimate(self, row: int = 0) -> int:
         """The N of the waypoint rule: the PRIVILEGED expert length in 'oracle' mode, T in
