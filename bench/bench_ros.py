@@ -112,7 +112,7 @@ def run_ros(policy: str, args: argparse.Namespace, checkpoint: Path | None,
     with its reference server, under /pair0 ...), driven by one run_episodes."""
     from case_msgs.msg import Action, Observation
     from case_msgs.srv import GetReference, ResetEpisode
-    from craft_sim.ros import interface as ifc
+    from craft_sim.ros.plumbing import interface as ifc
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     logs = tmp / f"logs_{policy}_{pairs}"

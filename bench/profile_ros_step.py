@@ -1,7 +1,7 @@
 """Where the time of one step through ROS 2 goes: each DDS hop, serialisation, the
 callbacks, the model's forward pass, for each executor.
 
-sim_node and policy_node write per-step timestamps (``craft_sim.ros.profile``: with
+sim_node and policy_node write per-step timestamps (``craft_sim.ros.plumbing.profile``: with
 ``CRAFT_ROS_PROFILE=DIR``, ``time.time_ns()`` at the points of their callbacks); every
 process reads the same system clock, so the lines of the two nodes and the observation's
 header stamp are subtracted. One step t (from the stamp of observation t to the stamp of
@@ -33,7 +33,7 @@ message, ``NetworkPolicy.act`` alone, and ``begin`` and its two halves (prepare,
                                      [--out runs/profile_ros_step.json]
 
 ``--executors``: ``default`` is each node's own (sim_node events, the others single:
-craft_sim.ros.spin); another kind is set for every node through CRAFT_ROS_EXECUTOR
+craft_sim.ros.plumbing.spin); another kind is set for every node through CRAFT_ROS_EXECUTOR
 (``events`` only for sim_node and reference_server: policy_node refuses it).
 """
 
@@ -53,8 +53,8 @@ import numpy as np
 
 from bench_output import emit
 from craft_sim.ros import system
-from craft_sim.ros.profile import ENV as PROFILE_ENV
-from craft_sim.ros.spin import EXECUTOR_ENV, EXECUTORS
+from craft_sim.ros.plumbing.profile import ENV as PROFILE_ENV
+from craft_sim.ros.plumbing.spin import EXECUTOR_ENV, EXECUTORS
 from ros_procs import ROOT, load_average, own_domain_id, ros2, wait_for
 
 CHECKPOINT = ROOT / "case_agent" / "checkpoints" / "default.pt"
@@ -150,7 +150,7 @@ def in_process() -> dict[str, Any]:
     import torch
     from case_agent.network_policy import NetworkPolicy
     from case_msgs.msg import Action, Observation, Waypoint, WorldState
-    from craft_sim.ros import convert
+    from craft_sim.ros.plumbing import convert
     from craft_sim.session import EpisodeSettings, SimSession, make_reference
     from rclpy.serialization import deserialize_message, serialize_message
 

@@ -6,7 +6,7 @@ per-step message, 3 kB) on ``hop/ping``; a second process (this script, ``--echo
 republishes each one on ``hop/pong``; the time from publish to the pong's callback here
 is one step's two hops with their executors' wake-ups and nothing else. Both processes use
 the executor named (``single``: SingleThreadedExecutor, ``events``:
-rclpy.experimental.EventsExecutor spun with spin_once, as craft_sim.ros.spin does).
+rclpy.experimental.EventsExecutor spun with spin_once, as craft_sim.ros.plumbing.spin does).
 
 ``--check``: (1) a service served by an EventsExecutor in another process that spins with
 ``spin()`` (no answer in 2 s) and with ``spin_once`` in a loop (answered); (2) a subscription whose

@@ -11,7 +11,7 @@ import os
 import threading
 from pathlib import Path
 
-from craft_sim.ros.processes import NodeProcess, ros2, rss_kib, wait_for  # noqa: F401
+from craft_sim.ros.plumbing.processes import NodeProcess, ros2, rss_kib, wait_for  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[1]
 

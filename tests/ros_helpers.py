@@ -18,9 +18,10 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from craft_sim.ros.processes import NodeProcess, ros2, wait_for  # noqa: F401 (for the tests)
+# For the tests:
+from craft_sim.ros.plumbing.processes import NodeProcess, ros2, wait_for  # noqa: F401
 from case_msgs.srv import ResetEpisode
-from craft_sim.ros import interface as ifc
+from craft_sim.ros.plumbing import interface as ifc
 from craft_sim.ros import system
 from craft_sim.ros.system import node  # noqa: F401 (for the tests: the system's nodes)
 
@@ -89,8 +90,8 @@ class Probe:
     def counters(self, node_ns_name: str) -> Callable[[], dict[str, int]]:
         """A function returning the latest counters of a node (e.g. '/sim_node')."""
         from case_msgs.msg import Counters
-        from craft_sim.ros import convert
-        from craft_sim.ros.interface import DEFAULT
+        from craft_sim.ros.plumbing import convert
+        from craft_sim.ros.plumbing.interface import DEFAULT
 
         box = self.collect(Counters, f"{node_ns_name}/counters", DEFAULT)
         return lambda: convert.counters_to_dict(box[-1]) if box else {}

@@ -24,7 +24,7 @@ from craft_sim.dataset import PairData
 from craft_sim.decode import AmbiguousObservation, decode_frames, decode_observation
 from craft_sim.demos import record, render_frames
 from craft_sim.one_shot import expert_demo
-from craft_sim.ros import convert
+from craft_sim.ros.plumbing import convert
 from craft_sim.recording import EpisodeBags, Message, RunBag, read_routing
 from craft_sim.session import Reference
 from craft_sim.split import split_of

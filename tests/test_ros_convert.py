@@ -1,4 +1,4 @@
-"""craft_sim.ros.convert: messages <-> numpy and core types, and the errors it names."""
+"""craft_sim.ros.plumbing.convert: messages <-> numpy and core types, and the errors it names."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 from builtin_interfaces.msg import Time
 from case_msgs.msg import Action, EpisodeGoal, Observation, ReferenceTrajectory, WorldState
 from craft_sim import OBS_SHAPE, CraftEnv, World
-from craft_sim.ros import convert
+from craft_sim.ros.plumbing import convert
 from craft_sim.session import Reference
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Image

@@ -38,8 +38,8 @@ from case_msgs.msg import (Action, EpisodeGoal, EpisodeResult, Observation, Refe
                            Waypoint, WorldState)
 from craft_sim.env import CraftConfig, CraftEnv
 from craft_sim.expert import solve
-from craft_sim.ros import convert
-from craft_sim.ros.interface import SERVICES
+from craft_sim.ros.plumbing import convert
+from craft_sim.ros.plumbing.interface import SERVICES
 from craft_sim.session import EpisodeSettings, SimSession, make_reference
 from craft_sim.world import World
 

@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 from case_agent.evaluate import EvalConfig, make_episodes
 from case_msgs.msg import EpisodeGoal, ReferenceTrajectory, WorldState
-from craft_sim.ros import convert
-from craft_sim.ros import interface as ifc
+from craft_sim.ros.plumbing import convert
+from craft_sim.ros.plumbing import interface as ifc
 from craft_sim.ros import system
 from craft_sim.rules import RULES
 

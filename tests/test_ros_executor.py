@@ -1,5 +1,5 @@
-"""Each node's executor (craft_sim.ros.spin): sim_node on rclpy's EventsExecutor by default
-(spun with spin_once: its spin() answers no service), the others on the
+"""Each node's executor (craft_sim.ros.plumbing.spin): sim_node on rclpy's EventsExecutor by
+default (spun with spin_once: its spin() answers no service), the others on the
 SingleThreadedExecutor; CRAFT_ROS_EXECUTOR overrides it, and policy_node, whose callbacks
 take the message info, refuses ``events`` (the EventsExecutor raises on them).
 
@@ -14,7 +14,7 @@ import signal
 import subprocess
 
 from craft_sim.ros import sim_node
-from craft_sim.ros.spin import EXECUTOR_ENV
+from craft_sim.ros.plumbing.spin import EXECUTOR_ENV
 
 from ros_helpers import node, ros2, wait_for
 

@@ -20,8 +20,8 @@ import pytest
 from case_msgs.msg import (Action, Counters, EpisodeGoal, EpisodeResult, Observation,
                            WorldState)
 from case_msgs.srv import GetReference, GetWaypoint, ResetEpisode
-from craft_sim.ros import convert
-from craft_sim.ros.interface import DEFAULT, LATCHED, qos_of
+from craft_sim.ros.plumbing import convert
+from craft_sim.ros.plumbing.interface import DEFAULT, LATCHED, qos_of
 from craft_sim.ros.sim_node import REJECTIONS
 from craft_sim.rules import RULES
 from craft_sim.waypoint import waypoint_index
@@ -548,7 +548,7 @@ def test_a_burst_of_service_calls_is_answered_in_full(stack, probe):
     """60 requests sent at once to each service (more than rclpy's default queue of 10 at
     either end), from a client with the system's service QoS: every one gets its answer."""
     from case_msgs.srv import GetEpisodeResult
-    from craft_sim.ros.interface import SERVICE_QOS
+    from craft_sim.ros.plumbing.interface import SERVICE_QOS
 
     burst = 60
     for srv, name, request in (

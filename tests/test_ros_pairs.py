@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 from case_msgs.msg import Action
-from craft_sim.ros import interface as ifc
+from craft_sim.ros.plumbing import interface as ifc
 from craft_sim.ros import system
 from craft_sim.ros.sim_node import REJECTIONS
 

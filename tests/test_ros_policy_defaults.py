@@ -71,7 +71,7 @@ def test_declare_config_takes_a_nodes_defaults_and_the_command_line_wins() -> No
     from rclpy.parameter import Parameter
 
     from case_agent.ros.policy_node import PolicyNodeConfig
-    from craft_sim.ros.params import declare_config, given_value
+    from craft_sim.ros.plumbing.params import declare_config, given_value
 
     context = rclpy.Context()
     rclpy.init(context=context)

@@ -1,7 +1,7 @@
 """Parameters as a ROS 2 user sets them (`ros2 run` processes, the standard parameter
 services): an integer for a float parameter, a bad progress_mode in expert mode, and the
 semantics of SetParameters (one at a time, in order) vs SetParametersAtomically (all or
-none), documented in docs/ros.md and craft_sim/ros/params.py; start-up-only parameters
+none), documented in docs/ros.md and craft_sim/ros/plumbing/params.py; start-up-only parameters
 read-only in their descriptors; the policy node with no parameters is the product (the
 network with the shipped checkpoint)."""
 

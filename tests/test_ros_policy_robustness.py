@@ -1,7 +1,7 @@
 """The policy node (expert mode, `ros2 run`) against inputs that once stalled or ended it.
 
 The test process plays the simulator itself (the core's SimSession, its messages built by
-craft_sim.ros.convert and published by the probe), so it decides exactly what the policy
+craft_sim.ros.plumbing.convert and published by the probe), so it decides exactly what the policy
 gets and in which order: the real episode's goal, observations and states, and in between
 one stray message (a goal or an observation of another episode id, a goal with no tasks, a
 state with a cell off the map, a flood of bad states). A reference_server serves the
@@ -21,8 +21,8 @@ from builtin_interfaces.msg import Time
 from case_msgs.msg import (Action, EpisodeGoal, Observation, ReferenceTrajectory, Waypoint,
                            WorldState)
 from case_msgs.srv import GetReference
-from craft_sim.ros import convert
-from craft_sim.ros.interface import DEFAULT, LATCHED
+from craft_sim.ros.plumbing import convert
+from craft_sim.ros.plumbing.interface import DEFAULT, LATCHED
 from craft_sim.session import EpisodeSettings, EpisodeStart, SimSession
 from craft_sim.waypoint import waypoint_index
 

@@ -18,7 +18,7 @@ from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
-from craft_sim.ros.interface import DEFAULT, DIAGNOSTICS
+from craft_sim.ros.plumbing.interface import DEFAULT, DIAGNOSTICS
 from craft_sim.ros.recorder import Recorder
 
 

@@ -16,8 +16,8 @@ import pytest
 from builtin_interfaces.msg import Time
 from case_msgs.msg import Action, AgentReady, EpisodeGoal, Observation, ReferenceTrajectory
 from case_msgs.srv import ResetEpisode
-from craft_sim.ros import convert
-from craft_sim.ros import interface as ifc
+from craft_sim.ros.plumbing import convert
+from craft_sim.ros.plumbing import interface as ifc
 
 from ros_helpers import KEEP_ALL, NodeProcess, Probe, node, probe_fixture
 

@@ -8,7 +8,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from craft_sim.ros import interface, system
+from craft_sim.ros.plumbing import interface
+from craft_sim.ros import system
 
 
 def test_the_system_is_the_four_nodes_with_their_defaults():

@@ -2,7 +2,7 @@
 
 PRIVILEGED: ``ExpertPolicy`` does not look at the images. It plans with craft_sim.expert
 from the world state of each episode (``needs_state``: the simulator's ``craft/state`` in
-the policy node, as the dict of ``craft_sim.ros.convert.state_from_msg``; the vectorised
+the policy node, as the dict of ``craft_sim.ros.plumbing.convert.state_from_msg``; the vectorised
 environment's worlds in batch evaluation), keeps its plan while the state is the one the
 plan predicted and plans again when it is not; its waypoint (for recording) uses the
 expert length N: I = waypoint_index(t, N, T, k).

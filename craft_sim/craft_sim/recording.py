@@ -53,7 +53,7 @@ from .bags import PARTIAL, BagWriter, TopicQos, typestore
 
 # Per-step topics of an episode whose result names N steps: topic -> the steps it must
 # hold, 0..N-1+extra (the simulator publishes N+1 observations, the policy answers N).
-# The names are craft_sim.ros.interface's (this module imports no ROS).
+# The names are craft_sim.ros.plumbing.interface's (this module imports no ROS).
 STEP_TOPICS: dict[str, int] = {"craft/observation": 1, "craft/observation_image": 1,
                                "craft/state": 1, "craft/action": 0, "craft/waypoint": 0}
 ONCE_TOPICS = ("craft/reference_trajectory",)  # one message per episode

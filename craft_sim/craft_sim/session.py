@@ -7,8 +7,8 @@ reference of one episode, the one ``make_episodes`` draws as episode i of seed s
 list is the same; a reset with the list's size and split draws that very list.
 
 The nodes (``ros/sim_node.py``, ``ros/reference_server.py``) only turn messages into calls
-of these classes and their results back into messages (``ros/convert.py``). This core
-module imports no rclpy and no message package, so it is tested without ROS.
+of these classes and their results back into messages (``ros/plumbing/convert.py``). This
+core module imports no rclpy and no message package, so it is tested without ROS.
 """
 
 from __future__ import annotations

@@ -61,14 +61,14 @@ from builtin_interfaces.msg import Time
 from case_msgs.msg import EpisodeGoal, Observation, ReferenceTrajectory, WorldState
 from case_msgs.srv import GetReference
 from craft_sim.one_shot import SAMPLER_STREAM, key_seed
-from craft_sim.ros import convert
-from craft_sim.ros import interface as ifc
-from craft_sim.ros.calls import ServiceCaller
-from craft_sim.ros.diagnostics import CounterBoard
-from craft_sim.ros.spin import spin_node
-from craft_sim.ros.params import (ConfigError, ConfigUpdater, declare_config, given_value,
-                                  param)
-from craft_sim.ros.profile import StepProfile
+from craft_sim.ros.plumbing import convert
+from craft_sim.ros.plumbing import interface as ifc
+from craft_sim.ros.plumbing.calls import ServiceCaller
+from craft_sim.ros.plumbing.diagnostics import CounterBoard
+from craft_sim.ros.plumbing.spin import spin_node
+from craft_sim.ros.plumbing.params import (ConfigError, ConfigUpdater, declare_config, given_value,
+                                           param)
+from craft_sim.ros.plumbing.profile import StepProfile
 from craft_sim.session import Reference
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node

@@ -54,8 +54,8 @@ from case_msgs.msg import EpisodeResult
 from case_msgs.srv import GetEpisodeResult, ResetEpisode
 from craft_sim.files import atomic_write_json
 from craft_sim.one_shot import EVAL_SIZES, evaluation_size
-from craft_sim.ros import convert
-from craft_sim.ros import interface as ifc
+from craft_sim.ros.plumbing import convert
+from craft_sim.ros.plumbing import interface as ifc
 from craft_sim.ros.system import pair_namespace
 from craft_sim.session import INT64_MAX, MAX_LIST_SIZE, UINT32_MAX
 from craft_sim.split import TEST

@@ -45,10 +45,10 @@ from rclpy.signals import SignalHandlerOptions
 
 from ..bags import STORAGES, TopicQos
 from ..recording import EpisodeBags, Message, RunBag, unique_bag_path
-from .diagnostics import (DIAGNOSTICS_PERIOD, ERROR, HEALTH_HOLD, OK, WARN,
-                          diagnostics_publisher, health_status, publish_health)
-from .interface import EPISODE_GOAL, EPISODE_TOPICS, TOPICS, subscribe
-from .params import ConfigError, ConfigUpdater, declare_config, param
+from .plumbing.diagnostics import (DIAGNOSTICS_PERIOD, ERROR, HEALTH_HOLD, OK, WARN,
+                                   diagnostics_publisher, health_status, publish_health)
+from .plumbing.interface import EPISODE_GOAL, EPISODE_TOPICS, TOPICS, subscribe
+from .plumbing.params import ConfigError, ConfigUpdater, declare_config, param
 
 READER_DEPTH = 10_000  # messages each subscription can hold before the recorder takes them
 DRAIN_SECONDS = 3.0  # at most this long, at a stop, to take what is still queued

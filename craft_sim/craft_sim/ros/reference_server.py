@@ -19,11 +19,11 @@ from case_msgs.srv import GetReference, GetWaypoint
 from rclpy.node import Node
 
 from ..expert import ExpertFailure
-from . import convert
-from .diagnostics import CounterBoard
-from .interface import GET_REFERENCE, GET_WAYPOINT, SERVICE_QOS
-from .spin import spin_node
-from .params import ConfigUpdater, declare_config, param
+from .plumbing import convert
+from .plumbing.diagnostics import CounterBoard
+from .plumbing.interface import GET_REFERENCE, GET_WAYPOINT, SERVICE_QOS
+from .plumbing.spin import spin_node
+from .plumbing.params import ConfigUpdater, declare_config, param
 from ..session import Reference, ReferenceStore
 
 

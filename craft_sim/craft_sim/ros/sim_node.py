@@ -9,7 +9,7 @@ the latched ``craft/episode_goal`` and ``craft/episode_result``; its counters on
 (case_msgs/Action) and serves ``craft/reset_episode`` (case_msgs/ResetEpisode) and
 ``craft/get_episode_result`` (case_msgs/GetEpisodeResult: its own record of a finished
 episode, which a runner checks an ``episode_result`` message against). Names and QoS:
-``interface.py``; see docs/ros.md.
+``plumbing/interface.py``; see docs/ros.md.
 
 The step-0 handshake: while a node publishes ``craft/agent_ready`` (case_msgs/AgentReady:
 the policy node does), a reset publishes the goal and holds the episode's first
@@ -35,17 +35,17 @@ from rclpy.node import Node
 
 from ..split import TEST, TRAIN
 from ..tasks import parse_tasks
-from . import convert
-from .diagnostics import CounterBoard
-from . import interface as ifc
-from .spin import spin_node
-from .params import ConfigUpdater, declare_config, param
-from .profile import StepProfile
+from .plumbing import convert
+from .plumbing.diagnostics import CounterBoard
+from .plumbing import interface as ifc
+from .plumbing.spin import spin_node
+from .plumbing.params import ConfigUpdater, declare_config, param
+from .plumbing.profile import StepProfile
 from ..session import EpisodeSettings, Rejected, SimSession
 
 REJECTIONS = ("invalid_action", "no_episode", "wrong_episode", "stale_step", "future_step")
-# rclpy's EventsExecutor (craft_sim.ros.spin): no callback here takes the message info, and
-# it hands a message to its callback 4 times as fast as the SingleThreadedExecutor.
+# rclpy's EventsExecutor (craft_sim.ros.plumbing.spin): no callback here takes the message
+# info, and it hands a message to its callback 4 times as fast as the SingleThreadedExecutor.
 EXECUTOR = "events"
 RESULT_RECORDS = 1000  # finished episodes whose results get_episode_result can answer for
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .processes import NodeProcess
+from .plumbing.processes import NodeProcess
 
 
 @dataclass(frozen=True)

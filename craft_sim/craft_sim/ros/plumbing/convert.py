@@ -19,13 +19,13 @@ from case_msgs.msg import (Action, AgentReady, Counters, EpisodeGoal, EpisodeRes
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
-from ..env import check_action
-from ..render import OBS_SHAPE
-from ..rules import RULES
-from ..tasks import parse_tasks
-from ..text import quoted
-from ..world import World
-from ..session import Reference
+from craft_sim.env import check_action
+from craft_sim.render import OBS_SHAPE
+from craft_sim.rules import RULES
+from craft_sim.tasks import parse_tasks
+from craft_sim.text import quoted
+from craft_sim.world import World
+from craft_sim.session import Reference
 
 ENCODING = "rgb8"
 FRAME_ID = "craft_world"

@@ -21,7 +21,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from std_msgs.msg import Header
 
-from ..text import clipped
+from craft_sim.text import clipped
 from . import convert
 from .interface import COUNTERS, DIAGNOSTICS, qos_of
 
