@@ -37,8 +37,8 @@ import craft_sim
 from bench_output import emit
 from craft_sim.one_shot import expert_demo
 from craft_sim.expert import ExpertFailure, Unsolvable, solve
-from craft_sim.tasks import sample_tasks
-from craft_sim.world import sample_world
+from craft_sim.world.tasks import sample_tasks
+from craft_sim.world.world import sample_world
 
 ROOT = Path(__file__).resolve().parents[1]
 # The reference expert (spec, Part 1): mean demo length per list size, failure rates, speed.

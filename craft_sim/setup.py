@@ -6,8 +6,8 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test', 'test.*', 'tests', 'tests.*']),
-    # Data files of the core (craft_sim/data/rules.yaml), for a non-symlink install.
-    package_data={package_name: ['data/*.yaml']},
+    # Data files of the core (the rules, craft_sim/world/rules.yaml), for a non-symlink install.
+    package_data={package_name + '.world': ['*.yaml']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),

@@ -25,8 +25,8 @@ from case_agent.evaluate import EvalConfig, make_episodes
 from case_agent.network_policy import NetworkPolicy
 from case_agent.policy import PROGRESS_MODES
 from craft_sim import CraftConfig, VecConfig, VecCraftEnv
-from craft_sim.rules import RULES
-from craft_sim.tasks import required_events
+from craft_sim.world.rules import RULES
+from craft_sim.world.tasks import required_events
 
 
 @dataclass(frozen=True)

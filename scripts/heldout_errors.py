@@ -29,13 +29,13 @@ from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.heldout import HELDOUT_SEED
 from case_agent.model import FRAMES, CaseModel
 from craft_sim.dataset import PairData
-from craft_sim.decode import frame_world
+from craft_sim.world.decode import frame_world
 from craft_sim.expert import ExpertFailure, Unsolvable, solve
 from craft_sim.perturbed_demos import events_since
-from craft_sim.rules import RULES
+from craft_sim.world.rules import RULES
 from craft_sim.split import TEST
-from craft_sim.tasks import remaining_tasks
-from craft_sim.world import World
+from craft_sim.world.tasks import remaining_tasks
+from craft_sim.world.world import World
 
 
 @dataclass(frozen=True)

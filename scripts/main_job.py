@@ -44,9 +44,9 @@ def episode_gif(bag: Path, path: Path, fps: float = 6.0, namespace: str = "") ->
     """Render one recorded episode's observations as the human view, into a GIF (topics
     under `namespace`, e.g. /pair0, for a pair's recorder)."""
     from craft_sim.bags import read_bag
-    from craft_sim.decode import decode_frames, frame_world
+    from craft_sim.world.decode import decode_frames, frame_world
     from craft_sim.files import atomic_path
-    from craft_sim.human_view import draw_world
+    from craft_sim.world.human_view import draw_world
 
     images, tasks = [], ()
     goal_topic = f"{namespace}/craft/episode_goal"

@@ -155,7 +155,7 @@ def write_results(args: ReportConfig, jobs: list[Job], evals: list,
     """Write the report from the runs; argv: the command line that made it (cited)."""
     """docs/results.md and its plots, from the run folders only (every figure is read from a
     run's config, training summary or evaluation file)."""
-    from craft_sim.rules import RULES
+    from craft_sim.world.rules import RULES
 
     root = Path(args.runs)
     # (label, progress, k) -> [(seed, evaluation)], only from runs at this budget whose

@@ -1,4 +1,4 @@
-"""craft_sim.affordance: the no-op mask from an observation equals what stepping the true
+"""craft_sim.world.affordance: the no-op mask from an observation equals what stepping the true
 world does, and is never all-True."""
 
 from __future__ import annotations
@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 from craft_sim import CraftEnv, World
-from craft_sim.affordance import noop_actions, noop_mask
-from craft_sim.rules import DOWN, DROP, LEFT, PICKUP, RIGHT, UP
+from craft_sim.world.affordance import noop_actions, noop_mask
+from craft_sim.world.rules import DOWN, DROP, LEFT, PICKUP, RIGHT, UP
 
 
 def test_mask_from_images_matches_the_true_world_on_random_rollouts() -> None:

@@ -21,14 +21,14 @@ from craft_sim.bags import (BagReadError, BagWriter, TopicQos, bag_topics, case_
                             find_bags, partial_path, read_bag, ros_distro, type_hash,
                             typestore)
 from craft_sim.dataset import PairData
-from craft_sim.decode import AmbiguousObservation, decode_frames, decode_observation
+from craft_sim.world.decode import AmbiguousObservation, decode_frames, decode_observation
 from craft_sim.demos import record, render_frames
 from craft_sim.one_shot import expert_demo
 from craft_sim.ros.plumbing import convert
 from craft_sim.recording import EpisodeBags, Message, RunBag, read_routing
 from craft_sim.session import Reference
 from craft_sim.split import split_of
-from craft_sim.world import World
+from craft_sim.world.world import World
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import String
 
@@ -492,7 +492,7 @@ def test_the_ambiguous_cell_and_invalid_images():
     # hammer"; the hint decides, and each hint renders the same image.
     w = World([()] * 100, agent=11, holding=1)  # hammer
     w.cells[11] = (3,)  # axe on the floor
-    from craft_sim.render import render_observation
+    from craft_sim.world.render import render_observation
 
     img = render_observation(w)
     with pytest.raises(AmbiguousObservation, match="pass the held type"):
@@ -720,7 +720,8 @@ class BlockROS(importlib.abc.MetaPathFinder):
             raise ImportError(f"{fullname} is blocked: the core must not need ROS")
 
 sys.meta_path.insert(0, BlockROS())
-from craft_sim import bag_dataset, bags, decode, recording
+from craft_sim import bag_dataset, bags, recording
+from craft_sim.world import decode
 (ep,) = bag_dataset.read_episodes(sys.argv[1])
 assert ep.usable, ep.problem
 with bags.BagWriter(sys.argv[2], "sqlite3") as w:

@@ -25,9 +25,9 @@ from craft_sim.expert import Unsolvable, solve
 from craft_sim.one_shot import expert_demo
 from craft_sim.split import TEST, TRAIN, multisets, sample_split_tasks, split_of, stable_hash
 from craft_sim.split import test_multisets as held_out  # not collected as a test
-from craft_sim.tasks import sample_tasks
+from craft_sim.world.tasks import sample_tasks
 from craft_sim.waypoint import progress_index, waypoint_index
-from craft_sim.world import sample_world
+from craft_sim.world.world import sample_world
 
 ROOT = Path(__file__).resolve().parents[1]
 GENERATE = ROOT / "scripts" / "generate_data.py"

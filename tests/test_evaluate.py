@@ -25,7 +25,7 @@ from case_agent.model import CaseModel, ModelConfig
 from case_agent.network_policy import NetworkPolicy
 from case_agent.policy import PROGRESS_MODES, Policy
 from craft_sim import CraftConfig, CraftEnv
-from craft_sim.rules import RULES
+from craft_sim.world.rules import RULES
 from craft_sim.split import TEST, TRAIN, split_of
 from craft_sim.waypoint import waypoint_index
 

@@ -13,8 +13,8 @@ import pytest
 
 from craft_sim import CraftConfig, CraftEnv
 from craft_sim.expert import ExpertFailure, Plan, Unsolvable, check_plan, solve, unsolvable_reason
-from craft_sim.tasks import SKILLS, sample_tasks
-from craft_sim.world import World, sample_world
+from craft_sim.world.tasks import SKILLS, sample_tasks
+from craft_sim.world.world import World, sample_world
 
 UP, RIGHT, DOWN, LEFT, PICKUP, DROP = range(6)
 EVENTS = ("tree_chopped", "rock_broken", "house_built", "bread_made", "bread_eaten")
@@ -376,7 +376,7 @@ def test_plans_for_seeded_maps_are_pinned() -> None:
 def test_rule_facts_the_expert_reads_come_from_the_tables() -> None:
     """What the expert knows beyond BFS (tools, undoing a move, what a tool clears, what a
     tool makes) is derived from rules.yaml; here it is checked against the spec."""
-    from craft_sim.rules import RULES
+    from craft_sim.world.rules import RULES
 
     obj = RULES.type_index
     assert RULES.tools == (obj("axe"), obj("hammer"))
@@ -399,7 +399,7 @@ def test_expert_names_no_skill_object_or_move() -> None:
     import inspect
 
     from craft_sim import expert
-    from craft_sim.rules import RULES
+    from craft_sim.world.rules import RULES
 
     tree = ast.parse(inspect.getsource(expert))
     names = set(RULES.objects) | set(RULES.skills) | set(RULES.actions)

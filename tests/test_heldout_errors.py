@@ -16,9 +16,9 @@ from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.heldout import HeldOutStates
 from case_agent.train import TrainConfig, train
 from craft_sim.expert import Unsolvable, solve
-from craft_sim.rules import RULES
-from craft_sim.tasks import sample_tasks
-from craft_sim.world import sample_world
+from craft_sim.world.rules import RULES
+from craft_sim.world.tasks import sample_tasks
+from craft_sim.world.world import sample_world
 
 ROOT = Path(__file__).resolve().parent.parent
 spec = importlib.util.spec_from_file_location("heldout_errors",

@@ -26,8 +26,8 @@ from craft_sim.one_shot import (MAX_MAP_TRIES, OWN_MAP, Episode, NoSolvableMap, 
                                 sample_episode, skip_task_draw, solvable_map)
 from craft_sim.session import EpisodeSettings, ReferenceStore, SimSession, make_reference
 from craft_sim.split import TEST
-from craft_sim.tasks import sample_tasks
-from craft_sim.world import World
+from craft_sim.world.tasks import sample_tasks
+from craft_sim.world.world import World
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZES = (2, 3, 4, 5, 6, 7, 8)

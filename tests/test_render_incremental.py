@@ -9,10 +9,8 @@ import numpy as np
 import pytest
 
 from craft_sim import CraftConfig, CraftEnv, VecConfig, VecCraftEnv, World
-from craft_sim.render import (
-    OBS_SHAPE, draw_status, hunger_byte, render_batch, render_frames, render_observation,
-    world_counts,
-)
+from craft_sim.world.render import (OBS_SHAPE, draw_status, hunger_byte, render_batch,
+                                    render_frames, render_observation, world_counts)
 from sim_helpers import OBJECTS, SPRITE, expected_block, random_crowded_layout
 
 def spec_image(world: World) -> np.ndarray:
@@ -162,7 +160,7 @@ def test_draw_status_sets_one_image_or_a_batch() -> None:
 def test_decode_gives_back_the_held_code_and_the_hunger_byte() -> None:
     """decode.Frame names the data's conventions: held_code = World.holding + 1 (0 =
     nothing) and hunger_byte = the status byte, not the held type or the hunger in [0, 1]."""
-    from craft_sim.decode import decode_observation, frame_world
+    from craft_sim.world.decode import decode_observation, frame_world
 
     worlds = [w for w in random_worlds(3, 120) if all(len(c) <= 1 for c in w.cells)]
     held = 0

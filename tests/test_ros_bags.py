@@ -22,7 +22,7 @@ from case_msgs.srv import ResetEpisode
 from craft_sim import CraftEnv
 from craft_sim.bags import PARTIAL, bag_topics, find_bags, read_bag
 from craft_sim.dataset import PairData
-from craft_sim.decode import decode_frames, frame_world
+from craft_sim.world.decode import decode_frames, frame_world
 from craft_sim.ros.plumbing.interface import DEFAULT, EPISODE_TOPICS
 from craft_sim.split import split_of
 

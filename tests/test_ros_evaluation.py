@@ -24,7 +24,7 @@ from case_msgs.msg import EpisodeGoal, ReferenceTrajectory, WorldState
 from craft_sim.ros.plumbing import convert
 from craft_sim.ros.plumbing import interface as ifc
 from craft_sim.ros import system
-from craft_sim.rules import RULES
+from craft_sim.world.rules import RULES
 
 from ros_helpers import (KEEP_ALL, NodeProcess, Probe, probe_fixture,
                         ros2, stopped_cleanly, wait_pairs_ready)

@@ -23,7 +23,7 @@ from case_msgs.srv import GetReference, GetWaypoint, ResetEpisode
 from craft_sim.ros.plumbing import convert
 from craft_sim.ros.plumbing.interface import DEFAULT, LATCHED, qos_of
 from craft_sim.ros.sim_node import REJECTIONS
-from craft_sim.rules import RULES
+from craft_sim.world.rules import RULES
 from craft_sim.waypoint import waypoint_index
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.srv import SetParameters

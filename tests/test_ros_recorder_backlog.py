@@ -23,7 +23,7 @@ from craft_sim.bags import bag_topics, read_bag
 from craft_sim.ros.plumbing import convert
 from craft_sim.ros.plumbing.interface import EPISODE_TOPICS, TOPICS
 from craft_sim.ros.recorder import Recorder
-from craft_sim.rules import RULES
+from craft_sim.world.rules import RULES
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image

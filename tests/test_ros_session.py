@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 from case_agent.expert_policy import ExpertPolicy
 from craft_sim.expert import solve
-from craft_sim.render import render_observation
-from craft_sim.rules import RULES
+from craft_sim.world.render import render_observation
+from craft_sim.world.rules import RULES
 from craft_sim.session import EpisodeSettings, ReferenceStore, Rejected, SimSession
 from craft_sim.split import split_of
-from craft_sim.tasks import remaining_tasks
+from craft_sim.world.tasks import remaining_tasks
 from craft_sim.waypoint import waypoint_index
-from craft_sim.world import World
+from craft_sim.world.world import World
 
 
 def test_reset_is_seeded_and_goal_is_the_expert_final_frame():

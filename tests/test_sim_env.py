@@ -14,7 +14,7 @@ from gymnasium.utils.env_checker import check_env
 
 import craft_sim
 from craft_sim import CraftConfig, CraftEnv, sample_world
-from craft_sim.tasks import minimum_counts
+from craft_sim.world.tasks import minimum_counts
 from sim_helpers import OBJECTS, PICKUP, type_counts
 
 
@@ -277,7 +277,7 @@ def test_a_task_list_longer_than_the_rules_know_is_refused_before_its_names_are_
     a node for about a minute."""
     import time
 
-    from craft_sim.tasks import MAX_LIST_SIZE, parse_tasks
+    from craft_sim.world.tasks import MAX_LIST_SIZE, parse_tasks
 
     assert MAX_LIST_SIZE == 16  # the largest size with a step limit in the rules
     assert len(parse_tasks(["ChopTree"] * 16)) == 16
@@ -295,8 +295,8 @@ def test_a_task_list_longer_than_the_rules_know_is_refused_before_its_names_are_
 def test_a_refusal_quotes_a_huge_input_string_truncated():
     """A 20 MB skill name was quoted whole in the refusal, which a node then re-sent as its
     last warning twice a second (it grew by 200 MiB)."""
-    from craft_sim.rules import RULES
-    from craft_sim.tasks import parse_tasks
+    from craft_sim.world.rules import RULES
+    from craft_sim.world.tasks import parse_tasks
 
     name = "F" * 20_000_000
     for refuse in (lambda: parse_tasks([name]), lambda: parse_tasks(name),

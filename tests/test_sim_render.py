@@ -8,13 +8,11 @@ import numpy as np
 import pytest
 
 from craft_sim import CraftConfig, CraftEnv, render_batch, render_observation
-from craft_sim.human_view import CELL
-from craft_sim.render import world_counts
-from craft_sim.world import World
-from sim_helpers import (
-    OBJECTS, PICKUP, RIGHT, block, env_from_layout, expected_block, make_layout,
-    random_crowded_layout,
-)
+from craft_sim.world.human_view import CELL
+from craft_sim.world.render import world_counts
+from craft_sim.world.world import World
+from sim_helpers import (OBJECTS, PICKUP, RIGHT, block, env_from_layout, expected_block,
+                         make_layout, random_crowded_layout)
 
 def test_shape_and_dtype() -> None:
     obs, _ = CraftEnv().reset(seed=3)

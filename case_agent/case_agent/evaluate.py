@@ -22,7 +22,7 @@ import numpy as np
 from craft_sim import CraftConfig, VecConfig, VecCraftEnv
 from craft_sim.one_shot import (EVAL_SIZES, OTHER_MAP, OWN_MAP, Episode, evaluation_size,
                                 sample_episode)
-from craft_sim.rules import RULES
+from craft_sim.world.rules import RULES
 from craft_sim.split import TEST, TRAIN
 
 from .policy import PRIVILEGED_MODES, PROGRESS_MODES, Policy, State

@@ -14,10 +14,10 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 from craft_sim.expert import ExpertFailure, Unsolvable, solve
-from craft_sim.rules import RULES
-from craft_sim.tasks import remaining_tasks
+from craft_sim.world.rules import RULES
+from craft_sim.world.tasks import remaining_tasks
 from craft_sim.waypoint import waypoint_index
-from craft_sim.world import World
+from craft_sim.world.world import World
 
 from .policy import Policy, State
 

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from craft_sim.affordance import noop_mask
+from craft_sim.world.affordance import noop_mask
 from craft_sim.waypoint import waypoint_index
 
 from .checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
@@ -61,7 +61,7 @@ class NetworkPolicy(Policy):
         self.progress = progress
         self.lookahead = lookahead
         self.greedy = greedy
-        self.mask_noop = mask_noop  # this project's option: see craft_sim.affordance
+        self.mask_noop = mask_noop  # this project's option: see craft_sim.world.affordance
         self.cpv = model.config.is_cpv
         # CPV plans from the reference (cpv_full) or from the episode's own goal (cpv_goal).
         if plan_source is None:

@@ -8,7 +8,7 @@ uint32 episode_id
 # evaluation), so an episode gets the same reference in any simulator.
 int64 seed
 uint32 index
-# The task multiset, sorted (craft_sim.tasks.parse_tasks).
+# The task multiset, sorted (craft_sim.world.tasks.parse_tasks).
 string[] tasks
 # U_N: the last frame of an expert solution in this episode's own map (rgb8, 33 x 30).
 sensor_msgs/Image goal_image

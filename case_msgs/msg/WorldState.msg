@@ -6,7 +6,7 @@
 std_msgs/Header header
 uint32 episode_id
 uint32 step
-# The task multiset, sorted (craft_sim.tasks.parse_tasks).
+# The task multiset, sorted (craft_sim.world.tasks.parse_tasks).
 string[] tasks
 # How often each event of the rules happened so far: the rules' event names and counts,
 # in the rules' order.

@@ -36,11 +36,11 @@ from .bags import BagReadError, find_bags, read_bag
 from .files import atomic_write_json
 from .dataset import (FORMAT_VERSION, Meta, _pack, chunk_name, code_version, meta_dict,
                       write_chunk)
-from .decode import decode_frames, frame_world
+from .world.decode import decode_frames, frame_world
 from .demos import Demo
-from .render import OBS_SHAPE, hunger_byte
+from .world.render import OBS_SHAPE, hunger_byte
 from .split import TEST, TRAIN, split_of, test_multisets
-from .tasks import SKILLS, parse_tasks
+from .world.tasks import SKILLS, parse_tasks
 
 PAIRINGS = ("episodes", "reference")
 

@@ -23,9 +23,9 @@ from .demos import Demo, record, render_frames
 from .files import atomic_path
 from .one_shot import solvable_pair
 from .perturbed_demos import perturbed_demo
-from .rules import RULES_PATH
+from .world.rules import RULES_PATH
 from .split import TEST, TRAIN, sample_split_tasks, split_of
-from .tasks import SKILLS
+from .world.tasks import SKILLS
 from .waypoint import waypoint_index
 
 FORMAT_VERSION = 1

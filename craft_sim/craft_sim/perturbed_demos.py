@@ -21,9 +21,9 @@ import numpy as np
 
 from .demos import Demo, record
 from .expert import ExpertFailure, Unsolvable, solve
-from .rules import N_ACTIONS
-from .tasks import remaining_tasks
-from .world import World
+from .world.rules import N_ACTIONS
+from .world.tasks import remaining_tasks
+from .world.world import World
 
 
 @dataclass(frozen=True)

@@ -22,12 +22,12 @@ from typing import Any
 
 import numpy as np
 
-from .env import CraftConfig, CraftEnv, check_action
+from .world.env import CraftConfig, CraftEnv, check_action
 from .expert import ExpertFailure
 from .one_shot import SIZE_STREAM, SPLITS, Episode, make_episode, sample_episode
-from .rules import RULES
+from .world.rules import RULES
 from .split import split_of
-from .tasks import MAX_LIST_SIZE, parse_tasks
+from .world.tasks import MAX_LIST_SIZE, parse_tasks
 from .waypoint import waypoint_index
 
 UINT32_MAX = 2**32 - 1

@@ -10,7 +10,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .tasks import SKILLS, parse_tasks
+from .world.tasks import SKILLS, parse_tasks
 from .text import quoted
 
 TRAIN, TEST = "train", "test"

@@ -34,7 +34,7 @@ from case_msgs.srv import GetEpisodeResult, ResetEpisode
 from rclpy.node import Node
 
 from ..split import TEST, TRAIN
-from ..tasks import parse_tasks
+from ..world.tasks import parse_tasks
 from .plumbing import convert
 from .plumbing.diagnostics import CounterBoard
 from .plumbing import interface as ifc
@@ -267,7 +267,7 @@ class SimNode(Node):
                                    built=built)
         if self.config.publish_human_view and self.pub_human is not None:
             try:
-                from ..human_view import draw_world  # OpenCV only when asked for
+                from ..world.human_view import draw_world  # OpenCV only when asked for
 
                 env = s.env
                 self.pub_human.publish(convert.numpy_to_image(

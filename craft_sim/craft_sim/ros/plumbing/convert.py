@@ -19,12 +19,12 @@ from case_msgs.msg import (Action, AgentReady, Counters, EpisodeGoal, EpisodeRes
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
-from craft_sim.env import check_action
-from craft_sim.render import OBS_SHAPE
-from craft_sim.rules import RULES
-from craft_sim.tasks import parse_tasks
+from craft_sim.world.env import check_action
+from craft_sim.world.render import OBS_SHAPE
+from craft_sim.world.rules import RULES
+from craft_sim.world.tasks import parse_tasks
 from craft_sim.text import quoted
-from craft_sim.world import World
+from craft_sim.world.world import World
 from craft_sim.session import Reference
 
 ENCODING = "rgb8"

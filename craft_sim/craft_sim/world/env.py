@@ -10,7 +10,7 @@ import numpy as np
 
 from .render import OBS_SHAPE, ObservationRenderer
 from .rules import N_ACTIONS, RULES
-from .episode import start_episode
+from .reset import start_episode
 from .tasks import is_success, parse_tasks, required_events
 from .world import World
 

@@ -16,7 +16,7 @@ import numpy as np
 from gymnasium.utils import seeding
 
 from .env import CraftConfig
-from .episode import start_episode
+from .reset import start_episode
 from .render import (OBS_SHAPE, block_view, cell_blocks, draw_status, hunger_byte,
                      render_batch, world_counts)
 from .rules import DROP, N_ACTIONS, NOTHING, PICKUP, RULES

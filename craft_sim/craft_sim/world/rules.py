@@ -1,4 +1,5 @@
-"""Craft World rules, loaded once from ``data/rules.yaml`` into lookup tables.
+"""Craft World rules, loaded once from ``rules.yaml`` (beside this module) into lookup
+tables.
 
 Everything that behaves (the world, the batched world, the renderer, the expert) reads
 these tables; nothing else in the package hard-codes a rule.
@@ -12,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .text import quoted
+from ..text import quoted
 
-RULES_PATH = Path(__file__).with_name("data") / "rules.yaml"
+RULES_PATH = Path(__file__).with_name("rules.yaml")
 
 NOTHING = -1  # "holding nothing" / "no event" / "removed"
 

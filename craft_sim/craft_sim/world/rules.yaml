@@ -1,5 +1,5 @@
 # Craft World rules, as data (shared/craft_world_spec.md, Part 1 and Part 2).
-# Read by craft_sim/rules.py; the world, the batched world, the renderer and the expert
+# Read by craft_sim/world/rules.py; the world, the batched world, the renderer and the expert
 # all take their behaviour from these tables, so a rule changes in exactly one place.
 
 grid: {rows: 10, cols: 10}

@@ -8,7 +8,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 
 from .rules import RULES
-from .text import quoted
+from ..text import quoted
 
 SKILLS: tuple[str, ...] = tuple(RULES.skills)
 MAX_LIST_SIZE = RULES.step_limits[-1][0]  # the most skills the rules have a step limit for

@@ -5,7 +5,7 @@ nothing can be dropped: the world stays exactly as it is, and so does the next
 observation. A policy without memory that picks such an action once picks it again
 forever; masking these actions is this project's addition (an option, off by default,
 named in every result that uses it). It needs no privileged information: the observation
-is decoded exactly (craft_sim.decode) and the rules say what each action does.
+is decoded exactly (craft_sim.world.decode) and the rules say what each action does.
 """
 
 from __future__ import annotations
