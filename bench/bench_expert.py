@@ -35,8 +35,8 @@ import numpy as np
 
 import craft_sim
 from bench_output import emit
-from craft_sim.one_shot import expert_demo
-from craft_sim.expert import ExpertFailure, Unsolvable, solve
+from craft_sim.oneshot.episode import expert_demo
+from craft_sim.oneshot.expert import ExpertFailure, Unsolvable, solve
 from craft_sim.world.tasks import sample_tasks
 from craft_sim.world.world import sample_world
 

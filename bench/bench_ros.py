@@ -31,7 +31,7 @@ to ``craft/observation`` and ``craft/action`` and measures:
 
 In-process: the same episodes (the core SimSession with the simulator's settings and
 seeds, so the same maps; the network agent gets the reference the server served, made
-again by ``craft_sim.session.make_reference``) played by the same policy class the node
+again by ``craft_sim.oneshot.session.make_reference``) played by the same policy class the node
 uses (``case_agent.expert_policy.ExpertPolicy`` from the state dict, or
 case_agent.network_policy.NetworkPolicy), timed over the stepping loop only (resets and
 references left out), the 33x30 observation rendered each step; then the ratio ROS / in-process.
@@ -222,7 +222,7 @@ def run_ros(policy: str, args: argparse.Namespace, checkpoint: Path | None,
 # --- in-process ----------------------------------------------------------------------------
 def run_in_process(policy: str, ros: dict[str, Any], checkpoint: Path | None,
                    split: str) -> dict[str, Any]:
-    from craft_sim.session import EpisodeSettings, SimSession, make_reference
+    from craft_sim.oneshot.session import EpisodeSettings, SimSession, make_reference
 
     if policy == "network":
         import torch

@@ -151,7 +151,7 @@ def in_process() -> dict[str, Any]:
     from case_agent.network_policy import NetworkPolicy
     from case_msgs.msg import Action, Observation, Waypoint, WorldState
     from craft_sim.ros.plumbing import convert
-    from craft_sim.session import EpisodeSettings, SimSession, make_reference
+    from craft_sim.oneshot.session import EpisodeSettings, SimSession, make_reference
     from rclpy.serialization import deserialize_message, serialize_message
 
     session = SimSession(EpisodeSettings())

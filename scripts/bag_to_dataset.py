@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="episodes: pair episodes with equal task multisets (default); "
                         "reference: pair each episode with its recorded reference")
     p.add_argument("--test-fraction", type=float, default=0.2,
-                   help="the unseen-task split of craft_sim.split (default 0.2)")
+                   help="the unseen-task split of craft_sim.oneshot.split (default 0.2)")
     p.add_argument("--chunk-pairs", type=int, default=1000, help="pairs per chunk file")
     p.add_argument("--namespace", default="/", help="the topics' namespace (default /)")
     p.add_argument("--overwrite", action="store_true",

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Run a few Craft World episodes and save pictures of one of them.
 
-The actor is the expert planner (craft_sim.expert) by default, or random actions
+The actor is the expert planner (craft_sim.oneshot.expert) by default, or random actions
 (--actor random). Writes, under
 --out: ``episode_<k>.gif`` (the human view of episode k, animated) and
 ``episode_<k>_first_last.png`` (its first and last frames side by side), and prints each
@@ -24,7 +24,7 @@ import imageio.v3 as iio
 import numpy as np
 
 from craft_sim import CraftEnv
-from craft_sim.expert import Unsolvable, solve
+from craft_sim.oneshot.expert import Unsolvable, solve
 from craft_sim.files import atomic_path
 
 

@@ -30,10 +30,10 @@ from case_agent.heldout import HELDOUT_SEED
 from case_agent.model import FRAMES, CaseModel
 from craft_sim.dataset import PairData
 from craft_sim.world.decode import frame_world
-from craft_sim.expert import ExpertFailure, Unsolvable, solve
-from craft_sim.perturbed_demos import events_since
+from craft_sim.oneshot.expert import ExpertFailure, Unsolvable, solve
+from craft_sim.oneshot.perturbed_demos import events_since
 from craft_sim.world.rules import RULES
-from craft_sim.split import TEST
+from craft_sim.oneshot.split import TEST
 from craft_sim.world.tasks import remaining_tasks
 from craft_sim.world.world import World
 

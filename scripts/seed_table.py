@@ -28,7 +28,7 @@ from case_agent.heldout import HeldOutStates
 from case_agent.run_jobs import (evaluate_command, evaluation_current, run_script,
                                  single_thread_env)
 from craft_sim.files import atomic_write_json
-from craft_sim.one_shot import EVAL_SIZES
+from craft_sim.oneshot.episode import EVAL_SIZES
 
 ROOT = Path(__file__).resolve().parent.parent
 

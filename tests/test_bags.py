@@ -22,12 +22,12 @@ from craft_sim.bags import (BagReadError, BagWriter, TopicQos, bag_topics, case_
                             typestore)
 from craft_sim.dataset import PairData
 from craft_sim.world.decode import AmbiguousObservation, decode_frames, decode_observation
-from craft_sim.demos import record, render_frames
-from craft_sim.one_shot import expert_demo
+from craft_sim.oneshot.demos import record, render_frames
+from craft_sim.oneshot.episode import expert_demo
 from craft_sim.ros.plumbing import convert
 from craft_sim.recording import EpisodeBags, Message, RunBag, read_routing
-from craft_sim.session import Reference
-from craft_sim.split import split_of
+from craft_sim.oneshot.session import Reference
+from craft_sim.oneshot.split import split_of
 from craft_sim.world.world import World
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import String

@@ -20,13 +20,14 @@ import pytest
 from craft_sim import CraftConfig, CraftEnv
 from craft_sim.dataset import (CHUNK_KEYS, FORMAT_VERSION, NO_ACTION, PairData, read_chunk,
                                read_meta)
-from craft_sim.demos import record, render_frames
-from craft_sim.expert import Unsolvable, solve
-from craft_sim.one_shot import expert_demo
-from craft_sim.split import TEST, TRAIN, multisets, sample_split_tasks, split_of, stable_hash
-from craft_sim.split import test_multisets as held_out  # not collected as a test
+from craft_sim.oneshot.demos import record, render_frames
+from craft_sim.oneshot.expert import Unsolvable, solve
+from craft_sim.oneshot.episode import expert_demo
+from craft_sim.oneshot.split import (TEST, TRAIN, multisets, sample_split_tasks, split_of,
+                                     stable_hash)
+from craft_sim.oneshot.split import test_multisets as held_out  # not collected as a test
 from craft_sim.world.tasks import sample_tasks
-from craft_sim.waypoint import progress_index, waypoint_index
+from craft_sim.oneshot.waypoint import progress_index, waypoint_index
 from craft_sim.world.world import sample_world
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -125,7 +126,7 @@ def test_expert_demo_starts_from_a_reset_map() -> None:
 
 
 # --- split -----------------------------------------------------------------------------
-SPLIT_SCRIPT = ("import json; from craft_sim.split import test_multisets; "
+SPLIT_SCRIPT = ("import json; from craft_sim.oneshot.split import test_multisets; "
                 "print(json.dumps({s: sorted(test_multisets(s)) for s in range(1, 9)}))")
 
 

@@ -26,8 +26,8 @@ from case_agent.network_policy import NetworkPolicy
 from case_agent.policy import PROGRESS_MODES, Policy
 from craft_sim import CraftConfig, CraftEnv
 from craft_sim.world.rules import RULES
-from craft_sim.split import TEST, TRAIN, split_of
-from craft_sim.waypoint import waypoint_index
+from craft_sim.oneshot.split import TEST, TRAIN, split_of
+from craft_sim.oneshot.waypoint import waypoint_index
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZES = (2, 3, 4, 5, 6, 7, 8)

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from craft_sim import CraftConfig, CraftEnv
-from craft_sim.expert import ExpertFailure, Plan, Unsolvable, check_plan, solve, unsolvable_reason
+from craft_sim.oneshot.expert import (ExpertFailure, Plan, Unsolvable, check_plan, solve,
+                                      unsolvable_reason)
 from craft_sim.world.tasks import SKILLS, sample_tasks
 from craft_sim.world.world import World, sample_world
 
@@ -398,7 +399,7 @@ def test_expert_names_no_skill_object_or_move() -> None:
     import ast
     import inspect
 
-    from craft_sim import expert
+    from craft_sim.oneshot import expert
     from craft_sim.world.rules import RULES
 
     tree = ast.parse(inspect.getsource(expert))

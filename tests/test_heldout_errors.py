@@ -15,7 +15,7 @@ from sim_helpers import tiny_data
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.heldout import HeldOutStates
 from case_agent.train import TrainConfig, train
-from craft_sim.expert import Unsolvable, solve
+from craft_sim.oneshot.expert import Unsolvable, solve
 from craft_sim.world.rules import RULES
 from craft_sim.world.tasks import sample_tasks
 from craft_sim.world.world import sample_world

@@ -1,4 +1,4 @@
-"""The one-shot episode has one home (craft_sim.one_shot): evaluation, the simulator's
+"""The one-shot episode has one home (craft_sim.oneshot.episode): evaluation, the simulator's
 session, the reference store and the data engine build it there.
 
 The fingerprints were recorded with the code before that module existed (commit 3224aba:
@@ -19,13 +19,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from case_agent.evaluate import EvalConfig, make_episodes
-from craft_sim import one_shot
+from craft_sim.oneshot import episode
 from craft_sim.dataset import CHUNK_KEYS, GenerationConfig, generate_chunk
-from craft_sim.expert import ExpertFailure
-from craft_sim.one_shot import (MAX_MAP_TRIES, OWN_MAP, Episode, NoSolvableMap, make_episode,
-                                sample_episode, skip_task_draw, solvable_map)
-from craft_sim.session import EpisodeSettings, ReferenceStore, SimSession, make_reference
-from craft_sim.split import TEST
+from craft_sim.oneshot.expert import ExpertFailure
+from craft_sim.oneshot.episode import (MAX_MAP_TRIES, OWN_MAP, Episode, NoSolvableMap,
+                                       make_episode, sample_episode, skip_task_draw, solvable_map)
+from craft_sim.oneshot.session import EpisodeSettings, ReferenceStore, SimSession, make_reference
+from craft_sim.oneshot.split import TEST
 from craft_sim.world.tasks import sample_tasks
 from craft_sim.world.world import World
 
@@ -163,18 +163,18 @@ def test_an_episode_is_frozen_and_rebuilt_from_its_key() -> None:
 
 
 def test_a_given_list_skips_the_streams_draw_of_it() -> None:
-    rng = one_shot.episode_rng(3, 1)
+    rng = episode.episode_rng(3, 1)
     drawn = sample_tasks(rng, 4)
-    replay = one_shot.episode_rng(3, 1)
+    replay = episode.episode_rng(3, 1)
     assert skip_task_draw(replay, drawn)
     assert replay.bit_generator.state == rng.bit_generator.state
     # A list the stream does not draw within the bound leaves it where it was.
-    untouched = one_shot.episode_rng(3, 1)
+    untouched = episode.episode_rng(3, 1)
     before = untouched.bit_generator.state
     assert not skip_task_draw(untouched, ("BuildHouse",) * 16)
     assert untouched.bit_generator.state == before
     with pytest.raises(ValueError, match="must be >= 0"):
-        one_shot.episode_rng(-1, 0)
+        episode.episode_rng(-1, 0)
 
 
 # --- bounds and errors -------------------------------------------------------------------
@@ -226,7 +226,7 @@ def test_a_planner_failure_refuses_the_reset(monkeypatch: pytest.MonkeyPatch) ->
     def failing(world: World, tasks: object) -> None:
         raise ExpertFailure("no solution within 2000 steps")
 
-    monkeypatch.setattr(one_shot, "solve", failing)
+    monkeypatch.setattr(episode, "solve", failing)
     with pytest.raises(ValueError, match=r"the expert failed on seed 4, index 0: no solution"):
         session.reset(tasks=["EatBread"], seed=4)
     assert session.current is first and session.episode_id == 1
@@ -236,7 +236,7 @@ def test_a_planner_failure_refuses_the_reset(monkeypatch: pytest.MonkeyPatch) ->
 
 def test_a_list_the_rebuild_would_not_find_is_said(monkeypatch: pytest.MonkeyPatch) -> None:
     # With no draws looked through, make_episode could not rebuild a drawn episode.
-    monkeypatch.setattr(one_shot, "TASK_DRAWS_SKIPPED", 0)
+    monkeypatch.setattr(episode, "TASK_DRAWS_SKIPPED", 0)
     with pytest.raises(RuntimeError, match=r"seed 4, index 2: the list \[.*\] took more than "
                        r"0 draws; make_episode would not rebuild"):
         sample_episode(4, 2, 3, TEST)
@@ -249,14 +249,14 @@ def test_a_reset_with_an_evaluations_key_size_and_split_is_that_evaluations_epis
     config = EvalConfig(episodes=9, seed=777)  # more episodes than sizes: the cycle wraps
     episodes = make_episodes(config)
     assert [len(e.tasks) for e in episodes] == [2, 3, 4, 5, 6, 7, 8, 2, 3]
-    assert config.sizes == one_shot.EVAL_SIZES
+    assert config.sizes == episode.EVAL_SIZES
     # A session whose own sampled sizes and default list would give other episodes.
     session = SimSession(EpisodeSettings(min_tasks=1, max_tasks=1,
                                          default_tasks=("ChopTree",)))
     store = ReferenceStore(capacity=16, first_id=1)
     for i, e in enumerate(episodes):
         start = session.reset(seed=777, index=i, split=TEST,
-                              size=one_shot.evaluation_size(config.sizes, i))
+                              size=episode.evaluation_size(config.sizes, i))
         assert (start.seed, start.index) == (777, i)
         assert start.episode.same_as(e), i
         ref, _ = store.get(start.tasks, 777, index=i)
@@ -287,15 +287,15 @@ def test_a_reset_refuses_a_bad_size_and_changes_nothing() -> None:
 
 
 def test_evaluation_sizes_cycle_and_key_seeds_are_apart() -> None:
-    assert [one_shot.evaluation_size((2, 5), i) for i in range(5)] == [2, 5, 2, 5, 2]
+    assert [episode.evaluation_size((2, 5), i) for i in range(5)] == [2, 5, 2, 5, 2]
     with pytest.raises(ValueError, match="at least one"):
-        one_shot.evaluation_size((), 0)
+        episode.evaluation_size((), 0)
     with pytest.raises(ValueError, match="index must be >= 0"):
-        one_shot.evaluation_size((2,), -1)
-    seeds = {one_shot.key_seed(s, i, stream) for s in (0, 1) for i in (0, 1, 2)
-             for stream in (one_shot.SIZE_STREAM, one_shot.SAMPLER_STREAM)}
+        episode.evaluation_size((2,), -1)
+    seeds = {episode.key_seed(s, i, stream) for s in (0, 1) for i in (0, 1, 2)
+             for stream in (episode.SIZE_STREAM, episode.SAMPLER_STREAM)}
     assert len(seeds) == 12 and all(0 <= x < 2**32 for x in seeds)
-    assert one_shot.key_seed(5, 3, one_shot.SAMPLER_STREAM) == one_shot.key_seed(
-        5, 3, one_shot.SAMPLER_STREAM)
+    assert episode.key_seed(5, 3, episode.SAMPLER_STREAM) == episode.key_seed(
+        5, 3, episode.SAMPLER_STREAM)
     with pytest.raises(ValueError, match="stream >= 1"):
-        one_shot.key_seed(5, 3, 0)  # streams are numbered from 1
+        episode.key_seed(5, 3, 0)  # streams are numbered from 1

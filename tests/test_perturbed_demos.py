@@ -9,9 +9,9 @@ from sim_helpers import run_generate_data, tiny_data
 
 from craft_sim.dataset import PairData, read_chunk, read_meta
 
-from craft_sim.demos import record
-from craft_sim.expert import Unsolvable, solve
-from craft_sim.perturbed_demos import events_since, perturbed_demo
+from craft_sim.oneshot.demos import record
+from craft_sim.oneshot.expert import Unsolvable, solve
+from craft_sim.oneshot.perturbed_demos import events_since, perturbed_demo
 from craft_sim.world.tasks import is_success, remaining_tasks, required_events, sample_tasks
 from craft_sim.world.world import World, sample_world
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 from case_agent.model import CaseModel, ModelConfig
 from case_agent.network_policy import NetworkPolicy
-from craft_sim.session import EpisodeSettings, SimSession, make_reference
+from craft_sim.oneshot.session import EpisodeSettings, SimSession, make_reference
 
 
 def play(policy: NetworkPolicy, session: SimSession, seed: int, split: str = "",

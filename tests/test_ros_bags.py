@@ -24,7 +24,7 @@ from craft_sim.bags import PARTIAL, bag_topics, find_bags, read_bag
 from craft_sim.dataset import PairData
 from craft_sim.world.decode import decode_frames, frame_world
 from craft_sim.ros.plumbing.interface import DEFAULT, EPISODE_TOPICS
-from craft_sim.split import split_of
+from craft_sim.oneshot.split import split_of
 
 from ros_helpers import REPO, NodeProcess, node, probe_fixture, ros2, wait_for
 

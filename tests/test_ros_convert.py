@@ -8,7 +8,7 @@ from builtin_interfaces.msg import Time
 from case_msgs.msg import Action, EpisodeGoal, Observation, ReferenceTrajectory, WorldState
 from craft_sim import OBS_SHAPE, CraftEnv, World
 from craft_sim.ros.plumbing import convert
-from craft_sim.session import Reference
+from craft_sim.oneshot.session import Reference
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Image
 

@@ -37,10 +37,10 @@ from case_agent.network_policy import NetworkPolicy
 from case_msgs.msg import (Action, EpisodeGoal, EpisodeResult, Observation, ReferenceTrajectory,
                            Waypoint, WorldState)
 from craft_sim.world.env import CraftConfig, CraftEnv
-from craft_sim.expert import solve
+from craft_sim.oneshot.expert import solve
 from craft_sim.ros.plumbing import convert
 from craft_sim.ros.plumbing.interface import SERVICES
-from craft_sim.session import EpisodeSettings, SimSession, make_reference
+from craft_sim.oneshot.session import EpisodeSettings, SimSession, make_reference
 from craft_sim.world.world import World
 
 from ros_helpers import KEEP_ALL, NodeProcess, Probe, node, probe_fixture, ros2, stopped_cleanly

@@ -24,7 +24,7 @@ from craft_sim.ros.plumbing import convert
 from craft_sim.ros.plumbing.interface import DEFAULT, LATCHED, qos_of
 from craft_sim.ros.sim_node import REJECTIONS
 from craft_sim.world.rules import RULES
-from craft_sim.waypoint import waypoint_index
+from craft_sim.oneshot.waypoint import waypoint_index
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter

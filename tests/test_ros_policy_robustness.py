@@ -23,8 +23,8 @@ from case_msgs.msg import (Action, EpisodeGoal, Observation, ReferenceTrajectory
 from case_msgs.srv import GetReference
 from craft_sim.ros.plumbing import convert
 from craft_sim.ros.plumbing.interface import DEFAULT, LATCHED
-from craft_sim.session import EpisodeSettings, EpisodeStart, SimSession
-from craft_sim.waypoint import waypoint_index
+from craft_sim.oneshot.session import EpisodeSettings, EpisodeStart, SimSession
+from craft_sim.oneshot.waypoint import waypoint_index
 
 from ros_helpers import KEEP_ALL, NodeProcess, Probe, node, probe_fixture
 

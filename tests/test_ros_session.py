@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from case_agent.expert_policy import ExpertPolicy
-from craft_sim.expert import solve
+from craft_sim.oneshot.expert import solve
 from craft_sim.world.render import render_observation
 from craft_sim.world.rules import RULES
-from craft_sim.session import EpisodeSettings, ReferenceStore, Rejected, SimSession
-from craft_sim.split import split_of
+from craft_sim.oneshot.session import EpisodeSettings, ReferenceStore, Rejected, SimSession
+from craft_sim.oneshot.split import split_of
 from craft_sim.world.tasks import remaining_tasks
-from craft_sim.waypoint import waypoint_index
+from craft_sim.oneshot.waypoint import waypoint_index
 from craft_sim.world.world import World
 
 

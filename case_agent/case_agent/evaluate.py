@@ -20,10 +20,10 @@ from typing import Any
 import numpy as np
 
 from craft_sim import CraftConfig, VecConfig, VecCraftEnv
-from craft_sim.one_shot import (EVAL_SIZES, OTHER_MAP, OWN_MAP, Episode, evaluation_size,
-                                sample_episode)
+from craft_sim.oneshot.episode import (EVAL_SIZES, OTHER_MAP, OWN_MAP, Episode, evaluation_size,
+                                       sample_episode)
 from craft_sim.world.rules import RULES
-from craft_sim.split import TEST, TRAIN
+from craft_sim.oneshot.split import TEST, TRAIN
 
 from .policy import PRIVILEGED_MODES, PROGRESS_MODES, Policy, State
 
@@ -74,8 +74,8 @@ def training_test_fraction(payload: dict[str, Any]) -> float | None:
 def make_episodes(config: EvalConfig) -> list[Episode]:
     """The evaluation episodes, a function of the config only: episode i is the one-shot
     episode of key (config.seed, i) with a list of size sizes[i % len(sizes)]
-    (one_shot.evaluation_size) drawn from the split (craft_sim.one_shot, the builder the ROS
-    nodes and the data engine use too). ``run_episodes --seed S`` through ROS plays these
+    (``evaluation_size``) drawn from the split (craft_sim.oneshot.episode, the builder the
+    ROS nodes and the data engine use too). ``run_episodes --seed S`` through ROS plays these
     very episodes (docs/ros.md)."""
     return [sample_episode(config.seed, i, evaluation_size(config.sizes, i), config.split,
                            config.test_fraction, reference_map=config.reference)
@@ -114,7 +114,7 @@ def run_episodes(episodes: Sequence[Episode], policy: Policy, batch: int = 1000
 
 
 def world_state(env: VecCraftEnv, i: int) -> State:
-    """PRIVILEGED: episode i's world state, as craft_sim.session.SimSession.state gives it
+    """PRIVILEGED: episode i's world state, as craft_sim.oneshot.session.SimSession.state gives it
     (what the expert policy plans from)."""
     return {"step": int(env.steps[i]), "tasks": list(env.tasks[i]),
             "events": dict(zip(RULES.events, env.events[i].tolist())),

@@ -1,6 +1,6 @@
 """The expert teacher behind the policy interface (case_agent.policy.Policy), without torch.
 
-PRIVILEGED: ``ExpertPolicy`` does not look at the images. It plans with craft_sim.expert
+PRIVILEGED: ``ExpertPolicy`` does not look at the images. It plans with craft_sim.oneshot.expert
 from the world state of each episode (``needs_state``: the simulator's ``craft/state`` in
 the policy node, as the dict of ``craft_sim.ros.plumbing.convert.state_from_msg``; the vectorised
 environment's worlds in batch evaluation), keeps its plan while the state is the one the
@@ -13,10 +13,10 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-from craft_sim.expert import ExpertFailure, Unsolvable, solve
+from craft_sim.oneshot.expert import ExpertFailure, Unsolvable, solve
 from craft_sim.world.rules import RULES
 from craft_sim.world.tasks import remaining_tasks
-from craft_sim.waypoint import waypoint_index
+from craft_sim.oneshot.waypoint import waypoint_index
 from craft_sim.world.world import World
 
 from .policy import Policy, State

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from craft_sim.dataset import PairData
-from craft_sim.split import TEST
+from craft_sim.oneshot.split import TEST
 
 from .model import FRAMES, CaseModel
 

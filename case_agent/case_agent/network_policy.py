@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from craft_sim.world.affordance import noop_mask
-from craft_sim.waypoint import waypoint_index
+from craft_sim.oneshot.waypoint import waypoint_index
 
 from .checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
 from .model import CaseModel, cpv_todo, to_input, waypoint_embedding

@@ -4,7 +4,7 @@ the expert teacher (``expert_policy.ExpertPolicy``), used alike by batch evaluat
 
 A policy plays B episodes at once (B = 1 in the node):
 
-    policy.begin(episodes, first_obs)        # one_shot.Episode each, their frames U_0
+    policy.begin(episodes, first_obs)        # oneshot.episode.Episode each, their frames U_0
     actions, indices = policy.act(obs, t, rows)   # the episodes `rows` at step t
 
 ``begin`` is ``prepare`` (everything that needs no first frame: the reference's
@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
-from craft_sim.one_shot import Episode
+from craft_sim.oneshot.episode import Episode
 
 PROGRESS_MODES = ("oracle", "reference", "latent")
 LOOKAHEADS = ("fixed", "latent")
@@ -30,7 +30,7 @@ PRIVILEGED_MODES = ("oracle",)
 # The shipped checkpoint: the policy node's default (network mode).
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "default.pt"
 
-State = dict[str, Any]  # the PRIVILEGED world state (craft_sim.session.SimSession.state)
+State = dict[str, Any]  # the PRIVILEGED world state (craft_sim.oneshot.session.SimSession.state)
 
 
 class Policy(Protocol):

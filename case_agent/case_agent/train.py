@@ -46,7 +46,7 @@ class TrainConfig:
     data: str = "data/small"  # a folder of scripts/generate_data.py
     # The network trained (its fields are flags of their own, not --model.*).
     model: ModelConfig = field(default_factory=ModelConfig)
-    # Waypoint lookahead of the training samples, I = min(p + k, T) (craft_sim.waypoint);
+    # Waypoint lookahead of the training samples, I = min(p + k, T) (craft_sim.oneshot.waypoint);
     # the trained policy's k too (recorded in its checkpoints).
     k: int = 4
     seed: int = 0  # the initial weights and the data stream

@@ -1,7 +1,7 @@
 # The start of an episode (latched: TRANSIENT_LOCAL, depth 1, on `episode_goal`).
 std_msgs/Header header
 uint32 episode_id
-# The episode's key (seed, index) (craft_sim.one_shot): its seed (ResetEpisode.seed, or the
+# The episode's key (seed, index) (craft_sim.oneshot.episode): its seed (ResetEpisode.seed, or the
 # simulator's next one) and its index under that seed (ResetEpisode.index). Its list and
 # maps are drawn from the key's stream. The policy asks for the reference of key
 # (reference_seed + seed, index) (the episode's own with reference_seed 0, as in batch

@@ -18,7 +18,7 @@ successful episode is paired with the reference trajectory the policy used in it
 recorded ``reference_trajectory``: the same multiset in another map), so nothing is left
 over.
 
-Each pair goes to the split of its multiset (craft_sim.split, ``test_fraction``), so
+Each pair goes to the split of its multiset (craft_sim.oneshot.split, ``test_fraction``), so
 PairData's check that no test multiset is read as training data holds.
 """
 
@@ -37,9 +37,9 @@ from .files import atomic_write_json
 from .dataset import (FORMAT_VERSION, Meta, _pack, chunk_name, code_version, meta_dict,
                       write_chunk)
 from .world.decode import decode_frames, frame_world
-from .demos import Demo
+from .oneshot.demos import Demo
 from .world.render import OBS_SHAPE, hunger_byte
-from .split import TEST, TRAIN, split_of, test_multisets
+from .oneshot.split import TEST, TRAIN, split_of, test_multisets
 from .world.tasks import SKILLS, parse_tasks
 
 PAIRINGS = ("episodes", "reference")
@@ -75,7 +75,7 @@ def _image(msg: Any, what: str) -> np.ndarray:
 
 def check_actions(frames: dict[str, np.ndarray], actions: np.ndarray) -> str:
     """'' if each action leads from its frame to the next one, else what does not fit."""
-    from .demos import cell_codes
+    from .oneshot.demos import cell_codes
 
     for t, a in enumerate(actions.tolist()):
         w = frame_world(frames["codes"][t], frames["agent"][t], frames["holding"][t],

@@ -19,14 +19,14 @@ from typing import Any
 
 import numpy as np
 
-from .demos import Demo, record, render_frames
+from .oneshot.demos import Demo, record, render_frames
 from .files import atomic_path
-from .one_shot import solvable_pair
-from .perturbed_demos import perturbed_demo
+from .oneshot.episode import solvable_pair
+from .oneshot.perturbed_demos import perturbed_demo
 from .world.rules import RULES_PATH
-from .split import TEST, TRAIN, sample_split_tasks, split_of
+from .oneshot.split import TEST, TRAIN, sample_split_tasks, split_of
 from .world.tasks import SKILLS
-from .waypoint import waypoint_index
+from .oneshot.waypoint import waypoint_index
 
 FORMAT_VERSION = 1
 CHUNK_KEYS = ("codes", "agent", "holding", "hunger", "actions", "demo_start", "demo_length",
@@ -53,7 +53,7 @@ class GenerationConfig:
     test_fraction: float = 0.2
     seed: int = 0
     chunk_pairs: int = 1000
-    # DART noise (craft_sim.perturbed_demos): the probability that the expert of a
+    # DART noise (craft_sim.oneshot.perturbed_demos): the probability that the expert of a
     # training pair's own-map demo U executes a random action at a step (its label kept).
     # The reference demos R, the maps and the test split stay as with noise 0.
     noise: float = 0.0
@@ -227,7 +227,7 @@ def read_meta(directory: Path) -> Meta:
 
 
 def summarize(directory: Path, config: GenerationConfig) -> Meta:
-    from .split import test_multisets
+    from .oneshot.split import test_multisets
 
     directory = Path(directory)
     counts: dict[str, dict[str, int]] = {TRAIN: {}, TEST: {}}

@@ -40,7 +40,7 @@ a try; a bad one is counted and logged (throttled) and the node carries on. Coun
 
 Modes: ``network`` (the default: the product) runs case_agent.network_policy.NetworkPolicy
 from ``checkpoint`` (default: the shipped one); ``expert`` runs
-case_agent.expert_policy.ExpertPolicy, which plans with craft_sim.expert from
+case_agent.expert_policy.ExpertPolicy, which plans with craft_sim.oneshot.expert from
 ``craft/state`` (a privileged teacher, for tests and data). Both behind one interface
 (case_agent.policy.Policy), as in batch evaluation; the node is a thin adapter around it.
 """
@@ -60,7 +60,7 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from case_msgs.msg import EpisodeGoal, Observation, ReferenceTrajectory, WorldState
 from case_msgs.srv import GetReference
-from craft_sim.one_shot import SAMPLER_STREAM, key_seed
+from craft_sim.oneshot.episode import SAMPLER_STREAM, key_seed
 from craft_sim.ros.plumbing import convert
 from craft_sim.ros.plumbing import interface as ifc
 from craft_sim.ros.plumbing.calls import ServiceCaller
@@ -69,7 +69,7 @@ from craft_sim.ros.plumbing.spin import spin_node
 from craft_sim.ros.plumbing.params import (ConfigError, ConfigUpdater, declare_config, given_value,
                                            param)
 from craft_sim.ros.plumbing.profile import StepProfile
-from craft_sim.session import Reference
+from craft_sim.oneshot.session import Reference
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 
@@ -163,7 +163,7 @@ class Step:
 @dataclass(eq=False)
 class GoalTrack:
     """What the node tracks of one episode's goal (its reference, its observations, where
-    it stands); not the one-shot episode itself (craft_sim.one_shot.Episode), of which the
+    it stands); not the one-shot episode itself (craft_sim.oneshot.episode.Episode), of which the
     node sees only the goal."""
 
     episode_id: int
@@ -193,7 +193,8 @@ class GoalTrack:
 
     @property
     def sampler_seed(self) -> int:
-        """The seed the network's sampler restarts from: one per key (one_shot.key_seed)."""
+        """The seed the network's sampler restarts from: one per key
+        (craft_sim.oneshot.episode.key_seed)."""
         return key_seed(self.seed, self.index, SAMPLER_STREAM)
 
     @property

@@ -4,7 +4,7 @@
 
 A ROS evaluation with seed S is the batch evaluation with seed S: episode i is the one-shot
 episode of key (S, i) with a list of SIZES[i % len(SIZES)] skills (``--sizes``) from
-``--split`` (craft_sim.one_shot.evaluation_size; the defaults are those of
+``--split`` (craft_sim.oneshot.episode.evaluation_size; the defaults are those of
 case_agent.evaluate.EvalConfig: sizes 2..8, the test split), which
 ``make_episodes(EvalConfig(seed=S, episodes=n))`` plays as its episode i (tested through
 ROS in tests/test_ros_evaluation.py). For each episode it calls ``reset_episode`` with
@@ -53,12 +53,12 @@ import rclpy
 from case_msgs.msg import EpisodeResult
 from case_msgs.srv import GetEpisodeResult, ResetEpisode
 from craft_sim.files import atomic_write_json
-from craft_sim.one_shot import EVAL_SIZES, evaluation_size
+from craft_sim.oneshot.episode import EVAL_SIZES, evaluation_size
 from craft_sim.ros.plumbing import convert
 from craft_sim.ros.plumbing import interface as ifc
 from craft_sim.ros.system import pair_namespace
-from craft_sim.session import INT64_MAX, MAX_LIST_SIZE, UINT32_MAX
-from craft_sim.split import TEST
+from craft_sim.oneshot.session import INT64_MAX, MAX_LIST_SIZE, UINT32_MAX
+from craft_sim.oneshot.split import TEST
 from rcl_interfaces.srv import GetParameters
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node

@@ -1,7 +1,7 @@
 """``ros2 run craft_sim reference_server``: expert reference trajectories and CASE waypoints.
 
 Serves ``craft/get_reference`` (case_msgs/GetReference: the reference of the one-shot
-episode of a task list and key (seed, index), ``craft_sim.one_shot``, an expert demo in
+episode of a task list and key (seed, index), ``craft_sim.oneshot.episode``, an expert demo in
 another map than that episode's own, i.e. than a sim_node reset with that list and key
 plays in; cached by (tasks, seed, index) with an id) and ``craft/get_waypoint``
 (case_msgs/GetWaypoint: R_I and R_T of a cached reference, I = waypoint_index(t,
@@ -18,13 +18,13 @@ from dataclasses import dataclass
 from case_msgs.srv import GetReference, GetWaypoint
 from rclpy.node import Node
 
-from ..expert import ExpertFailure
+from ..oneshot.expert import ExpertFailure
 from .plumbing import convert
 from .plumbing.diagnostics import CounterBoard
 from .plumbing.interface import GET_REFERENCE, GET_WAYPOINT, SERVICE_QOS
 from .plumbing.spin import spin_node
 from .plumbing.params import ConfigUpdater, declare_config, param
-from ..session import Reference, ReferenceStore
+from ..oneshot.session import Reference, ReferenceStore
 
 
 @dataclass(frozen=True)

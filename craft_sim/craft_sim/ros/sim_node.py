@@ -1,6 +1,6 @@
 """``ros2 run craft_sim sim_node``: the Craft World simulator as a ROS 2 node.
 
-Owns one CraftEnv (through the core's ``craft_sim.session.SimSession``). Publishes, per
+Owns one CraftEnv (through the core's ``craft_sim.oneshot.session.SimSession``). Publishes, per
 step, ``craft/observation`` (case_msgs/Observation), ``craft/observation_image``
 (sensor_msgs/Image), ``craft/state`` (case_msgs/WorldState, PRIVILEGED, for an expert
 policy and recording) and, with ``publish_human_view``, ``craft/human_view``; per episode
@@ -33,7 +33,7 @@ from case_msgs.msg import Action, AgentReady, EpisodeResult
 from case_msgs.srv import GetEpisodeResult, ResetEpisode
 from rclpy.node import Node
 
-from ..split import TEST, TRAIN
+from ..oneshot.split import TEST, TRAIN
 from ..world.tasks import parse_tasks
 from .plumbing import convert
 from .plumbing.diagnostics import CounterBoard
@@ -41,7 +41,7 @@ from .plumbing import interface as ifc
 from .plumbing.spin import spin_node
 from .plumbing.params import ConfigUpdater, declare_config, param
 from .plumbing.profile import StepProfile
-from ..session import EpisodeSettings, Rejected, SimSession
+from ..oneshot.session import EpisodeSettings, Rejected, SimSession
 
 REJECTIONS = ("invalid_action", "no_episode", "wrong_episode", "stale_step", "future_step")
 # rclpy's EventsExecutor (craft_sim.ros.plumbing.spin): no callback here takes the message
@@ -63,7 +63,7 @@ class SimNodeConfig:
     min_tasks: int = param(2, "fewest skills of a sampled task list")
     max_tasks: int = param(8, "most skills of a sampled task list")
     test_fraction: float = param(0.2, "fraction of the multisets of each size held out as "
-                                      "the test split (craft_sim.split)")
+                                      "the test split (craft_sim.oneshot.split)")
     auto_reset: bool = param(False, "start an episode at startup and a new one after each "
                                     "episode ends", read_only=True)
     max_map_tries: int = param(1000, "unsolvable maps resampled before a reset is refused")

@@ -1,10 +1,11 @@
 """Observations back to state: the inverse of the 33x30x3 render, exactly.
 
-The training data stores a frame as compact codes (demos.py: 100 cell codes, the agent's
-cell, the held code = held type + 1, the hunger byte). ``decode_observation`` turns one rendered
-observation back into those codes, and ``decode_frames`` a whole episode. Every decoded
-frame is rendered again and compared with the input byte for byte, so anything that is not
-an observation the env can produce raises ValueError (naming the first problem found).
+The training data stores a frame as compact codes (craft_sim.oneshot.demos: 100 cell codes,
+the agent's cell, the held code = held type + 1, the hunger byte). ``decode_observation``
+turns one rendered observation back into those codes, and ``decode_frames`` a whole
+episode. Every decoded frame is rendered again and compared with the input byte for byte,
+so anything that is not an observation the env can produce raises ValueError (naming the
+first problem found).
 
 Why the render is invertible: each object type owns one pixel of a cell's 3x3 block
 (rules.yaml, sprites), so a cell with one floor object shows exactly that object's

@@ -3,7 +3,7 @@ and a task list, shared by CraftEnv and VecCraftEnv so that both draw the same e
 
 A plain env reset (spec Part 1) takes any drawn map, solvable or not. The one-shot episode
 (a solvable map, its goal image and a reference in another map) is built by
-``one_shot.py``, which hands its map to the env as the ``layout`` option."""
+``craft_sim.oneshot.episode``, which hands its map to the env as the ``layout`` option."""
 
 from __future__ import annotations
 

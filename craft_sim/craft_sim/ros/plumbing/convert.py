@@ -25,7 +25,7 @@ from craft_sim.world.rules import RULES
 from craft_sim.world.tasks import parse_tasks
 from craft_sim.text import quoted
 from craft_sim.world.world import World
-from craft_sim.session import Reference
+from craft_sim.oneshot.session import Reference
 
 ENCODING = "rgb8"
 FRAME_ID = "craft_world"

@@ -10,8 +10,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from .world.tasks import SKILLS, parse_tasks
-from .text import quoted
+from ..world.tasks import SKILLS, parse_tasks
+from ..text import quoted
 
 TRAIN, TEST = "train", "test"
 

@@ -1,7 +1,7 @@
 """What the ROS nodes of craft_sim do, without ROS: the simulator's episode bookkeeping
 (``SimSession``) and the reference server's store (``ReferenceStore``).
 
-Both build their episodes with ``one_shot`` (the builder evaluation uses): a reset with
+Both build their episodes with ``episode.py`` (the builder evaluation uses): a reset with
 key (seed s, index i) and the reference of its list with the same key are the map and the
 reference of one episode, the one ``make_episodes`` draws as episode i of seed s when the
 list is the same; a reset with the list's size and split draws that very list.
@@ -22,12 +22,12 @@ from typing import Any
 
 import numpy as np
 
-from .world.env import CraftConfig, CraftEnv, check_action
+from ..world.env import CraftConfig, CraftEnv, check_action
 from .expert import ExpertFailure
-from .one_shot import SIZE_STREAM, SPLITS, Episode, make_episode, sample_episode
-from .world.rules import RULES
+from .episode import SIZE_STREAM, SPLITS, Episode, make_episode, sample_episode
+from ..world.rules import RULES
 from .split import split_of
-from .world.tasks import MAX_LIST_SIZE, parse_tasks
+from ..world.tasks import MAX_LIST_SIZE, parse_tasks
 from .waypoint import waypoint_index
 
 UINT32_MAX = 2**32 - 1
@@ -172,7 +172,7 @@ class SimSession:
         (``make_episodes``). ValueError (nothing changes) for a bad request: an unknown
         skill, a bad split, a seed < -1 or beyond int64, an index beyond 0..uint32, a
         size out of 0..MAX_LIST_SIZE or not that of `tasks`, no solvable map
-        (one_shot.NoSolvableMap), an expert failure. The caller ends a running episode
+        (episode.NoSolvableMap), an expert failure. The caller ends a running episode
         first (``end("reset")``)."""
         if split not in SPLITS:
             raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")

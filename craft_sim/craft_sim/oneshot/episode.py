@@ -36,11 +36,11 @@ import numpy as np
 
 from .demos import Demo, record, render_frames
 from .expert import Plan, Unsolvable, solve
-from .world.render import render_observation
+from ..world.render import render_observation
 from .split import TEST, TRAIN, sample_split_tasks
-from .world.tasks import parse_tasks, sample_tasks
-from .text import quoted
-from .world.world import World, sample_world
+from ..world.tasks import parse_tasks, sample_tasks
+from ..text import quoted
+from ..world.world import World, sample_world
 
 MAX_MAP_TRIES = 1000  # maps drawn for one list before it is given up (NoSolvableMap)
 # How many of the stream's list draws a given list is looked for among; a list not found

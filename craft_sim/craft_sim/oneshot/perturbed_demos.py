@@ -21,9 +21,9 @@ import numpy as np
 
 from .demos import Demo, record
 from .expert import ExpertFailure, Unsolvable, solve
-from .world.rules import N_ACTIONS
-from .world.tasks import remaining_tasks
-from .world.world import World
+from ..world.rules import N_ACTIONS
+from ..world.tasks import remaining_tasks
+from ..world.world import World
 
 
 @dataclass(frozen=True)

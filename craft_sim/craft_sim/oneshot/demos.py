@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .world.render import hunger_byte, render_frames
-from .world.world import N_CELLS, World
+from ..world.render import hunger_byte, render_frames
+from ..world.world import N_CELLS, World
 
 __all__ = ["Demo", "cell_codes", "record", "render_frames"]
 

@@ -21,9 +21,9 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from .world.rules import DROP, NOTHING, PICKUP, RULES
-from .world.tasks import required_events
-from .world.world import EFFECT, N_CELLS, N_MOVES, N_TYPES, NEXT_CELL, World
+from ..world.rules import DROP, NOTHING, PICKUP, RULES
+from ..world.tasks import required_events
+from ..world.world import EFFECT, N_CELLS, N_MOVES, N_TYPES, NEXT_CELL, World
 
 INF = 1 << 30
 FREE, SIDE_EFFECT, WALL = 0, 1, 2
