@@ -19,7 +19,7 @@ Checks (each reported, exit status 1 if one fails):
   grows by less than --max-growth (10%) from episode 50 to the last;
 - **bags**: after the recorder is stopped (SIGINT: it finishes its open bags), there is one
   finished bag per episode (``episode_<id>``, no ``.partial`` left), every one reads back
-  completely with rosbags (``craft_sim.bags.read_bag``: every message deserialized from the
+  completely with rosbags (``craft_sim.data.bags.read_bag``: every message deserialized from the
   types stored in the bag), and holds that episode's goal and result, its steps + 1
   observations and its steps actions.
 
@@ -63,7 +63,7 @@ def recorder_available() -> bool:
 
 
 def check_bags(bag_dir: Path, episodes: list[dict[str, Any]]) -> dict[str, Any]:
-    from craft_sim.bags import find_bags, read_bag
+    from craft_sim.data.bags import find_bags, read_bag
 
     partial = sorted(p.name for p in bag_dir.iterdir() if p.name.endswith(".partial"))
     bags = {p.name: p for p in find_bags([bag_dir])}

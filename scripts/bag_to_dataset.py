@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Recorded bags -> training data (chunks + meta.json, read by craft_sim.dataset.PairData).
+"""Recorded bags -> training data (chunks + meta.json, read by craft_sim.data.dataset.PairData).
 
     python scripts/bag_to_dataset.py runs/bags --out data/from_bags
     python scripts/bag_to_dataset.py runs/bags/episode_000001 runs/bags/episode_000002 \\
@@ -30,7 +30,7 @@ import sys
 import time
 from pathlib import Path
 
-from craft_sim.bag_dataset import PAIRINGS, convert_bags
+from craft_sim.data.bag_dataset import PAIRINGS, convert_bags
 
 EXIT_UNREADABLE = 3  # written, but something could not be read and was skipped
 

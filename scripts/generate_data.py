@@ -21,9 +21,9 @@ from pathlib import Path
 import tyro
 from tqdm import tqdm
 
-from craft_sim.dataset import (FORMAT_VERSION, GenerationConfig, chunk_name, code_version,
-                               config_dict, generate_chunk, meta_dict, read_chunk,
-                               summarize, write_chunk)
+from craft_sim.data.dataset import (FORMAT_VERSION, GenerationConfig, chunk_name, code_version,
+                                    config_dict, generate_chunk, meta_dict, read_chunk, summarize,
+                                    write_chunk)
 from craft_sim.files import atomic_write_json
 
 

@@ -28,7 +28,7 @@ import tyro
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.heldout import HELDOUT_SEED
 from case_agent.model import FRAMES, CaseModel
-from craft_sim.dataset import PairData
+from craft_sim.data.dataset import PairData
 from craft_sim.world.decode import frame_world
 from craft_sim.oneshot.expert import ExpertFailure, Unsolvable, solve
 from craft_sim.oneshot.perturbed_demos import events_since

@@ -43,7 +43,7 @@ DEFAULT_CHECKPOINT = ROOT / "case_agent" / "checkpoints" / "default.pt"
 def episode_gif(bag: Path, path: Path, fps: float = 6.0, namespace: str = "") -> int:
     """Render one recorded episode's observations as the human view, into a GIF (topics
     under `namespace`, e.g. /pair0, for a pair's recorder)."""
-    from craft_sim.bags import read_bag
+    from craft_sim.data.bags import read_bag
     from craft_sim.world.decode import decode_frames, frame_world
     from craft_sim.files import atomic_path
     from craft_sim.world.human_view import draw_world

@@ -1,8 +1,9 @@
 """Bags without processes: the BagWriter / read_bag layer over rosbags (messages serialized
 by rclpy, read back by rosbags and by rclpy), type hashes against rosidl's, the
 `.partial` rule, `ros2 bag info` on a written bag, the recorder's episode routing
-(recording.EpisodeBags), the exact inverse of the render (decode.py) and bag -> dataset
-(bag_dataset.py, scripts/bag_to_dataset.py) on bags written from env episodes."""
+(craft_sim.data.recording.EpisodeBags), the exact inverse of the render
+(craft_sim.world.decode) and bag -> dataset (craft_sim.data.bag_dataset,
+scripts/bag_to_dataset.py) on bags written from env episodes."""
 
 from __future__ import annotations
 
@@ -16,16 +17,16 @@ import numpy as np
 import pytest
 from case_msgs.msg import Observation, ReferenceTrajectory
 from craft_sim import CraftEnv
-from craft_sim.bag_dataset import check_actions, read_episodes
-from craft_sim.bags import (BagReadError, BagWriter, TopicQos, bag_topics, case_msgs_dir,
-                            find_bags, partial_path, read_bag, ros_distro, type_hash,
-                            typestore)
-from craft_sim.dataset import PairData
+from craft_sim.data.bag_dataset import check_actions, read_episodes
+from craft_sim.data.bags import (BagReadError, BagWriter, TopicQos, bag_topics, case_msgs_dir,
+                                 find_bags, partial_path, read_bag, ros_distro, type_hash,
+                                 typestore)
+from craft_sim.data.dataset import PairData
 from craft_sim.world.decode import AmbiguousObservation, decode_frames, decode_observation
 from craft_sim.oneshot.demos import record, render_frames
 from craft_sim.oneshot.episode import expert_demo
 from craft_sim.ros.plumbing import convert
-from craft_sim.recording import EpisodeBags, Message, RunBag, read_routing
+from craft_sim.data.recording import EpisodeBags, Message, RunBag, read_routing
 from craft_sim.oneshot.session import Reference
 from craft_sim.oneshot.split import split_of
 from craft_sim.world.world import World
@@ -720,7 +721,7 @@ class BlockROS(importlib.abc.MetaPathFinder):
             raise ImportError(f"{fullname} is blocked: the core must not need ROS")
 
 sys.meta_path.insert(0, BlockROS())
-from craft_sim import bag_dataset, bags, recording
+from craft_sim.data import bag_dataset, bags, recording
 from craft_sim.world import decode
 (ep,) = bag_dataset.read_episodes(sys.argv[1])
 assert ep.usable, ep.problem

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from case_agent.evaluate import EvalConfig, make_episodes
 from craft_sim.oneshot import episode
-from craft_sim.dataset import CHUNK_KEYS, GenerationConfig, generate_chunk
+from craft_sim.data.dataset import CHUNK_KEYS, GenerationConfig, generate_chunk
 from craft_sim.oneshot.expert import ExpertFailure
 from craft_sim.oneshot.episode import (MAX_MAP_TRIES, OWN_MAP, Episode, NoSolvableMap,
                                        make_episode, sample_episode, skip_task_draw, solvable_map)

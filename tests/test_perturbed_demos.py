@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from sim_helpers import run_generate_data, tiny_data
 
-from craft_sim.dataset import PairData, read_chunk, read_meta
+from craft_sim.data.dataset import PairData, read_chunk, read_meta
 
 from craft_sim.oneshot.demos import record
 from craft_sim.oneshot.expert import Unsolvable, solve

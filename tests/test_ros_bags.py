@@ -20,8 +20,8 @@ import pytest
 from case_msgs.msg import Action, Observation
 from case_msgs.srv import ResetEpisode
 from craft_sim import CraftEnv
-from craft_sim.bags import PARTIAL, bag_topics, find_bags, read_bag
-from craft_sim.dataset import PairData
+from craft_sim.data.bags import PARTIAL, bag_topics, find_bags, read_bag
+from craft_sim.data.dataset import PairData
 from craft_sim.world.decode import decode_frames, frame_world
 from craft_sim.ros.plumbing.interface import DEFAULT, EPISODE_TOPICS
 from craft_sim.oneshot.split import split_of
@@ -246,7 +246,7 @@ def test_a_failed_bag_write_is_logged_and_the_recorder_carries_on(tmp_path):
     import rclpy
     from rclpy.parameter import Parameter
 
-    from craft_sim.recording import Message
+    from craft_sim.data.recording import Message
     from craft_sim.ros.recorder import Recorder
 
     context = rclpy.Context()

@@ -19,7 +19,7 @@ import rclpy
 from builtin_interfaces.msg import Time
 from case_msgs.msg import (Action, EpisodeGoal, EpisodeResult, Observation,
                            ReferenceTrajectory, Waypoint)
-from craft_sim.bags import bag_topics, read_bag
+from craft_sim.data.bags import bag_topics, read_bag
 from craft_sim.ros.plumbing import convert
 from craft_sim.ros.plumbing.interface import EPISODE_TOPICS, TOPICS
 from craft_sim.ros.recorder import Recorder

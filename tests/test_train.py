@@ -559,7 +559,7 @@ def test_heldout_accuracy_is_logged_and_matches_the_model(data_dir: Path,
 
 
 def test_bf16_loss_agrees_with_fp32(data_dir: Path) -> None:
-    from craft_sim.dataset import PairData
+    from craft_sim.data.dataset import PairData
 
     data = PairData(data_dir, "train")
     batch = train_mod.to_torch(data.sample(np.random.default_rng(0), 64, 4, 4))

@@ -9,7 +9,7 @@ from contextlib import AbstractContextManager, nullcontext
 import numpy as np
 import torch
 
-from craft_sim.dataset import PairData
+from craft_sim.data.dataset import PairData
 from craft_sim.oneshot.split import TEST
 
 from .model import FRAMES, CaseModel

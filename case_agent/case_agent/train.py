@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from craft_sim.dataset import PairData
+from craft_sim.data.dataset import PairData
 from craft_sim.files import atomic_write_json
 
 from .checkpoint import (PolicyDefaults, load_checkpoint, model_from_checkpoint,

@@ -3,8 +3,8 @@ sampler) -> the expert solution there -> the goal image U_N -> an expert referen
 R_0..R_T of the same list in another map.
 
 Evaluation (``case_agent.evaluate.make_episodes``), the simulator and reference nodes
-(through ``session.py``) and the data engine (``dataset.py``: the same sampler and the same
-pair of maps, kept as compact codes) all build their episodes here, so that the same seed
+(through ``session.py``) and the data engine (``craft_sim.data.dataset``: the same sampler and
+the same pair of maps, kept as compact codes) all build their episodes here, so that the same seed
 gives the same episode everywhere.
 
 An episode is keyed by ``(seed, index)``: its random stream is

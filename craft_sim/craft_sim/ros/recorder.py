@@ -10,10 +10,10 @@ re-serialized) to the topics of an episode, with the QoS their publishers offer
 ``craft/episode_goal`` (latched), ``craft/episode_result``, ``craft/action``,
 ``craft/waypoint`` and ``craft/reference_trajectory``. Writes one bag per episode,
 ``<out_dir>/episode_<id>`` (6 digits), split on the episode id of the messages
-(``craft_sim.recording.EpisodeBags``), or with
+(``craft_sim.data.recording.EpisodeBags``), or with
 ``-p per_episode:=false`` one bag for the whole run, ``<out_dir>/run_<date>_<time>``.
 Timestamps are the reception times. Every message is deserialized by rosbags
-(``craft_sim.recording.read_routing``) for its ``episode_id`` and step; one that does not
+(``craft_sim.data.recording.read_routing``) for its ``episode_id`` and step; one that does not
 deserialize is counted and logged, not recorded. A bag is closed when its episode is
 complete (the result and every step it names), or when nothing more of it has come for
 ``complete_timeout``, with a warning naming what is missing; every drop is counted and
@@ -43,8 +43,8 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
-from ..bags import STORAGES, TopicQos
-from ..recording import EpisodeBags, Message, RunBag, unique_bag_path
+from ..data.bags import STORAGES, TopicQos
+from ..data.recording import EpisodeBags, Message, RunBag, unique_bag_path
 from .plumbing.diagnostics import (DIAGNOSTICS_PERIOD, ERROR, HEALTH_HOLD, OK, WARN,
                                    diagnostics_publisher, health_status, publish_health)
 from .plumbing.interface import EPISODE_GOAL, EPISODE_TOPICS, TOPICS, subscribe

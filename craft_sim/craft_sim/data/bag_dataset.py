@@ -4,9 +4,9 @@ A bag recorded by ``bag_recorder`` (one episode, or a whole run) holds, per epis
 ``episode_goal`` (task list), the ``observation`` of every step (images U_0..U_N) and the
 ``action`` answering each, and the ``episode_result``. ``read_episodes`` turns them into
 ``Episode`` records: the frames are decoded from the images back into cell codes
-(decode.py, exact), the actions are aligned by step, and every action is checked to lead
-from its frame to the next one (a World stepped from the decoded frame), so a bag whose
-frames and actions do not fit together is reported, not converted.
+(craft_sim.world.decode, exact), the actions are aligned by step, and every action is
+checked to lead from its frame to the next one (a World stepped from the decoded frame), so
+a bag whose frames and actions do not fit together is reported, not converted.
 
 Pairing (``pair_episodes``): training data are pairs (U, R) of two expert solutions of the
 same task multiset in different maps. Only episodes that ended in success are
@@ -33,14 +33,14 @@ from typing import Any
 import numpy as np
 
 from .bags import BagReadError, find_bags, read_bag
-from .files import atomic_write_json
+from ..files import atomic_write_json
 from .dataset import (FORMAT_VERSION, Meta, _pack, chunk_name, code_version, meta_dict,
                       write_chunk)
-from .world.decode import decode_frames, frame_world
-from .oneshot.demos import Demo
-from .world.render import OBS_SHAPE, hunger_byte
-from .oneshot.split import TEST, TRAIN, split_of, test_multisets
-from .world.tasks import SKILLS, parse_tasks
+from ..world.decode import decode_frames, frame_world
+from ..oneshot.demos import Demo
+from ..world.render import OBS_SHAPE, hunger_byte
+from ..oneshot.split import TEST, TRAIN, split_of, test_multisets
+from ..world.tasks import SKILLS, parse_tasks
 
 PAIRINGS = ("episodes", "reference")
 
@@ -75,7 +75,7 @@ def _image(msg: Any, what: str) -> np.ndarray:
 
 def check_actions(frames: dict[str, np.ndarray], actions: np.ndarray) -> str:
     """'' if each action leads from its frame to the next one, else what does not fit."""
-    from .oneshot.demos import cell_codes
+    from ..oneshot.demos import cell_codes
 
     for t, a in enumerate(actions.tolist()):
         w = frame_world(frames["codes"][t], frames["agent"][t], frames["holding"][t],

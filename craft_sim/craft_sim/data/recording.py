@@ -2,7 +2,7 @@
 when a bag is finished (``EpisodeBags``: one bag per episode; ``RunBag``: one bag for the
 whole run). The node (``ros/recorder.py``) hands over the raw bytes with their topic and
 type; this module imports no rclpy and no message package: ``read_routing`` lets rosbags
-deserialize each message (the typestore of craft_sim.bags, the installed case_msgs) and
+deserialize each message (the typestore of craft_sim.data.bags, the installed case_msgs) and
 reads what routing needs from the message object (no hand-written CDR parsing). A message
 that does not deserialize is not recorded: it is counted (``unreadable``) and logged.
 

@@ -2,8 +2,8 @@
 
 A pair (U, R) is one task multiset solved by the expert on two independent random maps.
 On disk: ``<dir>/meta.json`` plus chunk files ``<split>-<index>.npz``, each holding the
-frames of its demos as compact codes (see demos.py), written atomically. Everything here
-is plain numpy: the torch side (case_agent) wraps ``PairData``.
+frames of its demos as compact codes (see craft_sim.oneshot.demos), written atomically.
+Everything here is plain numpy: the torch side (case_agent) wraps ``PairData``.
 """
 
 from __future__ import annotations
@@ -19,14 +19,14 @@ from typing import Any
 
 import numpy as np
 
-from .oneshot.demos import Demo, record, render_frames
-from .files import atomic_path
-from .oneshot.episode import solvable_pair
-from .oneshot.perturbed_demos import perturbed_demo
-from .world.rules import RULES_PATH
-from .oneshot.split import TEST, TRAIN, sample_split_tasks, split_of
-from .world.tasks import SKILLS
-from .oneshot.waypoint import waypoint_index
+from ..oneshot.demos import Demo, record, render_frames
+from ..files import atomic_path
+from ..oneshot.episode import solvable_pair
+from ..oneshot.perturbed_demos import perturbed_demo
+from ..world.rules import RULES_PATH
+from ..oneshot.split import TEST, TRAIN, sample_split_tasks, split_of
+from ..world.tasks import SKILLS
+from ..oneshot.waypoint import waypoint_index
 
 FORMAT_VERSION = 1
 CHUNK_KEYS = ("codes", "agent", "holding", "hunger", "actions", "demo_start", "demo_length",
@@ -39,7 +39,7 @@ NO_ACTION = 255  # the action slot of a demo's last frame
 
 def code_version() -> str:
     """Changes whenever the rules (and so the demos they produce) change."""
-    from . import __version__
+    from .. import __version__
 
     digest = hashlib.sha256(RULES_PATH.read_bytes()).hexdigest()[:12]
     return f"{__version__}+rules.{digest}"
@@ -227,7 +227,7 @@ def read_meta(directory: Path) -> Meta:
 
 
 def summarize(directory: Path, config: GenerationConfig) -> Meta:
-    from .oneshot.split import test_multisets
+    from ..oneshot.split import test_multisets
 
     directory = Path(directory)
     counts: dict[str, dict[str, int]] = {TRAIN: {}, TEST: {}}
@@ -299,7 +299,8 @@ class PairData:
         return len(self.pair_size)
 
     def tasks(self, pair: int) -> tuple[str, ...]:
-        """The pair's multiset in its canonical form (a sorted tuple, as in split.py)."""
+        """The pair's multiset in its canonical form (a sorted tuple, as in
+        craft_sim.oneshot.split)."""
         counts = self.pair_tasks[pair]
         return tuple(sorted(name for name, c in zip(SKILLS, counts.tolist())
                             for _ in range(c)))
