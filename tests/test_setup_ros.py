@@ -4,6 +4,7 @@ These tests never skip: a broken setup must fail them. Run them in the ROS 2 env
 (`make test` sources scripts/ros_env.sh).
 """
 
+import ast
 import os
 import subprocess
 import sys
@@ -115,3 +116,45 @@ def test_core_imports_without_ros(module):
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert f'imported {module}' in proc.stdout
+
+
+# craft_sim's core in layers, each importing only the ones below it (and never ROS, above).
+LAYERS = ('world', 'oneshot', 'data')
+
+
+def test_the_core_modules_cover_every_layer():
+    for layer in LAYERS:
+        assert f'craft_sim.{layer}' in CORE_MODULES
+        assert any(m.startswith(f'craft_sim.{layer}.') for m in CORE_MODULES), layer
+
+
+def _imports(path: Path, module: str) -> set[str]:
+    """The modules a file imports anywhere (function bodies included), made absolute."""
+    package = module.split('.') if path.name == '__init__.py' else module.split('.')[:-1]
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ''
+            if node.level:
+                base = '.'.join(package[:len(package) - node.level + 1] + ([base] if base else []))
+            out.add(base)
+            out.update(f'{base}.{alias.name}' for alias in node.names)
+    return out
+
+
+@pytest.mark.parametrize('module', [m for m in CORE_MODULES if m.startswith('craft_sim')])
+def test_craft_sim_layers_import_only_downwards(module):
+    parts = module.split('.')
+    path = Path(REPO) / 'craft_sim' / Path(*parts)
+    path = path / '__init__.py' if path.is_dir() else path.with_suffix('.py')
+    layer = parts[1] if len(parts) > 1 and parts[1] in LAYERS else None
+    # What a module may not import: case_agent and ROS always; the layers above its own.
+    above = LAYERS[LAYERS.index(layer) + 1:] if layer else LAYERS
+    if len(parts) == 1:  # the package's own __init__ re-exports the world's names
+        above = LAYERS[1:]
+    banned = ['case_agent', 'craft_sim.ros', *(f'craft_sim.{a}' for a in above)]
+    bad = sorted(name for name in _imports(path, module)
+                 if any(name == b or name.startswith(b + '.') for b in banned))
+    assert not bad, f'{module} imports {bad}'
