@@ -112,7 +112,8 @@ def test_the_docs_table_of_topics_and_services_is_the_interface_table():
             name, t = "<node>/counters", t._replace(publisher="every node")
         expect[name] = ("topic", _type_name(t.type), _qos_label(t.qos), t.publisher)
     for name, (srv, server, _) in interface.SERVICES.items():
-        expect[name] = ("service", _type_name(srv), "", server)
+        expect[name] = ("service", _type_name(srv),
+                        f"services (depth {interface.SERVICE_QOS.depth})", server)
     assert rows == expect
 
 

@@ -72,6 +72,7 @@ STEP_TIMEOUT = 0.25  # seconds per step of the limit (the ROS loop runs 200+ ste
 # seconds a pair's simulator or policy may be missing from the graph before its episode is
 # given up (the graph can lag a node's start or a restart by a moment)
 GONE_AFTER = 3.0
+DISCOVERY_SETTLE = 0.5  # seconds of discovery before the simulators of a pair are counted
 RESULT_FIELDS = ("episode_id", "success", "steps", "tasks", "reason")
 
 
@@ -244,15 +245,21 @@ class Runner:
             if not self.spin_until(lambda: n.count_publishers(result) > 0, a.wait):
                 return f"nothing publishes {result} after {a.wait:g} s"
             obs, action = pair.observation, pair.action
-            if n.count_publishers(obs) > 1:
-                return (f"{n.count_publishers(obs)} nodes publish {obs}: a second simulator"
-                        f"{where} would mix its resets and episodes with the first's (stop "
-                        "one, or give each its own namespace)")
             if a.wait_agent and not self.spin_until(
                     lambda: n.count_subscribers(obs) > 0 and n.count_publishers(action) > 0,
                     a.wait):
                 return (f"no agent (a node subscribed to {obs} and publishing {action}) after "
                         f"{a.wait:g} s (is policy_node running{where}?)")
+        # Discovery shows the publishers of a topic one by one: a moment more before counting
+        # the simulators (a second one found later still ends its pair: `missing`).
+        self.spin_until(lambda: False, DISCOVERY_SETTLE)
+        for pair in self.pairs:
+            simulators = n.count_publishers(pair.observation)
+            if simulators > 1:
+                where = f" in {pair.namespace}" if pair.namespace else ""
+                return (f"{simulators} nodes publish {pair.observation}: a second simulator"
+                        f"{where} would mix its resets and episodes with the first's (stop "
+                        "one, or give each its own namespace)")
         return None
 
     def call(self, client: Any, request: Any, timeout: float) -> Any:
@@ -338,7 +345,19 @@ class Runner:
         """Give up `pair`'s episode (and the pair) once its simulator or policy has been
         gone from the graph for GONE_AFTER s: the outcome, or None while it is there."""
         n, now = self.node, time.monotonic()
-        who = ("simulator" if n.count_publishers(pair.observation) == 0 else
+        simulators = n.count_publishers(pair.observation)
+        if simulators > 1:  # one that discovery had not shown before the first episode
+            pair.gone = "two simulators"
+            where = f" in {pair.namespace}" if pair.namespace else ""
+            self.log(f"run_episodes: {simulators} nodes publish {pair.observation}: a second "
+                     f"simulator{where} mixes its resets and episodes with the first's; this "
+                     "pair plays no more")
+            if pair.state in ("resetting", "verifying"):
+                client = pair.reset if pair.state == "resetting" else pair.record
+                client.remove_pending_request(pair.future)
+            return {"ok": False, "success": False,
+                    "reason": f"{simulators} simulators publish {pair.observation}"}
+        who = ("simulator" if simulators == 0 else
                "policy" if self.args.wait_agent and n.count_publishers(pair.action) == 0
                else None)
         if who is None:
