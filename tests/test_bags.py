@@ -23,7 +23,8 @@ from craft_sim.data.bags import (BagReadError, BagWriter, TopicQos, bag_topics, 
                                  typestore)
 from craft_sim.data.dataset import PairData
 from craft_sim.world.decode import AmbiguousObservation, decode_frames, decode_observation
-from craft_sim.oneshot.demos import record, render_frames
+from craft_sim.world.render import render_frames
+from craft_sim.oneshot.demos import record
 from craft_sim.oneshot.episode import expert_demo
 from craft_sim.ros.plumbing import convert
 from craft_sim.data.recording import EpisodeBags, Message, RunBag, read_routing

@@ -20,7 +20,8 @@ import pytest
 from craft_sim import CraftConfig, CraftEnv
 from craft_sim.data.dataset import (CHUNK_KEYS, FORMAT_VERSION, NO_ACTION, PairData, read_chunk,
                                     read_meta)
-from craft_sim.oneshot.demos import record, render_frames
+from craft_sim.oneshot.demos import record
+from craft_sim.world.render import render_frames
 from craft_sim.oneshot.expert import Unsolvable, solve
 from craft_sim.oneshot.episode import expert_demo
 from craft_sim.oneshot.split import (TEST, TRAIN, multisets, sample_split_tasks, split_of,

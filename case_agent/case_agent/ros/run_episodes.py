@@ -57,7 +57,8 @@ from craft_sim.oneshot.episode import EVAL_SIZES, evaluation_size
 from craft_sim.ros.plumbing import convert
 from craft_sim.ros.plumbing import interface as ifc
 from craft_sim.ros.system import pair_namespace
-from craft_sim.oneshot.session import INT64_MAX, MAX_LIST_SIZE, UINT32_MAX
+from craft_sim.oneshot.session import INT64_MAX, UINT32_MAX
+from craft_sim.world.tasks import MAX_LIST_SIZE
 from craft_sim.oneshot.split import TEST
 from rcl_interfaces.srv import GetParameters
 from rclpy.executors import ExternalShutdownException

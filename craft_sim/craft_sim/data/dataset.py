@@ -19,10 +19,11 @@ from typing import Any
 
 import numpy as np
 
-from ..oneshot.demos import Demo, record, render_frames
+from ..oneshot.demos import Demo, record
 from ..files import atomic_path
 from ..oneshot.episode import solvable_pair
 from ..oneshot.perturbed_demos import perturbed_demo
+from ..world.render import render_frames
 from ..world.rules import RULES_PATH
 from ..oneshot.split import TEST, TRAIN, sample_split_tasks, split_of
 from ..world.tasks import SKILLS

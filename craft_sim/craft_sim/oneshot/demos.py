@@ -3,8 +3,8 @@
 A frame is stored as 100 cell codes (0 = empty, 1 + type = one floor object), the
 agent's cell, the held code (0 = nothing, 1 + type) and the hunger byte of the status row
 (``render.hunger_byte``). That is 103 bytes instead of the 2,970 of an observation;
-``render.render_frames`` (the renderer, re-exported here for the data readers) turns codes
-back into observations that equal the env's (tests/test_dataset.py, test_sim_render.py).
+``craft_sim.world.render.render_frames`` (the renderer) turns codes back into observations
+that equal the env's (tests/test_dataset.py, test_sim_render.py).
 """
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..world.render import hunger_byte, render_frames
+from ..world.render import hunger_byte
 from ..world.world import N_CELLS, World
 
-__all__ = ["Demo", "cell_codes", "record", "render_frames"]
+__all__ = ["Demo", "cell_codes", "record"]
 
 
 @dataclass

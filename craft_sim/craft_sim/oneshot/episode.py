@@ -34,7 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from .demos import Demo, record, render_frames
+from ..world.render import render_frames
+from .demos import Demo, record
 from .expert import Plan, Unsolvable, solve
 from ..world.render import render_observation
 from .split import TEST, TRAIN, sample_split_tasks
