@@ -82,3 +82,72 @@ def test_two_simulators_in_one_namespace_are_refused_before_the_first_episode(
     # after the first reset) given up at once: no episode is played to a result.
     episodes = json.loads(summary.read_text())["episodes"]
     assert all(not e["ok"] and "steps" not in e for e in episodes), episodes[:3]
+
+
+def test_two_policies_in_one_namespace_are_refused(tmp_path: Path) -> None:
+    """A second publisher of a pair's actions (another policy, a forger) would act in its
+    episodes: refused before the first one."""
+    ns = "/liveness_c"
+    procs = {}
+    with stopped_cleanly(procs):
+        procs["ref"] = node("reference_server", namespace=ns).start(tmp_path, log_name="ref")
+        procs["sim"] = node("sim_node", namespace=ns).start(tmp_path, log_name="sim")
+        for name in ("policy_node", "policy_node_2"):
+            procs[name] = node("policy_node", name=name, namespace=ns, mode="expert").start(
+                tmp_path, log_name=name)
+        proc, out, summary = runner(tmp_path, *EPISODES, "--namespaces", ns)
+        assert proc.wait(timeout=60) == 1, out.read_text()
+    text = out.read_text()
+    assert f"2 nodes publish {ns}/craft/action: a second policy" in text, text
+    episodes = json.loads(summary.read_text())["episodes"]
+    assert all(not e["ok"] and "steps" not in e for e in episodes), episodes[:3]
+
+
+def test_a_result_the_simulator_does_not_confirm_is_not_taken(tmp_path: Path) -> None:
+    """The probe plays a simulator that answers the reset and publishes a result, but never
+    answers get_episode_result (a flooded or stuck server): the runner asks again, then
+    records the episode as not verified (exit 1) instead of taking the message unchecked."""
+    from case_msgs.msg import EpisodeResult, Observation
+    from case_msgs.srv import GetEpisodeResult, ResetEpisode
+    from craft_sim.ros.plumbing import convert
+    from craft_sim.ros.plumbing.interface import LATCHED, RESULTS, SERVICE_QOS
+
+    from ros_helpers import Probe
+
+    ns = "/liveness_d"
+    probe = Probe("liveness_fake_sim")
+    try:
+        resets = []
+
+        def on_reset(request, response):
+            resets.append(request)
+            response.accepted, response.message = True, "ok"
+            response.episode_id, response.step_limit = 7, 30
+            return response
+
+        # Registered (so the runner finds it) but never spun once the result is out.
+        probe.node.create_service(GetEpisodeResult, f"{ns}/craft/get_episode_result",
+                                  lambda req, res: res, qos_profile=SERVICE_QOS)
+        probe.node.create_service(ResetEpisode, f"{ns}/craft/reset_episode", on_reset,
+                                  qos_profile=SERVICE_QOS)
+        probe.node.create_publisher(Observation, f"{ns}/craft/observation", LATCHED)
+        results = probe.node.create_publisher(EpisodeResult, f"{ns}/craft/episode_result",
+                                              RESULTS)
+        proc, out, summary = runner(tmp_path, "--episodes", "1", "--seed", "0",
+                                    "--no-wait-for-agent", "--namespaces", ns)
+        try:
+            probe.spin_until(lambda: resets, 60, "the runner's reset")
+            probe.spin_for(0.5)
+            results.publish(convert.result_msg(7, True, 1, ["EatBread"], "success",
+                                               probe.node.get_clock().now().to_msg()))
+            # Not spun from here on: get_episode_result is never answered.
+            assert proc.wait(timeout=60) == 1, out.read_text()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    finally:
+        probe.close()
+    (ep,) = json.loads(summary.read_text())["episodes"]
+    assert not ep["ok"] and not ep["success"], ep
+    assert ep["reason"].startswith("result not verified"), ep
+    assert "its result is not taken" in out.read_text()

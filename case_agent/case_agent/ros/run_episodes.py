@@ -73,6 +73,9 @@ STEP_TIMEOUT = 0.25  # seconds per step of the limit (the ROS loop runs 200+ ste
 # seconds a pair's simulator or policy may be missing from the graph before its episode is
 # given up (the graph can lag a node's start or a restart by a moment)
 GONE_AFTER = 3.0
+# An episode's result is taken only from the simulator's own record (get_episode_result):
+# asked up to VERIFY_TRIES times, VERIFY_TIMEOUT s each, and never taken unchecked.
+VERIFY_TRIES, VERIFY_TIMEOUT = 3, 5.0
 DISCOVERY_SETTLE = 0.5  # seconds of discovery before the simulators of a pair are counted
 RESULT_FIELDS = ("episode_id", "success", "steps", "tasks", "reason")
 
@@ -188,6 +191,7 @@ class Pair:
         self.deadline = 0.0
         self.claimed: EpisodeResult | None = None
         self.verify_deadline = 0.0
+        self.verify_tries = 0
         self.observation = _name(namespace, ifc.OBSERVATION)
         self.action = _name(namespace, ifc.ACTION)
         self.seen = time.monotonic()  # when its simulator and policy were last in the graph
@@ -255,12 +259,25 @@ class Runner:
         # the simulators (a second one found later still ends its pair: `missing`).
         self.spin_until(lambda: False, DISCOVERY_SETTLE)
         for pair in self.pairs:
-            simulators = n.count_publishers(pair.observation)
-            if simulators > 1:
-                where = f" in {pair.namespace}" if pair.namespace else ""
-                return (f"{simulators} nodes publish {pair.observation}: a second simulator"
-                        f"{where} would mix its resets and episodes with the first's (stop "
-                        "one, or give each its own namespace)")
+            crowd = self.crowded(pair)
+            if crowd is not None:
+                return f"{crowd} (stop one, or give each its own namespace)"
+        return None
+
+    def crowded(self, pair: Pair) -> str | None:
+        """What is wrong when more than one node publishes the pair's observations (a second
+        simulator) or, with an agent expected, its actions (a second policy, a forger)."""
+        n = self.node
+        where = f" in {pair.namespace}" if pair.namespace else ""
+        simulators = n.count_publishers(pair.observation)
+        if simulators > 1:
+            return (f"{simulators} nodes publish {pair.observation}: a second simulator{where} "
+                    "(or a restarted one whose crashed predecessor has not left the graph "
+                    "yet: up to 5 s) would mix its resets and episodes with the first's")
+        agents = n.count_publishers(pair.action) if self.args.wait_agent else 0
+        if agents > 1:
+            return (f"{agents} nodes publish {pair.action}: a second policy{where} (or any "
+                    "other publisher of actions) would act in this pair's episodes")
         return None
 
     def call(self, client: Any, request: Any, timeout: float) -> Any:
@@ -321,18 +338,24 @@ class Runner:
                     return None
                 return self.finish(pair, {"ok": False, "success": False,
                                           "reason": f"no result within {ep['timeout']:g} s"})
-            pair.claimed = claimed
-            pair.future = pair.record.call_async(
-                GetEpisodeResult.Request(episode_id=ep["episode_id"]))
-            pair.state, pair.verify_deadline = "verifying", now + 10.0
+            pair.claimed, pair.verify_tries = claimed, 0
+            self.ask_record(pair, now)
         if pair.state == "verifying":
             if not pair.future.done():
                 if now < pair.verify_deadline:
                     return None
                 pair.record.remove_pending_request(pair.future)
-                result = self.verified(ep["episode_id"], pair.claimed, None)
-            else:
-                result = self.verified(ep["episode_id"], pair.claimed, pair.future.result())
+                if pair.verify_tries < VERIFY_TRIES:  # asked again: never taken unchecked
+                    self.ask_record(pair, now)
+                    return None
+                self.log(f"run_episodes: no answer from get_episode_result for episode "
+                         f"{ep['episode_id']} after {VERIFY_TRIES} tries of "
+                         f"{VERIFY_TIMEOUT:g} s: its result is not taken")
+                return self.finish(pair, {
+                    "ok": False, "success": False,
+                    "reason": f"result not verified: no answer from get_episode_result "
+                              f"({VERIFY_TRIES} tries)"})
+            result = self.verified(ep["episode_id"], pair.claimed, pair.future.result())
             if result is None:  # not the simulator's: wait on for its own
                 pair.state = "running"
                 return None
@@ -342,22 +365,26 @@ class Runner:
                 "tasks": result["tasks"], "reason": result["reason"]})
         return None
 
+    def ask_record(self, pair: Pair, now: float) -> None:
+        """Ask the simulator for its own record of the pair's episode (once more)."""
+        pair.future = pair.record.call_async(
+            GetEpisodeResult.Request(episode_id=pair.episode["episode_id"]))
+        pair.verify_tries += 1
+        pair.state, pair.verify_deadline = "verifying", now + VERIFY_TIMEOUT
+
     def missing(self, pair: Pair) -> dict[str, Any] | None:
         """Give up `pair`'s episode (and the pair) once its simulator or policy has been
         gone from the graph for GONE_AFTER s: the outcome, or None while it is there."""
         n, now = self.node, time.monotonic()
-        simulators = n.count_publishers(pair.observation)
-        if simulators > 1:  # one that discovery had not shown before the first episode
-            pair.gone = "two simulators"
-            where = f" in {pair.namespace}" if pair.namespace else ""
-            self.log(f"run_episodes: {simulators} nodes publish {pair.observation}: a second "
-                     f"simulator{where} mixes its resets and episodes with the first's; this "
-                     "pair plays no more")
+        crowd = self.crowded(pair)  # one that discovery showed only after the first episode
+        if crowd is not None:
+            pair.gone = "crowded"
+            self.log(f"run_episodes: {crowd}; this pair plays no more")
             if pair.state in ("resetting", "verifying"):
                 client = pair.reset if pair.state == "resetting" else pair.record
                 client.remove_pending_request(pair.future)
-            return {"ok": False, "success": False,
-                    "reason": f"{simulators} simulators publish {pair.observation}"}
+            return {"ok": False, "success": False, "reason": crowd.split(":")[0]}
+        simulators = n.count_publishers(pair.observation)
         who = ("simulator" if simulators == 0 else
                "policy" if self.args.wait_agent and n.count_publishers(pair.action) == 0
                else None)
@@ -388,15 +415,11 @@ class Runner:
         return ep
 
     def verified(self, eid: int, msg: EpisodeResult,
-                 res: GetEpisodeResult.Response | None) -> dict[str, Any] | None:
+                 res: GetEpisodeResult.Response) -> dict[str, Any] | None:
         """The result of episode `eid` from the simulator's own record `res` when `msg` (an
         episode_result message) agrees with it; None (counted, logged) when the simulator
         has no result of that episode yet: the message was not its."""
         claimed = convert.result_to_dict(msg)
-        if res is None:
-            self.log(f"run_episodes: no answer from get_episode_result for episode {eid}: "
-                     "taking the episode_result message unchecked")
-            return claimed
         if not res.found:
             self.forged += 1
             self.log(f"run_episodes: ignored an episode_result for episode {eid} "
