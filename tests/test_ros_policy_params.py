@@ -204,6 +204,21 @@ def test_an_infinite_huge_or_out_of_range_value_is_refused_at_run_time(nodes, pr
     assert nodes["sim"].alive() and nodes["policy"].alive()
 
 
+def test_a_huge_string_is_refused_without_being_echoed_back(nodes, probe):
+    """A 1 MB string: refused (frame_id, a valid kind of value, is bounded too), and the
+    reason quotes it in a few dozen characters, not in full."""
+    for name, param in (("sim_node", "default_split"), ("sim_node", "frame_id"),
+                        ("policy_node", "frame_id")):
+        before = get(probe, name, param)
+        (r,) = set_each(probe, name, (param, "x" * 1_000_000))
+        assert not r.successful, (name, param)
+        assert r.reason.startswith(f"parameter {param} must be ") and len(r.reason) < 300, (
+            r.reason[:300])
+        assert "(1000000 characters)" in r.reason, r.reason[:300]
+        assert get(probe, name, param) == before
+    assert nodes["sim"].alive() and nodes["policy"].alive()
+
+
 @pytest.mark.parametrize("package,name,value,message", [
     ("craft_sim", "sim_node", "agent_ready_timeout:=1e10",
      "parameter agent_ready_timeout must be finite and within +-86400"),

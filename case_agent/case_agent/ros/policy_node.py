@@ -70,6 +70,7 @@ from craft_sim.ros.plumbing.params import (ConfigError, ConfigUpdater, declare_c
                                            param)
 from craft_sim.ros.plumbing.profile import StepProfile
 from craft_sim.oneshot.session import Reference
+from craft_sim.text import quoted
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 
@@ -115,10 +116,11 @@ class PolicyNodeConfig:
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
-            raise ValueError(f"parameter mode must be one of {list(MODES)}, got {self.mode!r}")
+            raise ValueError(f"parameter mode must be one of {list(MODES)}, got "
+                             f"{quoted(self.mode)}")
         if self.progress_mode not in PROGRESS_MODES:
             raise ValueError(f"parameter progress_mode must be one of {list(PROGRESS_MODES)}, "
-                             f"got {self.progress_mode!r}")
+                             f"got {quoted(self.progress_mode)}")
         if self.k < 0:
             raise ValueError(f"parameter k must be >= 0, got {self.k}")
         if self.torch_threads < 0:

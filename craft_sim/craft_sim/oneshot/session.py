@@ -27,6 +27,7 @@ from .expert import ExpertFailure
 from .episode import SIZE_STREAM, SPLITS, Episode, make_episode, sample_episode
 from ..world.rules import RULES
 from .split import split_of
+from ..text import quoted
 from ..world.tasks import MAX_LIST_SIZE, parse_tasks
 from .waypoint import waypoint_index
 
@@ -175,7 +176,7 @@ class SimSession:
         (episode.NoSolvableMap), an expert failure. The caller ends a running episode
         first (``end("reset")``)."""
         if split not in SPLITS:
-            raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
+            raise ValueError(f"split must be one of {list(SPLITS)}, got {quoted(split)}")
         if seed < -1:
             raise ValueError(f"seed must be >= 0, or -1 for the next seed; got {seed}")
         if not 0 <= index <= UINT32_MAX:

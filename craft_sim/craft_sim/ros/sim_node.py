@@ -34,6 +34,7 @@ from case_msgs.srv import GetEpisodeResult, ResetEpisode
 from rclpy.node import Node
 
 from ..oneshot.split import TEST, TRAIN
+from ..text import quoted
 from ..world.tasks import parse_tasks
 from .plumbing import convert
 from .plumbing.diagnostics import CounterBoard
@@ -91,7 +92,7 @@ class SimNodeConfig:
                              f"{self.test_fraction}")
         if self.default_split not in ("", TRAIN, TEST):
             raise ValueError(f"parameter default_split must be '', {TRAIN!r} or {TEST!r}, "
-                             f"got {self.default_split!r}")
+                             f"got {quoted(self.default_split)}")
         if self.max_map_tries < 1:
             raise ValueError(f"parameter max_map_tries must be >= 1, got {self.max_map_tries}")
         if not self.agent_ready_timeout >= 0:

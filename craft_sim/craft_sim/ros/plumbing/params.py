@@ -44,6 +44,8 @@ from rclpy.exceptions import ParameterException, ParameterUninitializedException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from ...text import clipped, quoted
+
 C = TypeVar("C")
 
 _TYPES = {
@@ -57,6 +59,7 @@ _TYPES = {
 
 FLOAT_LIMIT = 86400.0  # s (one day): the largest float parameter value, either sign
 INT_LIMIT = 2**32 - 1  # the largest integer parameter value: that of a uint32 field
+STR_LIMIT = 4096  # characters of a string parameter (a name, a frame id, a path)
 
 
 class ConfigError(ValueError):
@@ -75,6 +78,9 @@ def check_bounds(name: str, value: Any) -> None:
     if isinstance(value, int) and not 0 <= value <= INT_LIMIT:
         raise ValueError(f"parameter {name} must be in [0, {INT_LIMIT}] (the range of the "
                          f"uint32 message fields parameters fill), got {value}")
+    if isinstance(value, str) and len(value) > STR_LIMIT:
+        raise ValueError(f"parameter {name} must be at most {STR_LIMIT} characters (a name "
+                         f"or a path), got {quoted(value)}")
 
 
 def param(default: Any, description: str, read_only: bool = False) -> Any:
@@ -212,8 +218,9 @@ class ConfigUpdater:
             for name, value in changes.items():
                 check_bounds(name, value)
         except ValueError as e:
-            self.node.get_logger().warning(f"refused parameter change: {e}")
-            return SetParametersResult(successful=False, reason=str(e))
+            reason = clipped(str(e))  # a refusal never echoes a huge input back
+            self.node.get_logger().warning(f"refused parameter change: {reason}")
+            return SetParametersResult(successful=False, reason=reason)
         self._pending = new
         return SetParametersResult(successful=True)
 
