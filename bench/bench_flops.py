@@ -8,6 +8,7 @@ loop could make the same arithmetic on this core; samples/s x 2 cores is the cei
 a 2-process run. Random frames: the cost does not depend on what the frames show.
 
     python bench/bench_flops.py --out runs/bench_flops.json
+    python bench/bench_flops.py --profile     # where a bf16 step of the first model goes
 
 Timings alternate between the settings over the repeats (machine noise hits all alike);
 each figure is the median of the repeats.
@@ -92,12 +93,30 @@ def time_matmul(precision: str, n: int = 1024, reps: int = 20) -> float:
     return 2 * n ** 3 * reps / (time.perf_counter() - t0) / 1e9
 
 
+def profile(models: dict[str, CaseModel], optimizers: dict[str, torch.optim.Optimizer],
+            batch: dict[str, torch.Tensor]) -> int:
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as torch_profile
+
+    name = next(iter(models))
+    time_steps(models[name], optimizers[name], batch, "bf16", 2)  # warm up
+    with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
+        time_steps(models[name], optimizers[name], batch, "bf16", 5)
+    print(f"{name}, bf16, batch {len(batch['action'])}, one thread:", file=sys.stderr)
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12),
+          file=sys.stderr)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--steps", type=int, default=10, help="timed steps per repeat")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--profile", action="store_true",
+                        help="print torch.profiler's table of 5 bf16 steps of the first model "
+                             "(by self CPU time) and exit")
     args = parser.parse_args(argv)
     if args.batch_size < 2 or args.steps < 1 or args.repeats < 1:
         parser.error("--batch-size must be >= 2, --steps and --repeats >= 1")
@@ -106,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     batch = random_batch(args.batch_size, seed=0)
     models = {name: CaseModel(cfg) for name, cfg in MODELS.items()}
     optimizers = {name: torch.optim.Adam(m.parameters(), lr=1e-3) for name, m in models.items()}
+    if args.profile:
+        return profile(models, optimizers, batch)
     flops = {name: step_flops(m, batch) for name, m in models.items()}
     seconds: dict[tuple[str, str], list[float]] = {}
     peaks: dict[str, list[float]] = {p: [] for p in PRECISIONS}
