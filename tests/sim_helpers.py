@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import subprocess
 import sys
 from collections import Counter
@@ -110,3 +111,14 @@ def random_crowded_layout(rng: np.random.Generator, region: int = 4) -> dict[str
     holding = None if choice == len(PICKUPABLE) else PICKUPABLE[choice]
     hunger = float(rng.choice([0.0, 0.3, 0.5, 1.0]))
     return make_layout(agent, objects, holding, hunger)
+
+
+def load_script(name: str) -> Any:
+    """scripts/<name>.py as a module (the scripts are not a package), registered in
+    sys.modules under its own name: its dataclasses look their module up there."""
+    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module

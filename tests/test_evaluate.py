@@ -5,7 +5,6 @@ batch, and scripts/evaluate.py."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -16,6 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from sim_helpers import load_script
 
 from case_agent.checkpoint import save_checkpoint
 from case_agent.evaluate import (EvalConfig, Episode, format_table, make_episodes, run_episodes,
@@ -418,14 +418,6 @@ def test_evaluate_script_with_a_checkpoint(tmp_path: Path) -> None:
     assert sorted(summary["per_size"]) == ["2", "3"]
     assert "PRIVILEGED" in proc.stdout
 
-
-def load_script(name: str) -> Any:
-    spec = importlib.util.spec_from_file_location(f"script_{name}",
-                                                  ROOT / "scripts" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_the_cited_evaluate_commands_parse_as_before() -> None:

@@ -3,14 +3,12 @@ HeldOutStates counts (the same states), and its replanning sees ties."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from sim_helpers import tiny_data
+from sim_helpers import load_script, tiny_data
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.heldout import HeldOutStates
@@ -21,11 +19,7 @@ from craft_sim.world.tasks import sample_tasks
 from craft_sim.world.world import sample_world
 
 ROOT = Path(__file__).resolve().parent.parent
-spec = importlib.util.spec_from_file_location("heldout_errors",
-                                              ROOT / "scripts" / "heldout_errors.py")
-heldout_errors = importlib.util.module_from_spec(spec)
-sys.modules["heldout_errors"] = heldout_errors
-spec.loader.exec_module(heldout_errors)
+heldout_errors = load_script("heldout_errors")
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # see tests/conftest.py
 

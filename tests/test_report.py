@@ -2,18 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 
+from sim_helpers import load_script
+
 ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("report", ROOT / "scripts" / "report.py")
-report = importlib.util.module_from_spec(spec)
-sys.modules["report"] = report  # its dataclasses look their module up there
-spec.loader.exec_module(report)
+report = load_script("report")
 
 
 def test_protocol_counts_and_no_duplicates() -> None:

@@ -3,24 +3,19 @@ and the summary rows are their best / mean / std."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import statistics
-import sys
 from pathlib import Path
 
 import pytest
-from sim_helpers import tiny_data
+from sim_helpers import load_script, tiny_data
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.heldout import HeldOutStates
 from case_agent.train import TrainConfig, train
 
 ROOT = Path(__file__).resolve().parent.parent
-spec = importlib.util.spec_from_file_location("seed_table", ROOT / "scripts" / "seed_table.py")
-seed_table = importlib.util.module_from_spec(spec)
-sys.modules["seed_table"] = seed_table
-spec.loader.exec_module(seed_table)
+seed_table = load_script("seed_table")
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # see tests/conftest.py
 

@@ -3,19 +3,14 @@ setting's flags, evaluated, tabled; a rerun trains nothing again."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
-from sim_helpers import tiny_data
+from sim_helpers import load_script, tiny_data
 
 ROOT = Path(__file__).resolve().parent.parent
-spec = importlib.util.spec_from_file_location("sweep", ROOT / "scripts" / "sweep.py")
-sweep = importlib.util.module_from_spec(spec)
-sys.modules["sweep"] = sweep  # its dataclasses look their module up there
-spec.loader.exec_module(sweep)
+sweep = load_script("sweep")
 
 
 @pytest.fixture(scope="module")

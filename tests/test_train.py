@@ -4,7 +4,6 @@ same seed same run, refused resumes, bad checkpoint files, and scripts/train.py'
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import re
 import shutil
@@ -17,7 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from sim_helpers import tiny_data
+from sim_helpers import load_script, tiny_data
 
 import case_agent.train as train_mod
 from case_agent.checkpoint import (FORMAT_VERSION, PolicyDefaults, load_checkpoint,
@@ -391,14 +390,6 @@ def test_train_script_bad_args(args: tuple[str, ...], message: str, tmp_path: Pa
     assert message in proc.stderr, proc.stderr
     assert not any(tmp_path.iterdir())  # nothing was started
 
-
-def load_script(name: str) -> Any:
-    spec = importlib.util.spec_from_file_location(f"script_{name}",
-                                                  ROOT / "scripts" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
 
 
 # The command the shipped agent was trained with (docs/results.md, the checkpoints' README)
