@@ -69,6 +69,7 @@ from craft_sim.ros.plumbing.spin import spin_node
 from craft_sim.ros.plumbing.params import (ConfigError, ConfigUpdater, declare_config, given_value,
                                            param)
 from craft_sim.ros.plumbing.profile import StepProfile
+from craft_sim.ros.plumbing.participant import publisher_of, same_participant
 from craft_sim.oneshot.session import Reference
 from craft_sim.text import quoted
 from rclpy.callback_groups import ReentrantCallbackGroup
@@ -202,23 +203,6 @@ class GoalTrack:
     @property
     def key(self) -> tuple[int, int, int]:
         return (self.episode_id, *self.stamp)
-
-
-def publisher_of(info: dict | None) -> bytes:
-    """The gid of a message's publisher, from rclpy's message info (b"" without one)."""
-    gid = (info or {}).get("publisher_gid") or {}
-    return bytes(gid.get("data", b""))
-
-
-# The first 12 bytes of a Fast DDS gid are its participant's GUID prefix: one per ROS
-# context, so every publisher of one simulator process shares it, and a stray publisher
-# in another process (a replayed bag, a second simulator, a forger) has its own.
-PARTICIPANT_BYTES = 12
-
-
-def same_participant(a: bytes, b: bytes) -> bool:
-    """Both published by one DDS participant (True where either is not known)."""
-    return not a or not b or a[:PARTICIPANT_BYTES] == b[:PARTICIPANT_BYTES]
 
 
 def guarded(method: Callable[..., None]) -> Callable[..., None]:
