@@ -570,15 +570,16 @@ def test_diagnose_script_reports_the_failures(tmp_path: Path) -> None:
 
 # --- the shipped checkpoint's evaluation, pinned ----------------------------------------
 # The per-episode actions of `scripts/evaluate.py --checkpoint case_agent/checkpoints/
-# default.pt --episodes 14 --threads 1` (and the flags below), recorded before the policy
-# redesign (issue 10: Agent / BatchPolicy / expert replay actor -> one Policy interface):
-# sha256 of json.dumps(per-episode action lists)[:16], successes, total steps. A change of
-# the policy code that changes a single action fails here.
+# default.pt --episodes 14 --threads 1` (and the flags below): sha256 of
+# json.dumps(per-episode action lists)[:16], successes, total steps. A change of the policy
+# code that changes a single action fails here. First recorded before the policy redesign
+# (issue 10) and held through it; re-recorded, by the same code, when default.pt became
+# the recipe's seed 1 (issue 9: the best of 3 seeds).
 PINNED = {
-    "default": ({}, "4424f5221d1c0a67", 11, 1289),
-    "greedy": ({"greedy": True}, "18b5a373700eb016", 8, 1893),
-    "lookahead latent": ({"lookahead": "latent"}, "b6bee7ddf0823e97", 13, 829),
-    "oracle": ({"progress": "oracle"}, "6ef321a61b871a4c", 13, 868),
+    "default": ({}, "6668197b4fb7abb2", 14, 687),
+    "greedy": ({"greedy": True}, "9ae2766acf55aca3", 10, 1427),
+    "lookahead latent": ({"lookahead": "latent"}, "a9ec928cc47ae0bd", 14, 782),
+    "oracle": ({"progress": "oracle"}, "9d4190a9cebe793c", 13, 745),
     "expert": (None, "2dd0ddda23b77f6b", 14, 430),
 }
 
