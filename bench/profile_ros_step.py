@@ -23,7 +23,7 @@ observation t + 1) is cut into:
 - ``sim: to stamp``        from there to the next observation's stamp (counters, state)
 
 Step 0 is reported apart (sim_node holds observation 0 until the policy's
-``craft/agent_ready``: the policy then holds the reference and has prepared the agent, so
+``craft/agent_ready``: the policy then holds the reference and has prepared its policy, so
 only ``NetworkPolicy.start`` is left on step 0's path); the table is of steps >= 1. Also
 measured in this process: rclpy serialisation and deserialisation of each per-step
 message, ``NetworkPolicy.act`` alone, and ``begin`` and its two halves (prepare, start).
@@ -180,32 +180,32 @@ def in_process() -> dict[str, Any]:
             ser.append((t1 - t0) / 1e6)
         out[name] = {"bytes": len(raw), "serialize": pct(ser), "deserialize": pct(de)}
     torch.set_num_threads(1)
-    agent = NetworkPolicy.from_checkpoint(CHECKPOINT, k=4, progress="latent", greedy=True)
+    policy = NetworkPolicy.from_checkpoint(CHECKPOINT, k=4, progress="latent", greedy=True)
     goal, frames, n = start.goal_image[None], [ref.frames], np.array([start.expert_length])
-    agent.prepare(goal, frames, n)
-    agent.start(start.obs[None])
+    policy.prepare(goal, frames, n)
+    policy.start(start.obs[None])
     times = []
     for t in range(500):
         t0 = time.perf_counter_ns()
-        agent.act(start.obs[None], t)
+        policy.act(start.obs[None], t)
         times.append((time.perf_counter_ns() - t0) / 1e6)
     t0 = time.perf_counter_ns()
-    agent.prepare(goal, frames, n)
-    agent.start(start.obs[None])
+    policy.prepare(goal, frames, n)
+    policy.start(start.obs[None])
     begin_ms = (time.perf_counter_ns() - t0) / 1e6
     # Its two halves: before observation 0 (at agent_ready) and on it.
     t0 = time.perf_counter_ns()
-    agent.prepare(goal, frames, n)
+    policy.prepare(goal, frames, n)
     t1 = time.perf_counter_ns()
-    agent.start(start.obs[None])
+    policy.start(start.obs[None])
     prepare_ms, start_ms = (t1 - t0) / 1e6, (time.perf_counter_ns() - t1) / 1e6
     t0 = time.perf_counter_ns()
     make_reference(start.tasks, start.episode_id + 1, 0)
     reference_ms = (time.perf_counter_ns() - t0) / 1e6
-    return {"messages": out, "agent_act_and_waypoint": pct(times),
-            "agent_begin_episode_ms": round(begin_ms, 3),
-            "agent_prepare_episode_ms": round(prepare_ms, 3),
-            "agent_start_episode_ms": round(start_ms, 3),
+    return {"messages": out, "policy_act": pct(times),
+            "policy_prepare_and_start_ms": round(begin_ms, 3),
+            "policy_prepare_ms": round(prepare_ms, 3),
+            "policy_start_ms": round(start_ms, 3),
             "make_reference_ms": round(reference_ms, 3),
             "reference_frames": len(ref.frames)}
 
@@ -249,9 +249,9 @@ def main() -> int:
     for name, m in ip["messages"].items():
         print(f"{name}: {m['bytes']} bytes, serialize p50 {m['serialize']['p50_ms']} ms, "
               f"deserialize p50 {m['deserialize']['p50_ms']} ms", file=sys.stderr)
-    print(f"NetworkPolicy.act p50 {ip['agent_act_and_waypoint']['p50_ms']} ms, p99 "
-          f"{ip['agent_act_and_waypoint']['p99_ms']} ms; begin_episode "
-          f"{ip['agent_begin_episode_ms']} ms ({ip['reference_frames']} frames); "
+    print(f"NetworkPolicy.act p50 {ip['policy_act']['p50_ms']} ms, p99 "
+          f"{ip['policy_act']['p99_ms']} ms; prepare + start "
+          f"{ip['policy_prepare_and_start_ms']} ms ({ip['reference_frames']} frames); "
           f"make_reference {ip['make_reference_ms']} ms", file=sys.stderr)
     print(f"load average: start {report['load_average_at_start']}, end "
           f"{report['load_average_at_end']}", file=sys.stderr)

@@ -74,8 +74,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=ROOT / "runs" / "main_job")
     p.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
     p.add_argument("--greedy", action="store_true", help="argmax actions (default: sampled)")
-    p.add_argument("--timeout", type=float, default=150.0,
-                   help="seconds for one episode's result")
+    p.add_argument("--timeout", type=float, default=None,
+                   help="seconds for one episode's result (default: run_episodes' own, "
+                        "which follows the episode's step limit)")
     p.add_argument("--pairs", type=int, default=1,
                    help="simulator + policy pairs played on at once (default 1: the system "
                         "in the root namespace)")
@@ -126,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         runner = subprocess.run(
             ["ros2", "run", "case_agent", "run_episodes", "--episodes", str(a.episodes),
              "--split", "test", "--seed", str(a.seed), "--summary", str(summary_path),
-             "--timeout", str(a.timeout), *where], env=env, cwd=ROOT)
+             *(["--timeout", str(a.timeout)] if a.timeout is not None else []), *where],
+            env=env, cwd=ROOT)
         rc = runner.returncode
     finally:
         time.sleep(1.0)  # let the recorder close the last episode's bag
