@@ -7,6 +7,8 @@ skips when ROS is missing: the tests then fail, as a broken setup should.
 
 from __future__ import annotations
 
+import json
+import subprocess
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
@@ -127,3 +129,27 @@ def wait_pairs_ready(probe: Probe, n: int) -> None:
         probe.client(ResetEpisode, f"{ns}/{ifc.RESET_EPISODE}", 30)
         probe.spin_until(lambda ns=ns: probe.node.count_publishers(
             f"{ns}/{ifc.ACTION}") >= 1, 60, f"the policy of {ns}")
+
+
+def run_episodes(summary: Path, *args: str, probe: Probe | None = None, timeout: float = 240,
+                 env: Mapping[str, str] | None = None) -> tuple[int, str, dict]:
+    """`ros2 run case_agent run_episodes --summary SUMMARY ARGS` to its end: its exit status,
+    its output (stdout and stderr, also kept next to the summary as .log) and the summary it
+    wrote ({} without one). With a probe, the probe spins meanwhile (its subscriptions keep
+    collecting what the nodes send). Killed, and the test failed, after `timeout` s."""
+    log = summary.with_suffix(".log")
+    with open(log, "w") as f:  # a file, not a pipe: a full pipe would stall the runner
+        proc = subprocess.Popen([ros2(), "run", "case_agent", "run_episodes", "--summary",
+                                 str(summary), *args], stdout=f, stderr=subprocess.STDOUT,
+                                cwd=REPO, env=None if env is None else dict(env))
+    try:
+        if probe is not None:
+            probe.spin_until(lambda: proc.poll() is not None, timeout, f"run_episodes {args}")
+        else:
+            proc.wait(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    data = json.loads(summary.read_text()) if summary.exists() else {}
+    return proc.returncode, log.read_text(), data

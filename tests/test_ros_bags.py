@@ -26,7 +26,7 @@ from craft_sim.world.decode import decode_frames, frame_world
 from craft_sim.ros.plumbing.interface import DEFAULT, EPISODE_TOPICS
 from craft_sim.oneshot.split import split_of
 
-from ros_helpers import REPO, NodeProcess, node, probe_fixture, ros2, wait_for
+from ros_helpers import REPO, NodeProcess, node, probe_fixture, ros2, run_episodes, wait_for
 
 TASKS = ("ChopTree", "EatBread", "MakeBread")
 N_EPISODES = 4
@@ -73,14 +73,12 @@ def system(tmp, probe):
 @pytest.fixture(scope="module")
 def recorded(tmp, system):
     """Run the episodes; the per-episode bags once the recorder has finished them."""
-    summary = tmp / "summary.json"
     t0 = time.monotonic()
-    proc = subprocess.run([ros2(), "run", "case_agent", "run_episodes", "--episodes",
-                           str(N_EPISODES), "--tasks", *TASKS, "--seed", "0", "--summary",
-                           str(summary), "--wait", "30"], capture_output=True, text=True,
-                          timeout=120)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    episodes = json.loads(summary.read_text())["episodes"]
+    rc, out, summary = run_episodes(tmp / "summary.json", "--episodes", str(N_EPISODES),
+                                    "--tasks", *TASKS, "--seed", "0", "--wait", "30",
+                                    timeout=120)
+    assert rc == 0, out
+    episodes = summary["episodes"]
     assert [e["reason"] for e in episodes] == ["success"] * N_EPISODES
     bags = tmp / "bags"
     wait_for(lambda: len(find_bags([bags])) == N_EPISODES, 10, f"{N_EPISODES} finished bags")

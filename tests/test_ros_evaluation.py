@@ -27,7 +27,7 @@ from craft_sim.ros import system
 from craft_sim.world.rules import RULES
 
 from ros_helpers import (KEEP_ALL, NodeProcess, Probe, probe_fixture,
-                        ros2, stopped_cleanly, wait_pairs_ready)
+                        run_episodes, stopped_cleanly, wait_pairs_ready)
 
 ROOT = Path(__file__).resolve().parents[1]
 CHECKPOINT = ROOT / "case_agent" / "checkpoints" / "default.pt"
@@ -87,9 +87,9 @@ def test_a_ros_evaluation_plays_the_batch_evaluations_episodes_and_ends_them_ali
         pairs, probe, tmp_path):
     sent = wire(probe)
     ros_path, batch_path = tmp_path / "ros.json", tmp_path / "batch.json"
-    run(probe, [ros2(), "run", "case_agent", "run_episodes", "--pairs", "2", "--seed",
-                str(SEED), "--episodes", str(EPISODES), "--summary", str(ros_path)],
-        "run_episodes")
+    rc, out, _ = run_episodes(ros_path, "--pairs", "2", "--seed", str(SEED), "--episodes",
+                              str(EPISODES), probe=probe, timeout=300)
+    assert rc == 0, out
     probe.spin_for(0.5)  # the last messages on their way to the probe
     run(probe, [sys.executable, "scripts/evaluate.py", "--checkpoint", str(CHECKPOINT),
                 "--seed", str(SEED), "--episodes", str(EPISODES), "--greedy", "--threads",

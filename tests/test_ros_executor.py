@@ -8,15 +8,13 @@ Real nodes started with `ros2 run`, episodes played through DDS by `run_episodes
 
 from __future__ import annotations
 
-import json
 import os
 import signal
-import subprocess
 
 from craft_sim.ros import sim_node
 from craft_sim.ros.plumbing.spin import EXECUTOR_ENV
 
-from ros_helpers import node, ros2, wait_for
+from ros_helpers import node, run_episodes, wait_for
 
 
 def env_with(executor: str | None) -> dict[str, str]:
@@ -38,12 +36,9 @@ def test_sim_node_on_the_events_executor_plays_episodes_and_stops_cleanly(tmp_pa
         procs["sim"].wait_log("executor: events", 30)
         procs["policy"].wait_log("executor: single", 30)
         procs["ref"].wait_log("executor: single", 30)
-        summary = tmp_path / "summary.json"
-        run = subprocess.run([ros2(), "run", "case_agent", "run_episodes", "--episodes", "3",
-                              "--seed", "0", "--split", "test", "--summary", str(summary)],
-                             capture_output=True, text=True, timeout=180, env=env)
-        assert run.returncode == 0, run.stdout + run.stderr
-        result = json.loads(summary.read_text())
+        rc, out, result = run_episodes(tmp_path / "summary.json", "--episodes", "3", "--seed",
+                                       "0", "--split", "test", timeout=180, env=env)
+        assert rc == 0, out
         # The expert solves every episode: resets (a service), goals, the step-0 handshake
         # (a timer created and destroyed in callbacks), steps and results all went through.
         assert result["n_episodes"] == 3 and result["n_success"] == 3, result

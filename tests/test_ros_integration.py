@@ -30,7 +30,7 @@ from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
 
-from ros_helpers import NodeProcess, node, probe_fixture, ros2, wait_for
+from ros_helpers import NodeProcess, node, probe_fixture, ros2, run_episodes, wait_for
 
 # The expert teacher (the policy node's default is the network), retrying fast.
 EXPERT = node("policy_node", mode="expert", service_timeout=1.0, retry_period=0.2)
@@ -72,14 +72,8 @@ def results(probe, stack):
     return probe.collect(EpisodeResult, "craft/episode_result", DEFAULT)
 
 
-def run_episodes(tmp_path, *args: str, timeout: float = 120) -> tuple[subprocess.CompletedProcess,
-                                                                     dict]:
-    summary = tmp_path / "summary.json"
-    proc = subprocess.run([ros2(), "run", "case_agent", "run_episodes", "--summary",
-                           str(summary), "--wait", "30", *args], capture_output=True, text=True,
-                          timeout=timeout)
-    data = json.loads(summary.read_text()) if summary.exists() else {}
-    return proc, data
+def run(tmp_path, *args: str) -> tuple[int, str, dict]:
+    return run_episodes(tmp_path / "summary.json", "--wait", "30", *args, timeout=120)
 
 
 def play_one(probe, results, tasks=("EatBread",), seed=1) -> dict:
@@ -95,12 +89,12 @@ def play_one(probe, results, tasks=("EatBread",), seed=1) -> dict:
 
 def test_run_episodes_all_succeed_with_the_expert_policy(tmp_path, stack, probe):
     t0 = time.monotonic()
-    proc, summary = run_episodes(tmp_path, "--episodes", "3", "--split", "test", "--seed", "0")
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    rc, out, summary = run(tmp_path, "--episodes", "3", "--split", "test", "--seed", "0")
+    assert rc == 0, out
     assert summary["n_episodes"] == 3 and summary["n_success"] == 3, summary
     assert all(e["reason"] == "success" and e["steps"] > 0 for e in summary["episodes"])
     assert summary["policy"]["mode"] == "expert" and summary["privileged"] is True
-    assert "episode 3/3" in proc.stdout and "success 3/3 (100.0%)" in proc.stdout
+    assert "episode 3/3" in out and "success 3/3 (100.0%)" in out
     print(f"3 episodes, {summary['total_steps']} steps, {summary['steps_per_s']} steps/s "
           f"through ROS; run_episodes took {time.monotonic() - t0:.1f} s")
 
@@ -503,9 +497,9 @@ def test_network_mode_runs_episodes_with_a_checkpoint(tmp_path, logs, stack):
              NodeProcess(logs, "net_policy", "case_agent", "policy_node", "--ros-args", *ns,
                          "-p", f"checkpoint:={ckpt}", "-p", "progress_mode:=oracle")]
     try:
-        proc, summary = run_episodes(tmp_path, "--episodes", "2", "--seed", "0",
-                                     "--ros-args", "-r", "__ns:=/net")
-        assert proc.returncode == 0, proc.stdout + proc.stderr
+        rc, out, summary = run(tmp_path, "--episodes", "2", "--seed", "0",
+                               "--ros-args", "-r", "__ns:=/net")
+        assert rc == 0, out
         assert [e["reason"] for e in summary["episodes"]] in (
             ["step_limit", "step_limit"], ["success", "step_limit"], ["step_limit", "success"],
             ["success", "success"])

@@ -9,8 +9,6 @@ episode's key.
 
 from __future__ import annotations
 
-import json
-import subprocess
 from collections import defaultdict
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,7 +20,7 @@ from craft_sim.ros import system
 from craft_sim.ros.sim_node import REJECTIONS
 
 from ros_helpers import (KEEP_ALL, NodeProcess, Probe, probe_fixture,
-                        ros2, stopped_cleanly, wait_pairs_ready)
+                        run_episodes, stopped_cleanly, wait_pairs_ready)
 
 EPISODES, SEED = 5, 40
 SIM = {"min_tasks": 1, "max_tasks": 2}  # limit 90 steps
@@ -58,20 +56,11 @@ def actions(probe, pairs) -> dict[tuple[str, int], list[tuple[int, int]]]:
 
 
 def run(probe: Probe, tmp_path: Path, name: str, *where: str) -> dict:
-    summary = tmp_path / f"{name}.json"
-    runner = subprocess.Popen(
-        [ros2(), "run", "case_agent", "run_episodes", "--episodes", str(EPISODES), "--seed",
-         str(SEED), *SIZES, "--summary", str(summary), *where], stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT, text=True)
-    try:
-        probe.spin_until(lambda: runner.poll() is not None, 240, f"run_episodes {where}")
-    finally:
-        if runner.poll() is None:
-            runner.kill()
-    out = runner.stdout.read()
-    assert runner.returncode == 0, out
+    rc, out, summary = run_episodes(tmp_path / f"{name}.json", "--episodes", str(EPISODES),
+                                    "--seed", str(SEED), *SIZES, *where, probe=probe)
+    assert rc == 0, out
     probe.spin_for(0.5)  # the last actions on their way to the probe
-    return json.loads(summary.read_text())
+    return summary
 
 
 def played(ep: dict, ns: str, actions: dict) -> list[int]:

@@ -1,9 +1,9 @@
 """Parameters as a ROS 2 user sets them (`ros2 run` processes, the standard parameter
 services): an integer for a float parameter, a bad progress_mode in expert mode, and the
 semantics of SetParameters (one at a time, in order) vs SetParametersAtomically (all or
-none), documented in docs/ros.md and craft_sim/ros/plumbing/params.py; start-up-only parameters
-read-only in their descriptors; the policy node with no parameters is the product (the
-network with the shipped checkpoint)."""
+none), documented in docs/ros.md and craft_sim/ros/plumbing/params.py; start-up-only
+parameters read-only in their descriptors (every node's); the policy node with no
+parameters is the product (the network with the shipped checkpoint)."""
 
 from __future__ import annotations
 
@@ -37,10 +37,15 @@ def nodes(tmp_path_factory, probe) -> Iterator[dict[str, NodeProcess]]:
         procs["policy"] = node("policy_node", namespace=NS, mode="expert", service_timeout=3,
                                retry_period=1).start(logs, log_name="params_policy")
         procs["sim"] = node("sim_node", namespace=NS).start(logs, log_name="params_sim")
+        procs["ref"] = node("reference_server", namespace=NS).start(logs, log_name="params_ref")
+        procs["recorder"] = node("bag_recorder", namespace=NS,
+                                 out_dir=str(logs / "bags")).start(logs,
+                                                                   log_name="params_recorder")
         # No parameters at all: the product.
         procs["product"] = node("policy_node", namespace=f"{NS}/product").start(
             logs, log_name="params_product_policy")
-        for name in ("policy_node", "sim_node", "product/policy_node"):
+        for name in ("policy_node", "sim_node", "product/policy_node", "reference_server",
+                     "bag_recorder"):
             probe.client(GetParameters, f"{NS}/{name}/get_parameters", 60)
         yield procs
 
@@ -155,9 +160,15 @@ def test_the_policy_node_with_no_parameters_runs_the_network_with_the_shipped_ch
 def test_start_up_only_parameters_are_read_only_in_their_descriptors(nodes, probe):
     expect = {"policy_node": {"mode", "checkpoint", "k", "progress_mode", "greedy",
                               "torch_threads"},
-              "sim_node": {"seed", "auto_reset"}}
+              "sim_node": {"seed", "auto_reset"},
+              "reference_server": {"seed"},
+              # The recorder makes its bags and subscriptions at start-up: all of them.
+              "bag_recorder": None}
     for name, read_only in expect.items():
         names = sorted(get_names(probe, name))
+        if read_only is None:
+            assert {"out_dir", "storage", "topics"} <= set(names), names
+            read_only = set(names)
         res = probe.call(probe.client(DescribeParameters,
                                       f"{NS}/{name}/describe_parameters"),
                          DescribeParameters.Request(names=names))
