@@ -8,6 +8,8 @@ skips when ROS is missing: the tests then fail, as a broken setup should.
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -153,3 +155,21 @@ def run_episodes(summary: Path, *args: str, probe: Probe | None = None, timeout:
             proc.wait()
     data = json.loads(summary.read_text()) if summary.exists() else {}
     return proc.returncode, log.read_text(), data
+
+
+def refused_at_start_up(package: str, executable: str, *ros_args: str,
+                        timeout: float = 60) -> str:
+    """`ros2 run PACKAGE EXECUTABLE --ros-args ROS_ARGS`, which must refuse to start: exit
+    status 2 (the node names the refused parameter). Its output (stdout and stderr). It runs
+    in its own session, so that a node that (wrongly) keeps running is killed with its
+    launcher after `timeout` s and the test fails."""
+    proc = subprocess.Popen([ros2(), "run", package, executable, "--ros-args", *ros_args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, _ = proc.communicate()
+    assert proc.returncode == 2, out
+    return out

@@ -26,7 +26,8 @@ from craft_sim.world.decode import decode_frames, frame_world
 from craft_sim.ros.plumbing.interface import DEFAULT, EPISODE_TOPICS
 from craft_sim.oneshot.split import split_of
 
-from ros_helpers import REPO, NodeProcess, node, probe_fixture, ros2, run_episodes, wait_for
+from ros_helpers import (REPO, NodeProcess, node, probe_fixture, refused_at_start_up, ros2,
+                         run_episodes, stopped_cleanly, wait_for)
 
 TASKS = ("ChopTree", "EatBread", "MakeBread")
 N_EPISODES = 4
@@ -44,7 +45,7 @@ probe = probe_fixture("bags_probe")
 @pytest.fixture(scope="module")
 def system(tmp, probe):
     procs: dict[str, NodeProcess] = {}
-    try:
+    with stopped_cleanly(procs):  # every node exits 0 at the end, also when stopped before
         procs["rec"] = node("bag_recorder", out_dir=tmp / "bags").start(tmp)
         procs["run_rec"] = node("bag_recorder", name="run_recorder", out_dir=tmp / "run",
                                 per_episode=False, storage="sqlite3").start(tmp)
@@ -65,9 +66,6 @@ def system(tmp, probe):
         probe.client(ResetEpisode, "craft/reset_episode", 30)
         probe.spin_for(1.0)  # the other processes match the recorders too
         yield procs
-    finally:
-        for p in procs.values():
-            p.stop()
 
 
 @pytest.fixture(scope="module")
@@ -230,12 +228,9 @@ def test_recorders_stopped_by_sigint_and_sigterm_mid_episode_leave_complete_bags
 
 
 def test_a_bad_parameter_is_refused(tmp):
-    r = subprocess.run([ros2(), "run", "craft_sim", "bag_recorder", "--ros-args", "-p",
-                        "storage:=zip", "-p", f"out_dir:={tmp / 'x'}"], capture_output=True,
-                       text=True, timeout=60)
-    assert r.returncode == 2
-    assert "bag_recorder: refused: parameter storage must be one of ['mcap', 'sqlite3']" \
-        in r.stderr
+    out = refused_at_start_up("craft_sim", "bag_recorder", "-p", "storage:=zip", "-p",
+                              f"out_dir:={tmp / 'x'}")
+    assert "bag_recorder: refused: parameter storage must be one of ['mcap', 'sqlite3']" in out
 
 
 def test_a_failed_bag_write_is_logged_and_the_recorder_carries_on(tmp_path):

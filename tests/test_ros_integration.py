@@ -30,7 +30,8 @@ from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
 
-from ros_helpers import NodeProcess, node, probe_fixture, ros2, run_episodes, wait_for
+from ros_helpers import (NodeProcess, node, probe_fixture, refused_at_start_up, ros2,
+                         run_episodes, stopped_cleanly, wait_for)
 
 # The expert teacher (the policy node's default is the network), retrying fast.
 EXPERT = node("policy_node", mode="expert", service_timeout=1.0, retry_period=0.2)
@@ -47,7 +48,7 @@ probe = probe_fixture("test_probe")
 @pytest.fixture(scope="module")
 def stack(logs, probe):
     procs: dict[str, NodeProcess] = {}
-    try:
+    with stopped_cleanly(procs):  # every node exits 0 at the end, also when stopped before
         procs["policy"] = EXPERT.start(logs)
         probe.spin_until(lambda: "policy_node" in probe.node.get_node_names(), 30,
                          "policy_node in the graph")
@@ -62,9 +63,6 @@ def stack(logs, probe):
                           ("/probe/craft/reset_episode", ResetEpisode)]:
             probe.client(srv, name, 30)
         yield procs
-    finally:
-        for p in procs.values():
-            p.stop()
 
 
 @pytest.fixture(scope="module")
@@ -458,23 +456,18 @@ def test_a_policy_started_in_the_middle_of_an_episode_gets_the_step_and_plays_it
 
 def test_bad_startup_parameters_are_refused_with_a_clear_message(stack):
     runs = {
-        "max_steps": (["craft_sim", "sim_node", "--ros-args", "-p", "max_steps:=-1"],
+        "max_steps": (["craft_sim", "sim_node", "-p", "max_steps:=-1"],
                       "parameter max_steps must be >= 0"),
-        "type": (["craft_sim", "sim_node", "--ros-args", "-p", "test_fraction:=1"],
+        "type": (["craft_sim", "sim_node", "-p", "test_fraction:=1"],
                  "parameter test_fraction"),
-        "checkpoint": (["case_agent", "policy_node", "--ros-args", "-p", "mode:=network",
+        "checkpoint": (["case_agent", "policy_node", "-p", "mode:=network",
                         "-p", "checkpoint:=/nonexistent/model.pt"],
                        "network mode needs a checkpoint, and /nonexistent/model.pt does not "
                        "exist"),
     }
-    procs = {k: subprocess.Popen([ros2(), "run", *cmd], stdout=subprocess.PIPE,
-                                 stderr=subprocess.STDOUT, text=True)
-             for k, (cmd, _) in runs.items()}
-    for k, proc in procs.items():
-        out, _ = proc.communicate(timeout=60)
-        assert proc.returncode == 2, (k, out)
-        assert runs[k][1] in out, (k, out)
-        assert "refused" in out
+    for k, (cmd, message) in runs.items():
+        out = refused_at_start_up(*cmd)
+        assert message in out and "refused" in out, (k, out)
 
 
 

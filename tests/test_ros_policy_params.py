@@ -7,8 +7,6 @@ parameters is the product (the network with the shipped checkpoint)."""
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -20,7 +18,8 @@ from rcl_interfaces.srv import (DescribeParameters, GetParameters, SetParameters
                                 SetParametersAtomically)
 from rclpy.parameter import Parameter, parameter_value_to_python
 
-from ros_helpers import REPO, NodeProcess, Probe, node, probe_fixture, ros2, stopped_cleanly
+from ros_helpers import (REPO, NodeProcess, Probe, node, probe_fixture, refused_at_start_up,
+                         stopped_cleanly)
 
 NS = "/pparams"
 
@@ -91,17 +90,8 @@ def test_an_integer_for_a_float_parameter_is_taken_as_that_float(nodes, probe):
 
 
 def test_a_bad_progress_mode_is_refused_in_expert_mode_too():
-    # Its own session, so that a node that (wrongly) keeps running is ended with ros2 run.
-    proc = subprocess.Popen([ros2(), "run", "case_agent", "policy_node", "--ros-args",
-                             "-p", "mode:=expert", "-p", "progress_mode:=bogus"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
-    try:
-        out, _ = proc.communicate(timeout=60)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        out, _ = proc.communicate()
-    assert proc.returncode == 2, out
+    out = refused_at_start_up("case_agent", "policy_node", "-p", "mode:=expert",
+                              "-p", "progress_mode:=bogus")
     assert ("policy_node: refused: parameter progress_mode must be one of ['oracle', "
             "'reference', 'latent'], got 'bogus'") in out, out
 
@@ -238,15 +228,6 @@ def test_a_huge_string_is_refused_without_being_echoed_back(nodes, probe):
     ("case_agent", "policy_node", "retry_period:=.inf",
      "parameter retry_period must be finite and within +-86400")])
 def test_an_out_of_range_value_is_refused_at_start_up(package, name, value, message):
-    proc = subprocess.Popen([ros2(), "run", package, name, "--ros-args", "-p", "mode:=expert",
-                             "-p", value] if name == "policy_node" else
-                            [ros2(), "run", package, name, "--ros-args", "-p", value],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
-    try:
-        out, _ = proc.communicate(timeout=60)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        out, _ = proc.communicate()
-    assert proc.returncode == 2, out
+    mode = ("-p", "mode:=expert") if name == "policy_node" else ()
+    out = refused_at_start_up(package, name, *mode, "-p", value)
     assert f"{name}: refused: {message}" in out, out
