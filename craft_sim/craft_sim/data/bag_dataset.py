@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from .bags import BagReadError, find_bags, read_bag
+from .image_msg import image_array
 from ..files import atomic_write_json
 from .dataset import (FORMAT_VERSION, Meta, _pack, chunk_name, code_version, meta_dict,
                       write_chunk)
@@ -63,14 +64,7 @@ class Episode:
 
 def _image(msg: Any, what: str) -> np.ndarray:
     """A rosbags sensor_msgs/Image as a 33x30x3 array (ValueError on anything else)."""
-    h, w = int(msg.height), int(msg.width)
-    if msg.encoding != "rgb8" or (h, w, 3) != OBS_SHAPE or int(msg.step) != 3 * w:
-        raise ValueError(f"{what}: not a {OBS_SHAPE[0]}x{OBS_SHAPE[1]} rgb8 image "
-                         f"({h}x{w}, {msg.encoding!r}, step {msg.step})")
-    data = np.asarray(msg.data, dtype=np.uint8)
-    if data.size != h * w * 3:
-        raise ValueError(f"{what}: {data.size} bytes of data, expected {h * w * 3}")
-    return data.reshape(OBS_SHAPE)
+    return image_array(msg, OBS_SHAPE[:2], what)
 
 
 def check_actions(frames: dict[str, np.ndarray], actions: np.ndarray) -> str:

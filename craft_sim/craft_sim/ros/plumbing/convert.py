@@ -19,15 +19,14 @@ from case_msgs.msg import (Action, AgentReady, Counters, EpisodeGoal, EpisodeRes
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
+from craft_sim.data.image_msg import ENCODING, image_array
 from craft_sim.world.env import check_action
 from craft_sim.world.render import OBS_SHAPE
 from craft_sim.world.rules import RULES
 from craft_sim.world.tasks import parse_tasks
-from craft_sim.text import quoted
 from craft_sim.world.world import World
 from craft_sim.oneshot.session import Reference
 
-ENCODING = "rgb8"
 FRAME_ID = "craft_world"
 OBS_HW = OBS_SHAPE[:2]
 
@@ -55,21 +54,8 @@ def numpy_to_image(array: np.ndarray, stamp: Time | None = None,
 def image_to_numpy(msg: Image, shape: tuple[int, int] | None = None,
                    what: str = "image") -> np.ndarray:
     """An rgb8 Image as an (H, W, 3) uint8 array (a copy). `shape`: the (height, width) it
-    must have."""
-    if msg.encoding != ENCODING:
-        raise ValueError(f"{what}: encoding must be {ENCODING!r}, got {quoted(msg.encoding)}")
-    h, w = int(msg.height), int(msg.width)
-    if shape is not None and (h, w) != tuple(shape):
-        raise ValueError(f"{what}: size must be {shape[0]}x{shape[1]} (height x width), "
-                         f"got {h}x{w}")
-    if h == 0 or w == 0:
-        raise ValueError(f"{what}: empty image ({h}x{w})")
-    if int(msg.step) != 3 * w:
-        raise ValueError(f"{what}: step must be 3 * width = {3 * w} bytes, got {msg.step}")
-    n = len(msg.data)
-    if n != 3 * w * h:
-        raise ValueError(f"{what}: data must hold step * height = {3 * w * h} bytes, got {n}")
-    return np.frombuffer(msg.data, dtype=np.uint8).reshape(h, w, 3).copy()
+    must have (craft_sim.data.image_msg, which bags read back without ROS use too)."""
+    return image_array(msg, shape, what)
 
 
 def obs_to_image(obs: np.ndarray, stamp: Time | None = None,
