@@ -22,14 +22,12 @@ from craft_sim.data.dataset import (CHUNK_KEYS, FORMAT_VERSION, NO_ACTION, PairD
                                     read_meta)
 from craft_sim.oneshot.demos import record
 from craft_sim.world.render import render_frames
-from craft_sim.oneshot.expert import Unsolvable, solve
-from craft_sim.oneshot.episode import expert_demo
+from craft_sim.oneshot.episode import expert_demo, solvable_map
 from craft_sim.oneshot.split import (TEST, TRAIN, multisets, sample_split_tasks, split_of,
                                      stable_hash)
 from craft_sim.oneshot.split import test_multisets as held_out  # not collected as a test
 from craft_sim.world.tasks import sample_tasks
 from craft_sim.oneshot.waypoint import progress_index, waypoint_index
-from craft_sim.world.world import sample_world
 
 ROOT = Path(__file__).resolve().parents[1]
 GENERATE = ROOT / "scripts" / "generate_data.py"
@@ -96,11 +94,8 @@ def test_recorded_frames_equal_env_observations() -> None:
     seen_hunger = seen_holding = 0
     for i in range(40):
         tasks = sample_tasks(rng, int(rng.integers(1, 9)))
-        world = sample_world(rng, tasks)
-        try:
-            plan = solve(world, tasks)
-        except Unsolvable:
-            continue
+        solved = solvable_map(rng, tasks)
+        world, plan = solved.world, solved.plan
         demo = record(world, tasks, plan.actions)
         assert demo.length == len(plan.actions) and demo.tasks == tuple(sorted(tasks))
         frames = render_frames(demo.codes, demo.agent, demo.holding, demo.hunger)
