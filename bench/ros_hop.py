@@ -10,8 +10,9 @@ rclpy.experimental.EventsExecutor spun with spin_once, as craft_sim.ros.plumbing
 
 ``--check``: (1) a service served by an EventsExecutor in another process that spins with
 ``spin()`` (no answer in 2 s) and with ``spin_once`` in a loop (answered); (2) a subscription whose
-callback takes the message info, under the EventsExecutor (spin_once raises SystemError)
-and under SingleThreadedExecutor (called).
+callback takes the message info, under the EventsExecutor (spin_once raises SystemError:
+it passes the one tuple (msg, info)), the same wrapped by ``spin.takes_info`` (called), and
+under SingleThreadedExecutor (called).
 
     source scripts/ros_env.sh
     python bench/ros_hop.py [--executors single events] [--n 1000] [--check]
@@ -149,15 +150,20 @@ def check_service(spin: str) -> str:
         child.wait()
 
 
-def check_message_info(kind: str) -> str:
+def check_message_info(kind: str, adapted: bool = False) -> str:
+    """adapted: the callback wrapped by craft_sim.ros.plumbing.spin.takes_info."""
     import rclpy
     from std_msgs.msg import String
+
+    from craft_sim.ros.plumbing.spin import takes_info
 
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node("hop_info", context=ctx)
     got: list = []
-    node.create_subscription(String, "hop/info", lambda _m, info: got.append(info), 10)
+    sub = node.create_subscription(String, "hop/info", lambda _m, info: got.append(info), 10)
+    if adapted:
+        takes_info([sub])
     pub = node.create_publisher(String, "hop/info", 10)
     if kind == "events":
         from rclpy.experimental import EventsExecutor
@@ -207,6 +213,7 @@ def main() -> int:
             "events: service, spin()": check_service("spin"),
             "events: service, spin_once loop": check_service("spin_once"),
             "events: callback with message info": check_message_info("events"),
+            "events: the same through spin.takes_info": check_message_info("events", True),
             "single: callback with message info": check_message_info("single"),
         }
         for k, v in report["checks"].items():

@@ -18,6 +18,13 @@ so that the policy has its reference before the clock of step 0 starts. It never
 longer than ``agent_ready_timeout``: then it logs, counts ``ready_timeouts`` and publishes
 the observation anyway. An action for the held episode is refused (``future_step``): its
 observation has not been published.
+
+Whose actions drive the episode: its agent's, the DDS participant (the process) that sent
+the AgentReady naming it, or where none came (a plain publisher, a ready timeout) that of
+its first accepted action. An action of another participant (a forger, a second policy)
+is refused and counted (``foreign_action``). A new episode clears the pin, and so does a
+republished step (no accepted action for ``republish_period``): a policy restarted in the
+middle of an episode takes it over.
 """
 
 from __future__ import annotations
@@ -39,14 +46,17 @@ from ..world.tasks import parse_tasks
 from .plumbing import convert
 from .plumbing.diagnostics import CounterBoard
 from .plumbing import interface as ifc
-from .plumbing.spin import spin_node
+from .plumbing.participant import PARTICIPANT_BYTES, publisher_of, same_participant
+from .plumbing.spin import spin_node, takes_info
 from .plumbing.params import ConfigUpdater, declare_config, param
 from .plumbing.profile import StepProfile
 from ..oneshot.session import EpisodeSettings, Rejected, SimSession
 
-REJECTIONS = ("invalid_action", "no_episode", "wrong_episode", "stale_step", "future_step")
-# rclpy's EventsExecutor (craft_sim.ros.plumbing.spin): no callback here takes the message
-# info, and it hands a message to its callback 4 times as fast as the SingleThreadedExecutor.
+REJECTIONS = ("invalid_action", "no_episode", "wrong_episode", "stale_step", "future_step",
+              "foreign_action")
+# rclpy's EventsExecutor (craft_sim.ros.plumbing.spin): it hands a message to its callback
+# up to 4 times as fast as the SingleThreadedExecutor; the callbacks that take the message
+# info are wrapped for it (takes_info).
 EXECUTOR = "events"
 RESULT_RECORDS = 1000  # finished episodes whose results get_episode_result can answer for
 
@@ -127,12 +137,17 @@ class SimNode(Node):
         self.pub_goal = ifc.publisher(self, ifc.EPISODE_GOAL)
         self.pub_result = ifc.publisher(self, ifc.EPISODE_RESULT)
         self.pub_human = None
-        ifc.subscribe(self, ifc.ACTION, self._on_action)
-        ifc.subscribe(self, ifc.AGENT_READY, self._on_ready)
+        takes_info(ifc.subscribe(self, ifc.ACTION, self._on_action))
+        takes_info(ifc.subscribe(self, ifc.AGENT_READY, self._on_ready))
         # The held first observation (episode id, the goal's stamp, the observation) while
         # it waits for agent_ready, and the timer that ends the wait.
         self._held: tuple[int, tuple[int, int], Any] | None = None
         self._held_timer = None
+        # The running episode's (id, goal stamp), and its agent: the publisher gid of its
+        # AgentReady or first accepted action (b"": not pinned yet).
+        self._episode_key: tuple[int, tuple[int, int]] | None = None
+        self._agent = b""
+        self._agent_by = ""
         self.create_service(ResetEpisode, ifc.RESET_EPISODE, self._on_reset,
                             qos_profile=ifc.SERVICE_QOS)
         self.records: OrderedDict[int, EpisodeResult] = OrderedDict()
@@ -210,6 +225,8 @@ class SimNode(Node):
                                 start.expert_length, stamp, fid, seed=start.seed,
                                 index=start.index)
         self._cancel_hold()
+        self._episode_key = (start.episode_id, (stamp.sec, stamp.nanosec))
+        self._agent, self._agent_by = b"", ""
         wait = self.config.agent_ready_timeout
         if wait > 0 and self.count_publishers(ifc.AGENT_READY) > 0:
             # Held before the goal goes out, so that no ready can come before the hold.
@@ -227,13 +244,19 @@ class SimNode(Node):
         return True, message, start.episode_id, start.step_limit
 
     # --- the step-0 handshake -------------------------------------------------------------
-    def _on_ready(self, msg: AgentReady) -> None:
-        held = self._held
+    def _on_ready(self, msg: AgentReady, info: dict) -> None:
         # Another episode's ready (an earlier one, latched; another simulator's) is no
-        # answer to this hold.
-        if held is not None and (int(msg.episode_id), int(msg.goal_stamp.sec),
-                                 int(msg.goal_stamp.nanosec)) == (held[0], *held[1]):
+        # answer: neither to the hold nor for the pin.
+        key = (int(msg.episode_id), (int(msg.goal_stamp.sec), int(msg.goal_stamp.nanosec)))
+        if key != self._episode_key or not self.session.active:
+            return
+        if not self._agent:
+            self._pin(publisher_of(info), "its agent_ready")
+        if self._held is not None and self._held[0] == key[0]:
             self._release_first_step()
+
+    def _pin(self, gid: bytes, by: str) -> None:
+        self._agent, self._agent_by = gid, by
 
     def _ready_timed_out(self) -> None:
         if self._held is not None:
@@ -298,6 +321,8 @@ class SimNode(Node):
                 and time.monotonic() - self._step_published >= period):
             self._publish_step_msgs(*self._step_msgs)
             self.counters.inc("republished_steps")
+            # The agent went quiet: whoever answers the step now (a restarted policy) is it.
+            self._agent, self._agent_by = b"", ""
 
     def _publish_result(self, end) -> None:
         self.counters.inc("episodes_finished")
@@ -314,9 +339,15 @@ class SimNode(Node):
                                f"{end.steps} steps, tasks {list(end.tasks)}")
         self.counters.flush()
 
-    def _on_action(self, msg: Action) -> None:
+    def _on_action(self, msg: Action, info: dict) -> None:
         received = time_ns()
+        gid = publisher_of(info)
         try:
+            if self._agent and not same_participant(self._agent, gid):
+                raise Rejected("foreign_action", (
+                    f"action for step {int(msg.step)} of episode {int(msg.episode_id)} from "
+                    f"another participant than the episode's agent (pinned by "
+                    f"{self._agent_by}): participant {gid[:PARTICIPANT_BYTES].hex() or '?'}"))
             if self._held is not None and int(msg.episode_id) == self._held[0]:
                 raise Rejected("future_step", f"action for step {int(msg.step)} of episode "
                                               f"{int(msg.episode_id)}, whose first observation "
@@ -325,6 +356,8 @@ class SimNode(Node):
         except Rejected as r:
             self.counters.warn(r.kind, f"rejected action {int(msg.action)}: {r}")
             return
+        if not self._agent:
+            self._pin(gid, "its first accepted action")
         out = self.session.step(action)
         stepped = time_ns()
         self.counters.inc("actions")

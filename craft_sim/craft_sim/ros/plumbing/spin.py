@@ -10,23 +10,27 @@ The executor: each node has a default (``default``: sim_node ``events``, the oth
 The EventsExecutor of these wheels (rclpy 9.1.2) has two defects, both reproduced with
 two bare nodes (``bench/ros_hop.py --check``): its ``spin()`` never runs a service callback
 (nor answers SIGINT or SIGTERM), while ``spin_once`` in a loop does, so it is spun that
-way here; and a subscription whose callback takes the message info (the publisher's gid)
-makes ``spin_once`` raise ``SystemError: null argument to internal routine``, so a node
-with such callbacks (``message_info=True``: policy_node) refuses ``events``. Where it
-works it pays: a 3 kB message there and back between two processes takes 0.10 ms at p50
-against 0.39 ms with SingleThreadedExecutor (docs/benchmarks.md).
+way here; and it calls a callback that takes the message info (the publisher's gid) with
+ONE argument, the tuple (msg, info), where the other executors pass two: the callback's
+TypeError surfaces from ``spin_once`` as ``SystemError: null argument to internal
+routine``. ``takes_info`` makes such a subscription's callback right for every executor
+(sim_node's); a node without it (``message_info=True``: policy_node) refuses ``events``.
+Where it works it pays: a 3 kB message there and back between two processes takes 0.10 ms
+at p50 against 0.39 ms with SingleThreadedExecutor (docs/benchmarks.md).
 """
 
 from __future__ import annotations
 
+import inspect
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 import rclpy
 from rclpy.executors import (Executor, ExternalShutdownException, MultiThreadedExecutor,
                              SingleThreadedExecutor)
 from rclpy.node import Node
+from rclpy.subscription import Subscription
 
 from .params import ConfigError
 
@@ -45,6 +49,21 @@ def make_executor(kind: str) -> Executor:
 
         return EventsExecutor()
     raise ValueError(f"{EXECUTOR_ENV} must be one of {list(EXECUTORS)}, got {kind!r}")
+
+
+def takes_info(subscriptions: Iterable[Subscription]) -> None:
+    """Make each subscription's callback ``(msg, info)`` callable by every executor: the
+    EventsExecutor passes the one tuple (msg, info), the others two arguments (see above).
+    The wrapper keeps the callback's signature, from which rclpy reads that it wants the
+    info."""
+    for sub in subscriptions:
+        callback = sub.callback
+
+        def either(*args, callback=callback):
+            return callback(*(args[0] if len(args) == 1 else args))
+
+        either.__signature__ = inspect.signature(callback)  # type: ignore[attr-defined]
+        sub.callback = either
 
 
 def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None,
