@@ -27,6 +27,7 @@ from craft_sim.world.render import render_frames
 from craft_sim.oneshot.demos import record
 from craft_sim.oneshot.episode import expert_demo
 from craft_sim.ros.plumbing import convert
+from craft_sim.data import recording
 from craft_sim.data.recording import EpisodeBags, Message, RunBag, read_routing
 from craft_sim.oneshot.session import Reference
 from craft_sim.oneshot.split import split_of
@@ -367,7 +368,9 @@ def test_episode_routing_waits_for_the_goal_links_images_and_closes_when_complet
     bags.add(s.obs(0))
     # A reference is routed by its episode id, also when it comes after a newer goal.
     bags.add(Sim(2, sec=30).goal())
+    bags.add(Sim(2, sec=30).obs(0))  # a step of its simulator's: the goal opens the bag
     bags.add(Sim(3, ("ChopTree",), sec=40).goal())
+    bags.add(Sim(3, ("ChopTree",), sec=40).obs(0))
     bags.add(s.reference(sec=25))  # -> episode 1 (second bag)
     bags.add(Sim(2, sec=30).reference())  # -> episode 2
     bags.add(Sim(3, ("ChopTree",), sec=40).reference())  # -> episode 3
@@ -379,7 +382,7 @@ def test_episode_routing_waits_for_the_goal_links_images_and_closes_when_complet
         assert bag_topics(tmp_path / name)["/craft/reference_trajectory"][1] == 1
     assert bag_topics(tmp_path / "episode_000001_1")["/craft/observation"][1] == 1
     assert bags.counts["bags_incomplete"] == 3  # closed at exit without their results
-    assert any("episode_000002: episode 2, 2 messages, INCOMPLETE (the recorder stopped): "
+    assert any("episode_000002: episode 2, 3 messages, INCOMPLETE (the recorder stopped): "
                "missing episode_result" in line for line in logs)
 
 
@@ -432,6 +435,95 @@ def test_an_episode_that_never_completes_closes_after_complete_timeout_naming_wh
     assert bags.missing(bags.bags[2]) == {}  # 0 steps: no action or waypoint needed
 
 
+def of(source: bytes, m: Message) -> Message:
+    """`m` as published by the participant `source`."""
+    m.source = source
+    return m
+
+
+def test_a_bag_holds_only_its_simulators_and_agents_messages_and_forged_goals_open_none(
+        tmp_path):
+    """Issue 10, defects 4 and 5: a forger's goals (without steps of theirs) open no bag;
+    its goal, observation, result and action of the running episode stay out of its bag
+    (counted); the bag holds the simulator's and the agent's messages. The old routing
+    opened a bag per goal and took them all."""
+    clock = FakeClock()
+    logs: list[str] = []
+    bags = episode_bags(tmp_path, clock, logs, alive=lambda source: source == b"sim")
+    for i in range(40):
+        bags.add(of(b"forger", Sim(100 + i).goal()))
+    assert not bags.bags and list(tmp_path.iterdir()) == []
+    assert bags.counts["unconfirmed_goals"] == 40 - recording.GOALS_PER_SOURCE
+    s = Sim(1)
+    bags.add(of(b"sim", s.goal()))
+    assert not bags.bags  # no step of it yet
+    bags.add(of(b"sim", s.obs(0)))
+    bags.add(of(b"sim", s.image_of(0)))
+    assert list(bags.bags) == [1]
+    # "A restart" while the simulator still publishes: the forger's goal and step of the
+    # running id take nothing over.
+    bags.add(of(b"forger", Sim(1, ("ChopTree",)).goal(sec=99)))
+    bags.add(of(b"forger", s.obs(1)))
+    bags.add(of(b"forger", s.result(1)))
+    bags.add(of(b"policy", s.action(0)))  # the agent: the first action's participant
+    bags.add(of(b"forger", s.action(0)))
+    assert bags.counts["dropped_foreign"] == 3 and bags.bags[1].result_steps is None
+    bags.add(of(b"sim", s.obs(1, done=True)))
+    bags.add(of(b"sim", s.image_of(1)))
+    bags.add(of(b"sim", s.result(1)))
+    clock.t = 1.0
+    bags.tick()
+    assert not bags.bags and bags.finished == [tmp_path / "episode_000001"]
+    assert bag_topics(tmp_path / "episode_000001") == {
+        "/craft/episode_goal": ("case_msgs/msg/EpisodeGoal", 1),
+        "/craft/observation": ("case_msgs/msg/Observation", 2),
+        "/craft/observation_image": ("sensor_msgs/msg/Image", 2),
+        "/craft/action": ("case_msgs/msg/Action", 1),
+        "/craft/episode_result": ("case_msgs/msg/EpisodeResult", 1)}
+    goals = [m.msg for m in read_bag(tmp_path / "episode_000001", ["/craft/episode_goal"])]
+    assert [list(g.tasks) for g in goals] == [["EatBread"]]
+    assert any(line.startswith("dropped_foreign: 3 message(s) of another participant")
+               for line in logs), logs
+    bags.close_all()
+    assert bags.counts["unconfirmed_goals"] == 41  # the rest, counted at the stop
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["episode_000001"]
+
+
+def test_the_open_bags_of_one_participant_are_capped(tmp_path):
+    """A forger that forges the steps too gets bags, at most max_open of them at once; the
+    simulator's episode (another participant) is still recorded."""
+    clock = FakeClock()
+    logs: list[str] = []
+    bags = episode_bags(tmp_path, clock, logs, max_open=2)
+    for e in range(10, 15):
+        bags.add(of(b"forger", Sim(e).goal()))
+        bags.add(of(b"forger", Sim(e).obs(0)))
+    assert len(bags.bags) == 2 and bags.counts["refused_bags"] == 3
+    bags.add(of(b"sim", Sim(1).goal()))
+    bags.add(of(b"sim", Sim(1).obs(0)))
+    assert 1 in bags.bags and bags.counts["bags_opened"] == 3
+
+
+def test_oversized_messages_and_an_overflow_of_waiting_ones_are_refused(tmp_path,
+                                                                        monkeypatch):
+    """Issue 10, defect 6: messages far larger than any legitimate one are refused before
+    they are read, and what waits for its episode is bounded in bytes."""
+    clock = FakeClock()
+    logs: list[str] = []
+    bags = episode_bags(tmp_path, clock, logs)
+    big = Sim(1).obs(0)
+    big.data = big.data + bytes(recording.DEFAULT_MAX_BYTES)
+    bags.add(big)
+    assert bags.counts["refused_oversize"] == 1 and not bags._pending
+    monkeypatch.setattr(recording, "HELD_BYTES", 10 * len(Sim(1).obs(0).data))
+    for t in range(15):  # of an episode whose goal never comes
+        bags.add(Sim(7).obs(t))
+    assert len(bags._pending) == 10 and bags.counts["dropped_overflow"] == 5
+    bags.tick()
+    assert any(line.startswith("refused_oversize: 1 message(s) larger than any legitimate")
+               for line in logs), logs
+
+
 def test_an_unreadable_message_is_counted_logged_and_left_out(tmp_path):
     clock = FakeClock()
     logs: list[str] = []
@@ -441,8 +533,9 @@ def test_an_unreadable_message_is_counted_logged_and_left_out(tmp_path):
     bad = s.obs(0)
     bad.data = bad.data[:60]
     bags.add(bad)
+    bags.add(s.obs(1))  # a readable step: the goal opens the bag
     bags.tick()
-    assert bags.counts["unreadable"] == 1 and bags.counts["messages"] == 1
+    assert bags.counts["unreadable"] == 1 and bags.counts["messages"] == 2
     assert any(line.startswith("unreadable: 1 message(s) that do not deserialize") and
                "/craft/observation: not a case_msgs/msg/Observation" in line
                for line in logs), logs

@@ -14,10 +14,13 @@ re-serialized) to the topics of an episode, with the QoS their publishers offer
 ``-p per_episode:=false`` one bag for the whole run, ``<out_dir>/run_<date>_<time>``.
 Timestamps are the reception times. Every message is deserialized by rosbags
 (``craft_sim.data.recording.read_routing``) for its ``episode_id`` and step; one that does not
-deserialize is counted and logged, not recorded. A bag is closed when its episode is
-complete (the result and every step it names), or when nothing more of it has come for
-``complete_timeout``, with a warning naming what is missing; every drop is counted and
-logged. Health: a ``diagnostic_msgs/DiagnosticArray`` on ``/diagnostics`` once a second
+deserialize is counted and logged, not recorded. A bag holds the messages of its
+episode's simulator (the participant of its goal, which opens the bag only once a step of
+the episode from that participant has come) and of its agent; another participant's are
+counted and logged, not recorded, and so are oversized messages. A bag is closed when
+its episode is complete (the result and every step it names), or when nothing more of it
+has come for ``complete_timeout``, with a warning naming what is missing; every drop is
+counted and logged. Health: a ``diagnostic_msgs/DiagnosticArray`` on ``/diagnostics`` once a second
 (and at once when the level changes): OK, WARN after a drop, an unreadable message or an
 incomplete bag, ERROR after a failed write (each for ``HEALTH_HOLD`` s), with every counter.
 
@@ -49,12 +52,14 @@ from .plumbing.diagnostics import (DIAGNOSTICS_PERIOD, ERROR, HEALTH_HOLD, OK, W
                                    diagnostics_publisher, health_status, publish_health)
 from .plumbing.interface import EPISODE_GOAL, EPISODE_TOPICS, TOPICS, subscribe
 from .plumbing.params import ConfigError, ConfigUpdater, declare_config, param
+from .plumbing.participant import participant_of, same_participant
 
 READER_DEPTH = 10_000  # messages each subscription can hold before the recorder takes them
 DRAIN_SECONDS = 3.0  # at most this long, at a stop, to take what is still queued
 # Counters whose increase means something was lost (WARN), or could not be written (ERROR).
 LOSSES = ("unreadable", "dropped_stale", "dropped_no_goal", "dropped_unlinked",
-          "bags_incomplete")
+          "bags_incomplete", "dropped_foreign", "unconfirmed_goals", "refused_oversize",
+          "dropped_overflow", "refused_bags")
 FAILURES = ("write_failures",)
 
 
@@ -124,6 +129,7 @@ class Recorder(Node):
         log, warn = self.get_logger().info, self.get_logger().warning
         topics = c.topics or EPISODE_TOPICS
         self.subscriptions_by_topic: dict[str, tuple[str, str, TopicQos]] = {}
+        self._alive_seen: dict[bytes, tuple[float, bool]] = {}  # participant -> (when, alive)
         for topic in topics:
             msg_type, qos = TOPICS[topic].type, TOPICS[topic].qos
             sub = subscribe(self, topic, lambda data, info, t=topic: self._on_raw(t, data, info),
@@ -134,7 +140,8 @@ class Recorder(Node):
             self.bags: Any = EpisodeBags(out, c.storage, c.prefix, c.close_delay,
                                          c.pending_timeout, c.complete_timeout, log=log,
                                          warn=warn, expect=self._has_publisher,
-                                         topics=tuple(topics))
+                                         topics=tuple(topics), same_source=same_participant,
+                                         alive=self._alive)
         else:
             name = time.strftime("run_%Y%m%d_%H%M%S")
             self.bags = RunBag(unique_bag_path(out, name), c.storage, log=log, warn=warn)
@@ -150,6 +157,20 @@ class Recorder(Node):
             f"recording {sorted(self.subscriptions_by_topic)} to {out} ({c.storage}, "
             + ("one bag per episode)" if c.per_episode else f"one bag: {self.bags.path})"))
 
+    def _alive(self, source: bytes) -> bool:
+        """Whether the participant `source` publishes one of the recorded topics (asked
+        of the graph at most twice a second per participant: a flood asks once)."""
+        now = time.monotonic()
+        seen = self._alive_seen.get(source)
+        if seen is None or now - seen[0] >= 0.5:
+            alive = any(same_participant(bytes(p.endpoint_gid), source)
+                        for name, _, _ in self.subscriptions_by_topic.values()
+                        for p in self.get_publishers_info_by_topic(name))
+            seen = self._alive_seen[source] = (now, alive)
+            while len(self._alive_seen) > 64:
+                del self._alive_seen[next(iter(self._alive_seen))]
+        return seen[1]
+
     def _has_publisher(self, topic: str) -> bool:
         sub = self.subscriptions_by_topic.get(topic)
         return sub is not None and self.count_publishers(sub[0]) > 0
@@ -158,7 +179,8 @@ class Recorder(Node):
         self.received += 1
         name, msgtype, qos = self.subscriptions_by_topic[topic]
         stamp = int(info.get("received_timestamp") or 0) if isinstance(info, dict) else 0
-        m = Message(name, msgtype, bytes(data), stamp or time.time_ns(), qos, kind=topic)
+        m = Message(name, msgtype, bytes(data), stamp or time.time_ns(), qos, kind=topic,
+                    source=participant_of(info if isinstance(info, dict) else None))
         self._write(topic, self.bags.add, m)
 
     def _write(self, topic: str, take: Callable[[Message], None], m: Message) -> None:

@@ -46,7 +46,7 @@ from ..world.tasks import parse_tasks
 from .plumbing import convert
 from .plumbing.diagnostics import CounterBoard
 from .plumbing import interface as ifc
-from .plumbing.participant import PARTICIPANT_BYTES, publisher_of, same_participant
+from .plumbing.participant import participant_of, publisher_of, same_participant
 from .plumbing.spin import spin_node, takes_info
 from .plumbing.params import ConfigUpdater, declare_config, param
 from .plumbing.profile import StepProfile
@@ -347,7 +347,7 @@ class SimNode(Node):
                 raise Rejected("foreign_action", (
                     f"action for step {int(msg.step)} of episode {int(msg.episode_id)} from "
                     f"another participant than the episode's agent (pinned by "
-                    f"{self._agent_by}): participant {gid[:PARTICIPANT_BYTES].hex() or '?'}"))
+                    f"{self._agent_by}): participant {participant_of(info).hex() or '?'}"))
             if self._held is not None and int(msg.episode_id) == self._held[0]:
                 raise Rejected("future_step", f"action for step {int(msg.step)} of episode "
                                               f"{int(msg.episode_id)}, whose first observation "

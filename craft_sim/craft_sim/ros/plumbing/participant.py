@@ -18,6 +18,11 @@ def publisher_of(info: dict | None) -> bytes:
     return bytes(gid.get("data", b""))
 
 
+def participant_of(info: dict | None) -> bytes:
+    """The publishing participant of a message (its GUID prefix; b"" without the info)."""
+    return publisher_of(info)[:PARTICIPANT_BYTES]
+
+
 def same_participant(a: bytes, b: bytes) -> bool:
     """Both published by one DDS participant (True where either is not known)."""
     return not a or not b or a[:PARTICIPANT_BYTES] == b[:PARTICIPANT_BYTES]
