@@ -81,7 +81,8 @@ class SimNodeConfig:
     republish_period: float = param(5.0, "seconds without an accepted action after which the "
                                          "current step's state and observation are published "
                                          "again (the same messages: a policy started or "
-                                         "restarted mid-episode gets the step); 0: never")
+                                         "restarted mid-episode gets the step, and may take "
+                                         "the episode over); 0: never")
     agent_ready_timeout: float = param(2.0, "seconds an episode's first observation waits "
                                             "for craft/agent_ready naming the episode (only "
                                             "while a node publishes agent_ready); then it "
