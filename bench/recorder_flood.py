@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import tempfile
 import time
@@ -105,6 +106,7 @@ def main() -> int:
         report["bags_on_disk_after_stop"] = len(list((tmp / "bags").iterdir()))
         node.destroy_node()
         rclpy.try_shutdown()
+        shutil.rmtree(tmp, ignore_errors=True)
     print(json.dumps(report, indent=2))
     return 0
 
