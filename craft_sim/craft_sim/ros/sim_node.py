@@ -227,7 +227,7 @@ class SimNode(Node):
                                 index=start.index)
         self._cancel_hold()
         self._episode_key = (start.episode_id, (stamp.sec, stamp.nanosec))
-        self._agent, self._agent_by = b"", ""
+        self._pin(b"", "")
         wait = self.config.agent_ready_timeout
         if wait > 0 and self.count_publishers(ifc.AGENT_READY) > 0:
             # Held before the goal goes out, so that no ready can come before the hold.
@@ -257,6 +257,7 @@ class SimNode(Node):
             self._release_first_step()
 
     def _pin(self, gid: bytes, by: str) -> None:
+        """The episode's agent is now gid's participant (b"": nobody yet); `by`: why."""
         self._agent, self._agent_by = gid, by
 
     def _ready_timed_out(self) -> None:
@@ -323,7 +324,7 @@ class SimNode(Node):
             self._publish_step_msgs(*self._step_msgs)
             self.counters.inc("republished_steps")
             # The agent went quiet: whoever answers the step now (a restarted policy) is it.
-            self._agent, self._agent_by = b"", ""
+            self._pin(b"", "")
 
     def _publish_result(self, end) -> None:
         self.counters.inc("episodes_finished")
