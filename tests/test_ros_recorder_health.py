@@ -1,7 +1,7 @@
-"""The bag recorder's health on /diagnostics (diagnostic_msgs/DiagnosticArray), through
-real ROS: OK with every counter while all is well; WARN naming the problem after a
-message that does not deserialize (published raw, truncated), which is counted and kept
-out of the bags."""
+"""The bag recorder's health on /diagnostics (diagnostic_msgs/DiagnosticArray) and its
+counters on ~/counters, through real ROS: OK with every counter while all is well; WARN
+naming the problem after a message that does not deserialize (published raw, truncated),
+which is counted and kept out of the bags."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import time
 import numpy as np
 import rclpy
 from builtin_interfaces.msg import Time
-from case_msgs.msg import Observation
+from case_msgs.msg import Counters, Observation
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
@@ -18,7 +18,8 @@ from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
-from craft_sim.ros.plumbing.interface import DEFAULT, DIAGNOSTICS
+from craft_sim.ros.plumbing.convert import counters_to_dict
+from craft_sim.ros.plumbing.interface import DEFAULT, DIAGNOSTICS, qos_of
 from craft_sim.ros.recorder import Recorder
 
 
@@ -40,6 +41,9 @@ def test_the_recorder_reports_its_health_on_diagnostics(tmp_path):
         probe = rclpy.create_node("health_probe", context=context)
         got: list[DiagnosticArray] = []
         probe.create_subscription(DiagnosticArray, DIAGNOSTICS, got.append, 10)
+        counters: list[Counters] = []  # its ~/counters, as every node's
+        probe.create_subscription(Counters, "/bag_recorder/counters", counters.append,
+                                  qos_of(DIAGNOSTICS))
         pub = probe.create_publisher(Observation, "craft/observation", DEFAULT)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(rec)
@@ -68,6 +72,9 @@ def test_the_recorder_reports_its_health_on_diagnostics(tmp_path):
         assert "unreadable 1" in s.message, s.message
         assert {kv.key: kv.value for kv in s.values}["unreadable"] == "1"
         assert rec.bags.counts["unreadable"] == 1 and rec.bags.counts["messages"] == 0
+        _spin_until(executor, lambda: counters and counters_to_dict(counters[-1]).get(
+            "unreadable") == 1, 5, "the counters with the unreadable message")
+        assert counters[-1].node == "/bag_recorder" and "unreadable 1" in counters[-1].last_warning
     finally:
         for n in (rec, probe):
             if n is not None:

@@ -49,6 +49,7 @@ from rclpy.signals import SignalHandlerOptions
 from ..data.bags import STORAGES, TopicQos
 from ..data.recording import EpisodeBags, Message, RunBag, unique_bag_path
 from .plumbing.diagnostics import (DIAGNOSTICS_PERIOD, ERROR, HEALTH_HOLD, OK, WARN,
+                                   counters_publisher, publish_counters,
                                    diagnostics_publisher, health_status, publish_health)
 from .plumbing.interface import EPISODE_GOAL, EPISODE_TOPICS, TOPICS, subscribe
 from .plumbing.params import ConfigError, ConfigUpdater, declare_config, param
@@ -150,6 +151,7 @@ class Recorder(Node):
         # Every parameter is start-up only: the updater refuses each change, naming it.
         ConfigUpdater(self, RecorderConfig, lambda: self.config, lambda config: None)
         self._health_pub = diagnostics_publisher(self)
+        self._counters_pub = counters_publisher(self)  # ~/counters, as every node has
         self._health: dict[str, Any] = {"level": 0, "seen": {}, "since": {}}
         self.create_timer(0.1, self._tick)
         self.create_timer(DIAGNOSTICS_PERIOD, self.publish_health)
@@ -235,9 +237,12 @@ class Recorder(Node):
     def publish_health(self) -> None:
         level, message = self.health()
         self._health["level"] = level
+        counts = self.counts()
         publish_health(self, self._health_pub, [health_status(
-            f"{self.get_name()}: bags", self.counts(), level, message,
+            f"{self.get_name()}: bags", counts, level, message,
             [("out_dir", self.config.out_dir)])])
+        publish_counters(self, self._counters_pub, counts,
+                         message if level != OK else "")
 
     def drain(self, executor: Any, limit: float = DRAIN_SECONDS) -> int:
         """Take what is still queued for the recorder (at a stop) until nothing has come

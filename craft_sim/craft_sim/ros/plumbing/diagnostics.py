@@ -46,6 +46,17 @@ def diagnostics_publisher(node: Node) -> Any:
     return node.create_publisher(DiagnosticArray, DIAGNOSTICS, qos_of(DIAGNOSTICS))
 
 
+def counters_publisher(node: Node) -> Any:
+    """The node's ``~/counters`` (case_msgs/Counters)."""
+    return node.create_publisher(Counters, COUNTERS, qos_of(DIAGNOSTICS))
+
+
+def publish_counters(node: Node, pub: Any, values: Mapping[str, int],
+                     last_warning: str = "") -> None:
+    pub.publish(convert.counters_msg(node.get_fully_qualified_name(), values, last_warning,
+                                     node.get_clock().now().to_msg()))
+
+
 def publish_health(node: Node, pub: Any, statuses: list[DiagnosticStatus]) -> None:
     header = Header(stamp=node.get_clock().now().to_msg(), frame_id="")
     pub.publish(DiagnosticArray(header=header, status=statuses))
@@ -64,7 +75,7 @@ class CounterBoard:
         # name -> [window start, lines logged in it, lines left out of it]
         self._windows: dict[str, list[float]] = {}
         self.what = what
-        self._pub = node.create_publisher(Counters, COUNTERS, qos_of(DIAGNOSTICS))
+        self._pub = counters_publisher(node)
         self._health_pub = diagnostics_publisher(node)
         self._warned_at = -HEALTH_HOLD
         self._health_at = 0.0
@@ -105,9 +116,7 @@ class CounterBoard:
         """Publish the counters (every `period` s: a subscriber that comes late gets them
         within one period) and, at most every DIAGNOSTICS_PERIOD s or when a warning is
         logged (`health`), the health."""
-        self._pub.publish(convert.counters_msg(
-            self.node.get_fully_qualified_name(), self.values, self.last_warning,
-            self.node.get_clock().now().to_msg()))
+        publish_counters(self.node, self._pub, self.values, self.last_warning)
         now = time.monotonic()
         if health or now - self._health_at >= DIAGNOSTICS_PERIOD:
             self._health_at = now
