@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 from craft_sim.ros.plumbing import interface
 from craft_sim.ros import system
+from rclpy.qos import HistoryPolicy
 
 
 def test_the_system_is_the_four_nodes_with_their_defaults():
@@ -91,6 +92,8 @@ def _qos_label(qos) -> str:
                          ("results", interface.RESULTS)):
         if qos == known:
             return label
+    if qos.history == HistoryPolicy.KEEP_ALL:
+        return f"{qos.durability.name}, KEEP_ALL"
     return f"{qos.durability.name}, depth {qos.depth}"
 
 
@@ -113,7 +116,7 @@ def test_the_docs_table_of_topics_and_services_is_the_interface_table():
         expect[name] = ("topic", _type_name(t.type), _qos_label(t.qos), t.publisher)
     for name, (srv, server, _) in interface.SERVICES.items():
         expect[name] = ("service", _type_name(srv),
-                        f"services (depth {interface.SERVICE_QOS.depth})", server)
+                        f"services ({_qos_label(interface.SERVICE_QOS)})", server)
     assert rows == expect
 
 

@@ -48,8 +48,12 @@ DEFAULT = _qos(10, latched=False)  # rclpy's default: per-step messages and even
 LATCHED = _qos(1, latched=True)  # per-episode: the latest one is what counts
 RESULTS = _qos(10, latched=True)  # per-episode: the last results, for late subscribers
 # Services, both ends: a burst of requests (several runners, pairs, a flood) is queued,
-# not overwritten: with rclpy's default depth 10 a server answered 10 of a burst of 60.
-SERVICE_QOS = _qos(100, latched=False)
+# not overwritten. KEEP_LAST overwrites what the other end has not taken yet: depth 10
+# answered 10 of a burst of 60, depth 100 about 100 of 300; KEEP_ALL answers every one
+# (tests/test_ros_service_burst.py).
+SERVICE_QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
 
 # Topic names (relative: a node's namespace goes before them).
 OBSERVATION = "craft/observation"
