@@ -25,6 +25,7 @@ from craft_sim.ros.plumbing import convert
 from craft_sim.ros.plumbing.interface import DEFAULT, LATCHED
 from craft_sim.oneshot.session import EpisodeSettings, EpisodeStart, SimSession
 from craft_sim.oneshot.waypoint import waypoint_index
+from case_agent.ros.policy_node import QUIET_AFTER
 
 from ros_helpers import KEEP_ALL, NodeProcess, Probe, node, probe_fixture
 
@@ -208,6 +209,125 @@ def test_a_goal_of_the_running_episode_from_another_process_does_not_take_it_ove
     ids = {w.reference_id for w in sim.waypoints if w.episode_id == eid}
     assert ids == {refs[0].reference_id}, ids
     nodes["policy"].wait_log(f"a goal for the running episode {eid} from another participant")
+
+
+class Intruder:
+    """Another process (its own DDS participant) publishing a simulator's messages in the
+    system's namespace: goals, states and observations of episodes of its own."""
+
+    def __init__(self, name: str) -> None:
+        self.probe = Probe(name)
+        self.goal = self.probe.publisher(EpisodeGoal, f"{NS}/craft/episode_goal", LATCHED)
+        self.obs = self.probe.publisher(Observation, f"{NS}/craft/observation", DEFAULT)
+        self.state = self.probe.publisher(WorldState, f"{NS}/craft/state", DEFAULT)
+        self.session = SimSession(EpisodeSettings(), first_seed=100)
+        self.probe.spin_for(0.3)  # let the policy's other subscriptions match
+
+    def now(self):
+        return self.probe.node.get_clock().now().to_msg()
+
+    def episode(self, episode_id: int, tasks: tuple[str, ...], seed: int) -> None:
+        """The goal, state and observation of step 0 of an episode with `episode_id`."""
+        s, stamp = self.session.reset(tasks, seed), self.now()
+        st = self.session.state()
+        self.goal.publish(convert.goal_msg(episode_id, s.tasks, s.goal_image, s.expert_length,
+                                           stamp))
+        self.state.publish(convert.state_msg(episode_id, 0, st["tasks"], st["events"],
+                                             st["layout"], stamp))
+        self.obs.publish(convert.observation_msg(episode_id, 0, s.obs, False, stamp))
+        self.probe.spin_for(0.1)
+
+    def close(self) -> None:
+        self.probe.close()
+
+
+def test_another_processs_episode_does_not_take_over_the_running_one(sim, nodes):
+    """A goal and an observation of another episode id from another process (a second
+    simulator, a forger) while the simulator's episode goes on: the policy used to follow
+    them and forget the simulator's goal, so the running episode was abandoned for good
+    (its observations: "no goal of that episode")."""
+    before = sim.policy_counters().get("other_episode", 0)
+    intruder = Intruder("policy_robustness_intruder")
+    try:
+        start = sim.begin(("ChopTree", "EatBread"), seed=13)
+        sim.step()
+        other = start.episode_id + 700
+        intruder.episode(other, ("BuildHouse",), seed=2)
+        assert not sim.step(), "the episode did not go on after another process's episode"
+        counted(sim, "other_episode", before)
+    finally:
+        intruder.close()
+    assert sim.play_out(), "the episode did not go on after another process's episode"
+    nodes["policy"].wait_log(f"ignored the observation of episode {other} step 0: another "
+                             f"participant's, while episode {start.episode_id} goes on")
+    assert not [a for a in sim.actions if a.episode_id == other]
+
+
+def test_the_simulators_episode_is_taken_up_again_after_another_processs(sim, nodes):
+    """The simulator's episode falls silent (QUIET_AFTER) and another process's episode
+    takes over; when the simulator's next step comes and the other one has stopped, the
+    policy goes back to the simulator's episode, with the reference it held and where it
+    stood. It used to forget that goal and ignore the episode for good."""
+    before = sim.policy_counters().get("participant_switches", 0)
+    intruder = Intruder("policy_robustness_intruder2")
+    try:
+        start = sim.begin(("ChopTree", "EatBread"), seed=14)
+        eid, other = start.episode_id, start.episode_id + 800
+        sim.step()
+        out = sim.session.step(sim.action_for(sim.session.step_count))
+        assert not out.done
+        sim.probe.spin_for(QUIET_AFTER + 0.3)  # the simulator holds its next step back
+        intruder.episode(other, ("EatBread",), seed=3)
+        sim.probe.spin_until(lambda: any(a.episode_id == other for a in sim.actions), 10,
+                             "the policy's action in the other process's episode")
+    finally:
+        intruder.close()
+    sim.publish_step(out.obs, out.step, out.done)  # the simulator's next step
+    assert sim.play_out(), "the simulator's episode was not taken up again"
+    counted(sim, "participant_switches", before, 2)
+    nodes["policy"].wait_log(f"participant_switches: episode {other} fell silent: following "
+                             f"episode {eid}")
+    refs = [r for r in sim.references if r.episode_id == eid]
+    assert [tuple(r.tasks) for r in refs] == [start.tasks], [tuple(r.tasks) for r in refs]
+    sim.probe.spin_until(lambda: len([w for w in sim.waypoints if w.episode_id == eid])
+                         >= sim.session.step_count, 10, "every waypoint")
+    assert {w.reference_id for w in sim.waypoints if w.episode_id == eid} == {
+        refs[0].reference_id}
+
+
+def test_a_flood_of_forged_goals_gets_no_reference_fetched_for_them(sim, nodes):
+    """2000 goals, each of a new episode id, from another process that publishes
+    observations too (as a simulator does), during the simulator's episode: the policy
+    asked get_reference for hundreds of them. Now for at most one (a goal of another
+    participant is fetched in advance only once the followed episode has fallen silent and
+    the goal has settled), and the simulator's episodes go on."""
+    def asked() -> int:
+        c = sim.ref_counters()
+        return sum(c.get(k, 0) for k in ("references_created", "references_cached",
+                                         "bad_reference_request"))
+
+    ignored = sim.policy_counters().get("ignored_goals", 0)
+    flooder = Intruder("policy_robustness_flooder")
+    try:
+        start = sim.begin(("ChopTree", "EatBread"), seed=15)
+        sim.step()
+        sim.probe.spin_for(0.6)  # the reference's request counted (twice a second)
+        before = asked()
+        stamp = flooder.now()
+        for i in range(2000):
+            flooder.goal.publish(convert.goal_msg(50_000 + i, ("ChopTree", "MakeBread"),
+                                                  start.goal_image, 5, stamp, seed=i))
+        flooder.probe.spin_for(0.3)
+        assert sim.play_out(), "the episode did not go on during a flood of goals"
+        sim.begin(("EatBread",), seed=16)  # the simulator's next episode: one fetch
+        assert sim.play_out(), "the next episode was not played after a flood of goals"
+        sim.probe.spin_for(1.5)  # the last counts, and time for any fetch still to come
+    finally:
+        flooder.close()
+    print(f"get_reference requests during the flood: {asked() - before}; ignored goals: "
+          f"{sim.policy_counters().get('ignored_goals', 0) - ignored}")
+    assert asked() - before <= 2, asked() - before
+    counted(sim, "ignored_goals", ignored, 100)  # forgotten, but counted
 
 
 def test_a_stray_observation_of_another_episode_does_not_stall_the_running_one(sim, nodes):

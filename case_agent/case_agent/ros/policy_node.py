@@ -25,13 +25,22 @@ Which episode it plays: the simulator's current one. A goal is followed once an 
 of it arrives (an observation belongs to the goal of its episode id, published by the same
 process as the observation, with the latest stamp not after its own; a restarted simulator
 reuses ids with new stamps; a goal of the running episode's id from another process is
-counted, ``foreign_goal``, and can never take it over), and only a goal newer
-than the one followed can take over. An observation of an episode without a goal, or of
-an older one, and a goal no observation followed, are counted (``other_episode``,
+counted, ``foreign_goal``, and can never take it over). Of the followed episode's process
+(DDS participant) only a newer goal can take over; its older goals are then forgotten.
+Another participant's episode (a second simulator, a forger, a restarted simulator) takes
+over only once the followed one has had no observation for QUIET_AFTER s, and the one it
+leaves is kept with its reference and steps, and taken up again when its observations
+come back and the other's have stopped (counted, ``participant_switches``). An observation
+of an episode without a goal, of an older one, or of another participant's while the
+followed one goes on, and a goal no observation followed, are counted (``other_episode``,
 ``ignored_goals``) and ignored: one stray message (a second simulator, a replayed bag)
 does not stall the running episode, and goals of other ids cannot evict the simulator's
 goal before its first observation (of the GOALS_KEPT goals kept, the followed one and the
-newest of each publisher are evicted last). Within it, each step is answered once, in order: an
+newest of each publisher are evicted last). A reference is fetched only for the followed
+goal and the newest of its participant (its next episode, in advance); another
+participant's only once the followed episode has fallen silent, for a goal of a process
+that publishes observations, settled, at most once per SPECULATE_EVERY s: a flood of forged
+goals gets no fetch each. Within it, each step is answered once, in order: an
 observation of a step beyond the next one (``unexpected_step``) or stamped more than
 ``STAMP_AHEAD_LIMIT`` s after the node's clock (``future_stamp``) is counted and ignored,
 since acted on it would make every real one after it stale. Every input is decoded inside
@@ -81,6 +90,15 @@ from ..policy import DEFAULT_CHECKPOINT, PROGRESS_MODES, Policy
 MODES = ("expert", "network")
 REFERENCE_REFUSALS = 3  # get_reference answers ok=false this often: the episode is given up
 GOALS_KEPT = 8  # goals remembered (the followed one, newer ones not followed yet; _evict_goals)
+# s without an observation of the followed episode before another participant's episode
+# (a second simulator, a restarted one, a forger) may take over: far above a step's gap,
+# below sim_node's republish_period (5 s), so that a real episode left waiting comes back.
+QUIET_AFTER = 2.0
+# Another participant's goal has its reference fetched in advance (a restarted simulator's
+# first episode: the step-0 handshake) only once it has been the newest for SETTLE s, at
+# most once per SPECULATE_EVERY s: a flood of forged goals gets one fetch, not one each.
+SETTLE = 0.1
+SPECULATE_EVERY = 1.0
 # s an observation's stamp may be ahead of this node's clock (clock skew between machines);
 # one further ahead is refused: as "latest" it would make every real one after it stale.
 STAMP_AHEAD_LIMIT = 5.0
@@ -193,6 +211,10 @@ class GoalTrack:
     finished: bool = False  # its last observation (done) came
     announce: bool = False  # followed, "episode e: tasks ..." not logged yet
     source: bytes = b""  # the gid of the goal's publisher (b"": not known)
+    arrived: float = 0.0  # time.monotonic() when the goal came
+    seen_at: float = 0.0  # and when an observation of it last came
+    followed_at: float = 0.0  # and when it was last followed
+    first_image: np.ndarray | None = None  # U_0: to start the policy again on a return
 
     @property
     def sampler_seed(self) -> int:
@@ -231,8 +253,8 @@ class PolicyNode(Node):
             "observations", "actions", "episodes", "references", "bad_observation",
             "bad_goal", "bad_state", "bad_reference", "reference_failures",
             "reference_refused", "stale_answers", "expert_fallbacks", "controller_failures",
-            "other_episode", "ignored_goals", "foreign_goal", "unexpected_step",
-            "future_stamp", "callback_errors"), what=f"policy ({c.mode})")
+            "other_episode", "ignored_goals", "foreign_goal", "participant_switches",
+            "unexpected_step", "future_stamp", "callback_errors"), what=f"policy ({c.mode})")
         group = ReentrantCallbackGroup()
         ifc.subscribe(self, ifc.EPISODE_GOAL, self._on_goal, callback_group=group)
         ifc.subscribe(self, ifc.OBSERVATION, self._on_observation, callback_group=group)
@@ -243,11 +265,14 @@ class PolicyNode(Node):
         self.pub_reference = ifc.publisher(self, ifc.REFERENCE_TRAJECTORY)
         self.pub_ready = ifc.publisher(self, ifc.AGENT_READY)
         self._prepared: GoalTrack | None = None  # the episode the policy is prepared for
+        self._started: GoalTrack | None = None  # and the one it is started for (begun)
         self.get_reference = ServiceCaller(self, GetReference, ifc.GET_REFERENCE,
                                            c.service_timeout, group)
         ConfigUpdater(self, PolicyNodeConfig, lambda: self.config, self._apply_config)
         self.goals: OrderedDict[tuple[int, int, int], GoalTrack] = OrderedDict()
         self.episode: GoalTrack | None = None  # the one followed
+        self._left: GoalTrack | None = None  # the one followed before another participant's
+        self._speculated_at = -SPECULATE_EVERY  # the last fetch for another participant
         self.orphans: OrderedDict[int, Step] = OrderedDict()  # observations before goals
         self.states: OrderedDict[tuple[int, int], dict] = OrderedDict()
         self._order = 0
@@ -277,7 +302,8 @@ class PolicyNode(Node):
             return
         self._order += 1
         ep = GoalTrack(episode_id, convert.stamp_of(msg), self._order, tasks, goal, n,
-                       int(msg.seed), int(msg.index), source=publisher_of(info))
+                       int(msg.seed), int(msg.index), source=publisher_of(info),
+                       arrived=time.monotonic())
         current = self.episode
         if (current is not None and current.followed and current.episode_id == episode_id
                 and not same_participant(current.source, ep.source)):
@@ -335,6 +361,11 @@ class PolicyNode(Node):
     @guarded
     def _tick(self) -> None:
         self.get_reference.check_deadlines()
+        now, ep = time.monotonic(), self.episode
+        if ep is not None and self._quiet(ep, now):  # off the step path: 20 times a second
+            self._resume(now)
+            if self.episode is ep:
+                self._speculate(now)
         self._advance()
 
     # --- which episode -------------------------------------------------------------------
@@ -351,20 +382,30 @@ class PolicyNode(Node):
     def _take(self, obs: Step) -> None:
         ep = self._goal_of(obs)
         current = self.episode
-        if ep is None or (ep is not current and current is not None
-                          and ep.order < current.order):
-            if ep is None:
-                self.orphans[obs.episode_id] = obs
-                self.orphans.move_to_end(obs.episode_id)
-                while len(self.orphans) > 4:
-                    self.orphans.popitem(last=False)
-            followed = f"episode {current.episode_id}" if current is not None else "none yet"
-            self.counters.warn("other_episode", (
-                f"ignored the observation of episode {obs.episode_id} step {obs.step}: "
-                + ("no goal of that episode" if ep is None else "an older episode")
-                + f" (following {followed})"))
+        if ep is None:
+            self.orphans[obs.episode_id] = obs
+            self.orphans.move_to_end(obs.episode_id)
+            while len(self.orphans) > 4:
+                self.orphans.popitem(last=False)
+            self._other_episode(obs, "no goal of that episode")
             return
-        if ep is not current:
+        now = time.monotonic()
+        held = False
+        if ep is not current and current is not None:
+            if same_participant(ep.source, current.source):
+                if ep.order < current.order:
+                    self._other_episode(obs, "an older episode")
+                    return
+            elif not self._quiet(current, now):
+                # Another participant's episode (a second simulator, a forger) while the
+                # followed one goes on: kept, and taken up should the followed one fall
+                # silent (_resume), never taken over from it.
+                held = True
+                self._other_episode(obs, f"another participant's, while episode "
+                                         f"{current.episode_id} goes on (kept for when it "
+                                         f"falls silent for {QUIET_AFTER:g} s)")
+        ep.seen_at = now
+        if ep is not current and not held:
             self._follow(ep)
         if ep.last_acted >= 0 and obs.step > ep.last_acted + 1:
             # The simulator steps only on this node's actions: a step further ahead is not
@@ -385,52 +426,125 @@ class PolicyNode(Node):
         while len(ep.pending) > 16:
             del ep.pending[max(ep.pending)]
 
+    def _other_episode(self, obs: Step, why: str) -> None:
+        current = self.episode
+        followed = f"episode {current.episode_id}" if current is not None else "none yet"
+        self.counters.warn("other_episode", (
+            f"ignored the observation of episode {obs.episode_id} step {obs.step}: {why} "
+            f"(following {followed})"))
+
+    def _quiet(self, ep: GoalTrack, now: float) -> bool:
+        """Whether the followed episode `ep` may give way to another participant's: no
+        observation of it for QUIET_AFTER s (its simulator stopped, died or never was one),
+        or it cannot be played (no reference)."""
+        return ep.given_up or now - max(ep.seen_at, ep.followed_at) >= QUIET_AFTER
+
+    def _resume(self, now: float) -> None:
+        """The followed episode fell silent: follow another participant's episode whose
+        observation came after its last one and waits (the simulator left when another
+        process's episode took over, back with its next step or its republished one)."""
+        current = self.episode
+        since = max(current.seen_at, current.followed_at)
+        waiting = [g for g in self.goals.values()
+                   if g is not current and g.seen_at > since
+                   and any(t > g.last_acted for t in g.pending)]
+        if waiting:
+            self._follow(max(waiting, key=lambda g: g.seen_at))
+
+    def _speculate(self, now: float) -> None:
+        """The followed episode fell silent: fetch in advance the reference of the newest
+        goal of another participant that publishes observations (a restarted simulator's
+        first episode, held for craft/agent_ready), once it has settled, at most once per
+        SPECULATE_EVERY s (a flood of goals gets no fetch for each)."""
+        current, newest = self.episode, next(reversed(self.goals.values()), None)
+        if (newest is None or newest is current or newest.reference is not None
+                or newest.reference_pending or newest.given_up or now < newest.retry_at
+                or now - newest.arrived < SETTLE
+                or now - self._speculated_at < SPECULATE_EVERY
+                or same_participant(newest.source, current.source)):  # _advance's
+            return
+        topic = self.resolve_topic_name(ifc.OBSERVATION)
+        if any(same_participant(bytes(p.endpoint_gid), newest.source)
+               for p in self.get_publishers_info_by_topic(topic)):
+            self._speculated_at = now
+            self._request_reference(newest)
+
     def _follow(self, ep: GoalTrack) -> None:
-        """Follow `ep` (the simulator's current episode): the goals before it that were never
-        followed are counted as ignored and forgotten."""
-        for old in [g for g in self.goals.values() if g is not ep and g.order < ep.order]:
+        """Follow `ep` (the simulator's current episode): the goals of its participant
+        before it that were never followed are counted as ignored, and its older ones
+        forgotten. Another participant's (the episode followed before, left waiting) are
+        kept, with their reference and their steps, to be taken up again (_resume)."""
+        previous = self.episode
+        for old in [g for g in self.goals.values() if g is not ep and g.order < ep.order
+                    and same_participant(g.source, ep.source)]:
             if not old.followed:
                 self.counters.warn("ignored_goals", (
                     f"episode {old.episode_id} (tasks {list(old.tasks)}): no observation of "
                     f"it came before episode {ep.episode_id} started"))
             self._forget(old)
+        switch = previous is not None and not same_participant(previous.source, ep.source)
+        if switch:
+            self._left = previous
+            self.counters.warn("participant_switches", (
+                f"episode {previous.episode_id} fell silent: following episode "
+                f"{ep.episode_id} of another participant (tasks {list(ep.tasks)}); episode "
+                f"{previous.episode_id} is kept and taken up again when its steps come"))
+        else:
+            for k in [k for k in self.states if k[0] != ep.episode_id]:
+                del self.states[k]
+        if not ep.followed:
+            self.counters.inc("episodes")
+            # Logged, and its reference (when it came before the episode was followed)
+            # published, after the first action (_act): off the path of step 0.
+            ep.announce = True
         self.episode, ep.followed = ep, True
-        for k in [k for k in self.states if k[0] != ep.episode_id]:
-            del self.states[k]
-        self.counters.inc("episodes")
-        # Logged, and its reference (when it came before the episode was followed)
-        # published, after the first action (_act): off the path of step 0.
-        ep.announce = True
+        ep.followed_at = time.monotonic()
+
+    def _next_goals(self, ep: GoalTrack | None) -> list[GoalTrack]:
+        """The goals whose reference is wanted now: the followed one and the newest of each
+        publisher of its participant after it (its simulator's next episode: fetched in
+        advance, so that step 0 does not wait for it); none of another participant's
+        (_speculate)."""
+        if ep is None:
+            return list(self.goals.values())[-1:]
+        newest = {g.source: g for g in self.goals.values()
+                  if g.order > ep.order and same_participant(g.source, ep.source)}
+        return [ep, *newest.values()]
 
     def _evict_goals(self) -> None:
-        """At most GOALS_KEPT goals: the oldest never-followed ones go first, but never the
-        followed one nor the newest of each publisher (so that goals of other ids from
-        another publisher, e.g. nine of them right after the simulator's, cannot evict the
-        simulator's goal before its first observation comes); then, should every one left
-        be the newest of its publisher, the oldest of those but the goal just come."""
+        """At most GOALS_KEPT goals: the oldest never-followed ones go first (counted as
+        ignored), but never the followed one nor the newest of each publisher (so that goals
+        of other ids from another publisher, e.g. nine of them right after the simulator's,
+        cannot evict the simulator's goal before its first observation comes); then, should
+        every one left be the newest of its publisher, the oldest of those but the goal
+        just come and the one left for another participant's."""
         newest = {g.source: g for g in self.goals.values()}  # in arrival order: the last
         protected = {id(self.episode), *(id(g) for g in newest.values())}
         last = next(reversed(self.goals.values()))
-        for spare in (protected, {id(self.episode), id(last)}):
+        for spare in (protected, {id(self.episode), id(last), id(self._left)}):
             for g in [g for g in self.goals.values() if id(g) not in spare]:
                 if len(self.goals) <= GOALS_KEPT:
                     return
+                if not g.followed:
+                    self.counters.warn("ignored_goals", (
+                        f"episode {g.episode_id} (tasks {list(g.tasks)}): never followed, "
+                        f"forgotten (at most {GOALS_KEPT} goals kept)"))
                 self._forget(g)
 
     def _forget(self, ep: GoalTrack) -> None:
         self.goals.pop(ep.key, None)
         if self.episode is ep:
             self.episode = None
+        if self._left is ep:
+            self._left = None
 
     # --- the step machine ----------------------------------------------------------------
     def _advance(self) -> None:
         now = time.monotonic()
         ep = self.episode
-        newest = next(reversed(self.goals.values()), None)
-        for e in (ep, newest):  # the newest goal's reference in advance: it may be next
-            if (e is not None and e.reference is None and not e.reference_pending
-                    and not e.given_up and now >= e.retry_at
-                    and (e is ep or ep is None or e.order > ep.order)):
+        for e in self._next_goals(ep):
+            if (e.reference is None and not e.reference_pending and not e.given_up
+                    and now >= e.retry_at):
                 self._request_reference(e)
         if ep is None or ep.reference is None:
             return
@@ -459,11 +573,15 @@ class PolicyNode(Node):
         index: int | None
         try:
             policy = self.policy
-            if not ep.begun:
-                if self._prepared is not ep:  # not prepared before its first observation
+            if self._started is not ep:
+                # Not prepared before its first observation, or taken up again after
+                # another participant's episode (the sampler restarts from the key's seed).
+                if self._prepared is not ep:
                     self._prepare(ep)
-                policy.start(obs.image[None])
-                self._prepared = None
+                if ep.first_image is None:
+                    ep.first_image = obs.image
+                policy.start(ep.first_image[None])
+                self._prepared, self._started = None, ep
                 ep.begun = True
             # The expert is a privileged teacher: it plans from the simulator's state.
             states = [self.states[(ep.episode_id, t)]] if policy.needs_state else None
@@ -568,6 +686,7 @@ class PolicyNode(Node):
         """The policy's work on `ep`'s goal and reference (a batch of one); the sampler
         restarts from a seed of the episode's key. The expert length N is PRIVILEGED: the network
         uses it only in its 'oracle' mode."""
+        self._started = None  # the policy's episode state is `ep`'s from here
         self.policy.prepare(ep.goal_image[None], [ep.reference.frames],
                             np.array([ep.expert_length]), sample_seed=ep.sampler_seed)
         self._prepared = ep
@@ -577,9 +696,10 @@ class PolicyNode(Node):
         that the episode's first observation can come (craft/agent_ready)."""
         current = self.episode
         # Only when no other episode is being played: a stray goal (another simulator) must
-        # not take the policy from the running episode (that one prepares at its first
-        # observation, as before).
-        if not ep.begun and (current is None or current is ep or current.finished):
+        # not take the policy from the running episode, nor another participant's from the
+        # simulator's next one (those prepare at their first observation).
+        if not ep.begun and (current is None or current is ep or (
+                current.finished and same_participant(current.source, ep.source))):
             try:
                 self._prepare(ep)
             except Exception as e:  # noqa: BLE001 - a node logs and carries on
