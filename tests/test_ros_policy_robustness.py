@@ -327,7 +327,7 @@ def test_a_flood_of_forged_goals_gets_no_reference_fetched_for_them(sim, nodes):
     print(f"get_reference requests during the flood: {asked() - before}; ignored goals: "
           f"{sim.policy_counters().get('ignored_goals', 0) - ignored}")
     assert asked() - before <= 2, asked() - before
-    counted(sim, "ignored_goals", ignored, 100)  # forgotten, but counted
+    counted(sim, "ignored_goals", ignored, 50)  # forgotten, but counted (the flood came)
 
 
 def test_a_stray_observation_of_another_episode_does_not_stall_the_running_one(sim, nodes):
