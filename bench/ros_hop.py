@@ -6,16 +6,20 @@ per-step message, 3 kB) on ``hop/ping``; a second process (this script, ``--echo
 republishes each one on ``hop/pong``; the time from publish to the pong's callback here
 is one step's two hops with their executors' wake-ups and nothing else. Both processes use
 the executor named (``single``: SingleThreadedExecutor, ``events``:
-rclpy.experimental.EventsExecutor spun with spin_once, as craft_sim.ros.plumbing.spin does).
+rclpy.experimental.EventsExecutor spun with spin_once, as craft_sim.ros.plumbing.spin does;
+``lean``: craft_sim.ros.plumbing.lean_executor.CachedWaitSetExecutor, which keeps its wait
+set between waits). ``--info``: the same with both subscriptions' callbacks taking the
+message info (``message_info=True`` in the nodes: policy_node's), for the kinds that can
+give it (not ``events``: its spin_once raises SystemError, see ``--check``).
 
 ``--check``: (1) a service served by an EventsExecutor in another process that spins with
 ``spin()`` (no answer in 2 s) and with ``spin_once`` in a loop (answered); (2) a subscription whose
 callback takes the message info, under the EventsExecutor (spin_once raises SystemError:
 it passes the one tuple (msg, info)), the same wrapped by ``spin.takes_info`` (called), and
-under SingleThreadedExecutor (called).
+under SingleThreadedExecutor and the lean one (called).
 
     source scripts/ros_env.sh
-    python bench/ros_hop.py [--executors single events] [--n 1000] [--check]
+    python bench/ros_hop.py [--executors single events lean] [--n 1000] [--info] [--check]
 """
 
 from __future__ import annotations
@@ -31,11 +35,18 @@ import numpy as np
 from ros_procs import own_domain_id
 
 
+KINDS = ("single", "events", "lean")
+
+
 def executor(kind: str):
     if kind == "events":
         from rclpy.experimental import EventsExecutor
 
         return EventsExecutor()
+    if kind == "lean":
+        from craft_sim.ros.plumbing.lean_executor import CachedWaitSetExecutor
+
+        return CachedWaitSetExecutor()
     from rclpy.executors import SingleThreadedExecutor
 
     return SingleThreadedExecutor()
@@ -47,7 +58,7 @@ def spin_for(ex, seconds: float) -> None:
         ex.spin_once(timeout_sec=0.05)
 
 
-def echo(kind: str, seconds: float) -> None:
+def echo(kind: str, seconds: float, info: bool) -> None:
     import rclpy
     from case_msgs.msg import Observation
 
@@ -55,25 +66,35 @@ def echo(kind: str, seconds: float) -> None:
     node = rclpy.create_node("hop_echo")
     ex = executor(kind)
     pub = node.create_publisher(Observation, "hop/pong", 10)
-    node.create_subscription(Observation, "hop/ping", pub.publish, 10)
+    if info:  # the callback takes the message info (and looks at the gid, as a node would)
+        node.create_subscription(Observation, "hop/ping",
+                                 lambda m, i: i["publisher_gid"] and pub.publish(m), 10)
+    else:
+        node.create_subscription(Observation, "hop/ping", pub.publish, 10)
     ex.add_node(node)
     spin_for(ex, seconds)
     rclpy.try_shutdown()
 
 
-def round_trips(kind: str, n: int) -> dict:
+def round_trips(kind: str, n: int, info: bool = False) -> dict:
     import rclpy
     from case_msgs.msg import Observation
 
-    child = subprocess.Popen([sys.executable, __file__, "--echo", kind])
+    child = subprocess.Popen([sys.executable, __file__, "--echo", kind]
+                             + (["--info"] if info else []))
     try:
         rclpy.init()
         node = rclpy.create_node("hop_ping")
         ex = executor(kind)
         got: list[int] = []
         pub = node.create_publisher(Observation, "hop/ping", 10)
-        node.create_subscription(Observation, "hop/pong",
-                                 lambda _m: got.append(time.perf_counter_ns()), 10)
+        if info:
+            node.create_subscription(
+                Observation, "hop/pong",
+                lambda _m, i: i["publisher_gid"] and got.append(time.perf_counter_ns()), 10)
+        else:
+            node.create_subscription(Observation, "hop/pong",
+                                     lambda _m: got.append(time.perf_counter_ns()), 10)
         ex.add_node(node)
         end = time.monotonic() + 20
         while (pub.get_subscription_count() == 0 or node.count_publishers("hop/pong") == 0) \
@@ -98,8 +119,10 @@ def round_trips(kind: str, n: int) -> dict:
             elif i >= 50:  # the first 50: warm-up
                 rtt.append((got[-1] - t) / 1e6)
         a = np.array(rtt)
+        rebuilds = getattr(ex, "rebuilds", None)
         rclpy.try_shutdown()
-        return {"executor": kind, "n": len(a), "lost": lost,
+        return {"executor": kind + (" +info" if info else ""), "n": len(a), "lost": lost,
+                "rebuilds": rebuilds,
                 **{f"p{q}_ms": round(float(np.percentile(a, q)), 3) for q in (50, 90, 99)},
                 "mean_ms": round(float(a.mean()), 3)}
     finally:
@@ -169,6 +192,10 @@ def check_message_info(kind: str, adapted: bool = False) -> str:
         from rclpy.experimental import EventsExecutor
 
         ex = EventsExecutor(context=ctx)
+    elif kind == "lean":
+        from craft_sim.ros.plumbing.lean_executor import CachedWaitSetExecutor
+
+        ex = CachedWaitSetExecutor(context=ctx)
     else:
         from rclpy.executors import SingleThreadedExecutor
 
@@ -189,8 +216,10 @@ def check_message_info(kind: str, adapted: bool = False) -> str:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--executors", nargs="+", default=["single", "events"],
-                   choices=["single", "events"])
+    p.add_argument("--executors", nargs="+", default=["single", "events", "lean"],
+                   choices=KINDS)
+    p.add_argument("--info", action="store_true",
+                   help="also each kind but events with message-info callbacks")
     p.add_argument("--n", type=int, default=1000, help="round trips per executor")
     p.add_argument("--check", action="store_true", help="show the EventsExecutor defects")
     p.add_argument("--echo", help=argparse.SUPPRESS)
@@ -198,14 +227,17 @@ def main() -> int:
     args = p.parse_args()
     own_domain_id()
     if args.echo:
-        echo(args.echo, 60.0)
+        echo(args.echo, 60.0, args.info)
         return 0
     if args.serve:
         serve(args.serve)
         return 0
-    report: dict = {"round_trips": [round_trips(k, args.n) for k in args.executors]}
+    runs = [(k, False) for k in args.executors]
+    if args.info:
+        runs += [(k, True) for k in args.executors if k != "events"]
+    report: dict = {"round_trips": [round_trips(k, args.n, i) for k, i in runs]}
     for r in report["round_trips"]:
-        print(f"{r['executor']:7s} round trip p50 {r['p50_ms']:.3f} p90 {r['p90_ms']:.3f} "
+        print(f"{r['executor']:12s} round trip p50 {r['p50_ms']:.3f} p90 {r['p90_ms']:.3f} "
               f"p99 {r['p99_ms']:.3f} mean {r['mean_ms']:.3f} ms ({r['n']}, lost "
               f"{r['lost']})", file=sys.stderr)
     if args.check:
@@ -215,6 +247,7 @@ def main() -> int:
             "events: callback with message info": check_message_info("events"),
             "events: the same through spin.takes_info": check_message_info("events", True),
             "single: callback with message info": check_message_info("single"),
+            "lean: callback with message info": check_message_info("lean"),
         }
         for k, v in report["checks"].items():
             print(f"{k}: {v}", file=sys.stderr)
