@@ -19,7 +19,8 @@ it passes the one tuple (msg, info)), the same wrapped by ``spin.takes_info`` (c
 under SingleThreadedExecutor and the lean one (called).
 
     source scripts/ros_env.sh
-    python bench/ros_hop.py [--executors single events lean] [--n 1000] [--info] [--check]
+    python bench/ros_hop.py [--executors single events lean] [--n 1000] [--info]
+        [--rounds 3] [--check]
 """
 
 from __future__ import annotations
@@ -221,6 +222,9 @@ def main() -> int:
     p.add_argument("--info", action="store_true",
                    help="also each kind but events with message-info callbacks")
     p.add_argument("--n", type=int, default=1000, help="round trips per executor")
+    p.add_argument("--rounds", type=int, default=1,
+                   help="repeat the kinds this often, interleaved (the machine is noisy); "
+                   "the summary is the median over rounds of each kind's p50 and p99")
     p.add_argument("--check", action="store_true", help="show the EventsExecutor defects")
     p.add_argument("--echo", help=argparse.SUPPRESS)
     p.add_argument("--serve", help=argparse.SUPPRESS)
@@ -235,11 +239,25 @@ def main() -> int:
     runs = [(k, False) for k in args.executors]
     if args.info:
         runs += [(k, True) for k in args.executors if k != "events"]
-    report: dict = {"round_trips": [round_trips(k, args.n, i) for k, i in runs]}
-    for r in report["round_trips"]:
-        print(f"{r['executor']:12s} round trip p50 {r['p50_ms']:.3f} p90 {r['p90_ms']:.3f} "
-              f"p99 {r['p99_ms']:.3f} mean {r['mean_ms']:.3f} ms ({r['n']}, lost "
-              f"{r['lost']})", file=sys.stderr)
+    report: dict = {"round_trips": []}
+    for rnd in range(args.rounds):
+        for k, i in runs:
+            r = round_trips(k, args.n, i)
+            report["round_trips"].append({"round": rnd, **r})
+            print(f"{r['executor']:12s} round trip p50 {r['p50_ms']:.3f} p90 "
+                  f"{r['p90_ms']:.3f} p99 {r['p99_ms']:.3f} mean {r['mean_ms']:.3f} ms "
+                  f"({r['n']}, lost {r['lost']})", file=sys.stderr)
+    summary = {}
+    for name in dict.fromkeys(r["executor"] for r in report["round_trips"]):
+        rs = [r for r in report["round_trips"] if r["executor"] == name]
+        summary[name] = {q: round(float(np.median([r[q] for r in rs])), 3)
+                         for q in ("p50_ms", "p99_ms")}
+    for name, m in summary.items():
+        base = summary.get("single +info" if name.endswith("+info") else "single")
+        ratio = f", single / this at p50 {base['p50_ms'] / m['p50_ms']:.2f}" if base else ""
+        print(f"median of {args.rounds}: {name:12s} p50 {m['p50_ms']:.3f} p99 "
+              f"{m['p99_ms']:.3f} ms{ratio}", file=sys.stderr)
+    report["median_over_rounds"] = summary
     if args.check:
         report["checks"] = {
             "events: service, spin()": check_service("spin"),
