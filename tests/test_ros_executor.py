@@ -64,4 +64,5 @@ def test_the_environment_picks_the_executor_and_policy_node_refuses_events(tmp_p
     bad = node("sim_node").start(tmp_path, env_with("fast"), log_name="sim_bad")
     wait_for(lambda: not bad.alive(), 60, "sim_node to exit")
     assert bad.stop() == 2
-    assert "must be one of ['single', 'multi', 'events'], got 'fast'" in bad.log(), bad.log()
+    assert "must be one of ['single', 'multi', 'events', 'lean'], got 'fast'" in bad.log(), \
+        bad.log()

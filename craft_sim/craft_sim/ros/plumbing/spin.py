@@ -3,9 +3,11 @@
 
 The executor: each node has a default (``default``: sim_node ``events``, the others
 ``single``); ``CRAFT_ROS_EXECUTOR`` = ``single`` (rclpy's SingleThreadedExecutor, what
-``rclpy.spin`` uses), ``multi`` (MultiThreadedExecutor, 2 threads) or ``events``
-(rclpy.experimental.EventsExecutor, in C++) overrides it for every node;
-``bench/profile_ros_step.py --executors`` and ``bench/ros_hop.py`` compare them.
+``rclpy.spin`` uses), ``multi`` (MultiThreadedExecutor, 2 threads), ``events``
+(rclpy.experimental.EventsExecutor, in C++) or ``lean`` (``lean_executor.
+CachedWaitSetExecutor``: single-threaded, keeps its wait set between waits, gives the
+message info) overrides it for every node; ``bench/profile_ros_step.py --executors`` and
+``bench/ros_hop.py`` compare them.
 
 The EventsExecutor of these wheels (rclpy 9.1.2) has two defects, both reproduced with
 two bare nodes (``bench/ros_hop.py --check``): its ``spin()`` never runs a service callback
@@ -35,7 +37,7 @@ from rclpy.subscription import Subscription
 from .params import ConfigError
 
 EXECUTOR_ENV = "CRAFT_ROS_EXECUTOR"
-EXECUTORS = ("single", "multi", "events")
+EXECUTORS = ("single", "multi", "events", "lean")
 DEFAULT_EXECUTOR = "single"
 
 
@@ -48,6 +50,10 @@ def make_executor(kind: str) -> Executor:
         from rclpy.experimental import EventsExecutor
 
         return EventsExecutor()
+    if kind == "lean":
+        from .lean_executor import CachedWaitSetExecutor
+
+        return CachedWaitSetExecutor()
     raise ValueError(f"{EXECUTOR_ENV} must be one of {list(EXECUTORS)}, got {kind!r}")
 
 
@@ -105,6 +111,10 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
                 # ExternalShutdownException. A shutdown, not a failure.
                 if context.ok():
                     raise
+            finally:
+                if kind == "lean":
+                    # It holds its entities' handles in use: let go before the context ends.
+                    executor.shutdown()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     return 0

@@ -1,0 +1,181 @@
+"""The lean executor (craft_sim.ros.plumbing.lean_executor.CachedWaitSetExecutor,
+``CRAFT_ROS_EXECUTOR=lean``) on the whole node surface, with real nodes in two processes:
+tests/lean_node.py spun by ``spin_node`` in a child process, this test's probe node in
+another. Message-info callbacks (the publisher's gid), a service, an async client call's
+future, timers (with TimerInfo), a guard condition triggered from another thread, the
+parameter services, entities added after the first spin, SIGINT and SIGTERM; then the
+real system (sim_node, reference_server, policy_node in expert mode) all on ``lean``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import GetParameters, SetParameters
+from std_msgs.msg import String
+
+from case_msgs.srv import GetEpisodeResult
+from craft_sim.ros.plumbing.participant import PARTICIPANT_BYTES
+from craft_sim.ros.plumbing.spin import EXECUTOR_ENV
+
+from ros_helpers import Probe, node, ros2, stopped_cleanly, wait_for
+
+LEAN_NODE = Path(__file__).resolve().parent / "lean_node.py"
+DEPTH = 100
+
+
+def lean_env() -> dict[str, str]:
+    return {**os.environ, EXECUTOR_ENV: "lean"}
+
+
+class Child:
+    """tests/lean_node.py in its own process, its output in a log file."""
+
+    def __init__(self, log: Path, env: dict[str, str]) -> None:
+        self.log_path = log
+        self._log = open(log, "wb")
+        self.proc = subprocess.Popen([sys.executable, str(LEAN_NODE)], stdout=self._log,
+                                     stderr=subprocess.STDOUT, env=env)
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def stop(self, sig: int) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            return self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            return -9  # hung: fails the test's exit-status assertion
+        finally:
+            self._log.close()
+
+
+@pytest.fixture
+def probe():
+    p = Probe("lean_probe")
+    yield p
+    p.close()
+
+
+def said(out: list, prefix: str) -> list[str]:
+    return [m.data for m in out if m.data.startswith(prefix)]
+
+
+def test_a_lean_node_serves_every_kind_of_entity(tmp_path, probe):
+    out = probe.collect(String, "lean/out", DEPTH)
+    ticks = probe.collect(String, "lean/tick", DEPTH)
+    answers: list[int] = []
+
+    def ask(req, resp):
+        answers.append(req.episode_id)
+        resp.found, resp.message = True, f"probe {req.episode_id}"
+        return resp
+
+    probe.node.create_service(GetEpisodeResult, "lean/ask", ask)
+    child = Child(tmp_path / "lean_node.log", lean_env())
+    try:
+        wait_for(lambda: "executor: lean" in child.log(), 30, "executor: lean in the log")
+        pub = probe.publisher(String, "lean/in", DEPTH)
+        other = probe.node.create_publisher(String, "lean/in", DEPTH)
+        probe.spin_until(lambda: other.get_subscription_count() >= 1, 10, "other matched")
+
+        # Message info: the gid of the publisher that sent each message.
+        pub.publish(String(data="a"))
+        other.publish(String(data="b"))
+        probe.spin_until(lambda: len(said(out, "gid ")) >= 2, 10, "two gids")
+        gids = {m.split()[1]: bytes.fromhex(m.split()[2]) for m in said(out, "gid ")}
+        assert len(gids["a"]) >= PARTICIPANT_BYTES and gids["a"] != gids["b"], gids
+        # One process, one participant: both gids start with its GUID prefix.
+        assert gids["a"][:PARTICIPANT_BYTES] == gids["b"][:PARTICIPANT_BYTES], gids
+
+        # A service, answered.
+        srv = probe.client(GetEpisodeResult, "lean/srv")
+        resp = probe.call(srv, GetEpisodeResult.Request(episode_id=7))
+        assert resp.found and resp.message == "served 7"
+
+        # An async client call of the child: its future completes, the done callback runs.
+        probe.spin_until(lambda: probe.node.count_subscribers("lean/in") >= 1, 10, "sub")
+        pub.publish(String(data="call 11"))
+        probe.spin_until(lambda: said(out, "answer "), 10, "the child's answer")
+        assert answers == [11] and said(out, "answer ") == ["answer probe 11"]
+
+        # A guard condition triggered from another thread of the child wakes its wait.
+        pub.publish(String(data="guard"))
+        probe.spin_until(lambda: said(out, "guard"), 10, "the guard's callback")
+
+        # Timers fire, with TimerInfo where the callback asks for it.
+        probe.spin_until(lambda: len(ticks) >= 5, 10, "5 ticks")
+        first = [int(m.data.split()[0]) for m in ticks]
+        assert first == sorted(first) and {m.data.split()[1] for m in ticks} == {"TimerInfo"}
+
+        # The parameter services.
+        setp = probe.client(SetParameters, "lean_node/set_parameters")
+        value = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=5)
+        res = probe.call(setp, SetParameters.Request(
+            parameters=[Parameter(name="answer", value=value)]))
+        assert [r.successful for r in res.results] == [True]
+        getp = probe.client(GetParameters, "lean_node/get_parameters")
+        got = probe.call(getp, GetParameters.Request(names=["answer"]))
+        assert [v.integer_value for v in got.values] == [5]
+
+        # Entities created in a callback after spinning began: served too.
+        probe.spin_until(lambda: said(out, "late ready"), 10, "the late entities")
+        late = probe.publisher(String, "lean/late", DEPTH)
+        late.publish(String(data="x"))
+        probe.spin_until(lambda: said(out, "late x"), 10, "the late subscription")
+        assert said(out, "late x")[0].split()[2] != ""
+        late_srv = probe.client(GetEpisodeResult, "lean/late_srv")
+        assert probe.call(late_srv, GetEpisodeResult.Request(episode_id=3)).message == \
+            "late 3"
+        assert child.proc.poll() is None, child.log()
+    finally:
+        code = child.stop(signal.SIGINT)
+    assert code == 0, child.log()
+    assert "Traceback" not in child.log(), child.log()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_lean_node_stops_on_a_signal(tmp_path, probe, sig):
+    child = Child(tmp_path / "lean_node.log", lean_env())
+    try:
+        wait_for(lambda: "executor: lean" in child.log(), 30, "executor: lean in the log")
+        srv = probe.client(GetEpisodeResult, "lean/srv")  # spinning: it answers
+        assert probe.call(srv, GetEpisodeResult.Request(episode_id=1)).found
+    finally:
+        start = time.monotonic()
+        code = child.stop(sig)
+    assert code == 0, child.log()
+    assert time.monotonic() - start < 5, "it took long to stop"
+    assert "Traceback" not in child.log(), child.log()
+
+
+def test_the_system_on_the_lean_executor_plays_episodes(tmp_path):
+    env = lean_env()
+    procs = {"ref": node("reference_server").start(tmp_path, env, log_name="ref"),
+             "sim": node("sim_node").start(tmp_path, env, log_name="sim"),
+             "policy": node("policy_node", mode="expert").start(tmp_path, env,
+                                                                  log_name="policy")}
+    with stopped_cleanly(procs):
+        for p in procs.values():  # policy_node (message-info callbacks) accepts lean
+            p.wait_log("executor: lean", 30)
+        summary = tmp_path / "summary.json"
+        run = subprocess.run([ros2(), "run", "case_agent", "run_episodes", "--episodes", "3",
+                              "--seed", "0", "--split", "test", "--summary", str(summary)],
+                             capture_output=True, text=True, timeout=180, env=env)
+        assert run.returncode == 0, run.stdout + run.stderr
+        result = json.loads(summary.read_text())
+        # Resets (a service), goals, the reference (the policy's client), the step-0
+        # handshake (a timer created and destroyed in callbacks), steps and results.
+        assert result["n_episodes"] == 3 and result["n_success"] == 3, result
+        assert result["total_steps"] > 3
