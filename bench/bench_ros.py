@@ -216,6 +216,11 @@ def run_ros(policy: str, args: argparse.Namespace, checkpoint: Path | None,
         "latency_step_0": percentiles(first), "latency_steps_1_on": percentiles(later),
         "steps_not_seen_by_probe": missing, "policy_parameters": summary["policy"],
         "exit_codes": codes, "command": " ".join(cmd),
+        # What each node logged at start (CRAFT_ROS_EXECUTOR reaches them through the
+        # environment the processes inherit).
+        "executors": {label: next((ln.split("executor: ", 1)[1].split()[0]
+                                   for ln in p.log().splitlines() if "executor: " in ln),
+                                  None) for label, p in procs.items()},
     }
 
 
