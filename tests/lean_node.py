@@ -10,7 +10,9 @@ each kind of entity, each reporting on ``lean/out`` what it did.
 - ``lean/srv`` (GetEpisodeResult): ``served N``;
 - a timer (20 Hz, its callback takes TimerInfo) publishes on ``lean/tick``;
 - 0.3 s after start a one-shot timer adds ``lean/late`` (a subscription) and
-  ``lean/late_srv`` (a service), says ``late ready`` and destroys itself;
+  ``lean/late_srv`` (a service), and a second node ``lean_second`` with a subscription
+  ``lean/second`` (answers ``second <data>``) to the executor, says ``late ready`` and
+  destroys itself;
 - parameter ``answer`` (int, 1): the parameter services.
 """
 
@@ -77,6 +79,10 @@ def make() -> Node:
         node.create_service(GetEpisodeResult, "lean/late_srv",
                             lambda req, resp: setattr(resp, "message",
                                                       f"late {req.episode_id}") or resp)
+        second = rclpy.create_node("lean_second")
+        second.create_subscription(String, "lean/second",
+                                   lambda m: say(f"second {m.data}"), RELIABLE_DEPTH)
+        node.executor.add_node(second)
         say("late ready")
 
     once = node.create_timer(0.3, grow)

@@ -3,7 +3,7 @@
 tests/lean_node.py spun by ``spin_node`` in a child process, this test's probe node in
 another. Message-info callbacks (the publisher's gid), a service, an async client call's
 future, timers (with TimerInfo), a guard condition triggered from another thread, the
-parameter services, entities added after the first spin, SIGINT and SIGTERM; then the
+parameter services, entities and a node added after the first spin, SIGINT and SIGTERM; then the
 real system (sim_node, reference_server, policy_node in expert mode) all on ``lean``.
 """
 
@@ -138,6 +138,10 @@ def test_a_lean_node_serves_every_kind_of_entity(tmp_path, probe):
         late_srv = probe.client(GetEpisodeResult, "lean/late_srv")
         assert probe.call(late_srv, GetEpisodeResult.Request(episode_id=3)).message == \
             "late 3"
+        # ... and a node added to the executor then.
+        second = probe.publisher(String, "lean/second", DEPTH)
+        second.publish(String(data="y"))
+        probe.spin_until(lambda: said(out, "second y"), 10, "the second node's callback")
         assert child.proc.poll() is None, child.log()
     finally:
         code = child.stop(signal.SIGINT)

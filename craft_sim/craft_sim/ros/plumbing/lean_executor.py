@@ -5,14 +5,14 @@ rclpy's SingleThreadedExecutor rebuilds everything on every ``spin_once``
 ``can_execute`` filters, enters every handle's context, creates a Timer for the timeout,
 builds a new ``WaitSet``, and wraps each ready callback in a ``Task`` whose handler triggers
 the executor's guard condition twice, so the next wait wakes at once and rebuilds again.
-:class:`CachedWaitSetExecutor` does that work once and again only when something changed
-(a node or entity added or removed, a task created: all of them trigger the executor's
-guard condition through ``Executor.wake``); a wait is then ``clear_entities``, the
-``add_*`` calls, ``wait`` with the time left, and each ready entity's callback called
-directly: the message taken with its info (``message_info=True`` callbacks get the
-``MessageInfo`` dict with ``publisher_gid``, which rclpy's EventsExecutor cannot give),
-services answered, client responses set on their futures, timers, guard conditions and
-waitables (QoS events) run.
+:class:`CachedWaitSetExecutor` does that work once, and again only when something changed
+(a node or an entity added or removed: ``add_node``, ``remove_node`` and ``Executor.wake``,
+which every ``Node.create_*`` and ``destroy_*`` calls, mark it stale). A wait is then
+``clear_entities``, the ``add_*`` calls and ``wait`` with the time left; each ready
+entity's callback is called directly: the message taken with its info (``message_info=True``
+callbacks get the ``MessageInfo`` dict with ``publisher_gid``, which rclpy's EventsExecutor
+cannot give), services answered, client responses set on their futures, timers, guard
+conditions and waitables (QoS events) run.
 
 What is the same as SingleThreadedExecutor: every kind of entity, the parameter services,
 futures and ``create_task`` (done callbacks of a client's future run as tasks, as there),
@@ -41,6 +41,7 @@ from rclpy.context import Context
 from rclpy.exceptions import InvalidHandle, TimerCancelledError
 from rclpy.executors import Executor, ExternalShutdownException, TimeoutObject
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.node import Node
 from rclpy.subscription import Subscription
 from rclpy.task import Future, Task
 from rclpy.timer import Timer, TimerInfo
@@ -83,6 +84,15 @@ class CachedWaitSetExecutor(Executor):
     def wake(self) -> None:
         self._dirty = True  # before the trigger: the woken wait must see it
         super().wake()
+
+    # rclpy's add_node / remove_node trigger the guard condition without wake().
+    def add_node(self, node: Node) -> bool:
+        self._dirty = True
+        return super().add_node(node)
+
+    def remove_node(self, node: Node) -> None:
+        self._dirty = True
+        super().remove_node(node)
 
     def _release(self) -> None:
         self._pinned.close()
