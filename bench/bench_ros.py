@@ -44,6 +44,7 @@ names. The policy node uses torch_threads 1, and so does the in-process agent.
     python bench/bench_ros.py [--policies expert network] [--episodes-expert 40]
                               [--episodes-network 10] [--seed 0] [--split test]
                               [--checkpoint PATH] [--pairs 2] [--out runs/bench_ros.json]
+                              [--node-executor policy_node=lean]
 
 A table goes to stderr; JSON to stdout (and to --out FILE).
 """
@@ -113,6 +114,7 @@ def run_ros(policy: str, args: argparse.Namespace, checkpoint: Path | None,
     from case_msgs.msg import Action, Observation
     from case_msgs.srv import GetReference, ResetEpisode
     from craft_sim.ros.plumbing import interface as ifc
+    from craft_sim.ros.plumbing.spin import EXECUTOR_ENV
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     logs = tmp / f"logs_{policy}_{pairs}"
@@ -124,7 +126,20 @@ def run_ros(policy: str, args: argparse.Namespace, checkpoint: Path | None,
     namespaces = [system.pair_namespace(i) for i in range(pairs)]
     # --no-ready-wait: the step-0 handshake off (the code before it, for a before/after).
     sim = {"agent_ready_timeout": 0.0} if args.no_ready_wait else {}
-    procs = system.start(system.pairs(pairs, policy_node=params, sim_node=sim), logs)
+    specs = system.pairs(pairs, policy_node=params, sim_node=sim)
+    # --node-executor NODE=KIND: CRAFT_ROS_EXECUTOR for that node alone (the others keep the
+    # environment's), so that one node's executor can be tried without changing defaults.
+    kinds = dict(item.split("=", 1) for item in args.node_executor)
+    procs: dict[str, Any] = {}
+    try:
+        for spec in specs:
+            env = dict(os.environ)
+            if spec.executable in kinds:
+                env[EXECUTOR_ENV] = kinds[spec.executable]
+            procs.update(system.start([spec], logs, env))
+    except BaseException:
+        system.stop(procs)
+        raise
     probe = SpinningNode(f"bench_probe_{os.getpid()}")
     # (namespace, episode id, step) -> stamp of the observation; -> (arrival, stamp) of
     # the action.
@@ -282,6 +297,9 @@ def main() -> int:
     p.add_argument("--checkpoint", help="network checkpoint (default: default.pt, else "
                                         "random weights)")
     p.add_argument("--timeout", type=float, default=600.0, help="seconds per run_episodes")
+    p.add_argument("--node-executor", nargs="*", default=[], metavar="NODE=KIND",
+                   help="CRAFT_ROS_EXECUTOR for one node only, e.g. policy_node=lean "
+                   "(the others: the environment's, else their defaults)")
     p.add_argument("--pairs", type=int, default=1, metavar="N",
                    help="also run the same episodes on 2 .. N simulator + policy pairs "
                         "(one run_episodes --pairs n each) and report their aggregate "
@@ -293,6 +311,8 @@ def main() -> int:
     args = p.parse_args()
     if args.pairs < 1:
         p.error(f"--pairs must be >= 1, got {args.pairs}")
+    if any("=" not in item for item in args.node_executor):
+        p.error(f"--node-executor takes NODE=KIND, got {args.node_executor}")
     domain = own_domain_id()
     report: dict[str, Any] = {
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
