@@ -4,7 +4,10 @@ tests/lean_node.py spun by ``spin_node`` in a child process, this test's probe n
 another. Message-info callbacks (the publisher's gid), a service, an async client call's
 future, timers (with TimerInfo), a guard condition triggered from another thread, the
 parameter services, entities and a node added after the first spin, SIGINT and SIGTERM; then the
-real system (sim_node, reference_server, policy_node in expert mode) all on ``lean``.
+real system (sim_node, reference_server, policy_node in expert mode) all on ``lean``; and in
+this process: a callback's exception raised from spin_once (and the executor carrying on), a
+coroutine callback awaiting a future, spin_until_future_complete, a subscription destroyed
+in its own callback.
 """
 
 from __future__ import annotations
@@ -183,3 +186,90 @@ def test_the_system_on_the_lean_executor_plays_episodes(tmp_path):
         # handshake (a timer created and destroyed in callbacks), steps and results.
         assert result["n_episodes"] == 3 and result["n_success"] == 3, result
         assert result["total_steps"] > 3
+
+
+@pytest.fixture
+def lean_in_process():
+    """A node on the lean executor in this process, in its own context."""
+    import rclpy
+
+    from craft_sim.ros.plumbing.lean_executor import CachedWaitSetExecutor
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    n = rclpy.create_node("lean_in_process", context=ctx)
+    ex = CachedWaitSetExecutor(context=ctx)
+    ex.add_node(n)
+    yield n, ex
+    ex.shutdown()
+    n.destroy_node()
+    rclpy.shutdown(context=ctx)
+
+
+def spin_n(ex, n: int, timeout: float = 0.05) -> None:
+    for _ in range(n):
+        ex.spin_once(timeout_sec=timeout)
+
+
+def test_in_process_exceptions_coroutines_futures_and_destroyed_entities(lean_in_process):
+    from rclpy.task import Future
+
+    n, ex = lean_in_process
+    got: list[str] = []
+
+    def boom(m: String) -> None:
+        got.append(m.data)
+        if m.data == "boom":
+            raise ValueError("boom")
+
+    n.create_subscription(String, "boom", boom, 10)
+    pub = n.create_publisher(String, "boom", 10)
+    pub.publish(String(data="boom"))
+    with pytest.raises(ValueError, match="boom"):  # as SingleThreadedExecutor: raised
+        spin_n(ex, 40)
+    pub.publish(String(data="after"))  # ... and the executor carries on
+    deadline = time.monotonic() + 5
+    while "after" not in got and time.monotonic() < deadline:
+        ex.spin_once(timeout_sec=0.05)
+    assert got == ["boom", "after"]
+
+    # A coroutine callback suspended on a future resumes when it is done.
+    fut: Future = Future()
+    results: list[int] = []
+
+    async def wait_for_it(_m: String) -> None:
+        results.append(await fut)
+
+    n.create_subscription(String, "co", wait_for_it, 10)
+    co = n.create_publisher(String, "co", 10)
+    co.publish(String(data="go"))
+    spin_n(ex, 10)
+    assert results == []
+    fut.set_result(42)
+    spin_n(ex, 3)
+    assert results == [42]
+
+    # spin_until_future_complete: done by a timer, or back after its timeout.
+    done: Future = Future(executor=ex)
+    n.create_timer(0.1, lambda: done.done() or done.set_result("t"))
+    ex.spin_until_future_complete(done, timeout_sec=5.0)
+    assert done.result() == "t"
+    never: Future = Future()
+    start = time.monotonic()
+    ex.spin_until_future_complete(never, timeout_sec=0.3)
+    assert not never.done() and 0.25 < time.monotonic() - start < 2.0
+
+    # A subscription destroyed in its own callback is not called again.
+    subs: list = []
+    calls: list[int] = []
+
+    def once(_m: String) -> None:
+        calls.append(1)
+        n.destroy_subscription(subs[0])
+
+    subs.append(n.create_subscription(String, "once", once, 10))
+    pub_once = n.create_publisher(String, "once", 10)
+    for _ in range(3):
+        pub_once.publish(String(data="x"))
+    spin_n(ex, 20)
+    assert calls == [1]
