@@ -9,8 +9,8 @@ the executor named (``single``: SingleThreadedExecutor, ``events``:
 rclpy.experimental.EventsExecutor spun with spin_once, as craft_sim.ros.plumbing.spin does;
 ``lean``: craft_sim.ros.plumbing.lean_executor.CachedWaitSetExecutor, which keeps its wait
 set between waits). ``--info``: the same with both subscriptions' callbacks taking the
-message info (``message_info=True`` in the nodes: policy_node's), for the kinds that can
-give it (not ``events``: its spin_once raises SystemError, see ``--check``).
+message info (``message_info=True`` in the nodes: policy_node's; the events kind's
+callbacks wrapped by ``spin.takes_info``, as sim_node's are: see ``--check``).
 
 ``--check``: (1) a service served by an EventsExecutor in another process that spins with
 ``spin()`` (no answer in 2 s) and with ``spin_once`` in a loop (answered); (2) a subscription whose
@@ -63,13 +63,16 @@ def echo(kind: str, seconds: float, info: bool) -> None:
     import rclpy
     from case_msgs.msg import Observation
 
+    from craft_sim.ros.plumbing.spin import takes_info
+
     rclpy.init()
     node = rclpy.create_node("hop_echo")
     ex = executor(kind)
     pub = node.create_publisher(Observation, "hop/pong", 10)
     if info:  # the callback takes the message info (and looks at the gid, as a node would)
-        node.create_subscription(Observation, "hop/ping",
-                                 lambda m, i: i["publisher_gid"] and pub.publish(m), 10)
+        sub = node.create_subscription(Observation, "hop/ping",
+                                       lambda m, i: i["publisher_gid"] and pub.publish(m), 10)
+        takes_info([sub])
     else:
         node.create_subscription(Observation, "hop/ping", pub.publish, 10)
     ex.add_node(node)
@@ -81,6 +84,8 @@ def round_trips(kind: str, n: int, info: bool = False) -> dict:
     import rclpy
     from case_msgs.msg import Observation
 
+    from craft_sim.ros.plumbing.spin import takes_info
+
     child = subprocess.Popen([sys.executable, __file__, "--echo", kind]
                              + (["--info"] if info else []))
     try:
@@ -90,9 +95,9 @@ def round_trips(kind: str, n: int, info: bool = False) -> dict:
         got: list[int] = []
         pub = node.create_publisher(Observation, "hop/ping", 10)
         if info:
-            node.create_subscription(
+            takes_info([node.create_subscription(
                 Observation, "hop/pong",
-                lambda _m, i: i["publisher_gid"] and got.append(time.perf_counter_ns()), 10)
+                lambda _m, i: i["publisher_gid"] and got.append(time.perf_counter_ns()), 10)])
         else:
             node.create_subscription(Observation, "hop/pong",
                                      lambda _m: got.append(time.perf_counter_ns()), 10)
@@ -220,7 +225,7 @@ def main() -> int:
     p.add_argument("--executors", nargs="+", default=["single", "events", "lean"],
                    choices=KINDS)
     p.add_argument("--info", action="store_true",
-                   help="also each kind but events with message-info callbacks")
+                   help="also each kind with message-info callbacks")
     p.add_argument("--n", type=int, default=1000, help="round trips per executor")
     p.add_argument("--rounds", type=int, default=1,
                    help="repeat the kinds this often, interleaved (the machine is noisy); "
@@ -238,7 +243,7 @@ def main() -> int:
         return 0
     runs = [(k, False) for k in args.executors]
     if args.info:
-        runs += [(k, True) for k in args.executors if k != "events"]
+        runs += [(k, True) for k in args.executors]
     report: dict = {"round_trips": []}
     for rnd in range(args.rounds):
         for k, i in runs:
