@@ -152,6 +152,9 @@ class CachedWaitSetExecutor(Executor):
             services
         self._node_guards, self._guard_handles, self._waitables = guards, guard_handles, \
             waitables
+        # Forget destroyed timers (sim_node makes and destroys one per episode).
+        live = {id(t) for t in timers}
+        self._timer_args = {k: v for k, v in self._timer_args.items() if k in live}
         self.rebuilds += 1
 
     # -- spinning ------------------------------------------------------------------------
