@@ -9,10 +9,11 @@ each kind of entity, each reporting on ``lean/out`` what it did.
   answers ``guard``;
 - ``lean/srv`` (GetEpisodeResult): ``served N``;
 - a timer (20 Hz, its callback takes TimerInfo) publishes on ``lean/tick``;
-- 0.3 s after start a one-shot timer adds ``lean/late`` (a subscription) and
-  ``lean/late_srv`` (a service), and a second node ``lean_second`` with a subscription
-  ``lean/second`` (answers ``second <data>``) to the executor, says ``late ready`` and
-  destroys itself;
+- data ``grow`` on ``lean/in``: a one-shot timer (0.05 s) adds ``lean/late`` (a
+  subscription) and ``lean/late_srv`` (a service), says ``late ready`` and destroys itself;
+  data ``second``: a second node ``lean_second`` with a subscription ``lean/second``
+  (answers ``second <data>``) is added to the executor (nothing else changes), ``second
+  ready``;
 - parameter ``answer`` (int, 1): the parameter services.
 """
 
@@ -52,6 +53,14 @@ def make() -> Node:
                         lambda why: say(f"failed {why}"))
         elif msg.data == "guard":
             threading.Timer(0.05, guard.trigger).start()
+        elif msg.data == "grow":
+            once.append(node.create_timer(0.05, grow))
+        elif msg.data == "second":
+            second = rclpy.create_node("lean_second")
+            second.create_subscription(String, "lean/second",
+                                       lambda m: say(f"second {m.data}"), RELIABLE_DEPTH)
+            node.executor.add_node(second)
+            say("second ready")
 
     node.create_subscription(String, "lean/in", on_in, RELIABLE_DEPTH)
 
@@ -70,8 +79,10 @@ def make() -> Node:
 
     node.create_timer(0.05, tick)
 
+    once: list = []  # the one-shot timer of "grow"
+
     def grow() -> None:
-        node.destroy_timer(once)
+        node.destroy_timer(once.pop())
         node.create_subscription(
             String, "lean/late",
             lambda m, i: say(f"late {m.data} {bytes(i['publisher_gid']['data']).hex()}"),
@@ -79,13 +90,8 @@ def make() -> Node:
         node.create_service(GetEpisodeResult, "lean/late_srv",
                             lambda req, resp: setattr(resp, "message",
                                                       f"late {req.episode_id}") or resp)
-        second = rclpy.create_node("lean_second")
-        second.create_subscription(String, "lean/second",
-                                   lambda m: say(f"second {m.data}"), RELIABLE_DEPTH)
-        node.executor.add_node(second)
         say("late ready")
 
-    once = node.create_timer(0.3, grow)
     return node
 
 

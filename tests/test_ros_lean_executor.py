@@ -108,9 +108,17 @@ def test_a_lean_node_serves_every_kind_of_entity(tmp_path, probe):
         assert resp.found and resp.message == "served 7"
 
         # An async client call of the child: its future completes, the done callback runs.
-        probe.spin_until(lambda: probe.node.count_subscribers("lean/in") >= 1, 10, "sub")
-        pub.publish(String(data="call 11"))
-        probe.spin_until(lambda: said(out, "answer "), 10, "the child's answer")
+        # (Asked again while the child's client has not discovered lean/ask yet: it then
+        # says "failed ... not available" and sends nothing.)
+        for _ in range(20):
+            pub.publish(String(data="call 11"))
+            probe.spin_until(lambda: said(out, "answer ") or said(out, "failed "), 10,
+                             "the child's answer")
+            if said(out, "answer "):
+                break
+            assert all("not available" in m for m in said(out, "failed ")), out
+            out[:] = [m for m in out if not m.data.startswith("failed ")]
+            probe.spin_for(0.5)
         assert answers == [11] and said(out, "answer ") == ["answer probe 11"]
 
         # A guard condition triggered from another thread of the child wakes its wait.
@@ -133,6 +141,7 @@ def test_a_lean_node_serves_every_kind_of_entity(tmp_path, probe):
         assert [v.integer_value for v in got.values] == [5]
 
         # Entities created in a callback after spinning began: served too.
+        pub.publish(String(data="grow"))
         probe.spin_until(lambda: said(out, "late ready"), 10, "the late entities")
         late = probe.publisher(String, "lean/late", DEPTH)
         late.publish(String(data="x"))
@@ -141,7 +150,9 @@ def test_a_lean_node_serves_every_kind_of_entity(tmp_path, probe):
         late_srv = probe.client(GetEpisodeResult, "lean/late_srv")
         assert probe.call(late_srv, GetEpisodeResult.Request(episode_id=3)).message == \
             "late 3"
-        # ... and a node added to the executor then.
+        # ... and a node added to the executor then (add_node alone).
+        pub.publish(String(data="second"))
+        probe.spin_until(lambda: said(out, "second ready"), 10, "the second node")
         second = probe.publisher(String, "lean/second", DEPTH)
         second.publish(String(data="y"))
         probe.spin_until(lambda: said(out, "second y"), 10, "the second node's callback")
@@ -211,6 +222,15 @@ def spin_n(ex, n: int, timeout: float = 0.05) -> None:
         ex.spin_once(timeout_sec=timeout)
 
 
+def matched(ex, pub):
+    """The publisher, once its subscription has matched (else the first message is lost)."""
+    deadline = time.monotonic() + 10
+    while pub.get_subscription_count() < 1:
+        assert time.monotonic() < deadline, f"no subscription matched {pub.topic_name}"
+        ex.spin_once(timeout_sec=0.05)
+    return pub
+
+
 def test_in_process_exceptions_coroutines_futures_and_destroyed_entities(lean_in_process):
     from rclpy.task import Future
 
@@ -223,7 +243,7 @@ def test_in_process_exceptions_coroutines_futures_and_destroyed_entities(lean_in
             raise ValueError("boom")
 
     n.create_subscription(String, "boom", boom, 10)
-    pub = n.create_publisher(String, "boom", 10)
+    pub = matched(ex, n.create_publisher(String, "boom", 10))
     pub.publish(String(data="boom"))
     with pytest.raises(ValueError, match="boom"):  # as SingleThreadedExecutor: raised
         spin_n(ex, 40)
@@ -241,7 +261,7 @@ def test_in_process_exceptions_coroutines_futures_and_destroyed_entities(lean_in
         results.append(await fut)
 
     n.create_subscription(String, "co", wait_for_it, 10)
-    co = n.create_publisher(String, "co", 10)
+    co = matched(ex, n.create_publisher(String, "co", 10))
     co.publish(String(data="go"))
     spin_n(ex, 10)
     assert results == []
@@ -268,7 +288,7 @@ def test_in_process_exceptions_coroutines_futures_and_destroyed_entities(lean_in
         n.destroy_subscription(subs[0])
 
     subs.append(n.create_subscription(String, "once", once, 10))
-    pub_once = n.create_publisher(String, "once", 10)
+    pub_once = matched(ex, n.create_publisher(String, "once", 10))
     for _ in range(3):
         pub_once.publish(String(data="x"))
     spin_n(ex, 20)
