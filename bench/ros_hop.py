@@ -9,8 +9,8 @@ the executor named (``single``: SingleThreadedExecutor, ``events``:
 rclpy.experimental.EventsExecutor spun with spin_once, as craft_sim.ros.plumbing.spin does;
 ``lean``: craft_sim.ros.plumbing.lean_executor.CachedWaitSetExecutor, which keeps its wait
 set between waits). ``--info``: the same with both subscriptions' callbacks taking the
-message info (``message_info=True`` in the nodes: policy_node's; the events kind's
-callbacks wrapped by ``spin.takes_info``, as sim_node's are: see ``--check``).
+message info (as policy_node's and sim_node's do; the events kind's callbacks wrapped by
+``spin.takes_info``, as the nodes' are: see ``--check``).
 
 ``--check``: (1) a service served by an EventsExecutor in another process that spins with
 ``spin()`` (no answer in 2 s) and with ``spin_once`` in a loop (answered); (2) a subscription whose

@@ -96,4 +96,4 @@ def make() -> Node:
 
 
 if __name__ == "__main__":
-    sys.exit(spin_node(make, "lean_node", message_info=True))
+    sys.exit(spin_node(make, "lean_node"))

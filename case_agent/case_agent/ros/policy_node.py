@@ -74,7 +74,7 @@ from craft_sim.ros.plumbing import convert
 from craft_sim.ros.plumbing import interface as ifc
 from craft_sim.ros.plumbing.calls import ServiceCaller
 from craft_sim.ros.plumbing.diagnostics import CounterBoard
-from craft_sim.ros.plumbing.spin import spin_node
+from craft_sim.ros.plumbing.spin import spin_node, takes_info
 from craft_sim.ros.plumbing.params import (ConfigError, ConfigUpdater, declare_config, given_value,
                                            param)
 from craft_sim.ros.plumbing.profile import StepProfile
@@ -256,8 +256,10 @@ class PolicyNode(Node):
             "other_episode", "ignored_goals", "foreign_goal", "participant_switches",
             "unexpected_step", "future_stamp", "callback_errors"), what=f"policy ({c.mode})")
         group = ReentrantCallbackGroup()
-        ifc.subscribe(self, ifc.EPISODE_GOAL, self._on_goal, callback_group=group)
-        ifc.subscribe(self, ifc.OBSERVATION, self._on_observation, callback_group=group)
+        # Both take the message info (the publisher, see _goal_of): wrapped for every executor.
+        takes_info(ifc.subscribe(self, ifc.EPISODE_GOAL, self._on_goal, callback_group=group))
+        takes_info(ifc.subscribe(self, ifc.OBSERVATION, self._on_observation,
+                                 callback_group=group))
         if self.policy.needs_state:
             ifc.subscribe(self, ifc.STATE, self._on_state, callback_group=group)
         self.pub_action = ifc.publisher(self, ifc.ACTION)
@@ -741,8 +743,7 @@ def make_policy(config: PolicyNodeConfig) -> Policy:
 
 
 def main(args: list[str] | None = None) -> int:
-    # Its goal and observation callbacks take the message info (the publisher's gid).
-    return spin_node(PolicyNode, "policy_node", args, message_info=True)
+    return spin_node(PolicyNode, "policy_node", args)
 
 
 if __name__ == "__main__":

@@ -9,10 +9,10 @@ the executor's guard condition twice, so the next wait wakes at once and rebuild
 (a node or an entity added or removed: ``add_node``, ``remove_node`` and ``Executor.wake``,
 which every ``Node.create_*`` and ``destroy_*`` calls, mark it stale). A wait is then
 ``clear_entities``, the ``add_*`` calls and ``wait`` with the time left; each ready
-entity's callback is called directly: the message taken with its info (``message_info=True``
-callbacks get the ``MessageInfo`` dict with ``publisher_gid``, which rclpy's EventsExecutor
-cannot give), services answered, client responses set on their futures, timers, guard
-conditions and waitables (QoS events) run.
+entity's callback is called directly: the message taken with its info (a callback that
+takes it gets the ``MessageInfo`` dict with ``publisher_gid``, as two arguments, as the
+SingleThreadedExecutor passes them), services answered, client responses set on their
+futures, timers, guard conditions and waitables (QoS events) run.
 
 What is the same as SingleThreadedExecutor: every kind of entity, the parameter services,
 futures and ``create_task`` (done callbacks of a client's future run as tasks, as there),

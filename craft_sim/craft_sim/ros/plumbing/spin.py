@@ -2,7 +2,7 @@
 (a refused parameter exits 2 with the reason), spin until Ctrl-C or shutdown, exit 0.
 
 The executor: each node has a default (``default``: sim_node ``events``, the others
-``single``); ``CRAFT_ROS_EXECUTOR`` = ``single`` (rclpy's SingleThreadedExecutor, what
+``lean``); ``CRAFT_ROS_EXECUTOR`` = ``single`` (rclpy's SingleThreadedExecutor, what
 ``rclpy.spin`` uses), ``multi`` (MultiThreadedExecutor, 2 threads), ``events``
 (rclpy.experimental.EventsExecutor, in C++) or ``lean`` (``lean_executor.
 CachedWaitSetExecutor``: single-threaded, keeps its wait set between waits, gives the
@@ -16,9 +16,9 @@ way here; and it calls a callback that takes the message info (the publisher's g
 ONE argument, the tuple (msg, info), where the other executors pass two: the callback's
 TypeError surfaces from ``spin_once`` as ``SystemError: null argument to internal
 routine``. ``takes_info`` makes such a subscription's callback right for every executor
-(sim_node's); a node without it (``message_info=True``: policy_node) refuses ``events``.
-Where it works it pays: a 3 kB message there and back between two processes takes 0.10 ms
-at p50 against 0.39 ms with SingleThreadedExecutor (docs/benchmarks.md).
+(sim_node's and policy_node's), so every node runs on every kind. Where it works it pays:
+a 3 kB message there and back between two processes takes 0.10 ms at p50 against 0.39 ms
+with SingleThreadedExecutor (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -38,7 +38,10 @@ from .params import ConfigError
 
 EXECUTOR_ENV = "CRAFT_ROS_EXECUTOR"
 EXECUTORS = ("single", "multi", "events", "lean")
-DEFAULT_EXECUTOR = "single"
+# lean: on this machine the whole loop met issue 11's targets (>= 400 steps/s, p99 <= 5 ms)
+# in 6 of 6 quiet windows with it, against 2 of 6 with single on the policy and the
+# reference server (docs/benchmarks.md, "A lean executor").
+DEFAULT_EXECUTOR = "lean"
 
 
 def make_executor(kind: str) -> Executor:
@@ -73,19 +76,14 @@ def takes_info(subscriptions: Iterable[Subscription]) -> None:
 
 
 def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None,
-              default: str = DEFAULT_EXECUTOR, message_info: bool = False) -> int:
+              default: str = DEFAULT_EXECUTOR) -> int:
     """Run the node `make` builds with its executor: `default`, unless CRAFT_ROS_EXECUTOR
-    names another. message_info: the node has callbacks that take the message info, which
-    the EventsExecutor cannot give (see above): it refuses ``events``."""
+    names another. A callback that takes the message info must be wrapped with
+    ``takes_info`` (see above)."""
     kind = os.environ.get(EXECUTOR_ENV) or default
     if kind not in EXECUTORS:
         print(f"{name}: refused: {EXECUTOR_ENV} must be one of {list(EXECUTORS)}, got "
               f"{kind!r}", file=sys.stderr)
-        return 2
-    if kind == "events" and message_info:
-        print(f"{name}: refused: {EXECUTOR_ENV}=events: its callbacks take the message "
-              "info, which rclpy's EventsExecutor cannot give (its spin_once raises "
-              "SystemError)", file=sys.stderr)
         return 2
     try:
         with rclpy.init(args=args):
