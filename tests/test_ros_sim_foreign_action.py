@@ -1,6 +1,6 @@
 """sim_node (`ros2 run`, its default EventsExecutor) takes the actions of one DDS
-participant per episode: its agent, the participant of the AgentReady naming the episode,
-or where none came, of the episode's first accepted action. A forger (a second rclpy
+participant per episode: its agent, the participant of the episode's first accepted action
+(an AgentReady pins nobody: it only releases the held step 0). A forger (a second rclpy
 context in the test process: its own DDS participant, as another process would be)
 publishes well-formed actions of the running episode and step; each is refused and
 counted (`foreign_action`) and the episode goes on with its agent's actions. Before the
@@ -100,14 +100,17 @@ def test_a_new_episode_clears_the_pin(probe, sim):
     assert steps_of(sim, eid) == [0, 1]
 
 
-def test_the_agent_of_an_episode_is_the_participant_of_its_agent_ready(probe, sim):
-    """With the handshake, the AgentReady's participant is the agent from the start: the
-    forger's action for step 0, the first to come, is refused (without the ready rule it
-    would have been the first accepted and pinned the forger)."""
-    ready = probe.publisher(AgentReady, f"{NS}/craft/agent_ready", LATCHED)
+def test_an_agent_ready_releases_step_0_but_pins_nobody(probe, sim):
+    """With the handshake, a forger's AgentReady (well-formed: the goal's id and stamp)
+    releases the held step 0, and that is all: the agent is still the participant of the
+    first accepted action, here the probe's; the forger's action for step 1 is then the
+    foreign one. (When a ready pinned its sender, the probe's action for step 0 was refused
+    as foreign and, with a real policy, every episode stalled: tests/test_ros_agent_pin.py.)
+    """
+    forged_ready = sim["forger"].publisher(AgentReady, f"{NS}/craft/agent_ready", LATCHED)
     try:
-        probe.spin_until(lambda: probe.node.count_subscribers(f"{NS}/craft/agent_ready") >= 1,
-                         10, "sim_node's agent_ready subscription")
+        probe.spin_until(lambda: probe.node.count_publishers(f"{NS}/craft/agent_ready") >= 1,
+                         10, "the forger's agent_ready publisher")
         probe.spin_for(0.3)  # sim_node sees the ready publisher too: it holds step 0
         seen = len(sim["goals"])
         eid = reset(probe, sim, seed=5)
@@ -115,16 +118,18 @@ def test_the_agent_of_an_episode_is_the_participant_of_its_agent_ready(probe, si
                                               if g.episode_id == eid), None), 10, "the goal")
         probe.spin_for(0.2)
         assert steps_of(sim, eid) == [], "step 0 was not held for the ready"
-        ready.publish(AgentReady(episode_id=eid, goal_stamp=goal.header.stamp))
+        forged_ready.publish(AgentReady(episode_id=eid, goal_stamp=goal.header.stamp))
+        sim["forger"].spin_for(0.1)
         step_shown(probe, sim, eid, 0)
         before = sim["counters"]().get("foreign_action", 0)
-        sim["forge"].publish(Action(episode_id=eid, step=0, action=4))
-        refused(probe, sim, before)
-        assert steps_of(sim, eid) == [0], "the forger's action was taken"
         sim["act"].publish(Action(episode_id=eid, step=0, action=4))
-        step_shown(probe, sim, eid, 1)
-        sim["proc"].wait_log(f"action for step 0 of episode {eid} from another participant "
-                             "than the episode's agent (pinned by its agent_ready)")
+        step_shown(probe, sim, eid, 1)  # taken: the forger's ready pinned nobody
+        assert sim["counters"]().get("foreign_action", 0) == before
+        sim["forge"].publish(Action(episode_id=eid, step=1, action=4))
+        refused(probe, sim, before)
+        assert steps_of(sim, eid) == [0, 1], "the forger's action was taken"
+        sim["proc"].wait_log(f"action for step 1 of episode {eid} from another participant "
+                             "than the episode's agent (pinned by its first accepted action)")
         assert sim["counters"]().get("ready_timeouts", 0) == 0
     finally:
-        probe.node.destroy_publisher(ready)
+        sim["forger"].node.destroy_publisher(forged_ready)

@@ -19,12 +19,14 @@ longer than ``agent_ready_timeout``: then it logs, counts ``ready_timeouts`` and
 the observation anyway. An action for the held episode is refused (``future_step``): its
 observation has not been published.
 
-Whose actions drive the episode: its agent's, the DDS participant (the process) that sent
-the AgentReady naming it, or where none came (a plain publisher, a ready timeout) that of
-its first accepted action. An action of another participant (a forger, a second policy)
-is refused and counted (``foreign_action``). A new episode clears the pin, and so does a
-republished step (no accepted action for ``republish_period``): a policy restarted in the
-middle of an episode takes it over.
+Whose actions drive the episode: its agent's, the DDS participant (the process) of the
+episode's first accepted action. An AgentReady only releases the held first observation: it
+pins nobody, since anyone can send one (a forger's ready, sent before the policy's, used to
+pin the forger and stall every episode). An action of another participant (a forger, a
+second policy) is refused and counted (``foreign_action``). A new episode clears the pin,
+and so does a republished step (no accepted action for ``republish_period``): a policy
+restarted in the middle of an episode takes it over, and one whose action was refused
+sends it again.
 """
 
 from __future__ import annotations
@@ -139,13 +141,13 @@ class SimNode(Node):
         self.pub_result = ifc.publisher(self, ifc.EPISODE_RESULT)
         self.pub_human = None
         takes_info(ifc.subscribe(self, ifc.ACTION, self._on_action))
-        takes_info(ifc.subscribe(self, ifc.AGENT_READY, self._on_ready))
+        ifc.subscribe(self, ifc.AGENT_READY, self._on_ready)  # no info: a ready pins nobody
         # The held first observation (episode id, the goal's stamp, the observation) while
         # it waits for agent_ready, and the timer that ends the wait.
         self._held: tuple[int, tuple[int, int], Any] | None = None
         self._held_timer = None
         # The running episode's (id, goal stamp), and its agent: the publisher gid of its
-        # AgentReady or first accepted action (b"": not pinned yet).
+        # first accepted action (b"": not pinned yet).
         self._episode_key: tuple[int, tuple[int, int]] | None = None
         self._agent = b""
         self._agent_by = ""
@@ -245,14 +247,14 @@ class SimNode(Node):
         return True, message, start.episode_id, start.step_limit
 
     # --- the step-0 handshake -------------------------------------------------------------
-    def _on_ready(self, msg: AgentReady, info: dict) -> None:
+    def _on_ready(self, msg: AgentReady) -> None:
         # Another episode's ready (an earlier one, latched; another simulator's) is no
-        # answer: neither to the hold nor for the pin.
+        # answer to the hold. A ready pins no agent: anyone can send one, and a forger's
+        # that came first would have had the policy's actions refused. A forged ready only
+        # releases step 0 early (the policy's action then waits for its reference).
         key = (int(msg.episode_id), (int(msg.goal_stamp.sec), int(msg.goal_stamp.nanosec)))
         if key != self._episode_key or not self.session.active:
             return
-        if not self._agent:
-            self._pin(publisher_of(info), "its agent_ready")
         if self._held is not None and self._held[0] == key[0]:
             self._release_first_step()
 
