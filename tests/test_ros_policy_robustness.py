@@ -72,6 +72,7 @@ class ProbeSim:
                          "the policy's action publisher")
         probe.spin_for(0.3)  # let the collectors match
         self.start: EpisodeStart | None = None
+        self.last: tuple = ()  # the last step's (state, observation) messages, as published
 
     def now(self):
         return self.probe.node.get_clock().now().to_msg()
@@ -97,6 +98,7 @@ class ProbeSim:
         stamp = self.now()
         state = self.state_msg(stamp)
         observation = convert.observation_msg(self.session.episode_id, step, obs, done, stamp)
+        self.last = (state, observation)
         if between is None:
             self.state.publish(state)
             self.obs.publish(observation)
@@ -105,6 +107,11 @@ class ProbeSim:
         for pub, msg in between:
             pub.publish(msg)
         self.state.publish(state)
+
+    def republish(self, messages: tuple) -> None:
+        """(state, observation) published again, unchanged: sim_node's republished step."""
+        self.state.publish(messages[0])
+        self.obs.publish(messages[1])
 
     def action_for(self, step: int, timeout: float = 10.0) -> int:
         eid = self.session.episode_id
@@ -328,6 +335,36 @@ def test_a_flood_of_forged_goals_gets_no_reference_fetched_for_them(sim, nodes):
           f"{sim.policy_counters().get('ignored_goals', 0) - ignored}")
     assert asked() - before <= 2, asked() - before
     counted(sim, "ignored_goals", ignored, 50)  # forgotten, but counted (the flood came)
+
+
+def test_a_republished_step_it_answered_gets_the_same_action_again(sim, nodes):
+    """sim_node republishes a step only when no action was accepted for republish_period
+    (lost, or refused while a forger's action held the pin): the policy counted the copy as
+    already answered (stale_answers) and never answered again, so the episode stalled for
+    good. Now it sends the same Action message again (the same stamp: not a new draw, so a
+    sampled action would stay the same); a copy of an older step is still stale."""
+    resent = sim.policy_counters().get("resent_actions", 0)
+    stale = sim.policy_counters().get("stale_answers", 0)
+    start = sim.begin(("ChopTree", "EatBread"), seed=17)
+    step0 = sim.last
+    sim.step()
+    eid, t = start.episode_id, sim.session.step_count
+    sim.action_for(t)  # answered: the copy below is of the observation it acted on
+
+    def answers(step: int) -> list[Action]:
+        return [a for a in sim.actions if a.episode_id == eid and a.step == step]
+
+    sim.republish(sim.last)
+    sim.probe.spin_until(lambda: len(answers(t)) >= 2, 10, f"the action for step {t} again")
+    first, again = answers(t)[:2]
+    assert (again.action, again.header.stamp) == (first.action, first.header.stamp)
+    counted(sim, "resent_actions", resent)
+    sim.republish(step0)  # an older step's copy: stale, not answered again
+    counted(sim, "stale_answers", stale)
+    sim.probe.spin_for(0.3)
+    assert len(answers(0)) == 1 and len(answers(t)) == 2
+    assert sim.play_out(), "the episode did not go on after a republished step"
+    assert sim.policy_counters().get("resent_actions", 0) == resent + 1
 
 
 def test_a_stray_observation_of_another_episode_does_not_stall_the_running_one(sim, nodes):

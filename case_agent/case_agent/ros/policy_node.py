@@ -43,7 +43,10 @@ that publishes observations, settled, at most once per SPECULATE_EVERY s: a floo
 goals gets no fetch each. Within it, each step is answered once, in order: an
 observation of a step beyond the next one (``unexpected_step``) or stamped more than
 ``STAMP_AHEAD_LIMIT`` s after the node's clock (``future_stamp``) is counted and ignored,
-since acted on it would make every real one after it stale. Every input is decoded inside
+since acted on it would make every real one after it stale. The observation it answered
+last, republished by the simulator (the same step and stamp: no accepted action came for
+its ``republish_period``, e.g. a forger held the pin), gets the same Action message again
+(``resent_actions``), not a new draw; older copies are stale. Every input is decoded inside
 a try; a bad one is counted and logged (throttled) and the node carries on. Counters on
 ``~/counters``, health on ``/diagnostics``.
 
@@ -67,7 +70,7 @@ from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from case_msgs.msg import EpisodeGoal, Observation, ReferenceTrajectory, WorldState
+from case_msgs.msg import Action, EpisodeGoal, Observation, ReferenceTrajectory, WorldState
 from case_msgs.srv import GetReference
 from craft_sim.oneshot.episode import SAMPLER_STREAM, key_seed
 from craft_sim.ros.plumbing import convert
@@ -207,6 +210,7 @@ class GoalTrack:
     pending: dict[int, Step] = field(default_factory=dict)  # unanswered, by step
     last_acted: int = -1
     last_stamp: tuple[int, int] = (0, 0)  # of the last observation answered
+    last_action: Action | None = None  # the message that answered it (sent again on a republish)
     begun: bool = False
     finished: bool = False  # its last observation (done) came
     announce: bool = False  # followed, "episode e: tasks ..." not logged yet
@@ -254,7 +258,8 @@ class PolicyNode(Node):
             "bad_goal", "bad_state", "bad_reference", "reference_failures",
             "reference_refused", "stale_answers", "expert_fallbacks", "controller_failures",
             "other_episode", "ignored_goals", "foreign_goal", "participant_switches",
-            "unexpected_step", "future_stamp", "callback_errors"), what=f"policy ({c.mode})")
+            "unexpected_step", "future_stamp", "resent_actions", "callback_errors"),
+            what=f"policy ({c.mode})")
         group = ReentrantCallbackGroup()
         # Both take the message info (the publisher, see _goal_of): wrapped for every executor.
         takes_info(ifc.subscribe(self, ifc.EPISODE_GOAL, self._on_goal, callback_group=group))
@@ -420,6 +425,16 @@ class PolicyNode(Node):
             ep.finished = True
             ep.pending = {t: o for t, o in ep.pending.items() if t > obs.step}
             ep.last_acted = max(ep.last_acted, obs.step)
+            return
+        if (obs.step == ep.last_acted and obs.stamp == ep.last_stamp
+                and ep.last_action is not None and self.episode is ep):
+            # The observation answered last, republished: the simulator republishes a step
+            # only when no action was accepted for republish_period (lost, or refused while
+            # another participant held the pin, which the republish clears). The same message
+            # again, not a new draw: a sampled action stays the one recorded. Should it cross
+            # an accepted one, the simulator refuses it as stale_step: no double step.
+            self.pub_action.publish(ep.last_action)
+            self.counters.inc("resent_actions")
             return
         if obs.step <= ep.last_acted or obs.stamp < ep.last_stamp:
             self.counters.inc("stale_answers")
@@ -600,7 +615,8 @@ class PolicyNode(Node):
         computed = time.time_ns()
         stamp, fid = self.get_clock().now().to_msg(), self.config.frame_id
         # The action first: the simulator waits for it; the waypoint (for recording) after.
-        self.pub_action.publish(convert.action_msg(ep.episode_id, t, action, stamp, fid))
+        action_msg = convert.action_msg(ep.episode_id, t, action, stamp, fid)
+        self.pub_action.publish(action_msg)
         published = time.time_ns()
         self._publish_reference(ep)  # once per episode (see _follow)
         if ep.announce:
@@ -616,7 +632,7 @@ class PolicyNode(Node):
                                 + obs.stamp[1], received=obs.received, decoded=obs.decoded,
                                 started=started, computed=computed, published=published,
                                 published_waypoint=time.time_ns())
-        ep.last_acted, ep.last_stamp = t, obs.stamp
+        ep.last_acted, ep.last_stamp, ep.last_action = t, obs.stamp, action_msg
         ep.pending = {s: o for s, o in ep.pending.items() if s > t}
         self.counters.inc("actions")
 
