@@ -2,7 +2,7 @@
 (a refused parameter exits 2 with the reason), spin until Ctrl-C or shutdown, exit 0.
 
 The executor: each node has a default (``default``: sim_node ``events``, the others
-``lean``); ``CRAFT_ROS_EXECUTOR`` = ``single`` (rclpy's SingleThreadedExecutor, what
+``single``); ``CRAFT_ROS_EXECUTOR`` = ``single`` (rclpy's SingleThreadedExecutor, what
 ``rclpy.spin`` uses), ``multi`` (MultiThreadedExecutor, 2 threads), ``events``
 (rclpy.experimental.EventsExecutor, in C++) or ``lean`` (``lean_executor.
 CachedWaitSetExecutor``: single-threaded, keeps its wait set between waits, gives the
@@ -38,10 +38,10 @@ from .params import ConfigError
 
 EXECUTOR_ENV = "CRAFT_ROS_EXECUTOR"
 EXECUTORS = ("single", "multi", "events", "lean")
-# lean: on this machine the whole loop met issue 11's targets (>= 400 steps/s, p99 <= 5 ms)
-# in 6 of 6 quiet windows with it, against 2 of 6 with single on the policy and the
-# reference server (docs/benchmarks.md, "A lean executor").
-DEFAULT_EXECUTOR = "lean"
+# Not lean yet, though the loop met issue 11's targets with it on the policy in 4 of 4 quiet
+# windows (docs/benchmarks.md, "A lean executor"): a node on it exited with a segfault at
+# SIGINT (in context cleanup, destroy_node) in about 1 of 15 stops during the test suite.
+DEFAULT_EXECUTOR = "single"
 
 
 def make_executor(kind: str) -> Executor:
