@@ -32,7 +32,9 @@ actions) has left the ROS graph for ``GONE_AFTER`` s ends its episode at once ("
 gone", "policy gone") and plays no more; the other pairs take the rest, and with no pair
 left the episodes not played are recorded as such. Two publishers of one pair's
 observations (a second simulator in its namespace, whose resets and episodes would mix
-with the first's) are refused before the first episode.
+with the first's) or of its actions, and two servers of its reset_episode or
+get_episode_result (rclpy takes the first of two answers: refused resets, invented
+records), are refused before the first episode, and end the pair when they appear later.
 
 Exit status: 0 when every episode ran to a result (successful or not), 1 when one was
 refused or timed out or the simulator was not there, 2 for bad arguments.
@@ -266,14 +268,24 @@ class Runner:
 
     def crowded(self, pair: Pair) -> str | None:
         """What is wrong when more than one node publishes the pair's observations (a second
-        simulator) or, with an agent expected, its actions (a second policy, a forger)."""
+        simulator), serves its resets or records (rclpy takes the first of two answers: a
+        second server's refusals or invented records would be taken for the simulator's)
+        or, with an agent expected, publishes its actions (a second policy, a forger)."""
         n = self.node
         where = f" in {pair.namespace}" if pair.namespace else ""
+        restarted = ("(or a restarted simulator whose crashed predecessor has not left the "
+                     "graph yet: up to 5 s)")
         simulators = n.count_publishers(pair.observation)
         if simulators > 1:
             return (f"{simulators} nodes publish {pair.observation}: a second simulator{where} "
-                    "(or a restarted one whose crashed predecessor has not left the graph "
-                    "yet: up to 5 s) would mix its resets and episodes with the first's")
+                    f"{restarted} would mix its resets and episodes with the first's")
+        for client, what in ((pair.reset, "refused or invented resets"),
+                             (pair.record, "invented records of results")):
+            servers = n.count_services(client.srv_name)
+            if servers > 1:
+                return (f"{servers} servers of {client.srv_name}: a second server{where} "
+                        f"{restarted} would answer first with {what}, taken for the "
+                        "simulator's")
         agents = n.count_publishers(pair.action) if self.args.wait_agent else 0
         if agents > 1:
             return (f"{agents} nodes publish {pair.action}: a second policy{where} (or any "
@@ -324,6 +336,8 @@ class Runner:
                 pair.reset.remove_pending_request(pair.future)
                 return self.finish(pair, {"ok": False, "success": False,
                                           "reason": "reset timed out"})
+            if self.crowded(pair) is not None:  # an answer maybe not the simulator's
+                return None  # `missing` gives the pair up
             res = pair.future.result()
             if not res.accepted:
                 return self.finish(pair, {"ok": False, "success": False,
@@ -355,6 +369,8 @@ class Runner:
                     "ok": False, "success": False,
                     "reason": f"result not verified: no answer from get_episode_result "
                               f"({VERIFY_TRIES} tries)"})
+            if self.crowded(pair) is not None:  # an answer maybe not the simulator's
+                return None  # `missing` gives the pair up
             result = self.verified(ep["episode_id"], pair.claimed, pair.future.result())
             if result is None:  # not the simulator's: wait on for its own
                 pair.state = "running"

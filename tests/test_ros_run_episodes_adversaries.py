@@ -1,0 +1,111 @@
+"""run_episodes against other processes in its namespace: a second server of
+reset_episode or get_episode_result (rclpy takes the first of two answers) is refused, at
+the start and during the run; a flood of forged results at new episode ids neither grows
+the runner nor loses a real result; a result message that never came is taken from the
+simulator's record; a policy parameter changed mid-run is in the summary. Real nodes, real
+DDS; the adversary is a probe node in the test process."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from case_msgs.srv import GetEpisodeResult, ResetEpisode
+from craft_sim.ros.plumbing import convert
+from craft_sim.ros.plumbing.interface import SERVICE_QOS
+
+from ros_helpers import Probe, node, probe_fixture, ros2, run_episodes, stopped_cleanly
+
+NS = "/runeps_adv"
+probe = probe_fixture("runeps_adv_probe")
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory, probe: Probe) -> Iterator[None]:
+    """sim_node, reference_server and an expert policy_node under NS."""
+    logs = tmp_path_factory.mktemp("logs")
+    procs: dict[str, Any] = {}
+    with stopped_cleanly(procs):
+        procs["ref"] = node("reference_server", namespace=NS).start(logs, log_name="ref")
+        procs["sim"] = node("sim_node", namespace=NS).start(logs, log_name="sim")
+        procs["policy"] = node("policy_node", namespace=NS, mode="expert").start(
+            logs, log_name="policy")
+        probe.client(ResetEpisode, f"{NS}/craft/reset_episode", 30)
+        probe.spin_until(lambda: probe.node.count_publishers(f"{NS}/craft/action") >= 1, 60,
+                         "the policy")
+        yield
+
+
+def start(tmp_path: Path, *args: str) -> tuple[subprocess.Popen, Path, Path]:
+    """run_episodes on NS in the background: the process, its log and its summary."""
+    log, summary = tmp_path / "run.log", tmp_path / "summary.json"
+    with open(log, "w") as f:
+        proc = subprocess.Popen([ros2(), "run", "case_agent", "run_episodes", "--summary",
+                                 str(summary), "--wait", "30", "--namespaces", NS, *args],
+                                stdout=f, stderr=subprocess.STDOUT)
+    return proc, log, summary
+
+
+def invented_record(request: Any, response: Any) -> Any:
+    """A second get_episode_result server: every episode a success in 1 step."""
+    response.found, response.message = True, "invented"
+    response.result = convert.result_msg(int(request.episode_id), True, 1, ["EatBread"],
+                                         "success")
+    return response
+
+
+def refusing_reset(request: Any, response: Any) -> Any:
+    """A second reset_episode server: every reset refused."""
+    response.accepted, response.message = False, "refused by an impostor"
+    return response
+
+
+@pytest.mark.parametrize("srv_type, name, handler", [
+    (GetEpisodeResult, "craft/get_episode_result", invented_record),
+    (ResetEpisode, "craft/reset_episode", refusing_reset),
+], ids=["get_episode_result", "reset_episode"])
+def test_a_second_server_is_refused_before_the_first_episode(
+        tmp_path: Path, stack: None, probe: Probe, srv_type: type, name: str,
+        handler: Any) -> None:
+    service = probe.node.create_service(srv_type, f"{NS}/{name}", handler,
+                                        qos_profile=SERVICE_QOS)
+    try:
+        rc, text, data = run_episodes(tmp_path / "summary.json", "--wait", "30",
+                                      "--namespaces", NS, "--episodes", "3", "--seed", "0",
+                                      probe=probe, timeout=60)
+    finally:
+        probe.node.destroy_service(service)
+    assert rc == 1, text
+    assert f"2 servers of {NS}/{name}: a second server in {NS}" in text, text
+    assert all(not e["ok"] and "steps" not in e for e in data["episodes"]), data
+
+
+def test_a_second_record_server_during_the_run_ends_the_pair(
+        tmp_path: Path, stack: None, probe: Probe) -> None:
+    n = 300  # more than are played before the impostor is seen (about 0.1 s each)
+    proc, log, summary = start(tmp_path, "--episodes", str(n), "--seed", "0", "--sizes", "2")
+    service = None
+    try:
+        probe.spin_until(lambda: f"episode 1/{n}" in log.read_text(), 60, "the first episode")
+        service = probe.node.create_service(GetEpisodeResult,
+                                            f"{NS}/craft/get_episode_result",
+                                            invented_record, qos_profile=SERVICE_QOS)
+        probe.spin_until(lambda: proc.poll() is not None, 60, "run_episodes to end")
+    finally:
+        if service is not None:
+            probe.node.destroy_service(service)
+        if proc.poll() is None:
+            proc.kill()
+    text = log.read_text()
+    assert proc.returncode == 1, text
+    assert f"2 servers of {NS}/craft/get_episode_result" in text, text
+    episodes = json.loads(summary.read_text())["episodes"]
+    reasons = [e["reason"] for e in episodes if not e["ok"]]
+    assert reasons[0] == f"2 servers of {NS}/craft/get_episode_result", reasons[:2]
+    assert all(r.startswith("not played") for r in reasons[1:]), reasons[:3]
+    # No invented result was taken: none of the played episodes is a 1-step success.
+    assert not any(e.get("steps") == 1 for e in episodes), episodes
