@@ -9,14 +9,17 @@ from __future__ import annotations
 
 import json
 import subprocess
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+from case_msgs.msg import EpisodeResult, Observation
 from case_msgs.srv import GetEpisodeResult, ResetEpisode
 from craft_sim.ros.plumbing import convert
-from craft_sim.ros.plumbing.interface import SERVICE_QOS
+from craft_sim.ros.plumbing.interface import LATCHED, RESULTS, SERVICE_QOS
+from rclpy._rclpy_pybind11 import RCLError
 
 from ros_helpers import Probe, node, probe_fixture, ros2, run_episodes, stopped_cleanly
 
@@ -109,3 +112,96 @@ def test_a_second_record_server_during_the_run_ends_the_pair(
     assert all(r.startswith("not played") for r in reasons[1:]), reasons[:3]
     # No invented result was taken: none of the played episodes is a 1-step success.
     assert not any(e.get("steps") == 1 for e in episodes), episodes
+
+
+def rss_mb(launcher: subprocess.Popen) -> float | None:
+    """The resident memory of `ros2 run`'s child (run_episodes itself), MB."""
+    try:
+        children = Path(f"/proc/{launcher.pid}/task/{launcher.pid}/children").read_text()
+        (pid,) = children.split()
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except (OSError, ValueError):
+        pass
+    return None
+
+
+def test_a_flood_of_forged_results_neither_grows_the_runner_nor_loses_a_result(
+        tmp_path: Path, stack: None, probe: Probe) -> None:
+    n = 30
+    flood = probe.node.create_publisher(EpisodeResult, f"{NS}/craft/episode_result", RESULTS)
+    big = convert.result_msg(0, True, 1, ["ChopTree" + "x" * 992] * 200, "success")  # 200 KB
+    proc, log, summary = start(tmp_path, "--episodes", str(n), "--seed", "0", "--sizes", "2")
+    sent, rss = 0, []
+    try:
+        probe.spin_until(lambda: "episode 1/" in log.read_text(), 60, "the first episode")
+        while proc.poll() is None:  # ever new ids, far from the real ones
+            for _ in range(20):
+                sent += 1
+                big.episode_id = 1_000_000 + sent
+                try:
+                    flood.publish(big)
+                except RCLError:  # the writer's queue full for its blocking time: on
+                    pass
+            probe.spin_for(0.01)
+            if sent % 200 == 0 and (mb := rss_mb(proc)) is not None:
+                rss.append(mb)
+            assert sent < 200_000, log.read_text()
+    finally:
+        probe.node.destroy_publisher(flood)
+        if proc.poll() is None:
+            proc.kill()
+    # Kept, every message would be 200 KB more (the old runner grew by hundreds of MB).
+    assert len(rss) >= 3 and max(rss) - rss[0] < 60, (rss, sent)
+    text = log.read_text()
+    assert proc.returncode == 0, text
+    data = json.loads(summary.read_text())
+    assert all(e["ok"] and e["steps"] > 1 for e in data["episodes"]), data["episodes"]
+    assert data["forged_results"] == 0 and data["stray_results"] > 0, data
+
+
+def test_a_result_message_that_never_came_is_taken_from_the_record(tmp_path: Path,
+                                                                    probe: Probe) -> None:
+    """The probe plays a simulator whose result message is lost (never published): its
+    record has the result after a moment; the runner asks it before any timeout."""
+    ns = "/runeps_lost"
+    resets: list[float] = []
+
+    def on_reset(request: Any, response: Any) -> Any:
+        resets.append(time.monotonic())
+        response.accepted, response.message = True, "ok"
+        response.episode_id, response.step_limit = 9, 30
+        return response
+
+    def on_record(request: Any, response: Any) -> Any:
+        # Still running for the first second, then finished in 12 steps.
+        if int(request.episode_id) == 9 and resets and time.monotonic() - resets[0] > 1.0:
+            response.found, response.message = True, "episode 9: success"
+            response.result = convert.result_msg(9, True, 12, ["EatBread"], "success")
+        else:
+            response.found, response.message = False, "episode 9 is running"
+        return response
+
+    made = [probe.node.create_service(GetEpisodeResult, f"{ns}/craft/get_episode_result",
+                                      on_record, qos_profile=SERVICE_QOS),
+            probe.node.create_service(ResetEpisode, f"{ns}/craft/reset_episode", on_reset,
+                                      qos_profile=SERVICE_QOS)]
+    pubs = [probe.node.create_publisher(Observation, f"{ns}/craft/observation", LATCHED),
+            probe.node.create_publisher(EpisodeResult, f"{ns}/craft/episode_result",
+                                        RESULTS)]
+    try:
+        rc, text, data = run_episodes(tmp_path / "summary.json", "--wait", "30",
+                                      "--namespaces", ns, "--episodes", "1", "--seed", "0",
+                                      "--no-wait-for-agent", "--timeout", "8", probe=probe,
+                                      timeout=60)
+    finally:
+        for service in made:
+            probe.node.destroy_service(service)
+        for pub in pubs:
+            probe.node.destroy_publisher(pub)
+    assert rc == 0, text
+    (ep,) = data["episodes"]
+    assert (ep["ok"], ep["success"], ep["steps"], ep["reason"]) == (True, True, 12,
+                                                                    "success"), ep
+    assert data["forged_results"] == 0, data

@@ -36,6 +36,10 @@ with the first's) or of its actions, and two servers of its reset_episode or
 get_episode_result (rclpy takes the first of two answers: refused resets, invented
 records), are refused before the first episode, and end the pair when they appear later.
 
+Only the latest result message of each pair's running episode is kept (a flood at other
+ids is counted, ``stray_results``, and dropped), and the record is also asked every
+``RECORD_POLL`` s and at the timeout: a lost message is no timeout, a missing record is.
+
 Exit status: 0 when every episode ran to a result (successful or not), 1 when one was
 refused or timed out or the simulator was not there, 2 for bad arguments.
 """
@@ -79,6 +83,10 @@ GONE_AFTER = 3.0
 # asked up to VERIFY_TRIES times, VERIFY_TIMEOUT s each, and never taken unchecked.
 VERIFY_TRIES, VERIFY_TIMEOUT = 3, 5.0
 DISCOVERY_SETTLE = 0.5  # seconds of discovery before the simulators of a pair are counted
+# While an episode runs its simulator's record is asked every RECORD_POLL s too: a result
+# message can be lost (a reader queue of 10 overrun by a flood of others), the record not.
+RECORD_POLL = 2.0
+EARLY_RESULTS = 4  # result messages kept while a reset is answered (its id not known yet)
 RESULT_FIELDS = ("episode_id", "success", "steps", "tasks", "reason")
 
 
@@ -178,7 +186,11 @@ class Pair:
 
     def __init__(self, node: Node, namespace: str) -> None:
         self.namespace = namespace
-        self.results: dict[int, EpisodeResult] = {}
+        # Only the running episode's latest result message is kept (a flood of messages at
+        # other ids must not grow the runner: they are counted, `strays`, and dropped).
+        self.pending: EpisodeResult | None = None
+        self.early: deque[EpisodeResult] = deque(maxlen=EARLY_RESULTS)
+        self.strays = 0
         # VOLATILE: the results of this run's episodes, not the history of earlier ones.
         node.create_subscription(EpisodeResult, _name(namespace, ifc.EPISODE_RESULT),
                                  self._on_result, ifc.reader_qos(ifc.EPISODE_RESULT))
@@ -191,7 +203,8 @@ class Pair:
         self.state = "idle"  # idle, resetting, running, verifying
         self.future: Any = None
         self.deadline = 0.0
-        self.claimed: EpisodeResult | None = None
+        self.claimed: EpisodeResult | None = None  # the message the record is asked about
+        self.poll_at = 0.0  # when the record is asked next without a message
         self.verify_deadline = 0.0
         self.verify_tries = 0
         self.observation = _name(namespace, ifc.OBSERVATION)
@@ -200,7 +213,17 @@ class Pair:
         self.gone: str | None = None  # why it plays no more
 
     def _on_result(self, msg: EpisodeResult) -> None:
-        self.results[int(msg.episode_id)] = msg
+        # A list longer than any simulator's cannot be a result: not kept (the message is
+        # already deserialized by then, but it is never held).
+        if len(msg.tasks) > MAX_LIST_SIZE:
+            self.strays += 1
+        elif self.state == "resetting":  # before the reset's answer: its id not known yet
+            self.early.append(msg)
+        elif (self.state in ("running", "verifying") and self.episode is not None
+              and int(msg.episode_id) == self.episode["episode_id"]):
+            self.pending = msg
+        else:
+            self.strays += 1
 
 
 def _name(namespace: str, name: str) -> str:
@@ -345,14 +368,19 @@ class Runner:
             ep.update(episode_id=int(res.episode_id), started=res.message)
             ep["timeout"] = episode_timeout(self.args, int(res.step_limit))
             pair.state, pair.deadline = "running", now + ep["timeout"]
+            pair.poll_at = now + RECORD_POLL
+            for msg in pair.early:  # a result taken before the reset's answer
+                if int(msg.episode_id) == ep["episode_id"]:
+                    pair.pending = msg
+                else:
+                    pair.strays += 1
+            pair.early.clear()
         if pair.state == "running":
-            claimed = pair.results.pop(ep["episode_id"], None)
-            if claimed is None:
-                if now < pair.deadline:
-                    return None
-                return self.finish(pair, {"ok": False, "success": False,
-                                          "reason": f"no result within {ep['timeout']:g} s"})
-            pair.claimed, pair.verify_tries = claimed, 0
+            # The record is asked when a message claims a result, every RECORD_POLL s (a
+            # lost message), and at the deadline: only a missing record is a timeout.
+            if pair.pending is None and now < pair.poll_at and now < pair.deadline:
+                return None
+            pair.verify_tries = 0
             self.ask_record(pair, now)
         if pair.state == "verifying":
             if not pair.future.done():
@@ -361,6 +389,9 @@ class Runner:
                 pair.record.remove_pending_request(pair.future)
                 if pair.verify_tries < VERIFY_TRIES:  # asked again: never taken unchecked
                     self.ask_record(pair, now)
+                    return None
+                if pair.claimed is None and now < pair.deadline:
+                    pair.state, pair.poll_at = "running", now + RECORD_POLL  # a busy one
                     return None
                 self.log(f"run_episodes: no answer from get_episode_result for episode "
                          f"{ep['episode_id']} after {VERIFY_TRIES} tries of "
@@ -372,9 +403,16 @@ class Runner:
             if self.crowded(pair) is not None:  # an answer maybe not the simulator's
                 return None  # `missing` gives the pair up
             result = self.verified(ep["episode_id"], pair.claimed, pair.future.result())
-            if result is None:  # not the simulator's: wait on for its own
-                pair.state = "running"
+            pair.claimed = None
+            if result is None:  # no record yet: the episode runs on (or has timed out)
+                if now >= pair.deadline:
+                    return self.finish(pair, {
+                        "ok": False, "success": False,
+                        "reason": f"no result within {ep['timeout']:g} s"})
+                pair.state, pair.poll_at = "running", now + RECORD_POLL
                 return None
+            if pair.pending is not None:  # one more claim came meanwhile: checked too
+                self.verified(ep["episode_id"], pair.pending, pair.future.result())
             return self.finish(pair, {
                 "ok": result["reason"] in ("success", "step_limit"),
                 "success": result["success"], "steps": result["steps"],
@@ -382,7 +420,10 @@ class Runner:
         return None
 
     def ask_record(self, pair: Pair, now: float) -> None:
-        """Ask the simulator for its own record of the pair's episode (once more)."""
+        """Ask the simulator for its own record of the pair's episode (once more), about
+        the latest result message of it if one came."""
+        if pair.pending is not None:
+            pair.claimed, pair.pending = pair.pending, None
         pair.future = pair.record.call_async(
             GetEpisodeResult.Request(episode_id=pair.episode["episode_id"]))
         pair.verify_tries += 1
@@ -430,11 +471,14 @@ class Runner:
         pair.episode, pair.state, pair.future, pair.claimed = None, "idle", None, None
         return ep
 
-    def verified(self, eid: int, msg: EpisodeResult,
+    def verified(self, eid: int, msg: EpisodeResult | None,
                  res: GetEpisodeResult.Response) -> dict[str, Any] | None:
-        """The result of episode `eid` from the simulator's own record `res` when `msg` (an
-        episode_result message) agrees with it; None (counted, logged) when the simulator
-        has no result of that episode yet: the message was not its."""
+        """The result of episode `eid` from the simulator's own record `res` (`msg`, the
+        episode_result message that claimed it, if any, is counted and logged when it
+        disagrees); None when the simulator has no result of that episode yet (a message
+        that claimed one was not its: counted, logged)."""
+        if msg is None:
+            return convert.result_to_dict(res.result) if res.found else None
         claimed = convert.result_to_dict(msg)
         if not res.found:
             self.forged += 1
@@ -519,6 +563,8 @@ class Runner:
             "sizes": [] if self.args.tasks else list(self.args.sizes),
             "policy": policy,
             "forged_results": self.forged,
+            # Result messages not of a running episode (other ids, absurd lists): dropped.
+            "stray_results": sum(p.strays for p in self.pairs),
             # Expert mode, and network mode with progress 'oracle', use the PRIVILEGED N.
             "privileged": any(p.get("mode") == "expert" or p.get("progress_mode") == "oracle"
                               for p in pair_policies),
