@@ -19,7 +19,9 @@ from case_msgs.msg import EpisodeResult, Observation
 from case_msgs.srv import GetEpisodeResult, ResetEpisode
 from craft_sim.ros.plumbing import convert
 from craft_sim.ros.plumbing.interface import LATCHED, RESULTS, SERVICE_QOS
+from rcl_interfaces.srv import SetParameters
 from rclpy._rclpy_pybind11 import RCLError
+from rclpy.parameter import Parameter
 
 from ros_helpers import Probe, node, probe_fixture, ros2, run_episodes, stopped_cleanly
 
@@ -205,3 +207,35 @@ def test_a_result_message_that_never_came_is_taken_from_the_record(tmp_path: Pat
     assert (ep["ok"], ep["success"], ep["steps"], ep["reason"]) == (True, True, 12,
                                                                     "success"), ep
     assert data["forged_results"] == 0, data
+
+
+def test_a_policy_parameter_changed_during_the_run_is_in_the_summary(
+        tmp_path: Path, stack: None, probe: Probe) -> None:
+    n = 60
+    proc, log, summary = start(tmp_path, "--episodes", str(n), "--seed", "0", "--sizes", "2")
+    client = probe.client(SetParameters, f"{NS}/policy_node/set_parameters")
+
+    def set_seed(value: int) -> None:
+        request = SetParameters.Request(
+            parameters=[Parameter("reference_seed", value=value).to_parameter_msg()])
+        assert all(r.successful for r in probe.call(client, request).results)
+
+    try:
+        probe.spin_until(lambda: "episode 1/" in log.read_text(), 60, "the first episode")
+        set_seed(7)
+        assert f"episode {n}/{n}" not in log.read_text(), "the run ended before the change"
+        probe.spin_until(lambda: proc.poll() is not None, 60, "run_episodes to end")
+    finally:
+        set_seed(0)  # the module's policy, as it was
+        if proc.poll() is None:
+            proc.kill()
+    text = log.read_text()
+    assert proc.returncode == 0, text
+    assert (f"warning: the policy's parameters in {NS} changed during the run "
+            "(reference_seed 0 -> 7") in text, text
+    data = json.loads(summary.read_text())
+    assert data["policy"]["reference_seed"] == 0, data["policy"]
+    (changed,) = data["policy_changed"]
+    assert changed["namespace"] == NS, changed
+    assert (changed["before"]["reference_seed"], changed["after"]["reference_seed"]) == (0, 7)
+    assert changed["changes"] == [{"name": "reference_seed", "value": 7}], changed

@@ -39,6 +39,8 @@ records), are refused before the first episode, and end the pair when they appea
 Only the latest result message of each pair's running episode is kept (a flood at other
 ids is counted, ``stray_results``, and dropped), and the record is also asked every
 ``RECORD_POLL`` s and at the timeout: a lost message is no timeout, a missing record is.
+The policy's parameters are read again after the last episode (and changes watched on
+/parameter_events): ``policy_changed`` in the summary, and a warning, when they changed.
 
 Exit status: 0 when every episode ran to a result (successful or not), 1 when one was
 refused or timed out or the simulator was not there, 2 for bad arguments.
@@ -66,10 +68,12 @@ from craft_sim.ros.system import pair_namespace
 from craft_sim.oneshot.session import INT64_MAX, UINT32_MAX
 from craft_sim.world.tasks import MAX_LIST_SIZE
 from craft_sim.oneshot.split import TEST
+from rcl_interfaces.msg import ParameterEvent
 from rcl_interfaces.srv import GetParameters
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import parameter_value_to_python
+from rclpy.qos import qos_profile_parameter_events
 from rclpy.utilities import remove_ros_args
 
 POLICY_PARAMS = ("mode", "progress_mode", "k", "greedy", "checkpoint", "reference_seed",
@@ -79,6 +83,7 @@ STEP_TIMEOUT = 0.25  # seconds per step of the limit (the ROS loop runs 200+ ste
 # seconds a pair's simulator or policy may be missing from the graph before its episode is
 # given up (the graph can lag a node's start or a restart by a moment)
 GONE_AFTER = 3.0
+MAX_PARAM_EVENTS = 50  # changes of a policy's parameters kept for the summary (per pair)
 # An episode's result is taken only from the simulator's own record (get_episode_result):
 # asked up to VERIFY_TRIES times, VERIFY_TIMEOUT s each, and never taken unchecked.
 VERIFY_TRIES, VERIFY_TIMEOUT = 3, 5.0
@@ -250,6 +255,50 @@ class Runner:
         self.node, self.args = node, args
         self.forged = 0  # episode_result messages that the simulator's record contradicts
         self.pairs = [Pair(node, ns) for ns in namespaces(args)]
+        # The policies' parameters are read before the first episode and after the last; a
+        # change in between (even one set back) comes on /parameter_events, kept per node
+        # from the first episode on (MAX_PARAM_EVENTS of them).
+        self.watching = False
+        self.param_events: dict[str, list[dict[str, Any]]] = {}
+        node.create_subscription(ParameterEvent, "/parameter_events", self._on_params,
+                                 qos_profile_parameter_events)
+
+    def policy_name(self, namespace: str) -> str:
+        """The fully qualified name of the policy node of the pair in `namespace`."""
+        base = namespace or self.node.get_namespace()
+        return f"{base.rstrip('/')}/{self.args.policy_node}"
+
+    def _on_params(self, msg: ParameterEvent) -> None:
+        if not self.watching:
+            return
+        if msg.node not in {self.policy_name(p.namespace) for p in self.pairs}:
+            return
+        kept = self.param_events.setdefault(msg.node, [])
+        for param in msg.changed_parameters:
+            if param.name in POLICY_PARAMS and len(kept) < MAX_PARAM_EVENTS:
+                kept.append({"name": param.name,
+                             "value": parameter_value_to_python(param.value)})
+
+    def policy_changes(self, before: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """The pairs whose policy parameters changed during the run (read again now, and
+        the changes seen on /parameter_events), each with before, after and the changes;
+        a warning for each."""
+        changes = []
+        for pair, old in zip(self.pairs, before):
+            new = self.policy_parameters(pair.namespace)  # {}: gone, not known
+            events = self.param_events.get(self.policy_name(pair.namespace), [])
+            if (new and new != old) or events:
+                changes.append({"namespace": pair.namespace, "before": old,
+                                "after": new or None, "changes": events})
+                diff = ", ".join(f"{k} {old.get(k)!r} -> {new.get(k)!r}"
+                                 for k in sorted(set(old) | set(new))
+                                 if new and old.get(k) != new.get(k))
+                where = f" in {pair.namespace}" if pair.namespace else ""
+                self.log(f"run_episodes: warning: the policy's parameters{where} changed "
+                         f"during the run ({diff or 'set back by the end'}; changes "
+                         f"{events}): its episodes did not all run with the summary's "
+                         "'policy' (the parameters at the start)")
+        return changes
 
     def log(self, text: str) -> None:
         print(text, flush=True)
@@ -545,7 +594,9 @@ class Runner:
         policy = pair_policies[0]
         if any(other != policy for other in pair_policies[1:]):
             self.log(f"run_episodes: warning: the pairs' policies differ: {pair_policies}")
+        self.watching = True
         episodes = self.play()
+        changed = self.policy_changes(pair_policies)
         n_ok = sum(e["success"] for e in episodes)
         steps = sum(e.get("steps", 0) for e in episodes)
         summary = {
@@ -562,12 +613,14 @@ class Runner:
             "split": self.args.split, "tasks": list(self.args.tasks), "seed": self.args.seed,
             "sizes": [] if self.args.tasks else list(self.args.sizes),
             "policy": policy,
+            # Pairs whose policy parameters changed during the run: before, after, changes.
+            "policy_changed": changed,
             "forged_results": self.forged,
             # Result messages not of a running episode (other ids, absurd lists): dropped.
             "stray_results": sum(p.strays for p in self.pairs),
             # Expert mode, and network mode with progress 'oracle', use the PRIVILEGED N.
             "privileged": any(p.get("mode") == "expert" or p.get("progress_mode") == "oracle"
-                              for p in pair_policies),
+                              for p in pair_policies + [c["after"] or {} for c in changed]),
         }
         if len(self.pairs) > 1:
             summary["pair_policies"] = pair_policies
