@@ -353,9 +353,10 @@ class Runner:
                     f"{restarted} would mix its resets and episodes with the first's")
         for client, what in ((pair.reset, "refused or invented resets"),
                              (pair.record, "invented records of results")):
-            servers = n.count_services(client.srv_name)
+            service = n.resolve_service_name(client.srv_name)  # "/craft/...", not relative
+            servers = n.count_services(service)
             if servers > 1:
-                return (f"{servers} servers of {client.srv_name}: a second server{where} "
+                return (f"{servers} servers of {service}: a second server{where} "
                         f"{restarted} would answer first with {what}, taken for the "
                         "simulator's")
         agents = n.count_publishers(pair.action) if self.args.wait_agent else 0
