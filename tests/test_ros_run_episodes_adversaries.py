@@ -133,7 +133,10 @@ def test_a_flood_of_forged_results_neither_grows_the_runner_nor_loses_a_result(
         tmp_path: Path, stack: None, probe: Probe) -> None:
     n = 30
     flood = probe.node.create_publisher(EpisodeResult, f"{NS}/craft/episode_result", RESULTS)
-    big = convert.result_msg(0, True, 1, ["ChopTree" + "x" * 992] * 200, "success")  # 200 KB
+    # 200 KB each: a list of 8 long names (dropped for its id), or of 200 (a list longer
+    # than any simulator's: dropped for that).
+    big = [convert.result_msg(0, True, 1, ["ChopTree" + "x" * 24992] * 8, "success"),
+           convert.result_msg(0, True, 1, ["ChopTree" + "x" * 992] * 200, "success")]
     proc, log, summary = start(tmp_path, "--episodes", str(n), "--seed", "0", "--sizes", "2")
     sent, rss = 0, []
     try:
@@ -141,9 +144,10 @@ def test_a_flood_of_forged_results_neither_grows_the_runner_nor_loses_a_result(
         while proc.poll() is None:  # ever new ids, far from the real ones
             for _ in range(20):
                 sent += 1
-                big.episode_id = 1_000_000 + sent
+                msg = big[sent % 2]
+                msg.episode_id = 1_000_000 + sent
                 try:
-                    flood.publish(big)
+                    flood.publish(msg)
                 except RCLError:  # the writer's queue full for its blocking time: on
                     pass
             probe.spin_for(0.01)
