@@ -245,26 +245,15 @@ class CachedWaitSetExecutor(Executor):
             self._release()
             raise ExternalShutdownException()
         ran = False
-        ready = ws.get_ready_entities("subscription")
-        if ready:
-            for sub in self._subs:
-                if sub.handle.pointer in ready:
-                    ran = self._run_subscription(sub) or ran
-        ready = ws.get_ready_entities("timer")
-        if ready:
-            for tmr in self._timers:
-                if tmr.handle.pointer in ready:
-                    ran = self._run_timer(tmr) or ran
-        ready = ws.get_ready_entities("client")
-        if ready:
-            for cli in self._clients:
-                if cli.handle.pointer in ready:
-                    ran = self._run_client(cli) or ran
-        ready = ws.get_ready_entities("service")
-        if ready:
-            for srv in self._services:
-                if srv.handle.pointer in ready:
-                    ran = self._run_service(srv) or ran
+        for kind, entities, run in (("subscription", self._subs, self._run_subscription),
+                                    ("timer", self._timers, self._run_timer),
+                                    ("client", self._clients, self._run_client),
+                                    ("service", self._services, self._run_service)):
+            ready = ws.get_ready_entities(kind)
+            if ready:
+                for entity in entities:
+                    if entity.handle.pointer in ready:
+                        ran = run(entity) or ran
         ready = ws.get_ready_entities("guard_condition")
         if ready:
             for gc in self._node_guards:
