@@ -1,6 +1,6 @@
 """Each node's executor (craft_sim.ros.plumbing.spin): sim_node on rclpy's EventsExecutor by
 default (spun with spin_once: its spin() answers no service), policy_node and
-reference_server on the SingleThreadedExecutor; CRAFT_ROS_EXECUTOR
+reference_server on the lean executor (plumbing/lean_executor.py); CRAFT_ROS_EXECUTOR
 overrides it for every node, and every node plays on every kind: policy_node's and
 sim_node's callbacks take the message info, wrapped by spin.takes_info for the
 EventsExecutor (which passes it as one tuple).
@@ -40,8 +40,8 @@ def test_the_nodes_on_their_executors_play_episodes_and_stop_cleanly(tmp_path, e
     codes = {}
     try:
         procs["sim"].wait_log("executor: events", 30)
-        procs["policy"].wait_log(f"executor: {executor or 'single'}", 30)
-        procs["ref"].wait_log(f"executor: {executor or 'single'}", 30)
+        procs["policy"].wait_log(f"executor: {executor or 'lean'}", 30)
+        procs["ref"].wait_log(f"executor: {executor or 'lean'}", 30)
         rc, out, result = run_episodes(tmp_path / "summary.json", "--episodes", "3", "--seed",
                                        "0", "--split", "test", timeout=180, env=env)
         assert rc == 0, out

@@ -2,7 +2,7 @@
 (a refused parameter exits 2 with the reason), spin until Ctrl-C or shutdown, exit 0.
 
 The executor: each node has a default (``default``: sim_node ``events``, the others
-``single``); ``CRAFT_ROS_EXECUTOR`` = ``single`` (rclpy's SingleThreadedExecutor, what
+``lean``); ``CRAFT_ROS_EXECUTOR`` = ``single`` (rclpy's SingleThreadedExecutor, what
 ``rclpy.spin`` uses), ``multi`` (MultiThreadedExecutor, 2 threads), ``events``
 (rclpy.experimental.EventsExecutor, in C++) or ``lean`` (``lean_executor.
 CachedWaitSetExecutor``: single-threaded, keeps its wait set between waits, gives the
@@ -38,10 +38,10 @@ from .params import ConfigError
 
 EXECUTOR_ENV = "CRAFT_ROS_EXECUTOR"
 EXECUTORS = ("single", "multi", "events", "lean")
-# Not lean yet, though the loop met issue 11's targets with it on the policy in 4 of 4 quiet
-# windows (docs/benchmarks.md, "A lean executor"): a node on it exited with a segfault at
-# SIGINT (in context cleanup, destroy_node) in about 1 of 15 stops during the test suite.
-DEFAULT_EXECUTOR = "single"
+# lean: the loop met issue 11's targets (>= 400 steps/s, p99 <= 5 ms) with it on the policy
+# in 4 of 4 quiet windows, against 2 of 6 with single (docs/benchmarks.md, "A lean
+# executor"). ``CRAFT_ROS_EXECUTOR=single`` gives rclpy's own loop back.
+DEFAULT_EXECUTOR = "lean"
 
 
 def make_executor(kind: str) -> Executor:
@@ -110,9 +110,11 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
                 if context.ok():
                     raise
             finally:
-                if kind == "lean":
-                    # It holds its entities' handles in use: let go before the context ends.
-                    executor.shutdown()
+                # One order for every executor, as demo_nodes_py's main(): the executor lets
+                # go of the entities it holds (lean keeps their handles in use between waits),
+                # then the node is destroyed here, not in the context's cleanup.
+                executor.shutdown()
+                node.destroy_node()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     return 0
