@@ -29,6 +29,7 @@ import sys
 from collections.abc import Callable, Iterable
 
 import rclpy
+from rclpy.context import Context
 from rclpy.executors import (Executor, ExternalShutdownException, MultiThreadedExecutor,
                              SingleThreadedExecutor)
 from rclpy.node import Node
@@ -75,6 +76,24 @@ def takes_info(subscriptions: Iterable[Subscription]) -> None:
         sub.callback = either
 
 
+def stopped(exc: BaseException, context: Context) -> bool:
+    """Whether `exc`, raised while a node is built or spun, is Ctrl-C (SIGINT or SIGTERM)
+    and not a failure. Two shapes besides KeyboardInterrupt and ExternalShutdownException:
+    rclpy's signal handler shut the context down and the next rcl call failed ("context is
+    not valid", an RCLError); or the KeyboardInterrupt was raised inside Python code that a
+    C call ran (a message's ``__init__`` while ``service_take_request`` converts a request),
+    and the call returned it as the cause of a SystemError."""
+    if not context.ok():
+        return True
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, (KeyboardInterrupt, ExternalShutdownException)):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
 def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None,
               default: str = DEFAULT_EXECUTOR) -> int:
     """Run the node `make` builds with its executor: `default`, unless CRAFT_ROS_EXECUTOR
@@ -93,6 +112,12 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
             except ConfigError as e:
                 print(f"{name}: refused: {e}", file=sys.stderr)
                 return 2
+            except Exception as e:
+                # Ctrl-C while the node was being built: its next rcl call fails ("context
+                # is not valid"). A stop, not a failure.
+                if stopped(e, context):
+                    return 0
+                raise
             executor = make_executor(kind)
             executor.add_node(node)
             node.get_logger().info(f"executor: {kind}")
@@ -103,11 +128,8 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
                         executor.spin_once(timeout_sec=0.1)
                 else:
                     executor.spin()
-            except Exception:
-                # Ctrl-C between two waits: rclpy's signal handler shut the context down
-                # and the next wait fails with "context is not valid" (an RCLError), not
-                # ExternalShutdownException. A shutdown, not a failure.
-                if context.ok():
+            except Exception as e:
+                if not stopped(e, context):
                     raise
             finally:
                 # One order for every executor, as demo_nodes_py's main(): the executor lets
