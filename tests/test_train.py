@@ -354,8 +354,13 @@ def test_resume_with_another_config_is_refused(data_dir: Path, tmp_path: Path,
                           ({"precision": "bf16"}, "precision")):
         with pytest.raises(ValueError, match=rf"checkpoint.pt.*'{field}'"):
             train(changed(cfg, **change))
+    other = shutil.copytree(cfg.data, tmp_path / "other_data")
+    with pytest.raises(ValueError, match=r"checkpoint.pt.*'data'"):
+        train(changed(cfg, data=str(other)))  # another folder
     assert ckpt.read_bytes() == before  # a refused resume leaves the run as it was
-    assert train(cfg)["resumed_from"] == 2
+    # The same folder by another name (relative from its parent) resumes.
+    monkeypatch.chdir(Path(cfg.data).resolve().parent)
+    assert train(changed(cfg, data=Path(cfg.data).resolve().name))["resumed_from"] == 2
 
 
 @pytest.mark.parametrize("damage", ("random", "truncated"))

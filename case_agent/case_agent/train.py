@@ -409,6 +409,10 @@ def _check_resumable(payload: dict[str, Any], config: TrainConfig, world: _World
     now = config.to_dict()
     changed = {k for k in set(defaults) if saved.get(k) != now.get(k)}
     changed -= _RESUMABLE_DIFFERENCES
+    # The same data folder named another way (data/paper, /work/main/data/paper).
+    if "data" in changed and os.path.realpath(str(saved["data"])) == os.path.realpath(
+            config.data):
+        changed.discard("data")
     # A larger sample budget extends a constant-rate run: the data stream and the steps
     # are the same as a run made with that budget from the start.
     if ("samples" in changed and int(saved.get("samples", 0)) <= config.samples
