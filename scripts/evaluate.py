@@ -45,6 +45,8 @@ class EvaluateCommand:
     # CPV models: plan from the reference (CPV-FULL) or the own goal (default: the variant's)
     plan_source: Literal["reference", "goal"] | None = None
     mask_noop: bool = False  # never pick an action that changes nothing (this project's)
+    # sampled actions: softmax(logits / temperature); 1 = the protocol's plain softmax
+    temperature: float = 1.0
     threads: int = 0  # torch intra-op threads; 0 = torch's default
     out: Path | None = None  # write the summary here as JSON
 
@@ -96,12 +98,13 @@ def main(argv: list[str] | None = None) -> int:
         try:
             policy = NetworkPolicy(model, k=a.k, progress=config.progress, greedy=config.greedy,
                                    seed=config.seed, plan_source=a.plan_source,
-                                   mask_noop=a.mask_noop, lookahead=a.lookahead)
+                                   mask_noop=a.mask_noop, lookahead=a.lookahead,
+                                   temperature=a.temperature)
         except ValueError as e:
             return fail(str(e))
         extra.update(checkpoint=str(a.checkpoint), variant=model.config.variant, k=a.k,
                      plan_source=policy.plan_source if model.config.is_cpv else None,
-                     mask_noop=a.mask_noop, lookahead=a.lookahead)
+                     mask_noop=a.mask_noop, lookahead=a.lookahead, temperature=a.temperature)
     t0 = time.perf_counter()
     episodes = make_episodes(config)
     t1 = time.perf_counter()

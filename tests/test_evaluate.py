@@ -388,6 +388,29 @@ def test_network_policy_basics(tmp_path: Path, episodes: list[Episode]) -> None:
     assert idx is None and actions.shape == (1,)  # CPV uses no waypoint
 
 
+def test_sampling_temperature(episodes: list[Episode]) -> None:
+    """Sampled actions come from softmax(logits / temperature): near 0 they are the argmax,
+    very high they cover every action; a temperature that is not a finite number > 0 is
+    refused, naming it."""
+    model = lively_model()
+    e = episodes[0]
+    n = 64  # the same first observation 64 times: 64 draws from one distribution
+    obs = np.repeat(initial_obs(e)[None], n, axis=0)
+
+    def first_actions(**kwargs: object) -> np.ndarray:
+        policy = NetworkPolicy(model, k=3, progress="reference", **kwargs)
+        policy.begin([e] * n, obs)
+        return policy.act(obs, 0)[0]
+
+    greedy = first_actions(greedy=True)
+    assert len(set(greedy.tolist())) == 1
+    assert first_actions(temperature=1e-4).tolist() == greedy.tolist()
+    assert len(set(first_actions(temperature=1e4).tolist())) >= 5
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="temperature must be a finite number > 0"):
+            NetworkPolicy(model, k=3, temperature=bad)
+
+
 # --- scripts/evaluate.py ---------------------------------------------------------------
 def run_script(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, str(ROOT / "scripts" / "evaluate.py"), *args,
@@ -414,7 +437,7 @@ def test_evaluate_script_with_a_checkpoint(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(out.read_text())
     assert summary["privileged"] is True and summary["variant"] == "case"
-    assert summary["k"] == 3 and summary["episodes"] == 4
+    assert summary["k"] == 3 and summary["episodes"] == 4 and summary["temperature"] == 1.0
     assert sorted(summary["per_size"]) == ["2", "3"]
     assert "PRIVILEGED" in proc.stdout
 
@@ -494,6 +517,11 @@ def test_evaluate_script_errors(tmp_path: Path) -> None:
                           (("--expert-replay", "--no-such-flag"), "Unrecognized options")):
         proc = run_script(*args)
         assert proc.returncode == 2 and message in proc.stderr, (args, proc.stderr)
+    good = tmp_path / "good.pt"
+    save_checkpoint(good, lively_model("case"), train_config={"k": 3})
+    proc = run_script("--checkpoint", str(good), "--episodes", "2", "--temperature", "0")
+    assert proc.returncode == 2 and "temperature must be a finite number > 0" in proc.stderr, (
+        proc.stderr)
 
 
 def test_own_map_reference_is_the_episodes_own_solution_and_privileged() -> None:

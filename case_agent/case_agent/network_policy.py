@@ -24,6 +24,7 @@ Lookahead (how far ahead of p the waypoint is):
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -49,18 +50,24 @@ class NetworkPolicy(Policy):
 
     def __init__(self, model: CaseModel, k: int, progress: str = "latent",
                  greedy: bool = False, seed: int = 0, plan_source: str | None = None,
-                 mask_noop: bool = False, lookahead: str = "fixed") -> None:
+                 mask_noop: bool = False, lookahead: str = "fixed",
+                 temperature: float = 1.0) -> None:
         if lookahead not in LOOKAHEADS:
             raise ValueError(f"lookahead must be one of {LOOKAHEADS}, got {lookahead!r}")
         if progress not in PROGRESS_MODES:
             raise ValueError(f"progress must be one of {PROGRESS_MODES}, got {progress!r}")
         if k < 0:
             raise ValueError(f"k must be >= 0, got {k}")
+        if not (math.isfinite(temperature) and temperature > 0):
+            raise ValueError(f"temperature must be a finite number > 0, got {temperature}")
         self.model = model.eval()
         self.k = int(k)
         self.progress = progress
         self.lookahead = lookahead
         self.greedy = greedy
+        # Sampled actions come from softmax(logits / temperature); 1 is the protocol's (CPV's)
+        # plain softmax.
+        self.temperature = float(temperature)
         self.mask_noop = mask_noop  # this project's option: see craft_sim.world.affordance
         self.cpv = model.config.is_cpv
         # CPV plans from the reference (cpv_full) or from the episode's own goal (cpv_goal).
@@ -220,13 +227,14 @@ class NetworkPolicy(Policy):
         return []  # the network always has an action
 
     def _choose(self, logits: torch.Tensor, obs: np.ndarray) -> np.ndarray:
-        """Actions from logits: argmax or a sample; with mask_noop, never an action that
-        would leave the world unchanged (unless every action would)."""
+        """Actions from logits: argmax or a sample of softmax(logits / temperature); with
+        mask_noop, never an action that would leave the world unchanged (unless every
+        action would)."""
         if self.mask_noop:
             mask = torch.from_numpy(noop_mask(obs))
             mask[mask.all(dim=1)] = False
             logits = logits.masked_fill(mask, float("-inf"))
         if self.greedy:
             return logits.argmax(dim=1).numpy()
-        probs = torch.softmax(logits, dim=1)
+        probs = torch.softmax(logits / self.temperature, dim=1)
         return torch.multinomial(probs, 1, generator=self.generator)[:, 0].numpy()
