@@ -9,7 +9,10 @@ budget on the same data, evaluate on the same unseen-task episodes, write docs/r
 Every finished training run (runs/report/<name>/model.pt) and evaluation
 (runs/report/<name>/eval_<mode>.json) is kept and skipped when the command is rerun, so
 the report can be made in several sittings. A run interrupted mid-training resumes from
-its checkpoint.
+its checkpoint. With --keep DIR (a folder that is committed), each run whose evaluations
+are done is also kept there without its weights (case_agent.run_jobs.keep_run), and a run
+kept there counts as done: a protocol of more hours than one session goes on in the next,
+on a machine whose runs/ folder is gone.
 """
 
 from __future__ import annotations
@@ -25,8 +28,9 @@ from typing import Literal
 import tyro
 
 from case_agent.evaluate import EvalConfig, best_mean_std
-from case_agent.run_jobs import (PY, Deadline, evaluate_command, evaluation_current, run_pool,
-                                 run_script, single_thread_env, trained_to)
+from case_agent.run_jobs import (PY, Deadline, evaluate_command, evaluation_current, keep_run,
+                                 kept_scalars, run_pool, run_script, single_thread_env,
+                                 trained_to)
 from case_agent.train import LR_SCHEDULES, PRECISIONS, logged_scalars
 from craft_sim.files import atomic_path, atomic_write_bytes
 
@@ -60,6 +64,9 @@ class ReportConfig:
     results: str = "docs/results.md"  # the report (its plots go beside it)
     max_minutes: float | None = None  # start no new job after this many minutes
     write_only: bool = False  # rewrite the report from what exists, train nothing
+    # a folder (committed) where every run is kept without its weights once its evaluations
+    # are done; a run kept there counts as done (see the module's docstring)
+    keep: str | None = None
 
 
 @dataclass(frozen=True)
@@ -108,6 +115,14 @@ def finished(run_dir: Path, samples: int) -> bool:
     return trained_to(run_dir, samples)
 
 
+def run_dir_of(args: ReportConfig, job: Job) -> Path:
+    """Where the job's figures are read: its kept record (--keep) once it is trained to the
+    budget there, else its run folder."""
+    if args.keep is not None and finished(Path(args.keep) / job.name, args.samples):
+        return Path(args.keep) / job.name
+    return Path(args.runs) / job.name
+
+
 def protocol_command(given: list[str]) -> str:
     """The command line of the protocol, without the flags that only pace or print it."""
     argv, skip = [], False
@@ -145,7 +160,8 @@ def _read_json(path: Path) -> dict | None:
 def train_accuracy(run_dir: Path, last: int = 25) -> float | None:
     """Mean training accuracy over the last `last` logged batches (TensorBoard
     `train/accuracy`, one batch every log_every steps)."""
-    by_step = logged_scalars(run_dir, "train/accuracy")
+    by_step = logged_scalars(run_dir, "train/accuracy") or kept_scalars(run_dir,
+                                                                         "train/accuracy")
     values = [by_step[s] for s in sorted(by_step)[-last:]]
     return statistics.mean(values) if values else None
 
@@ -157,23 +173,22 @@ def write_results(args: ReportConfig, jobs: list[Job], evals: list,
     run's config, training summary or evaluation file)."""
     from craft_sim.world.rules import RULES
 
-    root = Path(args.runs)
     # (label, progress, k) -> [(seed, evaluation)], only from runs at this budget whose
     # evaluation is newer than their model.
     rows: dict[tuple[str, str, int], list[tuple[int, dict]]] = {}
     done_evals: dict[Job, list[tuple[str, str, dict]]] = {}
     for job, label, progress, plan in evals:
-        run_dir = root / job.name
+        run_dir = run_dir_of(args, job)
         path = eval_path(run_dir, progress, plan)
         if finished(run_dir, args.samples) and evaluation_current(path, run_dir):
             result = json.loads(path.read_text())
             rows.setdefault((label, progress, job.k), []).append((job.seed, result))
             done_evals.setdefault(job, []).append((label, progress, result))
-    n_jobs = sum(finished(root / j.name, args.samples) for j in jobs)
+    n_jobs = sum(finished(run_dir_of(args, j), args.samples) for j in jobs)
     n_evals = sum(len(v) for v in done_evals.values())
     complete = n_jobs == len(jobs) and n_evals == len(evals)
 
-    configs = [c for c in (_read_json(root / j.name / "config.json") for j in jobs) if c]
+    configs = [c for c in (_read_json(run_dir_of(args, j) / "config.json") for j in jobs) if c]
     run_cfg = configs[0] if configs else {}
     train_cmd = (f"python scripts/train.py --data {args.data} --variant VARIANT --k K --seed S "
                  f"--samples {args.samples} --lr-schedule {args.lr_schedule} --threads 1 "
@@ -212,7 +227,7 @@ def write_results(args: ReportConfig, jobs: list[Job], evals: list,
     ]
     times: dict[str, list[float]] = {}  # variant -> minutes per run at its measured rate
     for j in jobs:
-        ts = _read_json(root / j.name / "train_summary.json")
+        ts = _read_json(run_dir_of(args, j) / "train_summary.json")
         if ts and ts.get("samples_per_s"):  # of its last sitting: the rate, resumed or not
             times.setdefault(j.variant, []).append(args.samples / ts["samples_per_s"] / 60)
     if times:
@@ -301,10 +316,10 @@ def write_results(args: ReportConfig, jobs: list[Job], evals: list,
             " | evaluations |",
             "|---|---:|---:|---:|---|"]
     for j in jobs:
-        ts = _read_json(root / j.name / "train_summary.json")
-        if not ts or not finished(root / j.name, args.samples):
+        ts = _read_json(run_dir_of(args, j) / "train_summary.json")
+        if not ts or not finished(run_dir_of(args, j), args.samples):
             continue
-        acc = train_accuracy(root / j.name)
+        acc = train_accuracy(run_dir_of(args, j))
         shown = "; ".join(f"{label} {progress} {r['success']:.3f}"
                           for label, progress, r in done_evals.get(j, []))
         out.append(f"| `{j.name}` | {ts['steps']} | {ts.get('samples_per_s', 0):,.0f} | "
@@ -375,7 +390,14 @@ def main(argv: list[str] | None = None) -> int:
         lock = threading.Lock()
 
         def pipeline(job: Job) -> None:
-            """Train one run (resuming if interrupted), then its evaluations."""
+            """Train one run (resuming if interrupted), then its evaluations; with --keep,
+            keep it once they are done (a run kept with all of them is skipped)."""
+            paths = [eval_path(Path(args.runs) / job.name, p, plan)
+                     for ejob, _, p, plan in evals if ejob == job]
+            kept = None if args.keep is None else Path(args.keep) / job.name
+            if kept is not None and finished(kept, args.samples) and all(
+                    evaluation_current(kept / p.name, kept) for p in paths):
+                return
             run_dir = Path(args.runs) / job.name
             if not finished(run_dir, args.samples):
                 run_script([PY, "scripts/train.py", "--data", args.data, "--variant",
@@ -391,6 +413,10 @@ def main(argv: list[str] | None = None) -> int:
                 if not evaluation_current(path, run_dir):
                     run_script(evaluate_command(run_dir / "model.pt", path, args.episodes,
                                                 args.eval_seed, progress, plan), ROOT, env)
+            if kept is not None and all(evaluation_current(p, run_dir) for p in paths):
+                keep_run(run_dir, kept, paths, {
+                    tag: logged_scalars(run_dir, tag)
+                    for tag in ("train/accuracy", "heldout/accuracy")})
             with lock:
                 write_results(args, jobs, evals, given)
 

@@ -112,3 +112,35 @@ def test_the_cited_report_command_lines_parse() -> None:
     proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "report.py"),
                            "--precision", "fp16"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "--precision" in proc.stderr, proc.stderr
+
+
+def test_a_protocol_kept_in_a_folder_goes_on_without_its_run_folders(tmp_path: Path) -> None:
+    """--keep: every run whose evaluations are done is kept there without its weights; in a
+    later session whose runs/ folder is gone, the kept runs count as done (nothing is
+    trained or evaluated again) and the report is made from them alone."""
+    from sim_helpers import tiny_data
+
+    data = tiny_data(tmp_path / "tiny", n_train=40, chunk_pairs=20)
+    runs, keep = tmp_path / "runs", tmp_path / "kept"
+    results = tmp_path / "docs" / "results.md"
+    argv = ["--data", str(data), "--runs", str(runs), "--keep", str(keep), "--samples", "256",
+            "--seeds", "0", "--k-seeds", "0", "--ks", "4", "--episodes", "7",
+            "--heldout-every", "0", "--results", str(results)]
+    assert report.main(argv) == 0
+    jobs, evals = report.protocol([0], [0], [4])
+    for job in jobs:
+        kept = sorted(p.name for p in (keep / job.name).iterdir())
+        wanted = sorted(report.eval_path(keep, p, plan).name
+                        for j, _, p, plan in evals if j == job)
+        assert kept == sorted(["kept.json", "config.json", "train_summary.json", *wanted])
+        record = json.loads((keep / job.name / "kept.json").read_text())
+        assert record["scalars"]["train/accuracy"], job  # the figure "Every run" shows
+    first = results.read_text()
+    assert "All runs finished." in first
+    import shutil
+
+    shutil.rmtree(runs)  # the next session: runs/ is gone, the kept folder is committed
+    results.unlink()
+    assert report.main(argv) == 0
+    assert not runs.exists()  # nothing was trained or evaluated again
+    assert results.read_text() == first

@@ -10,8 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from case_agent.run_jobs import (Deadline, evaluate_command, evaluation_current, run_pool,
-                                 run_script, single_thread_env, trained_to)
+from case_agent.run_jobs import (KEPT, Deadline, evaluate_command, evaluation_current,
+                                 keep_run, kept_scalars, run_pool, run_script,
+                                 single_thread_env, trained_to)
 
 
 def make_run(path: Path, steps: int) -> Path:
@@ -41,6 +42,37 @@ def test_an_evaluation_older_than_its_model_is_not_current(tmp_path: Path) -> No
     assert evaluation_current(out, run)
     os.utime(out, (model_time - 5, model_time - 5))  # the model was retrained since
     assert not evaluation_current(out, run)
+
+
+def test_a_kept_run_counts_as_trained_and_evaluated_without_its_weights(tmp_path: Path
+                                                                       ) -> None:
+    run = make_run(tmp_path / "runs" / "r", steps=4)
+    (run / "config.json").write_text('{"batch_size": 256}')
+    fresh, stale = run / "eval_latent.json", run / "eval_oracle.json"
+    for e in (fresh, stale):
+        e.write_text('{"success": 0.5}')
+    model_time = (run / "model.pt").stat().st_mtime
+    os.utime(fresh, (model_time + 5, model_time + 5))
+    os.utime(stale, (model_time - 5, model_time - 5))
+    kept = tmp_path / "kept" / "r"
+    with pytest.raises(ValueError, match="eval_oracle.json"):  # only current evaluations
+        keep_run(run, kept, [fresh, stale], {})
+    assert not trained_to(kept, 1)  # nothing was kept
+    keep_run(run, kept, [fresh], {"train/accuracy": {20: 0.5, 40: 0.75}})
+    assert sorted(p.name for p in kept.iterdir()) == sorted(
+        [KEPT, "config.json", "train_summary.json", "eval_latent.json"])  # no weights
+    record = json.loads((kept / KEPT).read_text())
+    import hashlib
+
+    assert record["model_sha256"] == hashlib.sha256(b"weights").hexdigest()
+    assert trained_to(kept, 1024) and not trained_to(kept, 1025)
+    assert evaluation_current(kept / "eval_latent.json", kept)
+    (kept / "eval_oracle.json").write_text("{}")  # a file the record does not name
+    assert not evaluation_current(kept / "eval_oracle.json", kept)
+    assert kept_scalars(kept, "train/accuracy") == {20: 0.5, 40: 0.75}
+    assert kept_scalars(kept, "heldout/accuracy") == {} and kept_scalars(run, "x") == {}
+    (kept / KEPT).unlink()  # a half-kept run (its record is written last) does not count
+    assert not trained_to(kept, 1) and not evaluation_current(kept / "eval_latent.json", kept)
 
 
 def test_evaluate_command_names_the_model_and_the_episodes(tmp_path: Path) -> None:

@@ -3,10 +3,13 @@ scripts/sweep.py): when a run is trained to a budget, when an evaluation is curr
 a pool that runs independent single-thread jobs side by side and starts no new one after
 a time limit. Everything is a subprocess of this repository's own scripts, so a batch
 interrupted anywhere resumes by running it again (train.py resumes from its checkpoint;
-finished runs and current evaluations are skipped)."""
+finished runs and current evaluations are skipped). A finished run can be kept without its
+weights (keep_run) in a folder that is committed, so that a batch of many hours goes on
+over sessions whose runs/ folder is not kept."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -18,7 +21,13 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import TypeVar
 
+from craft_sim.files import atomic_write_bytes, atomic_write_json
+
 PY = sys.executable
+# A run kept without its weights: its record (the model's sha256, the evaluations that were
+# current, logged scalars); written last by keep_run, so a half-kept run does not count.
+KEPT = "kept.json"
+KEPT_FILES = ("config.json", "train_summary.json")  # copied as they are
 
 T = TypeVar("T")
 
@@ -39,15 +48,54 @@ def trained_to(run_dir: Path, samples: int, batch_size: int = 256) -> bool:
     """The run's model exists and its training reached `samples` at this batch size. A run
     made with a smaller budget is extended by training it again with the larger one."""
     summary = run_dir / "train_summary.json"
-    if not (run_dir / "model.pt").exists() or not summary.exists():
+    if not ((run_dir / "model.pt").exists() or (run_dir / KEPT).exists()) \
+            or not summary.exists():
         return False
     return json.loads(summary.read_text())["steps"] >= math.ceil(samples / batch_size)
 
 
 def evaluation_current(evaluation: Path, run_dir: Path, model: str = "model.pt") -> bool:
-    """The evaluation exists and was written after its model (else it is redone)."""
-    return (evaluation.exists()
-            and evaluation.stat().st_mtime >= (run_dir / model).stat().st_mtime)
+    """The evaluation exists and was written after its model (else it is redone); in a run
+    kept without its model (keep_run), it is one the record names."""
+    if not evaluation.exists():
+        return False
+    if (run_dir / model).exists():
+        return evaluation.stat().st_mtime >= (run_dir / model).stat().st_mtime
+    kept = run_dir / KEPT
+    return kept.exists() and evaluation.name in json.loads(kept.read_text())["evaluations"]
+
+
+def keep_run(run_dir: Path, kept_dir: Path, evaluations: Iterable[Path],
+             scalars: dict[str, dict[int, float]]) -> None:
+    """Keep what a report reads of a trained run in kept_dir, without its weights (MBs a
+    run): its config and training summary, the given evaluations (each must be current),
+    the model's sha256 and the logged `scalars` (tag -> {step: value}). The kept run then
+    counts as trained (trained_to) and those evaluations as current (evaluation_current).
+    Files are written atomically, the record last."""
+    evaluations = list(evaluations)
+    stale = [str(e) for e in evaluations if not evaluation_current(e, run_dir)]
+    if stale:
+        raise ValueError(f"cannot keep {run_dir}: evaluations not current: {stale}")
+    kept_dir.mkdir(parents=True, exist_ok=True)
+    (kept_dir / KEPT).unlink(missing_ok=True)  # not counted while it is rewritten
+    for name in KEPT_FILES:
+        atomic_write_bytes(kept_dir / name, (run_dir / name).read_bytes())
+    for e in evaluations:
+        atomic_write_bytes(kept_dir / e.name, e.read_bytes())
+    record = {"model_sha256": hashlib.sha256((run_dir / "model.pt").read_bytes()).hexdigest(),
+              "evaluations": sorted(e.name for e in evaluations),
+              "scalars": {tag: {str(step): value for step, value in sorted(values.items())}
+                          for tag, values in scalars.items()}}
+    atomic_write_json(kept_dir / KEPT, record)
+
+
+def kept_scalars(run_dir: Path, tag: str) -> dict[int, float]:
+    """The scalars of `tag` a kept run's record holds ({} for a run not kept)."""
+    kept = run_dir / KEPT
+    if not kept.exists():
+        return {}
+    values = json.loads(kept.read_text())["scalars"].get(tag, {})
+    return {int(step): float(v) for step, v in values.items()}
 
 
 def evaluate_command(checkpoint: Path, out: Path, episodes: int, seed: int, progress: str,
