@@ -331,14 +331,22 @@ def write_results(args: ReportConfig, jobs: list[Job], evals: list,
     if path.exists() and KEEP_MARKER in path.read_text():
         kept = path.read_text().split(KEEP_MARKER, 1)[1]
     _plots(args, per_size_series, k_series)
-    out += ["", "Plots: `results_per_size.png` (success against the number of tasks), "
-            "`results_k.png` (the k ablation), next to this file.", ""]
+    per_size_png, k_png = (p.name for p in plot_paths(path))
+    out += ["", f"Plots: `{per_size_png}` (success against the number of tasks), "
+            f"`{k_png}` (the k ablation), next to this file.", ""]
     text = "\n".join(out)
     if kept:
         text += "\n" + KEEP_MARKER + kept
     atomic_write_bytes(path, text.encode())
     print(f"wrote {path} ({'complete' if complete else 'incomplete'})")
     return path
+
+
+def plot_paths(results: Path) -> tuple[Path, Path]:
+    """The plots of a report, beside it and named after it (docs/results.md:
+    docs/results_per_size.png and docs/results_k.png), so that two reports do not share one."""
+    return (results.with_name(f"{results.stem}_per_size.png"),
+            results.with_name(f"{results.stem}_k.png"))
 
 
 def _plots(args: ReportConfig, per_size: dict[str, list[float]],
@@ -348,7 +356,7 @@ def _plots(args: ReportConfig, per_size: dict[str, list[float]],
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    folder = (ROOT / args.results).parent
+    per_size_png, k_png = plot_paths(ROOT / args.results)
     if per_size:
         fig, ax = plt.subplots(figsize=(5, 3.5))
         for label, vals in per_size.items():
@@ -359,7 +367,7 @@ def _plots(args: ReportConfig, per_size: dict[str, list[float]],
         ax.grid(alpha=0.3)
         ax.legend()
         fig.tight_layout()
-        with atomic_path(folder / "results_per_size.png") as tmp:
+        with atomic_path(per_size_png) as tmp:
             fig.savefig(tmp, dpi=120)
         plt.close(fig)
     if k_series:
@@ -370,7 +378,7 @@ def _plots(args: ReportConfig, per_size: dict[str, list[float]],
         ax.set_ylabel("unseen-task success (CASE+CI+L)")
         ax.grid(alpha=0.3)
         fig.tight_layout()
-        with atomic_path(folder / "results_k.png") as tmp:
+        with atomic_path(k_png) as tmp:
             fig.savefig(tmp, dpi=120)
         plt.close(fig)
 

@@ -122,7 +122,7 @@ def test_a_protocol_kept_in_a_folder_goes_on_without_its_run_folders(tmp_path: P
 
     data = tiny_data(tmp_path / "tiny", n_train=40, chunk_pairs=20)
     runs, keep = tmp_path / "runs", tmp_path / "kept"
-    results = tmp_path / "docs" / "results.md"
+    results = tmp_path / "docs" / "results_9m.md"
     argv = ["--data", str(data), "--runs", str(runs), "--keep", str(keep), "--samples", "256",
             "--seeds", "0", "--k-seeds", "0", "--ks", "4", "--episodes", "7",
             "--heldout-every", "0", "--results", str(results)]
@@ -137,6 +137,8 @@ def test_a_protocol_kept_in_a_folder_goes_on_without_its_run_folders(tmp_path: P
         assert record["scalars"]["train/accuracy"], job  # the figure "Every run" shows
     first = results.read_text()
     assert "All runs finished." in first
+    assert "Plots: `results_9m_per_size.png`" in first  # named after the report
+    assert (results.parent / "results_9m_per_size.png").exists()
     import shutil
 
     shutil.rmtree(runs)  # the next session: runs/ is gone, the kept folder is committed
