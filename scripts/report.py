@@ -9,10 +9,13 @@ budget on the same data, evaluate on the same unseen-task episodes, write docs/r
 Every finished training run (runs/report/<name>/model.pt) and evaluation
 (runs/report/<name>/eval_<mode>.json) is kept and skipped when the command is rerun, so
 the report can be made in several sittings. A run interrupted mid-training resumes from
-its checkpoint. With --keep DIR (a folder that is committed), each run whose evaluations
-are done is also kept there without its weights (case_agent.run_jobs.keep_run), and a run
-kept there counts as done: a protocol of more hours than one session goes on in the next,
-on a machine whose runs/ folder is gone.
+its checkpoint. --max-minutes only stops new runs from starting: a started run is trained
+and evaluated to its end. With --keep DIR (a folder that is committed), each run whose
+evaluations are done is also kept there without its weights (case_agent.run_jobs.keep_run),
+a run kept there counts as done, and the report is made from the kept runs alone: a
+protocol of more hours than one session goes on in the next, on a machine whose runs/
+folder is gone. A run kept under other flags (samples, schedule, precision, episodes, data)
+is refused, naming the difference.
 """
 
 from __future__ import annotations
@@ -28,9 +31,9 @@ from typing import Literal
 import tyro
 
 from case_agent.evaluate import EvalConfig, best_mean_std
-from case_agent.run_jobs import (PY, Deadline, evaluate_command, evaluation_current, keep_run,
-                                 kept_scalars, run_pool, run_script, single_thread_env,
-                                 trained_to)
+from case_agent.run_jobs import (PY, Deadline, evaluate_command, evaluation_current,
+                                 file_sha256, keep_run, kept_record, kept_scalars, run_pool,
+                                 run_script, single_thread_env, trained_to)
 from case_agent.train import LR_SCHEDULES, PRECISIONS, logged_scalars
 from craft_sim.files import atomic_path, atomic_write_bytes
 
@@ -116,11 +119,38 @@ def finished(run_dir: Path, samples: int) -> bool:
 
 
 def run_dir_of(args: ReportConfig, job: Job) -> Path:
-    """Where the job's figures are read: its kept record (--keep) once it is trained to the
-    budget there, else its run folder."""
-    if args.keep is not None and finished(Path(args.keep) / job.name, args.samples):
-        return Path(args.keep) / job.name
-    return Path(args.runs) / job.name
+    """Where the job's figures are read: with --keep only the kept folder (the committed
+    report shows what is kept, not what a session's runs/ happens to hold), else runs/."""
+    return Path(args.keep if args.keep is not None else args.runs) / job.name
+
+
+def protocol_record(args: ReportConfig) -> dict[str, object]:
+    """What a kept run must have been made under to count in this batch (None: not known
+    here, not compared: the data of a --write-only report may be gone)."""
+    meta = Path(args.data) / "meta.json"
+    return {"samples": args.samples, "lr_schedule": args.lr_schedule,
+            "precision": args.precision, "heldout_every": args.heldout_every,
+            "episodes": args.episodes, "eval_seed": args.eval_seed,
+            "data_meta_sha256": file_sha256(meta) if meta.exists() else None}
+
+
+def check_kept(args: ReportConfig, jobs: list[Job]) -> None:
+    """Refuse (ValueError naming the run and the difference) a kept run made under another
+    protocol: counted, it would put other figures in this table; redone, it would cost
+    hours without a word."""
+    if args.keep is None:
+        return
+    now = protocol_record(args)
+    for job in jobs:
+        record = kept_record(Path(args.keep) / job.name)
+        if record is None:
+            continue
+        diffs = [f"{key} {record['protocol'].get(key)!r} there, {value!r} here"
+                 for key, value in now.items()
+                 if value is not None and record["protocol"].get(key) != value]
+        if diffs:
+            raise ValueError(f"{Path(args.keep) / job.name} was kept under another protocol: "
+                             + "; ".join(diffs) + " (another --keep folder, or the same flags)")
 
 
 def protocol_command(given: list[str]) -> str:
@@ -391,6 +421,11 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     jobs, evals = protocol(args.seeds, args.k_seeds, args.ks)
+    try:
+        check_kept(args, jobs)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     deadline = Deadline(args.max_minutes)
 
     if not args.write_only:
@@ -398,15 +433,19 @@ def main(argv: list[str] | None = None) -> int:
         lock = threading.Lock()
 
         def pipeline(job: Job) -> None:
-            """Train one run (resuming if interrupted), then its evaluations; with --keep,
-            keep it once they are done (a run kept with all of them is skipped)."""
-            paths = [eval_path(Path(args.runs) / job.name, p, plan)
-                     for ejob, _, p, plan in evals if ejob == job]
-            kept = None if args.keep is None else Path(args.keep) / job.name
-            if kept is not None and finished(kept, args.samples) and all(
-                    evaluation_current(kept / p.name, kept) for p in paths):
-                return
+            """Train one run (resuming if interrupted), then its evaluations, even past the
+            deadline (which only stops new runs from starting); with --keep, keep it once
+            they are done. A run kept with all of them is skipped, unless runs/ holds
+            another model of it."""
             run_dir = Path(args.runs) / job.name
+            paths = [eval_path(run_dir, p, plan) for ejob, _, p, plan in evals if ejob == job]
+            kept = None if args.keep is None else Path(args.keep) / job.name
+            record = None if kept is None else kept_record(kept)
+            if (record is not None and finished(kept, args.samples)
+                    and all(evaluation_current(kept / p.name, kept) for p in paths)
+                    and not ((run_dir / "model.pt").exists()
+                             and file_sha256(run_dir / "model.pt") != record["model_sha256"])):
+                return
             if not finished(run_dir, args.samples):
                 run_script([PY, "scripts/train.py", "--data", args.data, "--variant",
                             job.variant, "--k", str(job.k), "--seed", str(job.seed),
@@ -415,17 +454,18 @@ def main(argv: list[str] | None = None) -> int:
                             "--heldout-every", str(args.heldout_every), "--threads", "1",
                             "--no-progress-bar"], ROOT, env)
             for ejob, _, progress, plan in evals:
-                if ejob != job or deadline.passed():
+                if ejob != job:
                     continue
                 path = eval_path(run_dir, progress, plan)
                 if not evaluation_current(path, run_dir):
                     run_script(evaluate_command(run_dir / "model.pt", path, args.episodes,
                                                 args.eval_seed, progress, plan), ROOT, env)
-            if kept is not None and all(evaluation_current(p, run_dir) for p in paths):
-                keep_run(run_dir, kept, paths, {
-                    tag: logged_scalars(run_dir, tag)
-                    for tag in ("train/accuracy", "heldout/accuracy")})
-            with lock:
+            with lock:  # write_results reads the kept folders
+                if kept is not None:
+                    keep_run(run_dir, kept, paths, {
+                        tag: logged_scalars(run_dir, tag)
+                        for tag in ("train/accuracy", "heldout/accuracy")},
+                        protocol_record(args))
                 write_results(args, jobs, evals, given)
 
         run_pool(jobs, pipeline, args.jobs, deadline)

@@ -114,10 +114,9 @@ def test_the_cited_report_command_lines_parse() -> None:
     assert proc.returncode == 2 and "--precision" in proc.stderr, proc.stderr
 
 
-def test_a_protocol_kept_in_a_folder_goes_on_without_its_run_folders(tmp_path: Path) -> None:
-    """--keep: every run whose evaluations are done is kept there without its weights; in a
-    later session whose runs/ folder is gone, the kept runs count as done (nothing is
-    trained or evaluated again) and the report is made from them alone."""
+def _tiny_protocol(tmp_path: Path, *more: str) -> tuple[list[str], Path, Path, Path]:
+    """The command line of a tiny protocol (4 runs of one step, 7 evaluations of 7
+    episodes) with --keep; (argv, runs, kept, results)."""
     from sim_helpers import tiny_data
 
     data = tiny_data(tmp_path / "tiny", n_train=40, chunk_pairs=20)
@@ -125,7 +124,19 @@ def test_a_protocol_kept_in_a_folder_goes_on_without_its_run_folders(tmp_path: P
     results = tmp_path / "docs" / "results_9m.md"
     argv = ["--data", str(data), "--runs", str(runs), "--keep", str(keep), "--samples", "256",
             "--seeds", "0", "--k-seeds", "0", "--ks", "4", "--episodes", "7",
-            "--heldout-every", "0", "--results", str(results)]
+            "--heldout-every", "0", "--results", str(results), *more]
+    return argv, runs, keep, results
+
+
+def test_a_protocol_kept_in_a_folder_goes_on_without_its_run_folders(tmp_path: Path) -> None:
+    """--keep: every run whose evaluations are done is kept there without its weights; in a
+    later session whose runs/ folder is gone, the kept runs count as done (nothing is
+    trained or evaluated again) and the report is made from them alone, the same as from
+    the run folders; a kept folder of another protocol is refused, naming the difference."""
+    import shutil
+    from dataclasses import replace
+
+    argv, runs, keep, results = _tiny_protocol(tmp_path)
     assert report.main(argv) == 0
     jobs, evals = report.protocol([0], [0], [4])
     for job in jobs:
@@ -135,14 +146,51 @@ def test_a_protocol_kept_in_a_folder_goes_on_without_its_run_folders(tmp_path: P
         assert kept == sorted(["kept.json", "config.json", "train_summary.json", *wanted])
         record = json.loads((keep / job.name / "kept.json").read_text())
         assert record["scalars"]["train/accuracy"], job  # the figure "Every run" shows
+        assert record["protocol"]["samples"] == 256 and record["protocol"]["episodes"] == 7
     first = results.read_text()
     assert "All runs finished." in first
     assert "Plots: `results_9m_per_size.png`" in first  # named after the report
     assert (results.parent / "results_9m_per_size.png").exists()
-    import shutil
+    row = next(line for line in first.splitlines() if line.startswith("| `case_k4_s0` |"))
+    assert row.split("|")[4].strip() != "-", row  # the training accuracy, from the record
+    # The same report from the run folders themselves (not kept).
+    args = report.tyro.cli(report.ReportConfig, args=argv)
+    from_runs = report.write_results(replace(args, keep=None, results=str(
+        tmp_path / "docs" / "from_runs.md")), jobs, evals, argv).read_text()
 
+    def body(text: str) -> list[str]:
+        return [line for line in text.splitlines()
+                if not line.startswith(("Made by", "Plots:"))]
+
+    assert body(from_runs) == body(first)
     shutil.rmtree(runs)  # the next session: runs/ is gone, the kept folder is committed
     results.unlink()
     assert report.main(argv) == 0
     assert not runs.exists()  # nothing was trained or evaluated again
     assert results.read_text() == first
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "report.py"), *argv,
+                           "--episodes", "5"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "kept under another protocol: episodes 7 there, 5 here" \
+        in proc.stderr, proc.stderr
+    assert not runs.exists()
+
+
+def test_a_run_started_before_the_deadline_is_evaluated_and_kept_after_it(
+        tmp_path: Path, monkeypatch) -> None:
+    """The deadline only stops new runs from starting: a run that ends training after it
+    is still evaluated and kept (else, with runs/ gone, its hours would be lost)."""
+
+    class PassesAfterTheFirstCheck:
+        def __init__(self, minutes: float | None) -> None:
+            self.calls = 0
+
+        def passed(self) -> bool:
+            self.calls += 1
+            return self.calls > 1
+
+    monkeypatch.setattr(report, "Deadline", PassesAfterTheFirstCheck)
+    argv, runs, keep, _ = _tiny_protocol(tmp_path, "--jobs", "1", "--max-minutes", "1")
+    assert report.main(argv) == 0
+    assert (keep / "case_k4_s0" / "kept.json").exists()
+    assert (keep / "case_k4_s0" / "eval_latent.json").exists()
+    assert not (runs / "case_ci_k4_s0").exists()  # started after the deadline: not at all

@@ -56,15 +56,16 @@ def test_a_kept_run_counts_as_trained_and_evaluated_without_its_weights(tmp_path
     os.utime(stale, (model_time - 5, model_time - 5))
     kept = tmp_path / "kept" / "r"
     with pytest.raises(ValueError, match="eval_oracle.json"):  # only current evaluations
-        keep_run(run, kept, [fresh, stale], {})
+        keep_run(run, kept, [fresh, stale], {}, {})
     assert not trained_to(kept, 1)  # nothing was kept
-    keep_run(run, kept, [fresh], {"train/accuracy": {20: 0.5, 40: 0.75}})
+    keep_run(run, kept, [fresh], {"train/accuracy": {20: 0.5, 40: 0.75}}, {"samples": 1024})
     assert sorted(p.name for p in kept.iterdir()) == sorted(
         [KEPT, "config.json", "train_summary.json", "eval_latent.json"])  # no weights
     record = json.loads((kept / KEPT).read_text())
     import hashlib
 
     assert record["model_sha256"] == hashlib.sha256(b"weights").hexdigest()
+    assert record["protocol"] == {"samples": 1024}
     assert trained_to(kept, 1024) and not trained_to(kept, 1025)
     assert evaluation_current(kept / "eval_latent.json", kept)
     (kept / "eval_oracle.json").write_text("{}")  # a file the record does not name

@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from craft_sim.files import atomic_write_bytes, atomic_write_json
 
@@ -61,17 +61,22 @@ def evaluation_current(evaluation: Path, run_dir: Path, model: str = "model.pt")
         return False
     if (run_dir / model).exists():
         return evaluation.stat().st_mtime >= (run_dir / model).stat().st_mtime
-    kept = run_dir / KEPT
-    return kept.exists() and evaluation.name in json.loads(kept.read_text())["evaluations"]
+    record = kept_record(run_dir)
+    return record is not None and evaluation.name in record["evaluations"]
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def keep_run(run_dir: Path, kept_dir: Path, evaluations: Iterable[Path],
-             scalars: dict[str, dict[int, float]]) -> None:
+             scalars: dict[str, dict[int, float]], protocol: dict[str, Any]) -> None:
     """Keep what a report reads of a trained run in kept_dir, without its weights (MBs a
     run): its config and training summary, the given evaluations (each must be current),
-    the model's sha256 and the logged `scalars` (tag -> {step: value}). The kept run then
-    counts as trained (trained_to) and those evaluations as current (evaluation_current).
-    Files are written atomically, the record last."""
+    the model's sha256, the logged `scalars` (tag -> {step: value}) and the `protocol` it
+    was made under (what a later batch checks before it counts the run: kept_record). The
+    kept run then counts as trained (trained_to) and those evaluations as current
+    (evaluation_current). Files are written atomically, the record last."""
     evaluations = list(evaluations)
     stale = [str(e) for e in evaluations if not evaluation_current(e, run_dir)]
     if stale:
@@ -82,19 +87,23 @@ def keep_run(run_dir: Path, kept_dir: Path, evaluations: Iterable[Path],
         atomic_write_bytes(kept_dir / name, (run_dir / name).read_bytes())
     for e in evaluations:
         atomic_write_bytes(kept_dir / e.name, e.read_bytes())
-    record = {"model_sha256": hashlib.sha256((run_dir / "model.pt").read_bytes()).hexdigest(),
+    record = {"model_sha256": file_sha256(run_dir / "model.pt"), "protocol": protocol,
               "evaluations": sorted(e.name for e in evaluations),
               "scalars": {tag: {str(step): value for step, value in sorted(values.items())}
                           for tag, values in scalars.items()}}
     atomic_write_json(kept_dir / KEPT, record)
 
 
+def kept_record(run_dir: Path) -> dict[str, Any] | None:
+    """The record of a run kept by keep_run (None for a run not kept)."""
+    kept = run_dir / KEPT
+    return json.loads(kept.read_text()) if kept.exists() else None
+
+
 def kept_scalars(run_dir: Path, tag: str) -> dict[int, float]:
     """The scalars of `tag` a kept run's record holds ({} for a run not kept)."""
-    kept = run_dir / KEPT
-    if not kept.exists():
-        return {}
-    values = json.loads(kept.read_text())["scalars"].get(tag, {})
+    record = kept_record(run_dir)
+    values = {} if record is None else record["scalars"].get(tag, {})
     return {int(step): float(v) for step, v in values.items()}
 
 
