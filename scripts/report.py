@@ -346,10 +346,11 @@ def write_results(args: ReportConfig, jobs: list[Job], evals: list,
             " | evaluations |",
             "|---|---:|---:|---:|---|"]
     for j in jobs:
-        ts = _read_json(run_dir_of(args, j) / "train_summary.json")
-        if not ts or not finished(run_dir_of(args, j), args.samples):
+        run_dir = run_dir_of(args, j)
+        ts = _read_json(run_dir / "train_summary.json")
+        if not ts or not finished(run_dir, args.samples):
             continue
-        acc = train_accuracy(run_dir_of(args, j))
+        acc = train_accuracy(run_dir)
         shown = "; ".join(f"{label} {progress} {r['success']:.3f}"
                           for label, progress, r in done_evals.get(j, []))
         out.append(f"| `{j.name}` | {ts['steps']} | {ts.get('samples_per_s', 0):,.0f} | "

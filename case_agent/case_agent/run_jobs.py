@@ -24,8 +24,9 @@ from typing import Any, TypeVar
 from craft_sim.files import atomic_write_bytes, atomic_write_json
 
 PY = sys.executable
-# A run kept without its weights: its record (the model's sha256, the evaluations that were
-# current, logged scalars); written last by keep_run, so a half-kept run does not count.
+# A run kept without its weights: its record (the model's sha256, the protocol, the
+# evaluations that were current, logged scalars); written last by keep_run, so a half-kept
+# run does not count.
 KEPT = "kept.json"
 KEPT_FILES = ("config.json", "train_summary.json")  # copied as they are
 
