@@ -10,7 +10,9 @@ Every finished training run (runs/report/<name>/model.pt) and evaluation
 (runs/report/<name>/eval_<mode>.json) is kept and skipped when the command is rerun, so
 the report can be made in several sittings. A run interrupted mid-training resumes from
 its checkpoint. --max-minutes only stops new runs from starting: a started run is trained
-and evaluated to its end. With --keep DIR (a folder that is committed), each run whose
+and evaluated to its end. --end-minutes (the end of the sitting) lets a run start, even
+after --max-minutes, only if its variant's rate measured in this batch says it ends by
+then. With --keep DIR (a folder that is committed), each run whose
 evaluations are done is also kept there without its weights (case_agent.run_jobs.keep_run),
 a run kept there counts as done, and the report is made from the kept runs alone: a
 protocol of more hours than one session goes on in the next, on a machine whose runs/
@@ -66,6 +68,11 @@ class ReportConfig:
     eval_seed: int = EvalConfig.seed  # evaluate.py --seed: the same episodes for every run
     results: str = "docs/results.md"  # the report (its plots go beside it)
     max_minutes: float | None = None  # start no new job after this many minutes
+    # the end of this sitting, in minutes: a run whose variant's time is known from this
+    # batch starts only if it (and its evaluations) would end by then, even after
+    # --max-minutes (run_jobs.Deadline); with --keep, the runs that fit a session's last
+    # hours are made in it instead of being cut off when its runs/ folder goes
+    end_minutes: float | None = None
     write_only: bool = False  # rewrite the report from what exists, train nothing
     # a folder (committed) where every run is kept without its weights once its evaluations
     # are done; a run kept there counts as done (see the module's docstring)
@@ -124,6 +131,40 @@ def run_dir_of(args: ReportConfig, job: Job) -> Path:
     return Path(args.keep if args.keep is not None else args.runs) / job.name
 
 
+def minutes_per_run(args: ReportConfig, jobs: list[Job]) -> dict[str, float]:
+    """Training minutes of one run of each variant at this budget, at the mean rate of the
+    variant's runs that have a training summary (the rate of each one's last sitting, so a
+    resumed run counts at its rate, not its summed hours)."""
+    times: dict[str, list[float]] = {}
+    for j in jobs:
+        ts = _read_json(run_dir_of(args, j) / "train_summary.json")
+        if ts and ts.get("samples_per_s"):
+            times.setdefault(j.variant, []).append(args.samples / ts["samples_per_s"] / 60)
+    return {v: statistics.mean(ts) for v, ts in times.items()}
+
+
+# How much longer than its measured training time a run is expected to take when the
+# batch decides whether it fits in the sitting (--end-minutes): rates vary with what else
+# shares the cores (docs/benchmarks.md, training); and the time allowed per evaluation.
+TIME_MARGIN = 1.15
+EVALUATION_MINUTES = 2.0
+
+
+def expected_minutes(args: ReportConfig, jobs: list[Job], evals: list, job: Job) -> float | None:
+    """How long `job` would take from now, from its variant's measured rate in this batch
+    (None: no run of its variant has been timed yet); 0 for a run already done."""
+    done = Path(args.keep) / job.name if args.keep is not None else Path(args.runs) / job.name
+    if finished(done, args.samples) and all(
+            evaluation_current(eval_path(done, p, plan), done)
+            for ejob, _, p, plan in evals if ejob == job):
+        return 0.0
+    train = minutes_per_run(args, jobs).get(job.variant)
+    if train is None:
+        return None
+    n_evals = sum(ejob == job for ejob, *_ in evals)
+    return TIME_MARGIN * train + EVALUATION_MINUTES * n_evals
+
+
 def protocol_record(args: ReportConfig) -> dict[str, object]:
     """What a kept run must have been made under to count in this batch (None: not known
     here, not compared: the data of a --write-only report may be gone)."""
@@ -155,13 +196,14 @@ def check_kept(args: ReportConfig, jobs: list[Job]) -> None:
 
 def protocol_command(given: list[str]) -> str:
     """The command line of the protocol, without the flags that only pace or print it."""
+    pacing = ("--max-minutes", "--end-minutes")
     argv, skip = [], False
     for arg in given:
         if skip:
             skip = False
-        elif arg == "--max-minutes":
+        elif arg in pacing:
             skip = True
-        elif arg != "--write-only" and not arg.startswith("--max-minutes="):
+        elif arg != "--write-only" and not arg.startswith(tuple(f"{p}=" for p in pacing)):
             argv.append(arg)
     return " ".join(["python scripts/report.py", *argv])
 
@@ -255,14 +297,9 @@ def write_results(args: ReportConfig, jobs: list[Job], evals: list,
         "goal respectively (the paper's 'at test time').",
         f"- Commands: `{train_cmd}`; `{eval_cmd}`.",
     ]
-    times: dict[str, list[float]] = {}  # variant -> minutes per run at its measured rate
-    for j in jobs:
-        ts = _read_json(run_dir_of(args, j) / "train_summary.json")
-        if ts and ts.get("samples_per_s"):  # of its last sitting: the rate, resumed or not
-            times.setdefault(j.variant, []).append(args.samples / ts["samples_per_s"] / 60)
-    if times:
-        overall = statistics.mean(t for ts in times.values() for t in ts)
-        per_variant = {v: statistics.mean(ts) for v, ts in times.items()}
+    per_variant = minutes_per_run(args, jobs)
+    if per_variant:
+        overall = statistics.mean(per_variant.values())
         total = sum(per_variant.get(j.variant, overall) for j in jobs)
         out.append("- Time: at the training rates measured so far ("
                    + ", ".join(f"{v} {m:.0f} min per run" for v, m in per_variant.items())
@@ -427,7 +464,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    deadline = Deadline(args.max_minutes)
+    deadline = Deadline(args.max_minutes, args.end_minutes)
 
     if not args.write_only:
         env = single_thread_env()
@@ -469,7 +506,8 @@ def main(argv: list[str] | None = None) -> int:
                         protocol_record(args))
                 write_results(args, jobs, evals, given)
 
-        run_pool(jobs, pipeline, args.jobs, deadline)
+        run_pool(jobs, pipeline, args.jobs, deadline,
+                 lambda job: expected_minutes(args, jobs, evals, job))
     write_results(args, jobs, evals, given)
     return 0
 

@@ -55,7 +55,7 @@ def test_results_are_read_from_the_runs(tmp_path: Path) -> None:
     _fake_run(runs, "case_ci_l_k8_s0", steps // 2, {"eval_latent.json": 0.95})  # unfinished
     stale = runs / "case_k4_s1" / "eval_latent.json"
     os.utime(stale, (1, 1))  # older than its model: not counted
-    argv = ["--seeds", "0", "1", "--max-minutes", "5"]
+    argv = ["--seeds", "0", "1", "--max-minutes", "5", "--end-minutes=9"]
     args = report.ReportConfig(
         data=str(tmp_path / "no_data"), runs=str(runs), samples=samples,
         lr_schedule="constant", jobs=2, precision="bf16", heldout_every=2000, seeds=[0, 1],
@@ -181,12 +181,12 @@ def test_a_run_started_before_the_deadline_is_evaluated_and_kept_after_it(
     is still evaluated and kept (else, with runs/ gone, its hours would be lost)."""
 
     class PassesAfterTheFirstCheck:
-        def __init__(self, minutes: float | None) -> None:
+        def __init__(self, minutes: float | None, end_minutes: float | None) -> None:
             self.calls = 0
 
-        def passed(self) -> bool:
+        def allows(self, expected_minutes: float | None = None) -> bool:
             self.calls += 1
-            return self.calls > 1
+            return self.calls == 1
 
     monkeypatch.setattr(report, "Deadline", PassesAfterTheFirstCheck)
     argv, runs, keep, _ = _tiny_protocol(tmp_path, "--jobs", "1", "--max-minutes", "1")
@@ -194,3 +194,22 @@ def test_a_run_started_before_the_deadline_is_evaluated_and_kept_after_it(
     assert (keep / "case_k4_s0" / "kept.json").exists()
     assert (keep / "case_k4_s0" / "eval_latent.json").exists()
     assert not (runs / "case_ci_k4_s0").exists()  # started after the deadline: not at all
+
+
+def test_a_run_starts_only_if_its_measured_time_fits_before_the_end(tmp_path: Path) -> None:
+    """--end-minutes: a run whose variant has been timed in this batch is expected to take
+    that run's time (with a margin, and its evaluations); a done run takes nothing; a
+    variant not timed yet is not known (the deadline of --max-minutes decides)."""
+    runs = tmp_path / "runs"
+    _fake_run(runs, "case_k4_s0", 10, {"eval_latent.json": 0.5})  # 2560 samples at 512/s
+    args = report.ReportConfig(data=str(tmp_path / "no_data"), runs=str(runs), samples=2560,
+                               seeds=[0, 1], k_seeds=[0], ks=[4])
+    jobs, evals = report.protocol(args.seeds, args.k_seeds, args.ks)
+    job = {j.name: j for j in jobs}
+    assert report.minutes_per_run(args, jobs) == {"case": 5 / 60}
+    assert report.expected_minutes(args, jobs, evals, job["case_k4_s0"]) == 0.0
+    assert report.expected_minutes(args, jobs, evals, job["case_k4_s1"]) == \
+        report.TIME_MARGIN * 5 / 60 + report.EVALUATION_MINUTES
+    assert report.expected_minutes(args, jobs, evals, job["case_ci_k4_s1"]) is None
+    os.utime(runs / "case_k4_s0" / "eval_latent.json", (1, 1))  # stale: to be evaluated again
+    assert report.expected_minutes(args, jobs, evals, job["case_k4_s0"]) > 0

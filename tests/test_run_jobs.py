@@ -123,3 +123,17 @@ def test_run_pool_starts_nothing_after_the_deadline() -> None:
     run_pool(range(3), seen.append, 1, Deadline(-1.0))  # already passed
     assert seen == []
     assert not Deadline(None).passed() and not Deadline(10.0).passed()
+
+
+def test_with_an_end_a_job_starts_only_if_its_expected_time_fits() -> None:
+    """Deadline(minutes, end_minutes): a job of known duration starts only if it ends by the
+    end, even after `minutes`; one of unknown duration only before `minutes`."""
+    late = Deadline(-1.0, end_minutes=30.0)  # `minutes` passed, 30 minutes to the end
+    assert late.allows(25.0) and not late.allows(31.0) and not late.allows(None)
+    early = Deadline(60.0, end_minutes=30.0)
+    assert early.allows(None) and not early.allows(45.0)  # would be cut off at the end
+    assert Deadline(60.0).allows(1e6)  # no end: only `minutes` counts
+
+    seen = []
+    run_pool([5.0, 50.0, 1.0, None], seen.append, 1, late, expected_minutes=lambda m: m)
+    assert seen == [5.0, 1.0]  # the long one and the unknown one skipped, the next taken

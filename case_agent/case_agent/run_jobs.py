@@ -120,22 +120,39 @@ def evaluate_command(checkpoint: Path, out: Path, episodes: int, seed: int, prog
 
 
 class Deadline:
-    """`passed()` once `minutes` have gone by since it was made (never when None)."""
+    """When a batch may start a job. With `minutes` alone (None: no limit), no job starts
+    after that many minutes. With `end_minutes` too (the end of the sitting, e.g. of a
+    session whose runs/ folder will be gone), a job whose expected duration is known starts
+    only if it would end by then, before or after `minutes`, so that the sitting's last
+    hours go to the jobs that fit in them and no job is cut off; a job whose duration is not
+    known still starts only before `minutes`."""
 
-    def __init__(self, minutes: float | None) -> None:
-        self.minutes, self.t0 = minutes, time.monotonic()
+    def __init__(self, minutes: float | None, end_minutes: float | None = None) -> None:
+        self.minutes, self.end_minutes, self.t0 = minutes, end_minutes, time.monotonic()
+
+    def elapsed_minutes(self) -> float:
+        return (time.monotonic() - self.t0) / 60
 
     def passed(self) -> bool:
-        return self.minutes is not None and time.monotonic() - self.t0 > 60 * self.minutes
+        return self.minutes is not None and self.elapsed_minutes() > self.minutes
+
+    def allows(self, expected_minutes: float | None = None) -> bool:
+        """May a job expected to take this long (None: not known) start now?"""
+        if expected_minutes is None or self.end_minutes is None:
+            return not self.passed()
+        return self.elapsed_minutes() + expected_minutes <= self.end_minutes
 
 
 def run_pool(items: Iterable[T], job: Callable[[T], None], workers: int,
-             deadline: Deadline) -> None:
-    """job(item) for each item, `workers` at a time (independent single-thread runs side by
-    side use 2 cores better than one run of 2 threads: docs/benchmarks.md, training); an item
-    not started before the deadline is skipped. The first failure is raised."""
+             deadline: Deadline,
+             expected_minutes: Callable[[T], float | None] | None = None) -> None:
+    """job(item) for each item in order, `workers` at a time (independent single-thread runs
+    side by side use 2 cores better than one run of 2 threads: docs/benchmarks.md,
+    training); an item the deadline does not allow when a worker comes to it is skipped
+    (`expected_minutes(item)`, asked then, is how long it would take: Deadline.allows). The
+    first failure is raised."""
     def guarded(item: T) -> None:
-        if not deadline.passed():
+        if deadline.allows(None if expected_minutes is None else expected_minutes(item)):
             job(item)
 
     with ThreadPoolExecutor(max_workers=workers) as pool:
