@@ -15,7 +15,6 @@ choices among equals would not need to reach.
 
 from __future__ import annotations
 
-import json
 import sys
 from collections import Counter
 from dataclasses import dataclass
@@ -26,9 +25,9 @@ import torch
 import tyro
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
-from case_agent.heldout import HELDOUT_SEED
-from case_agent.model import FRAMES, CaseModel
+from case_agent.heldout import argmax_actions, heldout_draw
 from craft_sim.data.dataset import PairData
+from craft_sim.files import atomic_write_json
 from craft_sim.world.decode import frame_world
 from craft_sim.oneshot.expert import ExpertFailure, Unsolvable, solve
 from craft_sim.oneshot.perturbed_demos import events_since
@@ -47,17 +46,6 @@ class HeldOutErrorsCommand:
     states: int = 4096  # as train.py's --heldout-states
     threads: int = 1
     out: Path | None = None  # also write the figures as JSON here
-
-
-@torch.no_grad()
-def argmax_actions(model: CaseModel, batch: dict[str, np.ndarray], chunk: int = 512
-                   ) -> np.ndarray:
-    """The model's argmax action for each state, scored as training's loss scores it."""
-    out = []
-    for lo in range(0, len(batch["action"]), chunk):
-        part = {k: torch.from_numpy(batch[k][lo:lo + chunk]) for k in FRAMES}
-        out.append(model.batch_logits(part).argmax(1).numpy())
-    return np.concatenate(out)
 
 
 def demo_world(data: PairData, demo: int, t: int) -> tuple[World, World]:
@@ -93,10 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     model = model_from_checkpoint(payload, cmd.checkpoint).eval()
     k = int(payload["train_config"]["k"])
     data = PairData(cmd.data, TEST)
-    # The very states of HeldOutStates (same seed, same draw).
-    rng = np.random.default_rng(np.random.SeedSequence(HELDOUT_SEED))
-    idx = data.sample_indices(rng, cmd.states, k)
-    batch = data.batch(idx)
+    idx, batch = heldout_draw(data, cmd.states, k)  # the very states of HeldOutStates
     predicted = argmax_actions(model, batch)
     wrong = np.flatnonzero(predicted != batch["action"])
     kinds: Counter = Counter()
@@ -130,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     print("most common (expert -> model): " + ", ".join(
         f"{k}: {v}" for k, v in figures["confusions"].items()))
     if cmd.out is not None:
-        cmd.out.write_text(json.dumps(figures, indent=2))
+        atomic_write_json(cmd.out, figures)
     return 0
 
 

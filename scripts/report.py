@@ -115,6 +115,11 @@ def protocol(seeds: list[int], k_seeds: list[int], ks: list[int]) -> tuple[list[
     return jobs, evals
 
 
+# Each run's scripts/plan_alignment.py figures on the held-out states, made after its
+# evaluations and kept with them (a run kept before it existed has none).
+ALIGNMENT = "alignment.json"
+
+
 def eval_path(run: Path, progress: str, plan_source: str | None) -> Path:
     suffix = f"_{plan_source}" if plan_source else ""
     return run / f"eval_{progress}{suffix}.json"
@@ -362,6 +367,8 @@ def write_results(args: ReportConfig, jobs: list[Job], evals: list,
             k_series.append((k, avg, std))
             out.append(f"| {k} | {avg:.3f} | {std:.3f} | {len(res)} |")
 
+    out += heldout_section(args, jobs)
+
     out += ["", "## Targets", ""]
     if "case_ci_l" in table:
         avg = table["case_ci_l"][1]
@@ -408,6 +415,52 @@ def write_results(args: ReportConfig, jobs: list[Job], evals: list,
     atomic_write_bytes(path, text.encode())
     print(f"wrote {path} ({'complete' if complete else 'incomplete'})")
     return path
+
+
+def heldout_section(args: ReportConfig, jobs: list[Job]) -> list[str]:
+    """Per trained variant (k = 4, the table's seeds), means over its runs: the held-out
+    per-step accuracy at the end of training, and the scripts/plan_alignment.py figures
+    (how close g(U_0, U_N) is to g(R_0, R_T); for CPV, the accuracy with the goal as plan
+    source and how often its argmax is the reference's)."""
+    lines = ["", "## Held-out expert states: accuracy, and the goal's embedding against the "
+             "reference's (k = 4)", "",
+             "The held-out states of TensorBoard's `heldout/accuracy` (test-split task "
+             "lists); `python scripts/plan_alignment.py --checkpoint MODEL` "
+             "(`case_agent/alignment.py`): the median distance |g(U_0, U_N) - g(R_0, R_T)| "
+             "of a state's own pair over that to other lists' references, the share of "
+             "states whose nearest reference is of their own list, and for CPV the "
+             "accuracy with the episode's goal as plan source (goal guidance) and how often "
+             "its argmax action is the reference plan's.", "",
+             "| model | held-out accuracy | runs | own pair / other lists | nearest reference "
+             "of the same list | accuracy, goal plan | argmax agreement | runs |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    rows = 0
+    for variant in ("case", "case_ci", "case_ci_l", "cpv_full"):
+        accuracy, align = [], []
+        for j in jobs:
+            if j.variant != variant or j.k != 4 or j.seed not in args.seeds:
+                continue
+            run = run_dir_of(args, j)
+            ts = _read_json(run / "train_summary.json")
+            if ts and finished(run, args.samples) and ts.get("heldout"):
+                accuracy.append(ts["heldout"]["accuracy"])
+            a = _read_json(run / ALIGNMENT)
+            if a and evaluation_current(run / ALIGNMENT, run):
+                align.append(a)
+        if not accuracy and not align:
+            continue
+        rows += 1
+
+        def mean(key: str) -> str:
+            vals = [a[key] for a in align if key in a]
+            return f"{statistics.mean(vals):.3f}" if vals else "-"
+
+        acc = f"{statistics.mean(accuracy):.3f}" if accuracy else "-"
+        lines.append(f"| {VARIANT_LABEL[variant]} | {acc} | {len(accuracy)} | "
+                     f"{mean('same_pair_over_other_lists')} | "
+                     f"{mean('nearest_reference_same_list')} | {mean('accuracy_goal')} | "
+                     f"{mean('argmax_agreement')} | {len(align)} |")
+    return lines if rows else []
 
 
 def plot_paths(results: Path) -> tuple[Path, Path]:
@@ -479,10 +532,13 @@ def main(argv: list[str] | None = None) -> int:
             paths = [eval_path(run_dir, p, plan) for ejob, _, p, plan in evals if ejob == job]
             kept = None if args.keep is None else Path(args.keep) / job.name
             record = None if kept is None else kept_record(kept)
+            weights = run_dir / "model.pt"
             if (record is not None and finished(kept, args.samples)
                     and all(evaluation_current(kept / p.name, kept) for p in paths)
-                    and not ((run_dir / "model.pt").exists()
-                             and file_sha256(run_dir / "model.pt") != record["model_sha256"])):
+                    and not (weights.exists()
+                             and file_sha256(weights) != record["model_sha256"])
+                    # its alignment is made while its weights are here to make it from
+                    and (evaluation_current(kept / ALIGNMENT, kept) or not weights.exists())):
                 return
             if not finished(run_dir, args.samples):
                 run_script([PY, "scripts/train.py", "--data", args.data, "--variant",
@@ -498,9 +554,13 @@ def main(argv: list[str] | None = None) -> int:
                 if not evaluation_current(path, run_dir):
                     run_script(evaluate_command(run_dir / "model.pt", path, args.episodes,
                                                 args.eval_seed, progress, plan), ROOT, env)
+            alignment = run_dir / ALIGNMENT
+            if not evaluation_current(alignment, run_dir):
+                run_script([PY, "scripts/plan_alignment.py", "--checkpoint", str(weights),
+                            "--data", args.data, "--out", str(alignment)], ROOT, env)
             with lock:  # write_results reads the kept folders
                 if kept is not None:
-                    keep_run(run_dir, kept, paths, {
+                    keep_run(run_dir, kept, [*paths, alignment], {
                         tag: logged_scalars(run_dir, tag)
                         for tag in ("train/accuracy", "heldout/accuracy")},
                         protocol_record(args))

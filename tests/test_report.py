@@ -143,7 +143,8 @@ def test_a_protocol_kept_in_a_folder_goes_on_without_its_run_folders(tmp_path: P
         kept = sorted(p.name for p in (keep / job.name).iterdir())
         wanted = sorted(report.eval_path(keep, p, plan).name
                         for j, _, p, plan in evals if j == job)
-        assert kept == sorted(["kept.json", "config.json", "train_summary.json", *wanted])
+        assert kept == sorted(["kept.json", "config.json", "train_summary.json",
+                               report.ALIGNMENT, *wanted])
         record = json.loads((keep / job.name / "kept.json").read_text())
         assert record["scalars"]["train/accuracy"], job  # the figure "Every run" shows
         assert record["protocol"]["samples"] == 256 and record["protocol"]["episodes"] == 7
@@ -153,6 +154,16 @@ def test_a_protocol_kept_in_a_folder_goes_on_without_its_run_folders(tmp_path: P
     assert (results.parent / "results_9m_per_size.png").exists()
     row = next(line for line in first.splitlines() if line.startswith("| `case_k4_s0` |"))
     assert row.split("|")[4].strip() != "-", row  # the training accuracy, from the record
+    # The held-out section: each variant's alignment figures, CPV's plan-source ones.
+    cpv = next(line for line in first.splitlines()
+               if line.startswith("| CPV-FULL | ") and line.count("|") == 9)
+    cells = [c.strip() for c in cpv.split("|")[1:-1]]
+    # (no held-out accuracy: the tiny protocol has --heldout-every 0)
+    assert cells[1:3] == ["-", "0"] and cells[-1] == "1", cpv
+    assert all(c != "-" for c in cells[3:]), cpv
+    case = next(line for line in first.splitlines()
+                if line.startswith("| CASE | ") and line.count("|") == 9)
+    assert case.split("|")[6].strip() == "-", case  # no plan source to swap
     # The same report from the run folders themselves (not kept).
     args = report.tyro.cli(report.ReportConfig, args=argv)
     from_runs = report.write_results(replace(args, keep=None, results=str(
@@ -163,11 +174,35 @@ def test_a_protocol_kept_in_a_folder_goes_on_without_its_run_folders(tmp_path: P
                 if not line.startswith(("Made by", "Plots:"))]
 
     assert body(from_runs) == body(first)
+
+    def forget_alignment(job: object) -> None:
+        """As a run kept before alignment.json existed."""
+        (keep / job.name / report.ALIGNMENT).unlink()
+        (runs / job.name / report.ALIGNMENT).unlink(missing_ok=True)
+        record = json.loads((keep / job.name / "kept.json").read_text())
+        record["evaluations"].remove(report.ALIGNMENT)
+        (keep / job.name / "kept.json").write_text(json.dumps(record))
+
+    # A run kept without its alignment, its weights still in runs/, gets it made, without
+    # being trained or evaluated again.
+    forget_alignment(jobs[0])
+    untouched = {p.name: p.stat().st_mtime for p in (runs / jobs[0].name).iterdir()}
+    assert report.main(argv) == 0
+    assert (keep / jobs[0].name / report.ALIGNMENT).exists()
+    assert report.ALIGNMENT in json.loads((keep / jobs[0].name / "kept.json").read_text())[
+        "evaluations"]
+    assert all((runs / jobs[0].name / name).stat().st_mtime == t
+               for name, t in untouched.items())
+    assert results.read_text() == first
     shutil.rmtree(runs)  # the next session: runs/ is gone, the kept folder is committed
     results.unlink()
     assert report.main(argv) == 0
     assert not runs.exists()  # nothing was trained or evaluated again
     assert results.read_text() == first
+    # Without its weights, a run kept without its alignment stays as it is.
+    forget_alignment(jobs[0])
+    assert report.main(argv) == 0
+    assert not runs.exists() and not (keep / jobs[0].name / report.ALIGNMENT).exists()
     proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "report.py"), *argv,
                            "--episodes", "5"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "kept under another protocol: episodes 7 there, 5 here" \

@@ -17,12 +17,20 @@ from .model import FRAMES, CaseModel
 HELDOUT_SEED = 20_261_215  # apart from training and evaluation seeds
 
 
+def heldout_draw(data: PairData, n: int, k: int, seed: int = HELDOUT_SEED
+                 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """The held-out states of a test split: (indices, batch) of PairData.sample_indices
+    and PairData.batch, the same for every caller (training's heldout/*, the scripts that
+    look into its errors)."""
+    rng = np.random.default_rng(np.random.SeedSequence(seed))
+    idx = data.sample_indices(rng, n, k)
+    return idx, data.batch(idx)
+
+
 class HeldOutStates:
     def __init__(self, data_dir: str, n: int, k: int, seed: int = HELDOUT_SEED,
                  chunk: int = 512) -> None:
-        data = PairData(data_dir, TEST)
-        rng = np.random.default_rng(np.random.SeedSequence(seed))
-        batch = data.sample(rng, n, k)
+        _, batch = heldout_draw(PairData(data_dir, TEST), n, k, seed)
         self.batch = {name: torch.from_numpy(batch[name]) for name in (*FRAMES, "action")}
         self.n, self.chunk = n, chunk
 
@@ -39,3 +47,15 @@ class HeldOutStates:
             for key, value in parts.items():
                 sums[key] = sums.get(key, 0.0) + value * m
         return {key: value / self.n for key, value in sums.items()}
+
+
+@torch.no_grad()
+def argmax_actions(model: CaseModel, batch: dict[str, np.ndarray], chunk: int = 512
+                   ) -> np.ndarray:
+    """The model's argmax action for each state of a PairData.batch, scored as training's
+    loss scores it."""
+    out = []
+    for lo in range(0, len(batch["action"]), chunk):
+        part = {k: torch.from_numpy(batch[k][lo:lo + chunk]) for k in FRAMES}
+        out.append(model.batch_logits(part).argmax(1).numpy())
+    return np.concatenate(out)
