@@ -10,6 +10,7 @@ reference by the episode's own goal ("goal guidance") changes in the argmax acti
 
 from __future__ import annotations
 
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +22,7 @@ import tyro
 from case_agent.alignment import plan_alignment
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.heldout import heldout_draw
+from case_agent.train import TrainConfig
 from craft_sim.data.dataset import PairData
 from craft_sim.files import atomic_write_json
 from craft_sim.oneshot.split import TEST
@@ -32,7 +34,7 @@ class PlanAlignmentCommand:
 
     checkpoint: Path  # the model
     data: str = "data/paper"  # its data (the test split's expert states)
-    states: int = 4096  # as train.py's --heldout-states
+    states: int | None = None  # held-out states (None: the run's --heldout-states)
     threads: int = 1
     out: Path | None = None  # also write the figures as JSON here
 
@@ -48,11 +50,21 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    idx, batch = heldout_draw(data, cmd.states, int(payload["train_config"]["k"]))
+    train_config = payload["train_config"]
+    states = cmd.states if cmd.states is not None else int(
+        train_config.get("heldout_states", TrainConfig.heldout_states))
+    if states < 2:
+        print(f"error: --states must be at least 2 (distances between states), got {states}",
+              file=sys.stderr)
+        return 2
+    idx, batch = heldout_draw(data, states, int(train_config["k"]))
     pairs = idx["pair"]
     lists = np.unique(data.pair_tasks[pairs], axis=0, return_inverse=True)[1].reshape(-1)
     figures = {"checkpoint": str(cmd.checkpoint), "variant": model.config.variant,
                **plan_alignment(model, batch, pairs, lists)}
+    # JSON has no NaN: a figure with nothing to take it of is null
+    figures = {k: None if isinstance(v, float) and math.isnan(v) else v
+               for k, v in figures.items()}
     for key, value in figures.items():
         print(f"{key}: {value:.4f}" if isinstance(value, float) else f"{key}: {value}")
     if cmd.out is not None:

@@ -23,7 +23,9 @@ is refused, naming the difference.
 from __future__ import annotations
 
 import json
+import math
 import statistics
+import subprocess
 import sys
 import threading
 from dataclasses import dataclass, field
@@ -35,7 +37,7 @@ import tyro
 from case_agent.evaluate import EvalConfig, best_mean_std
 from case_agent.run_jobs import (PY, Deadline, evaluate_command, evaluation_current,
                                  file_sha256, keep_run, kept_record, kept_scalars, run_pool,
-                                 run_script, single_thread_env, trained_to)
+                                 run_script, single_thread_env, steps_done, trained_to)
 from case_agent.train import LR_SCHEDULES, PRECISIONS, logged_scalars
 from craft_sim.files import atomic_path, atomic_write_bytes
 
@@ -136,16 +138,16 @@ def run_dir_of(args: ReportConfig, job: Job) -> Path:
     return Path(args.keep if args.keep is not None else args.runs) / job.name
 
 
-def minutes_per_run(args: ReportConfig, jobs: list[Job]) -> dict[str, float]:
-    """Training minutes of one run of each variant at this budget, at the mean rate of the
-    variant's runs that have a training summary (the rate of each one's last sitting, so a
-    resumed run counts at its rate, not its summed hours)."""
+def run_minutes(args: ReportConfig, jobs: list[Job]) -> dict[str, list[float]]:
+    """Training minutes of a run at this budget, per variant, one figure per run that has a
+    training summary, at its rate (that of its last sitting, so a resumed run counts at
+    its rate, not its summed hours)."""
     times: dict[str, list[float]] = {}
     for j in jobs:
         ts = _read_json(run_dir_of(args, j) / "train_summary.json")
         if ts and ts.get("samples_per_s"):
             times.setdefault(j.variant, []).append(args.samples / ts["samples_per_s"] / 60)
-    return {v: statistics.mean(ts) for v, ts in times.items()}
+    return times
 
 
 # How much longer than its measured training time a run is expected to take when the
@@ -156,18 +158,27 @@ EVALUATION_MINUTES = 2.0
 
 
 def expected_minutes(args: ReportConfig, jobs: list[Job], evals: list, job: Job) -> float | None:
-    """How long `job` would take from now, from its variant's measured rate in this batch
-    (None: no run of its variant has been timed yet); 0 for a run already done."""
-    done = Path(args.keep) / job.name if args.keep is not None else Path(args.runs) / job.name
-    if finished(done, args.samples) and all(
-            evaluation_current(eval_path(done, p, plan), done)
-            for ejob, _, p, plan in evals if ejob == job):
-        return 0.0
-    train = minutes_per_run(args, jobs).get(job.variant)
-    if train is None:
+    """How long `job` would take from now: the training steps it has left (none for a run
+    trained to the budget in runs/, or kept), at its variant's mean measured rate in this
+    batch with a margin, and the evaluations not yet current; None when it has training
+    left and no run of its variant has been timed yet."""
+    run = Path(args.runs) / job.name
+    mine = [(p, plan) for ejob, _, p, plan in evals if ejob == job]
+    if args.keep is not None:
+        kept = Path(args.keep) / job.name
+        if finished(kept, args.samples) and all(
+                evaluation_current(eval_path(kept, p, plan), kept) for p, plan in mine):
+            return 0.0  # (at most its alignment to make, seconds)
+    evaluations = EVALUATION_MINUTES * sum(
+        not evaluation_current(eval_path(run, p, plan), run) for p, plan in mine)
+    if finished(run, args.samples):
+        return evaluations
+    times = run_minutes(args, jobs).get(job.variant)
+    if not times:
         return None
-    n_evals = sum(ejob == job for ejob, *_ in evals)
-    return TIME_MARGIN * train + EVALUATION_MINUTES * n_evals
+    total = math.ceil(args.samples / 256)
+    left = (total - min(steps_done(run), total)) / total
+    return TIME_MARGIN * statistics.mean(times) * left + evaluations
 
 
 def protocol_record(args: ReportConfig) -> dict[str, object]:
@@ -302,9 +313,10 @@ def write_results(args: ReportConfig, jobs: list[Job], evals: list,
         "goal respectively (the paper's 'at test time').",
         f"- Commands: `{train_cmd}`; `{eval_cmd}`.",
     ]
-    per_variant = minutes_per_run(args, jobs)
-    if per_variant:
-        overall = statistics.mean(per_variant.values())
+    times = run_minutes(args, jobs)
+    if times:
+        overall = statistics.mean(t for ts in times.values() for t in ts)
+        per_variant = {v: statistics.mean(ts) for v, ts in times.items()}
         total = sum(per_variant.get(j.variant, overall) for j in jobs)
         out.append("- Time: at the training rates measured so far ("
                    + ", ".join(f"{v} {m:.0f} min per run" for v, m in per_variant.items())
@@ -445,14 +457,14 @@ def heldout_section(args: ReportConfig, jobs: list[Job]) -> list[str]:
             if ts and finished(run, args.samples) and ts.get("heldout"):
                 accuracy.append(ts["heldout"]["accuracy"])
             a = _read_json(run / ALIGNMENT)
-            if a and evaluation_current(run / ALIGNMENT, run):
+            if a and finished(run, args.samples) and evaluation_current(run / ALIGNMENT, run):
                 align.append(a)
         if not accuracy and not align:
             continue
         rows += 1
 
         def mean(key: str) -> str:
-            vals = [a[key] for a in align if key in a]
+            vals = [a[key] for a in align if a.get(key) is not None]
             return f"{statistics.mean(vals):.3f}" if vals else "-"
 
         acc = f"{statistics.mean(accuracy):.3f}" if accuracy else "-"
@@ -511,6 +523,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: no dataset at {args.data} (make it with scripts/generate_data.py)",
               file=sys.stderr)
         return 2
+    if args.end_minutes is not None and (args.max_minutes is None
+                                         or args.max_minutes > args.end_minutes):
+        print(f"error: --end-minutes {args.end_minutes} needs --max-minutes at most it (a "
+              f"run of a variant not timed yet starts only before --max-minutes), got "
+              f"{args.max_minutes}", file=sys.stderr)
+        return 2
     jobs, evals = protocol(args.seeds, args.k_seeds, args.ks)
     try:
         check_kept(args, jobs)
@@ -556,11 +574,15 @@ def main(argv: list[str] | None = None) -> int:
                                                 args.eval_seed, progress, plan), ROOT, env)
             alignment = run_dir / ALIGNMENT
             if not evaluation_current(alignment, run_dir):
-                run_script([PY, "scripts/plan_alignment.py", "--checkpoint", str(weights),
-                            "--data", args.data, "--out", str(alignment)], ROOT, env)
+                try:
+                    run_script([PY, "scripts/plan_alignment.py", "--checkpoint", str(weights),
+                                "--data", args.data, "--out", str(alignment)], ROOT, env)
+                except subprocess.CalledProcessError as e:  # the run is kept without it
+                    print(f"warning: {job.name}: no alignment ({e})", file=sys.stderr)
+            made = [alignment] if evaluation_current(alignment, run_dir) else []
             with lock:  # write_results reads the kept folders
                 if kept is not None:
-                    keep_run(run_dir, kept, [*paths, alignment], {
+                    keep_run(run_dir, kept, [*paths, *made], {
                         tag: logged_scalars(run_dir, tag)
                         for tag in ("train/accuracy", "heldout/accuracy")},
                         protocol_record(args))

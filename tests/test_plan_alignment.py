@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from sim_helpers import load_script, tiny_data
 
 from case_agent.alignment import pair_embeddings, plan_alignment
@@ -34,6 +35,7 @@ def states(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict, np.nda
 
 def test_a_reference_equal_to_the_goal_is_at_distance_0_and_changes_no_action(states) -> None:
     _, batch, pairs, lists = states
+    torch.manual_seed(0)
     model = CaseModel(ModelConfig(variant="cpv_full", channels=(4, 4, 4), embed_dim=8)).eval()
     own = {**batch, "R0": batch["U0"], "RT": batch["UN"]}  # the reference is the goal
     f = plan_alignment(model, own, pairs, lists)
@@ -45,7 +47,7 @@ def test_a_reference_equal_to_the_goal_is_at_distance_0_and_changes_no_action(st
     goal = pair_embeddings(model, batch["U0"], batch["UN"])
     ref = pair_embeddings(model, batch["R0"], batch["RT"])
     assert real["distance_same_pair_median"] == pytest.approx(
-        float((goal - ref).norm(dim=1).median()), rel=1e-5)
+        float((goal - ref).norm(dim=1).median()), rel=1e-6)
     assert real["distance_same_pair_median"] > 0
     assert 0 <= real["argmax_agreement"] <= 1
     # A CASE model has no plan source to swap: only the distances.
@@ -73,3 +75,7 @@ def test_the_script_writes_its_figures_and_refuses_a_bad_checkpoint(states, tmp_
     bad.write_bytes(b"not a checkpoint")
     assert plan_alignment_script.main(["--checkpoint", str(bad), "--data", str(data)]) == 2
     assert "not a readable checkpoint" in capsys.readouterr().err
+    assert plan_alignment_script.main([
+        "--checkpoint", str(tmp_path / "runs" / "t" / "model.pt"), "--data", str(data),
+        "--states", "1"]) == 2
+    assert "--states must be at least 2" in capsys.readouterr().err

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from sim_helpers import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -224,10 +225,20 @@ def test_a_run_started_before_the_deadline_is_evaluated_and_kept_after_it(
             return self.calls == 1
 
     monkeypatch.setattr(report, "Deadline", PassesAfterTheFirstCheck)
+    # A failing alignment does not keep the run from being kept (without it).
+    real_run_script = report.run_script
+
+    def alignment_fails(cmd: list[str], *rest: object) -> None:
+        if "scripts/plan_alignment.py" in cmd:
+            raise subprocess.CalledProcessError(1, cmd)
+        real_run_script(cmd, *rest)
+
+    monkeypatch.setattr(report, "run_script", alignment_fails)
     argv, runs, keep, _ = _tiny_protocol(tmp_path, "--jobs", "1", "--max-minutes", "1")
     assert report.main(argv) == 0
     assert (keep / "case_k4_s0" / "kept.json").exists()
     assert (keep / "case_k4_s0" / "eval_latent.json").exists()
+    assert not (keep / "case_k4_s0" / report.ALIGNMENT).exists()
     assert not (runs / "case_ci_k4_s0").exists()  # started after the deadline: not at all
 
 
@@ -241,10 +252,30 @@ def test_a_run_starts_only_if_its_measured_time_fits_before_the_end(tmp_path: Pa
                                seeds=[0, 1], k_seeds=[0], ks=[4])
     jobs, evals = report.protocol(args.seeds, args.k_seeds, args.ks)
     job = {j.name: j for j in jobs}
-    assert report.minutes_per_run(args, jobs) == {"case": 5 / 60}
-    assert report.expected_minutes(args, jobs, evals, job["case_k4_s0"]) == 0.0
-    assert report.expected_minutes(args, jobs, evals, job["case_k4_s1"]) == \
-        report.TIME_MARGIN * 5 / 60 + report.EVALUATION_MINUTES
-    assert report.expected_minutes(args, jobs, evals, job["case_ci_k4_s1"]) is None
-    os.utime(runs / "case_k4_s0" / "eval_latent.json", (1, 1))  # stale: to be evaluated again
-    assert report.expected_minutes(args, jobs, evals, job["case_k4_s0"]) > 0
+    import torch
+
+    assert report.run_minutes(args, jobs) == {"case": [5 / 60]}
+
+    def expected(name: str) -> float | None:
+        return report.expected_minutes(args, jobs, evals, job[name])
+
+    assert expected("case_k4_s0") == 0.0
+    assert expected("case_k4_s1") == report.TIME_MARGIN * 5 / 60 + report.EVALUATION_MINUTES
+    assert expected("case_ci_k4_s1") is None
+    # A run trained to the budget whose evaluation is stale: only that evaluation is left.
+    os.utime(runs / "case_k4_s0" / "eval_latent.json", (1, 1))
+    assert expected("case_k4_s0") == report.EVALUATION_MINUTES
+    # A run trained part of the way: the steps it has left; a CPV run trained to the budget
+    # with nothing evaluated: its two evaluations, though no CPV run was timed.
+    (runs / "case_k4_s1").mkdir()
+    torch.save({"step": 4}, runs / "case_k4_s1" / "checkpoint.pt")
+    assert expected("case_k4_s1") == pytest.approx(
+        report.TIME_MARGIN * 5 / 60 * 6 / 10 + report.EVALUATION_MINUTES)
+    _fake_run(runs, "cpv_full_k4_s1", 10, {})
+    assert expected("cpv_full_k4_s1") == 2 * report.EVALUATION_MINUTES
+    # --end-minutes needs --max-minutes at most it.
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "report.py"),
+                           "--end-minutes", "30", "--max-minutes", "40"], capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 2 and "--end-minutes 30.0 needs --max-minutes at most it" in \
+        proc.stderr, proc.stderr

@@ -12,7 +12,7 @@ import pytest
 
 from case_agent.run_jobs import (KEPT, Deadline, evaluate_command, evaluation_current,
                                  keep_run, kept_scalars, run_pool, run_script,
-                                 single_thread_env, trained_to)
+                                 single_thread_env, steps_done, trained_to)
 
 
 def make_run(path: Path, steps: int) -> Path:
@@ -132,8 +132,21 @@ def test_with_an_end_a_job_starts_only_if_its_expected_time_fits() -> None:
     assert late.allows(25.0) and not late.allows(31.0) and not late.allows(None)
     early = Deadline(60.0, end_minutes=30.0)
     assert early.allows(None) and not early.allows(45.0)  # would be cut off at the end
+    early.t0 -= 45 * 60  # 45 minutes later: past the end, before `minutes`
+    assert not early.allows(None) and not early.allows(0.0)
     assert Deadline(60.0).allows(1e6)  # no end: only `minutes` counts
 
     seen = []
     run_pool([5.0, 50.0, 1.0, None], seen.append, 1, late, expected_minutes=lambda m: m)
     assert seen == [5.0, 1.0]  # the long one and the unknown one skipped, the next taken
+
+
+def test_steps_done_reads_the_checkpoint_and_is_0_without_a_readable_one(tmp_path: Path
+                                                                        ) -> None:
+    import torch
+
+    assert steps_done(tmp_path) == 0
+    torch.save({"step": 37, "model": {}}, tmp_path / "checkpoint.pt")
+    assert steps_done(tmp_path) == 37
+    (tmp_path / "checkpoint.pt").write_bytes(b"half a file")
+    assert steps_done(tmp_path) == 0

@@ -31,6 +31,7 @@ def pair_embeddings(model: CaseModel, first: np.ndarray, second: np.ndarray,
 
 
 def _median(x: torch.Tensor) -> float:
+    """NaN when there is nothing to take it of (e.g. a sample of one task list)."""
     return float(x.median()) if x.numel() else float("nan")
 
 
@@ -45,7 +46,9 @@ def plan_alignment(model: CaseModel, batch: dict[str, np.ndarray], pairs: np.nda
                          f"{len(batch['action'])} states")
     goal = pair_embeddings(model, batch["U0"], batch["UN"])
     ref = pair_embeddings(model, batch["R0"], batch["RT"])
-    d = torch.cdist(goal, ref)  # d[i, j] = |g(U_0, U_N)_i - g(R_0, R_T)_j|
+    # d[i, j] = |g(U_0, U_N)_i - g(R_0, R_T)_j|, computed directly: cdist's matrix-product
+    # shortcut loses the small distances this is about
+    d = torch.cdist(goal, ref, compute_mode="donot_use_mm_for_euclid_dist")
     ids = torch.from_numpy(lists)
     same_list = ids[:, None] == ids[None, :]
     pair_ids = torch.from_numpy(pairs)
@@ -61,8 +64,9 @@ def plan_alignment(model: CaseModel, batch: dict[str, np.ndarray], pairs: np.nda
         "nearest_reference_same_list": float(same_list[torch.arange(len(lists)), nearest]
                                              .float().mean()),
     }
-    figures["same_pair_over_other_lists"] = (figures["distance_same_pair_median"]
-                                             / figures["distance_other_lists_median"])
+    other = figures["distance_other_lists_median"]
+    figures["same_pair_over_other_lists"] = (figures["distance_same_pair_median"] / other
+                                             if other > 0 else float("nan"))
     if model.config.is_cpv:
         labels = batch["action"]
         with_reference = argmax_actions(model, batch)

@@ -55,6 +55,18 @@ def trained_to(run_dir: Path, samples: int, batch_size: int = 256) -> bool:
     return json.loads(summary.read_text())["steps"] >= math.ceil(samples / batch_size)
 
 
+def steps_done(run_dir: Path) -> int:
+    """The training steps a run's checkpoint holds (0 without a readable one): where
+    train.py resumes it."""
+    import torch  # here: the rest of this bookkeeping needs no torch
+
+    try:
+        return int(torch.load(run_dir / "checkpoint.pt", map_location="cpu",
+                              weights_only=True)["step"])
+    except Exception:  # missing, half-written or of another format: start from 0
+        return 0
+
+
 def evaluation_current(evaluation: Path, run_dir: Path, model: str = "model.pt") -> bool:
     """The evaluation exists and was written after its model (else it is redone); in a run
     kept without its model (keep_run), it is one the record names."""
@@ -125,7 +137,8 @@ class Deadline:
     session whose runs/ folder will be gone), a job whose expected duration is known starts
     only if it would end by then, before or after `minutes`, so that the sitting's last
     hours go to the jobs that fit in them and no job is cut off; a job whose duration is not
-    known still starts only before `minutes`."""
+    known still starts only before `minutes` (and before the end: set `minutes` at most
+    `end_minutes` minus the longest job, as scripts/report.py asks)."""
 
     def __init__(self, minutes: float | None, end_minutes: float | None = None) -> None:
         self.minutes, self.end_minutes, self.t0 = minutes, end_minutes, time.monotonic()
@@ -138,8 +151,10 @@ class Deadline:
 
     def allows(self, expected_minutes: float | None = None) -> bool:
         """May a job expected to take this long (None: not known) start now?"""
-        if expected_minutes is None or self.end_minutes is None:
+        if self.end_minutes is None:
             return not self.passed()
+        if expected_minutes is None:  # before `minutes`, and never after the end
+            return not self.passed() and self.elapsed_minutes() < self.end_minutes
         return self.elapsed_minutes() + expected_minutes <= self.end_minutes
 
 
