@@ -519,15 +519,15 @@ def _plots(args: ReportConfig, per_size: dict[str, list[float]],
 def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(ReportConfig, args=argv, prog="scripts/report.py")
     given = list(sys.argv[1:] if argv is None else argv)
-    if not (Path(args.data) / "meta.json").exists() and not args.write_only:
-        print(f"error: no dataset at {args.data} (make it with scripts/generate_data.py)",
-              file=sys.stderr)
-        return 2
     if args.end_minutes is not None and (args.max_minutes is None
                                          or args.max_minutes > args.end_minutes):
         print(f"error: --end-minutes {args.end_minutes} needs --max-minutes at most it (a "
               f"run of a variant not timed yet starts only before --max-minutes), got "
               f"{args.max_minutes}", file=sys.stderr)
+        return 2
+    if not (Path(args.data) / "meta.json").exists() and not args.write_only:
+        print(f"error: no dataset at {args.data} (make it with scripts/generate_data.py)",
+              file=sys.stderr)
         return 2
     jobs, evals = protocol(args.seeds, args.k_seeds, args.ks)
     try:
