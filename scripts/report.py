@@ -138,6 +138,14 @@ def run_dir_of(args: ReportConfig, job: Job) -> Path:
     return Path(args.keep if args.keep is not None else args.runs) / job.name
 
 
+def done_in(folder: Path, args: ReportConfig, evals: list, job: Job) -> bool:
+    """The job's run in `folder` (runs/ or the kept one) is trained to the budget and all
+    its evaluations are current."""
+    return finished(folder, args.samples) and all(
+        evaluation_current(eval_path(folder, p, plan), folder)
+        for ejob, _, p, plan in evals if ejob == job)
+
+
 def run_minutes(args: ReportConfig, jobs: list[Job]) -> dict[str, list[float]]:
     """Training minutes of a run at this budget, per variant, one figure per run that has a
     training summary, at its rate (that of its last sitting, so a resumed run counts at
@@ -164,11 +172,8 @@ def expected_minutes(args: ReportConfig, jobs: list[Job], evals: list, job: Job)
     left and no run of its variant has been timed yet."""
     run = Path(args.runs) / job.name
     mine = [(p, plan) for ejob, _, p, plan in evals if ejob == job]
-    if args.keep is not None:
-        kept = Path(args.keep) / job.name
-        if finished(kept, args.samples) and all(
-                evaluation_current(eval_path(kept, p, plan), kept) for p, plan in mine):
-            return 0.0  # (at most its alignment to make, seconds)
+    if args.keep is not None and done_in(Path(args.keep) / job.name, args, evals, job):
+        return 0.0  # (at most its alignment to make, seconds)
     evaluations = EVALUATION_MINUTES * sum(
         not evaluation_current(eval_path(run, p, plan), run) for p, plan in mine)
     if finished(run, args.samples):
@@ -551,8 +556,7 @@ def main(argv: list[str] | None = None) -> int:
             kept = None if args.keep is None else Path(args.keep) / job.name
             record = None if kept is None else kept_record(kept)
             weights = run_dir / "model.pt"
-            if (record is not None and finished(kept, args.samples)
-                    and all(evaluation_current(kept / p.name, kept) for p in paths)
+            if (record is not None and done_in(kept, args, evals, job)
                     and not (weights.exists()
                              and file_sha256(weights) != record["model_sha256"])
                     # its alignment is made while its weights are here to make it from
