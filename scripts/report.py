@@ -12,7 +12,9 @@ the report can be made in several sittings. A run interrupted mid-training resum
 its checkpoint. --max-minutes only stops new runs from starting: a started run is trained
 and evaluated to its end. --end-minutes (the end of the sitting) lets a run start, even
 after --max-minutes, only if its variant's rate measured in this batch says it ends by
-then. With --keep DIR (a folder that is committed), each run whose
+then. --head-start (with --end-minutes) trains a run that does not fit as far as it gets by
+the end instead of leaving its core idle; the next sitting resumes it from its checkpoint
+(so long as runs/ is still there). With --keep DIR (a folder that is committed), each run whose
 evaluations are done is also kept there without its weights (case_agent.run_jobs.keep_run),
 a run kept there counts as done, and the report is made from the kept runs alone: a
 protocol of more hours than one session goes on in the next, on a machine whose runs/
@@ -75,6 +77,10 @@ class ReportConfig:
     # --max-minutes (run_jobs.Deadline); with --keep, the runs that fit a session's last
     # hours are made in it instead of being cut off when its runs/ folder goes
     end_minutes: float | None = None
+    # with --end-minutes: a run that does not fit in the sitting is not left out but trained
+    # as far as it gets by the end (train.py --stop-after-minutes), once the runs that fit
+    # have started, so that no core idles at a session's end; the next sitting resumes it
+    head_start: bool = False
     write_only: bool = False  # rewrite the report from what exists, train nothing
     # a folder (committed) where every run is kept without its weights once its evaluations
     # are done; a run kept there counts as done (see the module's docstring)
@@ -120,6 +126,20 @@ def protocol(seeds: list[int], k_seeds: list[int], ks: list[int]) -> tuple[list[
 # Each run's scripts/plan_alignment.py figures on the held-out states, made after its
 # evaluations and kept with them (a run kept before it existed has none).
 ALIGNMENT = "alignment.json"
+
+
+# Minutes of a head start's sitting left for what is not training: loading the data before
+# the clock of --stop-after-minutes starts, and the checkpoint it stops at.
+HEAD_START_SLACK = 2.0
+
+
+def train_command(args: ReportConfig, job: Job) -> list[str]:
+    """The command that trains (or resumes) a job's run to the batch's budget."""
+    return [PY, "scripts/train.py", "--data", args.data, "--variant", job.variant,
+            "--k", str(job.k), "--seed", str(job.seed), "--samples", str(args.samples),
+            "--lr-schedule", args.lr_schedule, "--runs-dir", args.runs,
+            "--precision", args.precision, "--heldout-every", str(args.heldout_every),
+            "--threads", "1", "--no-progress-bar"]
 
 
 def eval_path(run: Path, progress: str, plan_source: str | None) -> Path:
@@ -530,6 +550,10 @@ def main(argv: list[str] | None = None) -> int:
               f"run of a variant not timed yet starts only before --max-minutes), got "
               f"{args.max_minutes}", file=sys.stderr)
         return 2
+    if args.head_start and args.end_minutes is None:
+        print("error: --head-start needs --end-minutes (the end it trains up to)",
+              file=sys.stderr)
+        return 2
     if not (Path(args.data) / "meta.json").exists() and not args.write_only:
         print(f"error: no dataset at {args.data} (make it with scripts/generate_data.py)",
               file=sys.stderr)
@@ -563,12 +587,7 @@ def main(argv: list[str] | None = None) -> int:
                     and (evaluation_current(kept / ALIGNMENT, kept) or not weights.exists())):
                 return
             if not finished(run_dir, args.samples):
-                run_script([PY, "scripts/train.py", "--data", args.data, "--variant",
-                            job.variant, "--k", str(job.k), "--seed", str(job.seed),
-                            "--samples", str(args.samples), "--lr-schedule", args.lr_schedule,
-                            "--runs-dir", args.runs, "--precision", args.precision,
-                            "--heldout-every", str(args.heldout_every), "--threads", "1",
-                            "--no-progress-bar"], ROOT, env)
+                run_script(train_command(args, job), ROOT, env)
             for ejob, _, progress, plan in evals:
                 if ejob != job:
                     continue
@@ -592,8 +611,20 @@ def main(argv: list[str] | None = None) -> int:
                         protocol_record(args))
                 write_results(args, jobs, evals, given)
 
+        def head_start(job: Job, minutes_left: float) -> None:
+            """Train a run that does not fit as far as it gets by the end (no evaluation)."""
+            kept = None if args.keep is None else Path(args.keep) / job.name
+            if finished(Path(args.runs) / job.name, args.samples) or (
+                    kept is not None and done_in(kept, args, evals, job)):
+                return
+            minutes = max(minutes_left - HEAD_START_SLACK, 1.0)
+            print(f"head start: {job.name} for {minutes:.1f} min, to be resumed", flush=True)
+            run_script([*train_command(args, job), "--stop-after-minutes", f"{minutes:.1f}"],
+                       ROOT, env)
+
         run_pool(jobs, pipeline, args.jobs, deadline,
-                 lambda job: expected_minutes(args, jobs, evals, job))
+                 lambda job: expected_minutes(args, jobs, evals, job),
+                 head_start if args.head_start else None)
     write_results(args, jobs, evals, given)
     return 0
 

@@ -12,6 +12,10 @@ Killing it and rerunning the same command resumes from the last checkpoint. Both
 (or several machines) in one run, DDP over gloo, each process one thread:
 
     torchrun --nproc-per-node 2 scripts/train.py --data data/paper --threads 1 ...
+
+--stop-after-minutes M ends the sitting at the first checkpoint after M minutes of training
+(exit status 0, no model.pt: torchrun takes any other status for a failure); the same command
+resumes it.
 """
 
 from __future__ import annotations
@@ -41,8 +45,16 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if os.environ.get("RANK", "0") == "0":  # torchrun: one report, from rank 0
+    leader = os.environ.get("RANK", "0") == "0"  # torchrun: one report, from rank 0
+    if leader:
         print(json.dumps(summary, indent=2))
+    if summary.get("stopped_at") is not None:
+        if leader:
+            print(f"stopped at step {summary['stopped_at']} of {summary['steps']} "
+                  f"(--stop-after-minutes {config.stop_after_minutes}); the same command "
+                  f"resumes it from {config.run_dir / 'checkpoint.pt'}", file=sys.stderr)
+        return 0  # what was asked (torchrun takes any other status for a failed worker)
+    if leader:
         print(f"model: {config.run_dir / 'model.pt'}")
     return 0
 

@@ -242,6 +242,45 @@ def test_a_run_started_before_the_deadline_is_evaluated_and_kept_after_it(
     assert not (runs / "case_ci_k4_s0").exists()  # started after the deadline: not at all
 
 
+def test_a_run_that_does_not_fit_gets_a_head_start_and_is_finished_in_the_next_sitting(
+        tmp_path: Path, monkeypatch) -> None:
+    """--head-start: runs the deadline does not allow (here all four: no variant timed,
+    --max-minutes passed) are trained up to the end (train.py --stop-after-minutes: the
+    minutes left less the slack), not evaluated or kept; the next sitting resumes them
+    (here: one step, trained already), evaluates and keeps them without training again."""
+    more = ["--jobs", "1", "--max-minutes", "0", "--end-minutes", "30", "--head-start"]
+    argv, runs, keep, results = _tiny_protocol(tmp_path, *more)
+    seen: list[list[str]] = []
+    real_run_script = report.run_script
+
+    def spy(cmd: list[str], *rest: object) -> None:
+        seen.append(cmd)
+        real_run_script(cmd, *rest)
+
+    monkeypatch.setattr(report, "run_script", spy)
+    assert report.main(argv) == 0
+    trained = [c for c in seen if "scripts/train.py" in c]
+    assert [c[c.index("--variant") + 1] for c in trained] == [
+        "case", "case_ci", "case_ci_l", "cpv_full"]
+    for cmd in trained:
+        minutes = float(cmd[cmd.index("--stop-after-minutes") + 1])
+        assert 30 - report.HEAD_START_SLACK - 1 < minutes <= 30 - report.HEAD_START_SLACK
+    assert all("scripts/train.py" in c for c in seen)  # no evaluation, no alignment
+    assert not keep.exists() or not list(keep.iterdir())
+    assert all((runs / name / "model.pt").exists()
+               for name in ("case_k4_s0", "case_ci_k4_s0", "case_ci_l_k4_s0", "cpv_full_k4_s0"))
+    assert "Incomplete: 0/4 training runs" in results.read_text()
+    seen.clear()
+    assert report.main(argv[:-len(more)]) == 0  # the next sitting, no deadline
+    assert not any("scripts/train.py" in c for c in seen)
+    assert sum("scripts/evaluate.py" in c for c in seen) == 7
+    assert "All runs finished." in results.read_text()
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "report.py"),
+                           "--head-start"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "--head-start needs --end-minutes" in proc.stderr, \
+        proc.stderr
+
+
 def test_a_run_starts_only_if_its_measured_time_fits_before_the_end(tmp_path: Path) -> None:
     """--end-minutes: a run whose variant has been timed in this batch is expected to take
     that run's time (with a margin, and its evaluations); a done run takes nothing; a

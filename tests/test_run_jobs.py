@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from case_agent.run_jobs import (KEPT, Deadline, evaluate_command, evaluation_current,
-                                 keep_run, kept_scalars, run_pool, run_script,
-                                 single_thread_env, steps_done, trained_to)
+from case_agent.run_jobs import (HEAD_START_MINUTES, KEPT, Deadline, evaluate_command,
+                                 evaluation_current, keep_run, kept_scalars, run_pool,
+                                 run_script, single_thread_env, steps_done, trained_to)
 
 
 def make_run(path: Path, steps: int) -> Path:
@@ -139,6 +139,34 @@ def test_with_an_end_a_job_starts_only_if_its_expected_time_fits() -> None:
     seen = []
     run_pool([5.0, 50.0, 1.0, None], seen.append, 1, late, expected_minutes=lambda m: m)
     assert seen == [5.0, 1.0]  # the long one and the unknown one skipped, the next taken
+
+
+def test_with_a_head_start_what_does_not_fit_runs_up_to_the_end_after_what_fits() -> None:
+    """run_pool(head_start=): the items the deadline skips go, once every item was offered,
+    to head_start with the minutes left; none with less than HEAD_START_MINUTES left, none
+    without an end. A failure stops neither the other items nor the head starts."""
+    late = Deadline(-1.0, end_minutes=30.0)
+    seen: list[tuple[str, float | None, float | None]] = []
+
+    def job(m: float | None) -> None:
+        seen.append(("job", m, None))
+        if m == 5.0:
+            raise RuntimeError("job 5 failed")
+
+    def head_start(m: float | None, left: float) -> None:
+        seen.append(("head", m, left))
+
+    with pytest.raises(RuntimeError, match="job 5 failed"):
+        run_pool([50.0, 5.0, None, 1.0], job, 1, late, expected_minutes=lambda m: m,
+                 head_start=head_start)
+    assert [s[:2] for s in seen] == [("job", 5.0), ("job", 1.0), ("head", 50.0),
+                                     ("head", None)]
+    assert all(29.0 < s[2] <= 30.0 for s in seen[2:])
+    seen.clear()
+    nearly = Deadline(-1.0, end_minutes=HEAD_START_MINUTES - 0.5)
+    run_pool([50.0, 1.0], job, 2, nearly, expected_minutes=lambda m: m, head_start=head_start)
+    assert seen == [("job", 1.0, None)]
+    assert Deadline(10.0).minutes_left() is None and 29 < late.minutes_left() <= 30
 
 
 def test_steps_done_reads_the_checkpoint_and_is_0_without_a_readable_one(tmp_path: Path

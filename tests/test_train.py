@@ -108,6 +108,7 @@ def test_train_config_checks() -> None:
                          ({"lr_schedule": "linear"}, "lr_schedule"),
                          ({"progress": "psychic"}, "progress must"),
                          ({"heldout_every": -1}, "heldout_every"),
+                         ({"stop_after_minutes": 0.0}, "stop_after_minutes must be > 0"),
                          ({"no_such_key": 1}, "unknown training config keys.*no_such_key")):
         with pytest.raises(ValueError, match=message):
             TrainConfig.from_dict(bad)
@@ -323,6 +324,36 @@ def test_resume_after_a_kill_gives_identical_weights(data_dir: Path, tmp_path: P
     again = train(broken)
     assert again["resumed_from"] == steps
     assert_same_tensors(weights(run / "model.pt"), a["model"])
+
+
+def test_a_sitting_stopped_on_time_resumes_to_the_same_weights(data_dir: Path,
+                                                               tmp_path: Path) -> None:
+    """--stop-after-minutes ends the sitting at the first checkpoint past the time (here at
+    once: the first one, step 3), leaving no model; the run then resumes from it to the
+    weights of a run made in one go."""
+    steps = 7
+    whole = config(data_dir, tmp_path, "whole", steps, checkpoint_every=3)
+    train(whole)
+    cut = replace(whole, name="cut", stop_after_minutes=1e-9)
+    summary = train(cut)
+    run = tmp_path / "cut"
+    assert summary["stopped_at"] == 3 and summary["steps"] == steps
+    assert load_checkpoint(run / "checkpoint.pt")["step"] == 3
+    assert not (run / "model.pt").exists() and not (run / "train_summary.json").exists()
+    again = train(cut)  # the same command: one more sitting, stopped at the next checkpoint
+    assert again["resumed_from"] == 3 and again["stopped_at"] == 6
+    assert again["train_seconds"] > summary["train_seconds"]
+    last = train(replace(cut, stop_after_minutes=60.0))  # time enough to finish
+    assert last["resumed_from"] == 6 and "stopped_at" not in last
+    assert_same_tensors(weights(tmp_path / "whole" / "model.pt"), weights(run / "model.pt"))
+    # The script: exit status 0 (what was asked), and how to resume.
+    proc = run_script("--data", str(data_dir), "--runs-dir", str(tmp_path), "--name", "cli",
+                      "--samples", str(steps * BATCH), "--batch-size", str(BATCH),
+                      "--embed-dim", "16", "--checkpoint-every", "2", "--threads", "1",
+                      "--no-progress-bar", "--stop-after-minutes", "1e-9")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "stopped at step 2 of 7" in proc.stderr and "resumes it" in proc.stderr
+    assert not (tmp_path / "cli" / "model.pt").exists()
 
 
 def test_same_seed_same_run(data_dir: Path, tmp_path: Path) -> None:
@@ -596,6 +627,12 @@ def test_ddp_two_processes_deterministic_and_resumable(data_dir: Path,
         proc = run_torchrun(2, *common, "--name", name, "--samples", str(samples))
         assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.count('"world_size": 2') == 1  # one report, from rank 0
+    # Extended, in two sittings: one stopped on time (both ranks at the same checkpoint).
+    proc = run_torchrun(2, *common, "--name", "c", "--samples", "96",
+                        "--stop-after-minutes", "1e-9")
+    assert proc.returncode == 0 and "stopped at step 4 of 6" in proc.stderr, \
+        proc.stderr[-3000:]
+    assert load_checkpoint(tmp_path / "c" / "checkpoint.pt")["step"] == 4
     proc = run_torchrun(2, *common, "--name", "c", "--samples", "96")
     assert proc.returncode == 0, proc.stderr[-3000:]
     a, b, c = (weights(tmp_path / n / "model.pt") for n in "abc")

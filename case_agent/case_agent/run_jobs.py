@@ -15,7 +15,9 @@ import math
 import os
 import subprocess
 import sys
+import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -31,6 +33,9 @@ KEPT = "kept.json"
 KEPT_FILES = ("config.json", "train_summary.json")  # copied as they are
 
 T = TypeVar("T")
+# The least time to the end worth a head start (run_pool): loading the data and the held-out
+# states takes a minute or so before a run trains at all.
+HEAD_START_MINUTES = 5.0
 
 
 def single_thread_env() -> dict[str, str]:
@@ -149,6 +154,10 @@ class Deadline:
     def passed(self) -> bool:
         return self.minutes is not None and self.elapsed_minutes() > self.minutes
 
+    def minutes_left(self) -> float | None:
+        """Minutes to the end (None without one)."""
+        return None if self.end_minutes is None else self.end_minutes - self.elapsed_minutes()
+
     def allows(self, expected_minutes: float | None = None) -> bool:
         """May a job expected to take this long (None: not known) start now?"""
         if self.end_minutes is None:
@@ -160,16 +169,51 @@ class Deadline:
 
 def run_pool(items: Iterable[T], job: Callable[[T], None], workers: int,
              deadline: Deadline,
-             expected_minutes: Callable[[T], float | None] | None = None) -> None:
+             expected_minutes: Callable[[T], float | None] | None = None,
+             head_start: Callable[[T, float], None] | None = None) -> None:
     """job(item) for each item in order, `workers` at a time (independent single-thread runs
     side by side use 2 cores better than one run of 2 threads: docs/benchmarks.md,
     training); an item the deadline does not allow when a worker comes to it is skipped
-    (`expected_minutes(item)`, asked then, is how long it would take: Deadline.allows). The
-    first failure is raised."""
-    def guarded(item: T) -> None:
-        if deadline.allows(None if expected_minutes is None else expected_minutes(item)):
-            job(item)
+    (`expected_minutes(item)`, asked then, is how long it would take: Deadline.allows).
+    With `head_start` and an end (Deadline.end_minutes), a skipped item is not dropped: once
+    every item has been offered (so the ones that fit go first), a free worker hands it to
+    head_start(item, minutes left to the end), if at least HEAD_START_MINUTES are left, to
+    make what progress it can by the end (a run trained part of the way, resumed in the next
+    sitting) instead of leaving its core idle. A failed item does not stop the others; the
+    first failure is raised at the end."""
+    pending: deque[T] = deque(items)
+    skipped: deque[T] = deque()
+    lock = threading.Lock()
+    failures: list[BaseException] = []
+
+    def attempt(call: Callable[..., None], *args: Any) -> None:
+        try:
+            call(*args)
+        except Exception as e:  # noqa: BLE001 (kept, raised at the end)
+            with lock:
+                failures.append(e)
+
+    def worker() -> None:
+        while True:
+            with lock:
+                if pending:
+                    item, first = pending.popleft(), True
+                elif skipped:
+                    item, first = skipped.popleft(), False
+                else:
+                    return
+            if deadline.allows(None if expected_minutes is None else expected_minutes(item)):
+                attempt(job, item)
+            elif head_start is not None and first:
+                with lock:
+                    skipped.append(item)
+            elif head_start is not None:
+                left = deadline.minutes_left()
+                if left is not None and left >= HEAD_START_MINUTES:
+                    attempt(head_start, item, left)
 
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        for future in [pool.submit(guarded, item) for item in items]:
+        for future in [pool.submit(worker) for _ in range(workers)]:
             future.result()
+    if failures:
+        raise failures[0]

@@ -71,6 +71,10 @@ class TrainConfig:
     # Keep the weights every snapshot_every steps (0: never) as snapshots/model_<samples>.pt,
     # with the training time so far: success against training time (scripts/success_curve.py).
     snapshot_every: int = 0
+    # End this sitting at the first checkpoint after this many minutes of training (None:
+    # train to the budget): the run is left to resume from there (no model.pt, no
+    # train_summary.json), e.g. to use a session's last minutes.
+    stop_after_minutes: float | None = None
     threads: int = 0  # torch intra-op threads per process; 0 = torch's default
     progress_bar: bool = True  # a tqdm bar on stderr (rank 0)
     # The progress mode the trained policy acts with unless told otherwise (recorded in its
@@ -93,6 +97,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.k < 0:
             raise ValueError(f"k must be >= 0, got {self.k}")
+        if self.stop_after_minutes is not None and not self.stop_after_minutes > 0:
+            raise ValueError(f"stop_after_minutes must be > 0, got {self.stop_after_minutes}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.lr_schedule not in LR_SCHEDULES:
@@ -147,7 +153,7 @@ _RECORD_ONLY = ("world_size", "precision_used")
 # moved; the held-out measurement reads the weights only; progress is for acting later).
 _RESUMABLE_DIFFERENCES = {"checkpoint_every", "log_every", "threads", "progress_bar",
                           "runs_dir", "heldout_every", "heldout_states", "snapshot_every",
-                          "progress"}
+                          "progress", "stop_after_minutes"}
 # Keys added to the record after checkpoints were made: the value that reproduces what the
 # code did before the key existed (hidden..lambda_p: ModelConfig's defaults, which
 # TrainConfig did not set before it held a ModelConfig).
@@ -232,6 +238,17 @@ def _mean_parts(world: _World, parts: dict[str, float]) -> dict[str, float]:
     t = torch.tensor([parts[k] for k in keys], dtype=torch.float64)
     dist.all_reduce(t)
     return {k: float(v) / world.size for k, v in zip(keys, t.tolist())}
+
+
+def _any_rank(world: _World, flag: bool) -> bool:
+    """Whether the flag is set on any process: every rank stops at the same step."""
+    if world.size == 1:
+        return flag
+    import torch.distributed as dist
+
+    t = torch.tensor([int(flag)])
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return bool(t.item())
 
 
 def data_seed(seed: int, world: _World) -> np.random.SeedSequence:
@@ -331,6 +348,8 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
                disable=not (config.progress_bar and world.leader))
     step = start
     heldout_last: dict[str, float] = {}
+    stop_seconds = None if config.stop_after_minutes is None else 60 * config.stop_after_minutes
+    stopped_at = None
 
     def measure_heldout(done: int) -> None:
         nonlocal heldout_last
@@ -370,6 +389,9 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
             if done % config.checkpoint_every == 0 or done == config.steps:
                 _save(ckpt_path, model, optimizer, rng, done, record, policy, parts, world,
                       seconds)
+                if (stop_seconds is not None and done < config.steps
+                        and _any_rank(world, time.perf_counter() - t0 > stop_seconds)):
+                    stopped_at = done  # right after its checkpoint: resumes exactly here
             if config.snapshot_every and done % config.snapshot_every == 0 and world.leader:
                 save_checkpoint(run_dir / "snapshots" / f"model_{done * config.batch_size}.pt",
                                 model, train_config=record, policy=policy, step=done,
@@ -377,9 +399,18 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
                                 data_split={"test_fraction":
                                             float(data.meta.config["test_fraction"])})
             bar.update(1)
+            if stopped_at is not None:
+                break
     finally:
         bar.close()
     elapsed = time.perf_counter() - t0
+    if stopped_at is not None:
+        if writer is not None:
+            writer.close()
+        return {"name": config.name, "steps": config.steps, "resumed_from": start,
+                "stopped_at": stopped_at, "world_size": world.size, "precision": precision,
+                "samples_per_s": (stopped_at - start) * config.batch_size / elapsed,
+                "train_seconds": seconds_before + elapsed, "final": last}
     ran = config.steps - start
     summary = {"name": config.name, "steps": config.steps, "resumed_from": start,
                "world_size": world.size, "precision": precision,
