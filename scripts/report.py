@@ -129,7 +129,8 @@ ALIGNMENT = "alignment.json"
 
 
 # Minutes of a head start's sitting left for what is not training: loading the data before
-# the clock of --stop-after-minutes starts, and the checkpoint it stops at.
+# the clock of --stop-after-minutes starts, and the steps (and held-out measurements) up to
+# the first checkpoint after it, where the run stops.
 HEAD_START_SLACK = 2.0
 
 
@@ -238,13 +239,14 @@ def check_kept(args: ReportConfig, jobs: list[Job]) -> None:
 def protocol_command(given: list[str]) -> str:
     """The command line of the protocol, without the flags that only pace or print it."""
     pacing = ("--max-minutes", "--end-minutes")
+    switches = ("--write-only", "--no-write-only", "--head-start", "--no-head-start")
     argv, skip = [], False
     for arg in given:
         if skip:
             skip = False
         elif arg in pacing:
             skip = True
-        elif arg != "--write-only" and not arg.startswith(tuple(f"{p}=" for p in pacing)):
+        elif arg not in switches and not arg.startswith(tuple(f"{p}=" for p in pacing)):
             argv.append(arg)
     return " ".join(["python scripts/report.py", *argv])
 
@@ -612,15 +614,20 @@ def main(argv: list[str] | None = None) -> int:
                 write_results(args, jobs, evals, given)
 
         def head_start(job: Job, minutes_left: float) -> None:
-            """Train a run that does not fit as far as it gets by the end (no evaluation)."""
+            """Train a run that does not fit as far as it gets by the end; one that gets to
+            its budget is then evaluated and kept, as any run, if that fits in what is left
+            (else the next sitting does it, while runs/ is there)."""
             kept = None if args.keep is None else Path(args.keep) / job.name
             if finished(Path(args.runs) / job.name, args.samples) or (
                     kept is not None and done_in(kept, args, evals, job)):
                 return
-            minutes = max(minutes_left - HEAD_START_SLACK, 1.0)
+            minutes = minutes_left - HEAD_START_SLACK  # run_pool: >= HEAD_START_MINUTES left
             print(f"head start: {job.name} for {minutes:.1f} min, to be resumed", flush=True)
             run_script([*train_command(args, job), "--stop-after-minutes", f"{minutes:.1f}"],
                        ROOT, env)
+            if finished(Path(args.runs) / job.name, args.samples) and deadline.allows(
+                    expected_minutes(args, jobs, evals, job)):
+                pipeline(job)
 
         run_pool(jobs, pipeline, args.jobs, deadline,
                  lambda job: expected_minutes(args, jobs, evals, job),

@@ -246,18 +246,26 @@ def test_a_run_that_does_not_fit_gets_a_head_start_and_is_finished_in_the_next_s
         tmp_path: Path, monkeypatch) -> None:
     """--head-start: runs the deadline does not allow (here all four: no variant timed,
     --max-minutes passed) are trained up to the end (train.py --stop-after-minutes: the
-    minutes left less the slack), not evaluated or kept; the next sitting resumes them
-    (here: one step, trained already), evaluates and keeps them without training again."""
+    minutes left less the slack); one that reaches its budget is then evaluated and kept in
+    the same sitting if that fits (here three), else (CASE+CI, made not to fit) the next
+    sitting evaluates and keeps it without training it again. The command the report cites
+    leaves the pacing flags out, so it runs."""
     more = ["--jobs", "1", "--max-minutes", "0", "--end-minutes", "30", "--head-start"]
     argv, runs, keep, results = _tiny_protocol(tmp_path, *more)
     seen: list[list[str]] = []
-    real_run_script = report.run_script
+    real_run_script, real_expected = report.run_script, report.expected_minutes
 
     def spy(cmd: list[str], *rest: object) -> None:
         seen.append(cmd)
         real_run_script(cmd, *rest)
 
+    def case_ci_does_not_fit(args, jobs, evals, job):  # noqa: ANN001, ANN202
+        trained = report.finished(Path(args.runs) / job.name, args.samples)
+        return 1e3 if job.variant == "case_ci" and trained else real_expected(
+            args, jobs, evals, job)
+
     monkeypatch.setattr(report, "run_script", spy)
+    monkeypatch.setattr(report, "expected_minutes", case_ci_does_not_fit)
     assert report.main(argv) == 0
     trained = [c for c in seen if "scripts/train.py" in c]
     assert [c[c.index("--variant") + 1] for c in trained] == [
@@ -265,15 +273,20 @@ def test_a_run_that_does_not_fit_gets_a_head_start_and_is_finished_in_the_next_s
     for cmd in trained:
         minutes = float(cmd[cmd.index("--stop-after-minutes") + 1])
         assert 30 - report.HEAD_START_SLACK - 1 < minutes <= 30 - report.HEAD_START_SLACK
-    assert all("scripts/train.py" in c for c in seen)  # no evaluation, no alignment
-    assert not keep.exists() or not list(keep.iterdir())
-    assert all((runs / name / "model.pt").exists()
-               for name in ("case_k4_s0", "case_ci_k4_s0", "case_ci_l_k4_s0", "cpv_full_k4_s0"))
-    assert "Incomplete: 0/4 training runs" in results.read_text()
+    assert sum("scripts/evaluate.py" in c for c in seen) == 6  # all but CASE+CI's one
+    assert sorted(p.name for p in keep.iterdir()) == [
+        "case_ci_l_k4_s0", "case_k4_s0", "cpv_full_k4_s0"]
+    assert (runs / "case_ci_k4_s0" / "model.pt").exists()
+    text = results.read_text()
+    assert "Incomplete: 3/4 training runs" in text
+    cited = text.split("Made by `", 1)[1].split("`", 1)[0]
+    assert "--head-start" not in cited and "--max-minutes" not in cited, cited
     seen.clear()
-    assert report.main(argv[:-len(more)]) == 0  # the next sitting, no deadline
+    monkeypatch.setattr(report, "expected_minutes", real_expected)
+    assert report.main(cited.split()[2:]) == 0  # the next sitting, by the cited command
     assert not any("scripts/train.py" in c for c in seen)
-    assert sum("scripts/evaluate.py" in c for c in seen) == 7
+    assert [c[c.index("--out") + 1] for c in seen if "scripts/evaluate.py" in c] == [
+        str(runs / "case_ci_k4_s0" / "eval_latent.json")]
     assert "All runs finished." in results.read_text()
     proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "report.py"),
                            "--head-start"], capture_output=True, text=True, timeout=60)

@@ -162,6 +162,21 @@ def test_with_a_head_start_what_does_not_fit_runs_up_to_the_end_after_what_fits(
     assert [s[:2] for s in seen] == [("job", 5.0), ("job", 1.0), ("head", 50.0),
                                      ("head", None)]
     assert all(29.0 < s[2] <= 30.0 for s in seen[2:])
+    # An item that fits when offered again runs in full; an error in asking how long an
+    # item takes is a failure of that item alone.
+    seen.clear()
+    offers: list[float] = []
+
+    def expected(m: float) -> float:
+        offers.append(m)
+        if m == 3.0:
+            raise OSError("unreadable summary")
+        return 1.0 if offers.count(m) > 1 else m
+
+    with pytest.raises(OSError, match="unreadable summary"):
+        run_pool([40.0, 3.0, 2.0], job, 1, late, expected_minutes=expected,
+                 head_start=head_start)
+    assert seen == [("job", 2.0, None), ("job", 40.0, None)]
     seen.clear()
     nearly = Deadline(-1.0, end_minutes=HEAD_START_MINUTES - 0.5)
     run_pool([50.0, 1.0], job, 2, nearly, expected_minutes=lambda m: m, head_start=head_start)

@@ -108,7 +108,8 @@ def test_train_config_checks() -> None:
                          ({"lr_schedule": "linear"}, "lr_schedule"),
                          ({"progress": "psychic"}, "progress must"),
                          ({"heldout_every": -1}, "heldout_every"),
-                         ({"stop_after_minutes": 0.0}, "stop_after_minutes must be > 0"),
+                         ({"stop_after_minutes": 0.0}, "stop_after_minutes must be finite"),
+                         ({"stop_after_minutes": float("inf")}, "finite and > 0, got inf"),
                          ({"no_such_key": 1}, "unknown training config keys.*no_such_key")):
         with pytest.raises(ValueError, match=message):
             TrainConfig.from_dict(bad)
@@ -354,6 +355,9 @@ def test_a_sitting_stopped_on_time_resumes_to_the_same_weights(data_dir: Path,
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "stopped at step 2 of 7" in proc.stderr and "resumes it" in proc.stderr
     assert not (tmp_path / "cli" / "model.pt").exists()
+    # A setting of the sitting, not of the run: in no record.
+    assert "stop_after_minutes" not in json.loads((run / "config.json").read_text())
+    assert "stop_after_minutes" not in load_checkpoint(run / "model.pt")["train_config"]
 
 
 def test_same_seed_same_run(data_dir: Path, tmp_path: Path) -> None:

@@ -186,12 +186,18 @@ def run_pool(items: Iterable[T], job: Callable[[T], None], workers: int,
     lock = threading.Lock()
     failures: list[BaseException] = []
 
-    def attempt(call: Callable[..., None], *args: Any) -> None:
-        try:
-            call(*args)
-        except Exception as e:  # noqa: BLE001 (kept, raised at the end)
+    def offer(item: T, first: bool) -> None:
+        if deadline.allows(None if expected_minutes is None else expected_minutes(item)):
+            job(item)
+        elif head_start is not None and first:
             with lock:
-                failures.append(e)
+                skipped.append(item)
+        elif head_start is not None:
+            left = deadline.minutes_left()
+            if left is not None and left >= HEAD_START_MINUTES:
+                head_start(item, left)
+            else:
+                print(f"no head start for {item}: {left} min left", file=sys.stderr)
 
     def worker() -> None:
         while True:
@@ -202,15 +208,12 @@ def run_pool(items: Iterable[T], job: Callable[[T], None], workers: int,
                     item, first = skipped.popleft(), False
                 else:
                     return
-            if deadline.allows(None if expected_minutes is None else expected_minutes(item)):
-                attempt(job, item)
-            elif head_start is not None and first:
+            try:
+                offer(item, first)
+            except Exception as e:  # kept, raised at the end; the other items go on
+                print(f"failed: {item}: {e!r}", file=sys.stderr, flush=True)
                 with lock:
-                    skipped.append(item)
-            elif head_start is not None:
-                left = deadline.minutes_left()
-                if left is not None and left >= HEAD_START_MINUTES:
-                    attempt(head_start, item, left)
+                    failures.append(e)
 
     with ThreadPoolExecutor(max_workers=workers) as pool:
         for future in [pool.submit(worker) for _ in range(workers)]:

@@ -72,8 +72,9 @@ class TrainConfig:
     # with the training time so far: success against training time (scripts/success_curve.py).
     snapshot_every: int = 0
     # End this sitting at the first checkpoint after this many minutes of training (None:
-    # train to the budget): the run is left to resume from there (no model.pt, no
-    # train_summary.json), e.g. to use a session's last minutes.
+    # train to the budget): the run is left to resume from there, writing neither model.pt
+    # nor train_summary.json, e.g. to use a session's last minutes. A setting of the sitting,
+    # not of the run: not recorded.
     stop_after_minutes: float | None = None
     threads: int = 0  # torch intra-op threads per process; 0 = torch's default
     progress_bar: bool = True  # a tqdm bar on stderr (rank 0)
@@ -97,8 +98,10 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.k < 0:
             raise ValueError(f"k must be >= 0, got {self.k}")
-        if self.stop_after_minutes is not None and not self.stop_after_minutes > 0:
-            raise ValueError(f"stop_after_minutes must be > 0, got {self.stop_after_minutes}")
+        if self.stop_after_minutes is not None and not (
+                math.isfinite(self.stop_after_minutes) and self.stop_after_minutes > 0):
+            raise ValueError(f"stop_after_minutes must be finite and > 0, got "
+                             f"{self.stop_after_minutes}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.lr_schedule not in LR_SCHEDULES:
@@ -124,7 +127,8 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         """The flat record written to config.json and checkpoints: the model's fields among
         the others (tuples as lists), as runs have always recorded them."""
-        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "model"}
+        d = {f.name: getattr(self, f.name) for f in fields(self)
+             if f.name not in ("model", "stop_after_minutes")}
         d.update(self.model.to_dict())
         return d
 
@@ -349,7 +353,7 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
     step = start
     heldout_last: dict[str, float] = {}
     stop_seconds = None if config.stop_after_minutes is None else 60 * config.stop_after_minutes
-    stopped_at = None
+    stopped_at, stopped_seconds = None, 0.0
 
     def measure_heldout(done: int) -> None:
         nonlocal heldout_last
@@ -391,7 +395,8 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
                       seconds)
                 if (stop_seconds is not None and done < config.steps
                         and _any_rank(world, time.perf_counter() - t0 > stop_seconds)):
-                    stopped_at = done  # right after its checkpoint: resumes exactly here
+                    # right after its checkpoint: resumes exactly here, at this time
+                    stopped_at, stopped_seconds = done, seconds
             if config.snapshot_every and done % config.snapshot_every == 0 and world.leader:
                 save_checkpoint(run_dir / "snapshots" / f"model_{done * config.batch_size}.pt",
                                 model, train_config=record, policy=policy, step=done,
@@ -410,7 +415,7 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
         return {"name": config.name, "steps": config.steps, "resumed_from": start,
                 "stopped_at": stopped_at, "world_size": world.size, "precision": precision,
                 "samples_per_s": (stopped_at - start) * config.batch_size / elapsed,
-                "train_seconds": seconds_before + elapsed, "final": last}
+                "train_seconds": stopped_seconds, "final": last}
     ran = config.steps - start
     summary = {"name": config.name, "steps": config.steps, "resumed_from": start,
                "world_size": world.size, "precision": precision,
