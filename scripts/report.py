@@ -617,15 +617,14 @@ def main(argv: list[str] | None = None) -> int:
             """Train a run that does not fit as far as it gets by the end; one that gets to
             its budget is then evaluated and kept, as any run, if that fits in what is left
             (else the next sitting does it, while runs/ is there)."""
-            kept = None if args.keep is None else Path(args.keep) / job.name
-            if finished(Path(args.runs) / job.name, args.samples) or (
-                    kept is not None and done_in(kept, args, evals, job)):
+            run_dir = Path(args.runs) / job.name
+            if finished(run_dir, args.samples):  # (a kept run fits: run_pool never gets here)
                 return
             minutes = minutes_left - HEAD_START_SLACK  # run_pool: >= HEAD_START_MINUTES left
             print(f"head start: {job.name} for {minutes:.1f} min, to be resumed", flush=True)
             run_script([*train_command(args, job), "--stop-after-minutes", f"{minutes:.1f}"],
                        ROOT, env)
-            if finished(Path(args.runs) / job.name, args.samples) and deadline.allows(
+            if finished(run_dir, args.samples) and deadline.allows(
                     expected_minutes(args, jobs, evals, job)):
                 pipeline(job)
 

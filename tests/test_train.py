@@ -657,20 +657,20 @@ def test_ranks_stop_together_when_one_of_them_is_past_its_time(tmp_path: Path) -
     """_any_rank, the stop decision of --stop-after-minutes under torchrun: a flag set on one
     rank alone is set on every rank (else the others would wait in the next all_reduce)."""
     script = tmp_path / "agree.py"
+    # Each rank writes its own file: two processes' prints to one stdout interleave.
     script.write_text(
-        "import os\n"
+        "import sys\n"
         "import torch.distributed as dist\n"
         "from case_agent.train import _any_rank, _join_world\n"
         "world = _join_world()\n"
-        "print(f'rank {world.rank}:', _any_rank(world, world.rank == 1),"
-        " _any_rank(world, False), flush=True)\n"
+        "with open(f'{sys.argv[1]}/rank{world.rank}', 'w') as f:\n"
+        "    f.write(f'{_any_rank(world, world.rank == 1)} {_any_rank(world, False)}')\n"
         "dist.destroy_process_group()\n")
     proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
-                           "--nproc-per-node=2", str(script)], capture_output=True, text=True,
-                          timeout=300)
+                           "--nproc-per-node=2", str(script), str(tmp_path)],
+                          capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert sorted(line for line in proc.stdout.splitlines() if line.startswith("rank")) == [
-        "rank 0: True False", "rank 1: True False"], proc.stdout
+    assert [(tmp_path / f"rank{r}").read_text() for r in (0, 1)] == ["True False"] * 2
 
 
 def test_snapshots_keep_the_weights_and_the_training_time(data_dir: Path,

@@ -409,18 +409,16 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
     finally:
         bar.close()
     elapsed = time.perf_counter() - t0
-    if stopped_at is not None:
-        if writer is not None:
-            writer.close()
-        return {"name": config.name, "steps": config.steps, "resumed_from": start,
-                "stopped_at": stopped_at, "world_size": world.size, "precision": precision,
-                "samples_per_s": (stopped_at - start) * config.batch_size / elapsed,
-                "train_seconds": stopped_seconds, "final": last}
-    ran = config.steps - start
+    ran = (config.steps if stopped_at is None else stopped_at) - start
     summary = {"name": config.name, "steps": config.steps, "resumed_from": start,
                "world_size": world.size, "precision": precision,
                "samples_per_s": ran * config.batch_size / elapsed if ran else None,
                "train_seconds": seconds_before + elapsed, "final": last}
+    if stopped_at is not None:  # the time its checkpoint holds, where the next sitting starts
+        summary.update(stopped_at=stopped_at, train_seconds=stopped_seconds)
+        if writer is not None:
+            writer.close()
+        return summary
     if world.leader:
         measure_heldout(config.steps)
         if writer is not None:
