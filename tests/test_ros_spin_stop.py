@@ -11,15 +11,18 @@ node whose one-shot timer does the damage.
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import textwrap
+import threading
+import time
 
 import pytest
 import rclpy
 from rclpy.context import Context
 
-from craft_sim.ros.plumbing.spin import EXECUTORS, stopped
+from craft_sim.ros.plumbing.spin import EXECUTORS, await_signal_shutdown, stopped
 
 SCRIPT = textwrap.dedent("""
     import sys
@@ -88,9 +91,84 @@ def test_stopped_follows_the_cause_chain():
     context = Context()
     rclpy.init(context=context)
     try:
-        assert stopped(interrupted, context)
         assert not stopped(ValueError("bug"), context)
+        # A stop returns once the context is shut down: here by a thread, as rclpy's signal
+        # thread does a few ms after SIGINT's KeyboardInterrupt.
+        shutdown = threading.Timer(0.3, context.shutdown)
+        start = time.monotonic()
+        shutdown.start()
+        assert stopped(interrupted, context)
+        assert not context.ok() and time.monotonic() - start >= 0.3
     finally:
-        context.shutdown()
+        shutdown.join()
+        context.try_shutdown()
     # Whatever fails once the context is shut down is the shutdown's doing.
     assert stopped(ValueError("context is not valid"), context)
+
+
+def test_the_wait_for_a_signal_shutdown_is_bounded():
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        start = time.monotonic()
+        assert not await_signal_shutdown(context, timeout=0.2)
+        assert 0.2 <= time.monotonic() - start < 5 and context.ok()
+    finally:
+        context.shutdown()
+    assert await_signal_shutdown(context, timeout=0.0)
+
+
+# Ctrl-C for real, while the main thread runs Python (a callback that keeps it busy): the
+# process leaves rclpy.init() only once rclpy's signal thread has shut the context down,
+# so the context's cleanup, which raced that thread (a segfault in rclpy_logging_fini,
+# once in CI), is skipped. What the child reports is the context at that exit.
+SIGINT_SCRIPT = textwrap.dedent("""
+    import sys, time
+    import rclpy
+    import rclpy.context
+    from craft_sim.ros.plumbing.spin import spin_node
+
+    try_shutdown = rclpy.context.Context.try_shutdown
+
+    def reported(self):
+        print(f"ok at exit: {self.ok()}", flush=True)
+        try_shutdown(self)
+
+    rclpy.context.Context.try_shutdown = reported
+
+    def make():
+        node = rclpy.create_node("sigint_probe")
+
+        def busy():
+            t = time.perf_counter()
+            while time.perf_counter() - t < 0.02:
+                pass
+
+        node.create_timer(0.021, busy)
+        print("ready", flush=True)
+        return node
+
+    sys.exit(spin_node(make, "sigint_probe"))
+""")
+
+
+@pytest.mark.parametrize("executor", ["single", "lean"])
+def test_a_real_sigint_leaves_once_the_context_is_shut_down(executor):
+    for i in range(5):  # before the fix: 'ok at exit: True' in about 1 of 18
+        proc = subprocess.Popen([sys.executable, "-c", SIGINT_SCRIPT], stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True,
+                                env={**os.environ, "CRAFT_ROS_EXECUTOR": executor})
+        try:
+            lines = []
+            while not lines or lines[-1] != "ready":
+                line = proc.stdout.readline()
+                assert line, "".join(lines)
+                lines.append(line.strip())
+            time.sleep(0.1 + 0.03 * i)
+            proc.send_signal(signal.SIGINT)
+            out = proc.communicate(timeout=30)[0]
+        finally:
+            proc.kill()
+            proc.wait()
+        assert proc.returncode == 0, out
+        assert "ok at exit: False" in out, out

@@ -64,6 +64,7 @@ from craft_sim.files import atomic_write_json
 from craft_sim.oneshot.episode import EVAL_SIZES, evaluation_size
 from craft_sim.ros.plumbing import convert
 from craft_sim.ros.plumbing import interface as ifc
+from craft_sim.ros.plumbing.spin import stopped
 from craft_sim.ros.system import pair_namespace
 from craft_sim.oneshot.session import INT64_MAX, UINT32_MAX
 from craft_sim.world.tasks import MAX_LIST_SIZE
@@ -644,11 +645,18 @@ def main(argv: list[str] | None = None) -> int:
     rc = 1
     try:
         with rclpy.init(args=argv):
-            node = rclpy.create_node(f"run_episodes_{os.getpid()}")
-            rc, summary = Runner(node, args).run()
-            if args.summary is not None:
-                atomic_write_json(args.summary, summary)
-                print(f"summary: {args.summary}", flush=True)
+            context = rclpy.utilities.get_default_context()
+            try:
+                node = rclpy.create_node(f"run_episodes_{os.getpid()}")
+                rc, summary = Runner(node, args).run()
+                if args.summary is not None:
+                    atomic_write_json(args.summary, summary)
+                    print(f"summary: {args.summary}", flush=True)
+            except BaseException as e:
+                # Ctrl-C: left rclpy.init() only once rclpy's signal thread is done (stopped)
+                if stopped(e, context):
+                    return 130
+                raise
     except (KeyboardInterrupt, ExternalShutdownException):
         return 130
     return rc

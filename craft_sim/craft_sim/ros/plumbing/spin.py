@@ -26,6 +26,7 @@ from __future__ import annotations
 import inspect
 import os
 import sys
+import time
 from collections.abc import Callable, Iterable
 
 import rclpy
@@ -43,6 +44,9 @@ EXECUTORS = ("single", "multi", "events", "lean")
 # in 4 of 4 quiet windows, against 2 of 6 with single (docs/benchmarks.md, "A lean
 # executor"). ``CRAFT_ROS_EXECUTOR=single`` gives rclpy's own loop back.
 DEFAULT_EXECUTOR = "lean"
+# How long a stop waits for rclpy's signal thread to shut the context down
+# (await_signal_shutdown); it takes milliseconds.
+SIGNAL_SHUTDOWN_WAIT_S = 2.0
 
 
 def make_executor(kind: str) -> Executor:
@@ -82,16 +86,38 @@ def stopped(exc: BaseException, context: Context) -> bool:
     rclpy's signal handler shut the context down and the next rcl call failed ("context is
     not valid", an RCLError); or the KeyboardInterrupt was raised inside Python code that a
     C call ran (a message's ``__init__`` while ``service_take_request`` converts a request),
-    and the call returned it as the cause of a SystemError."""
+    and the call returned it as the cause of a SystemError.
+
+    A stop returns only once the context is shut down (see `await_signal_shutdown`)."""
     if not context.ok():
         return True
     seen: set[int] = set()
     while exc is not None and id(exc) not in seen:
         if isinstance(exc, (KeyboardInterrupt, ExternalShutdownException)):
+            await_signal_shutdown(context)
             return True
         seen.add(id(exc))
         exc = exc.__cause__ or exc.__context__
     return False
+
+
+def await_signal_shutdown(context: Context, timeout: float = SIGNAL_SHUTDOWN_WAIT_S) -> bool:
+    """Wait until `context` is shut down, at most `timeout` s; whether it is.
+
+    On SIGINT rclpy does two things at once: Python raises KeyboardInterrupt in the main
+    thread at its next bytecode, and rclpy's own signal thread shuts the contexts down (5 to
+    10 ms later with both cores busy). A main() that leaves ``rclpy.init()`` first runs the
+    context's cleanup (destroy the nodes, rcl_shutdown, rcl_logging_fini) beside that thread:
+    tests/lean_node.py segfaulted in rclpy_logging_fini on SIGINT once in CI and in 1 of 150
+    runs of its test with both cores busy. Once the context is shut down, that cleanup is
+    skipped (tests/test_ros_spin_stop.py). A KeyboardInterrupt that no signal raised costs
+    the whole `timeout`."""
+    deadline = time.monotonic() + timeout
+    while context.ok():
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.001)
+    return True
 
 
 def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None,
@@ -112,7 +138,7 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
             except ConfigError as e:
                 print(f"{name}: refused: {e}", file=sys.stderr)
                 return 2
-            except Exception as e:
+            except BaseException as e:
                 # Ctrl-C while the node was being built: its next rcl call fails ("context
                 # is not valid"). A stop, not a failure.
                 if stopped(e, context):
@@ -128,7 +154,7 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
                         executor.spin_once(timeout_sec=0.1)
                 else:
                     executor.spin()
-            except Exception as e:
+            except BaseException as e:  # KeyboardInterrupt included: see stopped()
                 if not stopped(e, context):
                     raise
             finally:
