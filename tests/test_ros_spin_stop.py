@@ -97,10 +97,12 @@ def test_stopped_follows_the_cause_chain():
         shutdown = threading.Timer(0.3, context.shutdown)
         start = time.monotonic()
         shutdown.start()
-        assert stopped(interrupted, context)
-        assert not context.ok() and time.monotonic() - start >= 0.3
+        try:
+            assert stopped(interrupted, context)
+            assert not context.ok() and time.monotonic() - start >= 0.3
+        finally:
+            shutdown.join()
     finally:
-        shutdown.join()
         context.try_shutdown()
     # Whatever fails once the context is shut down is the shutdown's doing.
     assert stopped(ValueError("context is not valid"), context)
@@ -118,23 +120,54 @@ def test_the_wait_for_a_signal_shutdown_is_bounded():
     assert await_signal_shutdown(context, timeout=0.0)
 
 
-# Ctrl-C for real, while the main thread runs Python (a callback that keeps it busy): the
-# process leaves rclpy.init() only once rclpy's signal thread has shut the context down,
-# so the context's cleanup, which raced that thread (a segfault in rclpy_logging_fini,
-# once in CI), is skipped. What the child reports is the context at that exit.
+# Ctrl-C for real. rclpy's signal thread is put on SCHED_IDLE, so that the busy main thread
+# (a callback that keeps it in Python) usually gets ahead of it, as it did once in CI: the
+# child reports the context's state wherever it lets go of something (the executor, the
+# node) and where it leaves rclpy.init(). Measured against the code before the fix: all six
+# cases failed; against its first form (a wait only where the spin's exception was caught),
+# both while_starting cases failed, and twice on lean in 1 of 20 runs.
 SIGINT_SCRIPT = textwrap.dedent("""
-    import sys, time
+    import os, sys, time
     import rclpy
     import rclpy.context
-    from craft_sim.ros.plumbing.spin import spin_node
+    import rclpy.executors
+    import rclpy.node
+    from craft_sim.ros.plumbing import spin
 
-    try_shutdown = rclpy.context.Context.try_shutdown
+    case = sys.argv[1]
+    install = rclpy.install_signal_handlers
 
-    def reported(self):
-        print(f"ok at exit: {self.ok()}", flush=True)
-        try_shutdown(self)
+    def idled(options):  # rclpy.init() starts the signal thread here
+        before = set(os.listdir("/proc/self/task"))
+        install(options)
+        for tid in set(os.listdir("/proc/self/task")) - before:
+            os.sched_setscheduler(int(tid), os.SCHED_IDLE, os.sched_param(0))
 
-    rclpy.context.Context.try_shutdown = reported
+    rclpy.install_signal_handlers = idled
+
+    def reporting(cls, name, what):
+        method = getattr(cls, name)
+
+        def reported(self, *args, **kwargs):
+            context = self if what == "exit" else rclpy.utilities.get_default_context()
+            print(f"{what} with ok={context.ok()}", flush=True)
+            return method(self, *args, **kwargs)
+
+        setattr(cls, name, reported)
+
+    reporting(rclpy.context.Context, "try_shutdown", "exit")
+    reporting(rclpy.node.Node, "destroy_node", "destroy_node")
+    reporting(rclpy.executors.Executor, "shutdown", "executor.shutdown")
+
+    if case == "while_starting":  # Ctrl-C while the executor is made
+        make_executor = spin.make_executor
+
+        def slow(kind):
+            print("ready", flush=True)
+            time.sleep(1.0)
+            return make_executor(kind)
+
+        spin.make_executor = slow
 
     def make():
         node = rclpy.create_node("sigint_probe")
@@ -145,30 +178,39 @@ SIGINT_SCRIPT = textwrap.dedent("""
                 pass
 
         node.create_timer(0.021, busy)
-        print("ready", flush=True)
+        if case != "while_starting":
+            print("ready", flush=True)
         return node
 
-    sys.exit(spin_node(make, "sigint_probe"))
+    sys.exit(spin.spin_node(make, "sigint_probe"))
 """)
 
 
+@pytest.mark.parametrize("case", ["once", "twice", "while_starting"])
 @pytest.mark.parametrize("executor", ["single", "lean"])
-def test_a_real_sigint_leaves_once_the_context_is_shut_down(executor):
-    for i in range(5):  # before the fix: 'ok at exit: True' in about 1 of 18
-        proc = subprocess.Popen([sys.executable, "-c", SIGINT_SCRIPT], stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT, text=True,
+def test_a_real_sigint_lets_go_only_once_the_context_is_shut_down(executor, case):
+    for i in range(2):
+        proc = subprocess.Popen([sys.executable, "-c", SIGINT_SCRIPT, case],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                 env={**os.environ, "CRAFT_ROS_EXECUTOR": executor})
         try:
-            lines = []
+            lines: list[str] = []
             while not lines or lines[-1] != "ready":
                 line = proc.stdout.readline()
                 assert line, "".join(lines)
                 lines.append(line.strip())
             time.sleep(0.1 + 0.03 * i)
             proc.send_signal(signal.SIGINT)
+            if case == "twice":  # a terminal's Ctrl-C and the one ros2 run forwards
+                time.sleep(0.003)
+                proc.send_signal(signal.SIGINT)
             out = proc.communicate(timeout=30)[0]
         finally:
             proc.kill()
             proc.wait()
         assert proc.returncode == 0, out
-        assert "ok at exit: False" in out, out
+        reports = [line for line in out.splitlines() if " with ok=" in line]
+        assert reports[-1] == "exit with ok=False", out
+        assert all(line.endswith("ok=False") for line in reports), out
+        if case != "twice":  # there the second KeyboardInterrupt may cut the cleanup short
+            assert "destroy_node with ok=False" in reports, out

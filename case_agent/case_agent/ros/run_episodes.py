@@ -643,17 +643,17 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv if argv is None else argv
     args = parse_args(remove_ros_args(argv)[1:])
     rc = 1
+    context = rclpy.utilities.get_default_context()  # the one rclpy.init() initializes
     try:
         with rclpy.init(args=argv):
-            context = rclpy.utilities.get_default_context()
             try:
                 node = rclpy.create_node(f"run_episodes_{os.getpid()}")
                 rc, summary = Runner(node, args).run()
                 if args.summary is not None:
                     atomic_write_json(args.summary, summary)
                     print(f"summary: {args.summary}", flush=True)
-            except BaseException as e:
-                # Ctrl-C: left rclpy.init() only once rclpy's signal thread is done (stopped)
+            except (Exception, KeyboardInterrupt) as e:
+                # Ctrl-C: leave rclpy.init() only once rclpy has shut the context down
                 if stopped(e, context):
                     return 130
                 raise

@@ -88,13 +88,23 @@ def stopped(exc: BaseException, context: Context) -> bool:
     C call ran (a message's ``__init__`` while ``service_take_request`` converts a request),
     and the call returned it as the cause of a SystemError.
 
-    A stop returns only once the context is shut down (see `await_signal_shutdown`)."""
+    For a stop it first waits, up to SIGNAL_SHUTDOWN_WAIT_S, for the context to be shut
+    down (`await_signal_shutdown`): call it before destroying anything."""
+    try:
+        stop = _is_stop(exc, context)
+    except KeyboardInterrupt:  # a second Ctrl-C while it looked
+        stop = True
+    if stop:
+        await_signal_shutdown(context)
+    return stop
+
+
+def _is_stop(exc: BaseException | None, context: Context) -> bool:
     if not context.ok():
         return True
     seen: set[int] = set()
     while exc is not None and id(exc) not in seen:
         if isinstance(exc, (KeyboardInterrupt, ExternalShutdownException)):
-            await_signal_shutdown(context)
             return True
         seen.add(id(exc))
         exc = exc.__cause__ or exc.__context__
@@ -105,19 +115,27 @@ def await_signal_shutdown(context: Context, timeout: float = SIGNAL_SHUTDOWN_WAI
     """Wait until `context` is shut down, at most `timeout` s; whether it is.
 
     On SIGINT rclpy does two things at once: Python raises KeyboardInterrupt in the main
-    thread at its next bytecode, and rclpy's own signal thread shuts the contexts down (5 to
-    10 ms later with both cores busy). A main() that leaves ``rclpy.init()`` first runs the
-    context's cleanup (destroy the nodes, rcl_shutdown, rcl_logging_fini) beside that thread:
+    thread at its next bytecode, and rclpy's own signal thread triggers the executors' guard
+    conditions and then shuts the contexts down (5 to 10 ms later with both cores busy). A
+    main() that destroys its node and leaves ``rclpy.init()`` meanwhile runs the context's
+    cleanup (destroy the nodes, rcl_shutdown, rcl_logging_fini) beside that thread:
     tests/lean_node.py segfaulted in rclpy_logging_fini on SIGINT once in CI and in 1 of 150
     runs of its test with both cores busy. Once the context is shut down, that cleanup is
-    skipped (tests/test_ros_spin_stop.py). A KeyboardInterrupt that no signal raised costs
-    the whole `timeout`."""
-    deadline = time.monotonic() + timeout
-    while context.ok():
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(0.001)
-    return True
+    skipped (tests/test_ros_spin_stop.py). A second Ctrl-C (a terminal's, besides the one
+    ``ros2 run`` forwards) does not cut the wait short. A KeyboardInterrupt that no signal
+    raised costs the whole `timeout`."""
+    deadline = None
+    while True:
+        try:
+            if deadline is None:
+                deadline = time.monotonic() + timeout
+            while context.ok():
+                if time.monotonic() >= deadline:
+                    return False
+                time.sleep(0.001)
+            return True
+        except KeyboardInterrupt:
+            continue
 
 
 def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None,
@@ -130,39 +148,40 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
         print(f"{name}: refused: {EXECUTOR_ENV} must be one of {list(EXECUTORS)}, got "
               f"{kind!r}", file=sys.stderr)
         return 2
+    context = rclpy.utilities.get_default_context()  # the one rclpy.init() initializes
     try:
         with rclpy.init(args=args):
-            context = rclpy.utilities.get_default_context()
+            node: Node | None = None
+            executor: Executor | None = None
             try:
-                node = make()
-            except ConfigError as e:
-                print(f"{name}: refused: {e}", file=sys.stderr)
-                return 2
-            except BaseException as e:
-                # Ctrl-C while the node was being built: its next rcl call fails ("context
-                # is not valid"). A stop, not a failure.
-                if stopped(e, context):
-                    return 0
-                raise
-            executor = make_executor(kind)
-            executor.add_node(node)
-            node.get_logger().info(f"executor: {kind}")
-            try:
+                try:
+                    node = make()
+                except ConfigError as e:
+                    print(f"{name}: refused: {e}", file=sys.stderr)
+                    return 2
+                executor = make_executor(kind)
+                executor.add_node(node)
+                node.get_logger().info(f"executor: {kind}")
                 if kind == "events":
                     # Its spin() runs no service callback (and no signal handler): see above.
                     while context.ok():
                         executor.spin_once(timeout_sec=0.1)
                 else:
                     executor.spin()
-            except BaseException as e:  # KeyboardInterrupt included: see stopped()
+            except (Exception, KeyboardInterrupt) as e:
+                # Ctrl-C anywhere in there (while the node is built, its next rcl call fails
+                # with "context is not valid"): a stop, once rclpy has shut the context down.
                 if not stopped(e, context):
                     raise
             finally:
-                # One order for every executor, as demo_nodes_py's main(): the executor lets
-                # go of the entities it holds (lean keeps their handles in use between waits),
-                # then the node is destroyed here, not in the context's cleanup.
-                executor.shutdown()
-                node.destroy_node()
+                # After stopped()'s wait. One order for every executor, as demo_nodes_py's
+                # main(): the executor lets go of the entities it holds (lean keeps their
+                # handles in use between waits), then the node is destroyed here, not in the
+                # context's cleanup.
+                if executor is not None:
+                    executor.shutdown()
+                if node is not None:
+                    node.destroy_node()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     return 0
