@@ -254,6 +254,7 @@ def test_a_run_that_does_not_fit_gets_a_head_start_and_is_finished_in_the_next_s
     argv, runs, keep, results = _tiny_protocol(tmp_path, *more)
     seen: list[list[str]] = []
     real_run_script, real_expected = report.run_script, report.expected_minutes
+    real_deadline = report.Deadline
 
     def spy(cmd: list[str], *rest: object) -> None:
         seen.append(cmd)
@@ -264,15 +265,23 @@ def test_a_run_that_does_not_fit_gets_a_head_start_and_is_finished_in_the_next_s
         return 1e3 if job.variant == "case_ci" and trained else real_expected(
             args, jobs, evals, job)
 
+    class HalfAMinuteIn(report.Deadline):
+        """A clock stopped half a minute in: the head starts' minutes do not depend on how
+        fast this machine trains the tiny runs (under load they took minutes in all)."""
+
+        def elapsed_minutes(self) -> float:
+            return 0.5
+
     monkeypatch.setattr(report, "run_script", spy)
     monkeypatch.setattr(report, "expected_minutes", case_ci_does_not_fit)
+    monkeypatch.setattr(report, "Deadline", HalfAMinuteIn)
     assert report.main(argv) == 0
     trained = [c for c in seen if "scripts/train.py" in c]
     assert [c[c.index("--variant") + 1] for c in trained] == [
         "case", "case_ci", "case_ci_l", "cpv_full"]
     for cmd in trained:
         minutes = float(cmd[cmd.index("--stop-after-minutes") + 1])
-        assert 30 - report.HEAD_START_SLACK - 1 < minutes <= 30 - report.HEAD_START_SLACK
+        assert minutes == pytest.approx(30 - 0.5 - report.HEAD_START_SLACK)
     assert sum("scripts/evaluate.py" in c for c in seen) == 6  # all but CASE+CI's one
     assert sorted(p.name for p in keep.iterdir()) == [
         "case_ci_l_k4_s0", "case_k4_s0", "cpv_full_k4_s0"]
@@ -283,6 +292,7 @@ def test_a_run_that_does_not_fit_gets_a_head_start_and_is_finished_in_the_next_s
     assert "--head-start" not in cited and "--max-minutes" not in cited, cited
     seen.clear()
     monkeypatch.setattr(report, "expected_minutes", real_expected)
+    monkeypatch.setattr(report, "Deadline", real_deadline)  # the next sitting's real clock
     assert report.main(cited.split()[2:]) == 0  # the next sitting, by the cited command
     assert not any("scripts/train.py" in c for c in seen)
     assert [c[c.index("--out") + 1] for c in seen if "scripts/evaluate.py" in c] == [
