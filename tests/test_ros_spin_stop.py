@@ -187,7 +187,7 @@ SIGINT_SCRIPT = textwrap.dedent("""
 
 
 @pytest.mark.parametrize("case", ["once", "twice", "while_starting"])
-@pytest.mark.parametrize("executor", ["single", "lean"])
+@pytest.mark.parametrize("executor", ["single", "lean", "events"])  # the nodes' defaults
 def test_a_real_sigint_lets_go_only_once_the_context_is_shut_down(executor, case):
     for i in range(2):
         proc = subprocess.Popen([sys.executable, "-c", SIGINT_SCRIPT, case],
