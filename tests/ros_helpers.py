@@ -24,6 +24,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 # For the tests:
 from craft_sim.ros.plumbing.processes import NodeProcess, ros2, wait_for  # noqa: F401
+from case_agent.ros.run_episodes import DISCOVERY_SETTLE
 from case_msgs.srv import ResetEpisode
 from craft_sim.ros.plumbing import interface as ifc
 from craft_sim.ros import system
@@ -73,9 +74,15 @@ class Probe:
         self.node.create_subscription(msg_type, topic, box.append, qos)
         return box
 
-    def client(self, srv_type: type, name: str, timeout: float = 10.0):
-        cli = self.node.create_client(srv_type, name)
+    def client(self, srv_type: type, name: str, timeout: float = 10.0, qos_profile: Any = None):
+        """A client once its service is ready, and a moment more: ready means the client has
+        matched the server, not yet the server the client's response reader, and an answer
+        sent before that is dropped (tests/test_ros_service_burst.py). The moment is
+        run_episodes' before its first reset."""
+        cli = (self.node.create_client(srv_type, name) if qos_profile is None
+               else self.node.create_client(srv_type, name, qos_profile=qos_profile))
         self.spin_until(cli.service_is_ready, timeout, f"service {name}")
+        self.spin_for(DISCOVERY_SETTLE)
         return cli
 
     def call(self, client, request, timeout: float = 10.0):

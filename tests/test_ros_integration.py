@@ -543,8 +543,7 @@ def test_a_burst_of_service_calls_is_answered_in_full(stack, probe):
              GetEpisodeResult.Request(episode_id=10**6)),
             (GetWaypoint, "craft/get_waypoint",
              GetWaypoint.Request(reference_id=10**6, t=0, n_estimate=1, k=1))):
-        client = probe.node.create_client(srv, name, qos_profile=SERVICE_QOS)
-        probe.spin_until(client.service_is_ready, 10, f"service {name}")
+        client = probe.client(srv, name, qos_profile=SERVICE_QOS)
         futures = [client.call_async(request) for _ in range(burst)]
         probe.spin_until(lambda: all(f.done() for f in futures), 20,
                          f"{burst} answers from {name} "

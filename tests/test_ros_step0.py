@@ -64,9 +64,19 @@ def listen(probe: Probe, ns: str) -> tuple[list, list]:
     return goals, obs
 
 
+RESET_CLIENTS: dict[tuple[Probe, str], object] = {}
+
+
+def reset_client(probe: Probe, ns: str):
+    """One client per probe and namespace, made (and settled) before a test times a reset."""
+    key = (probe, ns)
+    if key not in RESET_CLIENTS:
+        RESET_CLIENTS[key] = probe.client(ResetEpisode, f"{ns}/{ifc.RESET_EPISODE}")
+    return RESET_CLIENTS[key]
+
+
 def reset(probe: Probe, ns: str, **request) -> int:
-    res = probe.call(probe.client(ResetEpisode, f"{ns}/{ifc.RESET_EPISODE}"),
-                     ResetEpisode.Request(**request))
+    res = probe.call(reset_client(probe, ns), ResetEpisode.Request(**request))
     assert res.accepted, res.message
     return int(res.episode_id)
 
@@ -107,6 +117,7 @@ def test_without_a_ready_the_first_observation_goes_out_after_the_timeout(procs,
     goals, obs = listen(probe, SHORT)
     counters = probe.counters(f"{SHORT}/sim_node")
     # No node publishes agent_ready here yet: no wait at all.
+    reset_client(probe, SHORT)
     t0 = time.monotonic()
     first = reset(probe, SHORT, tasks=["ChopTree"], seed=1)
     probe.spin_until(lambda: any(m.episode_id == first for _, m in obs), 10, "observation 0")
