@@ -106,7 +106,7 @@ def test_a_client_that_cannot_hear_answers_holds_the_server_back_and_others_are_
     try:
         probe.spin_until(good.service_is_ready, 30, f"service {name}")
         answered_once(probe, good, request_)
-        probe.spin_for(1.0)  # the deaf client's request writer is matched by then
+        probe.spin_for(2.0)  # the deaf client's request writer is matched by then
         assert not deaf.service_is_ready()  # its reader matched nothing: the premise
         t0 = time.monotonic()
         for _ in range(DEAF_CALLS):
@@ -117,6 +117,9 @@ def test_a_client_that_cannot_hear_answers_holds_the_server_back_and_others_are_
         print(f"{DEAF_CALLS} calls from a deaf client held a well-formed answer back "
               f"{held:.2f} s")
         assert future.result() is not None
+        # The server waited for each deaf call's reader in turn (100 ms each, nominally).
+        assert held >= 0.05 * DEAF_CALLS, f"{held:.2f} s: the deaf calls held nothing back"
+        # Python prints a warning once per process: this one, or an earlier drop's.
         servers["sim"].wait_log("failed to send response (timeout)", 10)
         assert servers["sim"].alive()
     finally:

@@ -88,7 +88,10 @@ MAX_PARAM_EVENTS = 50  # changes of a policy's parameters kept for the summary (
 # An episode's result is taken only from the simulator's own record (get_episode_result):
 # asked up to VERIFY_TRIES times, VERIFY_TIMEOUT s each, and never taken unchecked.
 VERIFY_TRIES, VERIFY_TIMEOUT = 3, 5.0
-DISCOVERY_SETTLE = 0.5  # seconds of discovery before the simulators of a pair are counted
+# Seconds of discovery before the simulators of a pair are counted, and before a new
+# client's first call (the server must have matched its response reader by then).
+DISCOVERY_SETTLE = 0.5
+PARAM_TRIES = 3  # the policy's parameters: asked up to this many times, 2 s each
 # While an episode runs its simulator's record is asked every RECORD_POLL s too: a result
 # message can be lost (a reader queue of 10 overrun by a flood of others), the record not.
 RECORD_POLL = 2.0
@@ -261,6 +264,7 @@ class Runner:
         # from the first episode on (MAX_PARAM_EVENTS of them).
         self.watching = False
         self.param_events: dict[str, list[dict[str, Any]]] = {}
+        self.param_clients: dict[str, Any] = {}  # per pair's namespace: policy_parameters
         node.create_subscription(ParameterEvent, "/parameter_events", self._on_params,
                                  qos_profile_parameter_events)
 
@@ -374,18 +378,25 @@ class Runner:
         return future.result()
 
     def policy_parameters(self, namespace: str = "") -> dict[str, Any]:
-        service = _name(namespace, f"{self.args.policy_node}/get_parameters")
-        client = self.node.create_client(GetParameters, service)
-        try:
-            if not client.wait_for_service(timeout_sec=2.0):
+        """The POLICY_PARAMS the pair's policy answers (asked up to PARAM_TRIES times); {}
+        when it does not. One client per pair, kept and given DISCOVERY_SETTLE before its
+        first call: a new client's first answer is dropped if the server has not matched
+        its reader yet (tests/test_ros_service_burst.py)."""
+        client = self.param_clients.get(namespace)
+        if client is None:
+            service = _name(namespace, f"{self.args.policy_node}/get_parameters")
+            client = self.param_clients[namespace] = self.node.create_client(
+                GetParameters, service)
+            if client.wait_for_service(timeout_sec=2.0):
+                self.spin_until(lambda: False, DISCOVERY_SETTLE)
+        for _ in range(PARAM_TRIES):
+            if not client.service_is_ready():
                 return {}
             res = self.call(client, GetParameters.Request(names=list(POLICY_PARAMS)), 2.0)
-            if res is None:
-                return {}
-            return {name: parameter_value_to_python(v)
-                    for name, v in zip(POLICY_PARAMS, res.values) if v.type != 0}
-        finally:
-            self.node.destroy_client(client)
+            if res is not None:
+                return {name: parameter_value_to_python(v)
+                        for name, v in zip(POLICY_PARAMS, res.values) if v.type != 0}
+        return {}
 
     # --- one pair's episode, step by step (never blocking) ------------------------------
     def start(self, pair: Pair, i: int) -> None:
