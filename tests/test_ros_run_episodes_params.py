@@ -1,0 +1,54 @@
+"""run_episodes reads the policy's parameters again when an answer does not come.
+
+The summary's `policy` comes from the policy node's get_parameters. An answer can fail to
+come (a slow node, or a new client's first answer dropped by the discovery race of
+tests/test_ros_service_burst.py); the runner then asks again, up to PARAM_TRIES times, instead
+of writing an empty `policy`. Here the runner (in this process, on the default context) asks a
+stand-in policy's get_parameters (a probe node spun in a thread) whose first answer comes
+after the runner's 2 s wait.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import rclpy
+from rcl_interfaces.msg import ParameterType, ParameterValue
+from rcl_interfaces.srv import GetParameters
+
+from case_agent.ros.run_episodes import PARAM_TRIES, Runner, parse_args
+from ros_helpers import Probe
+
+NS = "/params_retry"
+
+
+def test_a_late_answer_from_the_policy_is_asked_again_not_taken_as_no_parameters():
+    asked: list[float] = []
+
+    def answer(request, response):
+        asked.append(time.monotonic())
+        if len(asked) == 1:
+            time.sleep(2.5)  # later than the runner waits for one answer
+        response.values = [ParameterValue(type=ParameterType.PARAMETER_STRING,
+                                          string_value="expert") if name == "mode"
+                           else ParameterValue() for name in request.names]
+        return response
+
+    policy = Probe("params_retry_policy_host")
+    policy.node.create_service(GetParameters, f"{NS}/policy_node/get_parameters", answer)
+    spinner = threading.Thread(target=policy.executor.spin, daemon=True)
+    spinner.start()
+    rclpy.init()
+    try:
+        node = rclpy.create_node("params_retry_runner")
+        runner = Runner(node, parse_args(["--namespaces", NS]))
+        assert runner.policy_parameters(NS) == {"mode": "expert"}
+        assert len(asked) == 2 <= PARAM_TRIES, asked
+        # The client is kept: the parameters read after the run go through the same one.
+        assert runner.policy_parameters(NS) == {"mode": "expert"} and len(asked) == 3
+        node.destroy_node()
+    finally:
+        rclpy.shutdown()
+        policy.close()
+        spinner.join(timeout=5)
