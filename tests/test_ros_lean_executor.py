@@ -109,17 +109,20 @@ def test_a_lean_node_serves_every_kind_of_entity(tmp_path, probe):
 
         # An async client call of the child: its future completes, the done callback runs.
         # (Asked again while the child's client has not discovered lean/ask yet: it then
-        # says "failed ... not available" and sends nothing.)
+        # says "failed ... not available" and sends nothing; or when the answer to its new
+        # client was dropped before the probe matched its reader, the discovery race of
+        # test_ros_service_burst.py: "failed no answer ... within 5 s".)
         for _ in range(20):
             pub.publish(String(data="call 11"))
             probe.spin_until(lambda: said(out, "answer ") or said(out, "failed "), 10,
                              "the child's answer")
             if said(out, "answer "):
                 break
-            assert all("not available" in m for m in said(out, "failed ")), out
+            assert all("not available" in m or "no answer from lean/ask" in m
+                       for m in said(out, "failed ")), out
             out[:] = [m for m in out if not m.data.startswith("failed ")]
             probe.spin_for(0.5)
-        assert answers == [11] and said(out, "answer ") == ["answer probe 11"]
+        assert set(answers) == {11} and said(out, "answer ") == ["answer probe 11"]
 
         # A guard condition triggered from another thread of the child wakes its wait.
         pub.publish(String(data="guard"))
