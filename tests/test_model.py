@@ -88,7 +88,10 @@ def test_shapes(variant: str) -> None:
         assert out.shape == (B, N_ACTIONS)
         assert torch.equal(model.logits(plan, a), out)
     # g is the same CNN for any pair, shared by the current and the reference trajectory.
-    assert torch.equal(model.encode_pairs(a[:2], b[:2]), model.g(torch.cat([a, b], 1))[:2])
+    # Close, not equal: a batch of 2 and one of 4 may take different CPU kernels (they do on
+    # an AMD EPYC), which round differently.
+    torch.testing.assert_close(model.encode_pairs(a[:2], b[:2]),
+                               model.g(torch.cat([a, b], 1))[:2], rtol=1e-5, atol=1e-6)
 
 
 def test_case_has_fewer_inputs_than_case_ci() -> None:
