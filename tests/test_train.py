@@ -614,6 +614,15 @@ def test_auto_precision_follows_the_cpu(monkeypatch: pytest.MonkeyPatch) -> None
     assert train_mod.resolve_precision("fp32") == "fp32"
 
 
+def test_bf16_on_a_cpu_without_it_runs_emulated_and_says_so(
+        data_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(train_mod, "bf16_supported", lambda: False)
+    with pytest.warns(RuntimeWarning, match="without native bfloat16.*'auto' picks fp32"):
+        train(config(data_dir, tmp_path, "emulated", 2, precision="bf16"))
+    record = json.loads((tmp_path / "emulated" / "config.json").read_text())
+    assert record["precision_used"] == "bf16"
+
+
 def run_torchrun(nproc: int, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
                            f"--nproc-per-node={nproc}", str(ROOT / "scripts" / "train.py"),

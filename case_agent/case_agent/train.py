@@ -16,6 +16,7 @@ import json
 import math
 import os
 import time
+import warnings
 from contextlib import nullcontext
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -57,8 +58,9 @@ class TrainConfig:
     # Samples of a batch that share one pair of demos (and its U_0, U_N, R_0, R_T frames,
     # encoded once): batch_size / steps_per_pair pairs, steps_per_pair steps t of each.
     steps_per_pair: int = 1
-    # "bf16": autocast to bfloat16 (on a CPU with native bf16, e.g. AMX / AVX512-BF16);
-    # "auto": bf16 where the CPU has it, else fp32. The run records what it used.
+    # "bf16": autocast to bfloat16 (fast on a CPU with native bf16, e.g. AMX / AVX512-BF16;
+    # elsewhere emulated, slower, with a warning); "auto": bf16 where the CPU has it, else
+    # fp32. The run records what it used.
     precision: Literal[PRECISIONS] = "fp32"
     name: str = ""  # the run folder's name; default: <variant>_k<k>_s<seed>
     runs_dir: str = "runs"  # the run folder is <runs_dir>/<name>
@@ -288,9 +290,11 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
                          f"size ({world.size}) times steps_per_pair ({config.steps_per_pair})")
     local_batch = config.batch_size // world.size
     precision = resolve_precision(config.precision)
-    if precision == "bf16" and not bf16_supported():
-        raise ValueError("precision 'bf16' needs a CPU with native bfloat16 (oneDNN says "
-                         "this one has none); use 'fp32' or 'auto'")
+    if precision == "bf16" and not bf16_supported() and world.leader:
+        # Run as asked (the same recipe on every CPU), but say what it costs here.
+        warnings.warn("precision 'bf16' on a CPU without native bfloat16 (oneDNN says this "
+                      "one has none): emulated, slower than fp32; 'auto' picks fp32 here",
+                      RuntimeWarning, stacklevel=2)
     data = PairData(config.data, "train")  # first: bad data leaves no empty run folder
     heldout = None
     if world.leader and config.heldout_every:
