@@ -293,7 +293,8 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
     if precision == "bf16" and not bf16_supported() and world.leader:
         # Run as asked (the same recipe on every CPU), but say what it costs here.
         warnings.warn("precision 'bf16' on a CPU without native bfloat16 (oneDNN says this "
-                      "one has none): emulated, slower than fp32; 'auto' picks fp32 here",
+                      "one has none): emulated, several times slower than fp32 (about 9x "
+                      "on an AVX2-only CPU, docs/benchmarks.md); 'auto' picks fp32 here",
                       RuntimeWarning, stacklevel=2)
     data = PairData(config.data, "train")  # first: bad data leaves no empty run folder
     heldout = None
