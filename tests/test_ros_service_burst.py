@@ -56,9 +56,8 @@ def servers(tmp_path_factory, probe) -> Iterator[dict[str, NodeProcess]]:
     ids=["sim_node", "reference_server"])
 def test_a_burst_of_300_calls_from_another_process_is_answered_in_full(servers, probe, srv,
                                                                        name, request_):
-    client = probe.node.create_client(srv, f"{NS}/{name}", qos_profile=ifc.SERVICE_QOS)
+    client = probe.client(srv, f"{NS}/{name}", 30, qos_profile=ifc.SERVICE_QOS)
     try:
-        probe.spin_until(client.service_is_ready, 30, f"service {NS}/{name}")
         dropped = answered_once(probe, client, request_)
         print(f"{name}: warm-up answered after {dropped} dropped call(s)")
         t0 = time.monotonic()
@@ -101,10 +100,9 @@ def test_a_client_that_cannot_hear_answers_holds_the_server_back_and_others_are_
         servers, probe):
     name = f"{NS}/{ifc.GET_EPISODE_RESULT}"
     request_ = GetEpisodeResult.Request(episode_id=10**6)
-    good = probe.node.create_client(GetEpisodeResult, name, qos_profile=ifc.SERVICE_QOS)
+    good = probe.client(GetEpisodeResult, name, 30, qos_profile=ifc.SERVICE_QOS)
     deaf = probe.node.create_client(GetEpisodeResult, name, qos_profile=DEAF)
     try:
-        probe.spin_until(good.service_is_ready, 30, f"service {name}")
         answered_once(probe, good, request_)
         probe.spin_for(2.0)  # the deaf client's request writer is matched by then
         assert not deaf.service_is_ready()  # its reader matched nothing: the premise
