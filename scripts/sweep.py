@@ -33,8 +33,8 @@ from craft_sim.files import atomic_write_bytes
 ROOT = Path(__file__).resolve().parent.parent
 
 # The recipe's flags that every sweep run shares (the sample budget is the sweep's).
-BASE_FLAGS = {"variant": "case_ci", "channels": "32 64 128", "k": "4", "lr": "0.001",
-              "batch-size": "256", "lr-schedule": "cosine", "precision": "bf16"}
+BASE_FLAGS = {"variant": "case_ci", "channels": "32 64 128", "strides": "2 2", "k": "4",
+              "lr": "0.001", "batch-size": "256", "lr-schedule": "cosine", "precision": "bf16"}
 
 # One setting changed at a time: name -> flags that replace BASE_FLAGS'.
 SETTINGS: dict[str, dict[str, str]] = {  # in the order they run
@@ -46,6 +46,8 @@ SETTINGS: dict[str, dict[str, str]] = {  # in the order they run
     "lr5e-4": {"lr": "0.0005"},
     "b128": {"batch-size": "128"},
     "w16": {"channels": "16 32 64"},
+    # Resolution: the third conv keeps the 6x5 map (no stride), about 1.9x the arithmetic.
+    "st21": {"strides": "2 1"},
 }
 
 

@@ -350,3 +350,23 @@ def test_channels_are_part_of_the_config() -> None:
     old = ModelConfig().to_dict()
     del old["channels"]
     assert ModelConfig(**old).channels == (16, 32, 64)
+
+
+def test_strides_set_the_resolution_and_are_part_of_the_config() -> None:
+    config = ModelConfig(variant="case_ci", channels=(8, 8, 8), strides=[2, 1])
+    assert config.strides == (2, 1) and ModelConfig(**config.to_dict()) == config
+    model = CaseModel(config)
+    assert model.g.fc.in_features == 8 * 6 * 5 and model.f.fc.in_features == 8 * 6 * 5
+    assert CaseModel(ModelConfig(channels=(8, 8, 8), strides=(1, 1))).g.fc.in_features \
+        == 8 * 11 * 10
+    assert CaseModel(ModelConfig(channels=(8, 8, 8))).g.fc.in_features == 8 * 3 * 3
+    frames = torch.zeros(2, *OBS_SHAPE, dtype=torch.uint8)
+    batch = {k: frames for k in FRAMES}
+    assert model.batch_logits(batch).shape == (2, N_ACTIONS)
+    for bad in ((2,), (2, 0), (1, 2, 2)):
+        with pytest.raises(ValueError, match="strides"):
+            ModelConfig(strides=bad)
+    # A checkpoint written before the field existed loads with CPV's strides.
+    old = ModelConfig().to_dict()
+    del old["strides"]
+    assert ModelConfig(**old).strides == (2, 2)

@@ -454,7 +454,8 @@ def test_the_cited_train_command_parses_as_before() -> None:
     assert {k: record[k] for k in SHIPPED_RECORD} == SHIPPED_RECORD
     # The keys that command line did not have: the values the code of then used.
     assert {k: record[k] for k in set(record) - set(SHIPPED_RECORD)} == {
-        "hidden": 256, "margin": 1.0, "lambda_h": 1.0, "lambda_p": 1.0, "progress": "latent"}
+        "hidden": 256, "margin": 1.0, "lambda_h": 1.0, "lambda_p": 1.0, "progress": "latent",
+        "strides": [2, 2]}
     assert cfg == TrainConfig.from_dict(SHIPPED_RECORD)
     # Every model field is a flag of its own; the boolean has both spellings.
     more = script.parse_args(["--hidden", "64", "--margin", "0.5", "--lambda-h", "2",

@@ -2,7 +2,8 @@
 
 g (pair encoder): a 4-layer CNN over two 33x30x3 frames stacked on channels, shared by the
 current and the reference trajectory (by default CPV's sizes: conv 3x3/3 -> 16, conv 5x5/2
--> 32, conv 3x3/2 -> 64, linear 576 -> embed; ``ModelConfig.channels`` sets the widths).
+-> 32, conv 3x3/2 -> 64, linear 576 -> embed; ``ModelConfig.channels`` sets the widths,
+``ModelConfig.strides`` the second and third convs' strides, i.e. the resolution).
 f (frame encoder): the same CNN over one frame, the "current image" branch. pi: an MLP
 over [f(U_t), plan] (or plan alone) -> 6 logits.
 
@@ -34,6 +35,7 @@ VARIANTS = ("case", "case_ci", "case_ci_l", "cpv_full", "cpv_goal")
 FRAMES = ("U0", "Ut", "UN", "R0", "RI", "RT")
 STEP_FRAMES = ("Ut", "RI")  # one per sample; the others are one per pair of demos
 CPV_CHANNELS = (16, 32, 64)
+CPV_STRIDES = (2, 2)  # of the second and third convs: 11x10 cells -> 6x5 -> 3x3
 
 
 @dataclass(frozen=True)
@@ -47,6 +49,9 @@ class ModelConfig:
     lambda_h: float = 1.0  # weight of L_H (variants with the assistive losses)
     lambda_p: float = 1.0  # weight of L_P (variants with the assistive losses)
     channels: tuple[int, int, int] = CPV_CHANNELS  # the three convs' widths (g and f)
+    # The second and third convs' strides (g and f; the first conv is one output per cell):
+    # 1 keeps that layer at the resolution of its input, at about twice the arithmetic.
+    strides: tuple[int, int] = CPV_STRIDES
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -57,6 +62,11 @@ class ModelConfig:
         if len(channels) != 3 or min(channels) < 1:
             raise ValueError(f"channels must be three widths >= 1, got {self.channels!r}")
         object.__setattr__(self, "channels", channels)
+        strides = tuple(int(c) for c in self.strides)
+        if len(strides) != 2 or min(strides) < 1:
+            raise ValueError(f"strides must be two strides >= 1 (the second and third "
+                             f"convs'), got {self.strides!r}")
+        object.__setattr__(self, "strides", strides)
 
     @property
     def uses_current_image(self) -> bool:
@@ -73,6 +83,7 @@ class ModelConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["channels"] = list(self.channels)
+        d["strides"] = list(self.strides)
         return d
 
 
@@ -80,15 +91,17 @@ class FrameCNN(nn.Module):
     """CPV's encoder: one output per cell, then two strided convs and a linear layer."""
 
     def __init__(self, in_frames: int, embed_dim: int,
-                 channels: tuple[int, int, int] = CPV_CHANNELS) -> None:
+                 channels: tuple[int, int, int] = CPV_CHANNELS,
+                 strides: tuple[int, int] = CPV_STRIDES) -> None:
         super().__init__()
         h, w, c = OBS_SHAPE
         c1, c2, c3 = channels
+        s2, s3 = strides
         self.in_frames = in_frames
         self.convs = nn.Sequential(
             nn.Conv2d(c * in_frames, c1, kernel_size=3, stride=3), nn.ReLU(),
-            nn.Conv2d(c1, c2, kernel_size=5, stride=2, padding=2), nn.ReLU(),
-            nn.Conv2d(c2, c3, kernel_size=3, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(c1, c2, kernel_size=5, stride=s2, padding=2), nn.ReLU(),
+            nn.Conv2d(c2, c3, kernel_size=3, stride=s3, padding=1), nn.ReLU(),
         )
         with torch.no_grad():
             n_flat = self.convs(torch.zeros(1, c * in_frames, h, w)).numel()
@@ -107,8 +120,8 @@ class CaseModel(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
-        self.g = FrameCNN(2, config.embed_dim, config.channels)
-        self.f = (FrameCNN(1, config.embed_dim, config.channels)
+        self.g = FrameCNN(2, config.embed_dim, config.channels, config.strides)
+        self.f = (FrameCNN(1, config.embed_dim, config.channels, config.strides)
                   if config.uses_current_image else None)
         n_in = config.embed_dim * (2 if config.uses_current_image else 1)
         self.policy = nn.Sequential(

@@ -32,7 +32,7 @@ from craft_sim.files import atomic_write_json
 from .checkpoint import (PolicyDefaults, load_checkpoint, model_from_checkpoint,
                          save_checkpoint)
 from .heldout import HeldOutStates
-from .model import CPV_CHANNELS, FRAMES, CaseModel, ModelConfig
+from .model import CPV_CHANNELS, CPV_STRIDES, FRAMES, CaseModel, ModelConfig
 from .policy import PROGRESS_MODES
 
 PRECISIONS = ("fp32", "bf16", "auto")
@@ -163,7 +163,8 @@ _RESUMABLE_DIFFERENCES = {"checkpoint_every", "log_every", "threads", "progress_
 # Keys added to the record after checkpoints were made: the value that reproduces what the
 # code did before the key existed (hidden..lambda_p: ModelConfig's defaults, which
 # TrainConfig did not set before it held a ModelConfig).
-_BEFORE_THE_FIELD = {"channels": list(CPV_CHANNELS), "steps_per_pair": 1,
+_BEFORE_THE_FIELD = {"channels": list(CPV_CHANNELS), "strides": list(CPV_STRIDES),
+                     "steps_per_pair": 1,
                      "precision": "fp32", "heldout_every": 0, "heldout_states": 4096,
                      "snapshot_every": 0, "hidden": 256, "margin": 1.0, "lambda_h": 1.0,
                      "lambda_p": 1.0, "progress": "latent"}
