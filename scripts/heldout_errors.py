@@ -27,8 +27,8 @@ import tyro
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.heldout import argmax_actions, heldout_draw
 from craft_sim.data.dataset import PairData
+from craft_sim.data.replay import demo_world
 from craft_sim.files import atomic_write_json
-from craft_sim.world.decode import frame_world
 from craft_sim.oneshot.expert import ExpertFailure, Unsolvable, solve
 from craft_sim.oneshot.perturbed_demos import events_since
 from craft_sim.world.rules import RULES
@@ -46,18 +46,6 @@ class HeldOutErrorsCommand:
     states: int = 4096  # as train.py's --heldout-states
     threads: int = 1
     out: Path | None = None  # also write the figures as JSON here
-
-
-def demo_world(data: PairData, demo: int, t: int) -> tuple[World, World]:
-    """The world at a demo's start and after its first t (expert) actions, with events."""
-    s = int(data.demo_start[demo])
-    start = frame_world(data.codes[s], data.agent[s], data.holding[s], data.hunger[s])
-    w = start.copy()
-    for a in data.actions[s:s + t]:
-        w.step(int(a))
-    if not np.array_equal(w.agent, data.agent[s + t]):
-        raise ValueError(f"demo {demo}: replaying its actions does not give frame {t}")
-    return start, w
 
 
 def rest_length(start: World, now: World, tasks: tuple[str, ...], action: int) -> float:

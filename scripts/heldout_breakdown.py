@@ -1,0 +1,124 @@
+#!/usr/bin/env python3
+"""What the held-out per-step accuracy depends on, on the very states of TensorBoard's
+heldout/accuracy (case_agent.heldout):
+
+- the reference's order: the states where the subtask the reference is on at the agent's
+  progress p (the next event of R at or after p, p / T = t / N) is the one the agent's own
+  expert is on (the next event of U at or after t), against the states where it is not.
+  If accuracy is about the same on both, the reference's order of subtasks is not what
+  limits the imitation;
+- the seed: with several checkpoints, the states that all of them get wrong (no ensemble
+  of these models can get those right) and the accuracy of their ensemble (the mean of
+  their log-probabilities).
+
+    python scripts/heldout_breakdown.py --checkpoints case_agent/checkpoints/default.pt \
+        runs/agent/case_ci_w128_dart10_s0/model.pt
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+
+from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
+from case_agent.heldout import heldout_draw
+from case_agent.model import FRAMES, CaseModel
+from craft_sim.data.dataset import PairData
+from craft_sim.data.replay import demo_events, next_event
+from craft_sim.files import atomic_write_json
+from craft_sim.oneshot.split import TEST
+from craft_sim.oneshot.waypoint import progress_index
+
+
+@dataclass(frozen=True)
+class HeldOutBreakdownCommand:
+    """What the held-out per-step accuracy depends on (scripts/heldout_breakdown.py)"""
+
+    checkpoints: tuple[Path, ...]  # one or more models trained with the same k
+    data: str = "data/paper"  # their data (the test split's expert states)
+    states: int = 4096  # as train.py's --heldout-states
+    threads: int = 1
+    out: Path | None = None  # also write the figures as JSON here
+
+
+def same_subtask(data: PairData, idx: dict[str, np.ndarray]) -> np.ndarray:
+    """Per held-out state: is the reference's next subtask at p the agent's expert's at t?"""
+    cache: dict[int, np.ndarray] = {}
+
+    def events(demo: int) -> np.ndarray:
+        if demo not in cache:
+            cache[demo] = demo_events(data, demo)
+        return cache[demo]
+
+    out = np.zeros(len(idx["t"]), dtype=bool)
+    for i, (pair, t) in enumerate(zip(idx["pair"].tolist(), idx["t"].tolist())):
+        mine, ref = events(2 * pair), events(2 * pair + 1)
+        p = int(progress_index(t, len(mine), len(ref)))
+        out[i] = next_event(mine, t) == next_event(ref, p)
+    return out
+
+
+@torch.no_grad()
+def log_probs(model: CaseModel, batch: dict[str, np.ndarray], chunk: int = 512
+              ) -> torch.Tensor:
+    out = []
+    for lo in range(0, len(batch["action"]), chunk):
+        part = {k: torch.from_numpy(batch[k][lo:lo + chunk]) for k in FRAMES}
+        out.append(torch.log_softmax(model.batch_logits(part), dim=1))
+    return torch.cat(out)
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.4f}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    cmd = tyro.cli(HeldOutBreakdownCommand, args=argv, prog="scripts/heldout_breakdown.py",
+                   description=__doc__.splitlines()[0])
+    torch.set_num_threads(cmd.threads)
+    payloads = [load_checkpoint(path) for path in cmd.checkpoints]
+    ks = {int(p["train_config"]["k"]) for p in payloads}
+    if len(ks) != 1:
+        print(f"error: the checkpoints were trained with different k ({sorted(ks)}); "
+              "their held-out states differ", file=sys.stderr)
+        return 2
+    data = PairData(cmd.data, TEST)
+    idx, batch = heldout_draw(data, cmd.states, ks.pop())
+    label = torch.from_numpy(batch["action"])
+    same = same_subtask(data, idx)
+    figures: dict = {"states": cmd.states, "same_subtask_share": float(same.mean()),
+                     "models": []}
+    print(f"held-out states: {cmd.states}; the reference is on the agent's expert's subtask "
+          f"in {same.mean():.3f} of them")
+    all_lp, wrong_by_all = [], np.ones(cmd.states, dtype=bool)
+    for path, payload in zip(cmd.checkpoints, payloads):
+        lp = log_probs(model_from_checkpoint(payload, path).eval(), batch)
+        right = (lp.argmax(1) == label).numpy()
+        all_lp.append(lp)
+        wrong_by_all &= ~right
+        row = {"checkpoint": str(path), "accuracy": float(right.mean()),
+               "accuracy_same_subtask": float(right[same].mean()) if same.any() else None,
+               "accuracy_other_subtask": float(right[~same].mean()) if (~same).any() else None}
+        figures["models"].append(row)
+        print(f"{path}: accuracy {row['accuracy']:.4f}; the reference on the same subtask "
+              f"{_fmt(row['accuracy_same_subtask'])}, on another "
+              f"{_fmt(row['accuracy_other_subtask'])}")
+    if len(all_lp) > 1:
+        ensemble = (torch.stack(all_lp).mean(0).argmax(1) == label).numpy()
+        figures.update(ensemble_accuracy=float(ensemble.mean()),
+                       wrong_by_all=float(wrong_by_all.mean()))
+        print(f"ensemble of the {len(all_lp)} (mean log-probability): accuracy "
+              f"{ensemble.mean():.4f}; all of them wrong on {wrong_by_all.mean():.4f} of the "
+              f"states (at most {1 - wrong_by_all.mean():.4f} for any ensemble of them)")
+    if cmd.out is not None:
+        atomic_write_json(cmd.out, figures)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,93 @@
+"""craft_sim.data.replay and scripts/heldout_breakdown.py: the replayed events are the
+demos' own, the breakdown scores exactly HeldOutStates' states, and the figures of several
+checkpoints (shared errors, ensemble) follow from the models' own answers."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sim_helpers import load_script, tiny_data
+
+from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
+from case_agent.heldout import HeldOutStates
+from case_agent.train import TrainConfig, train
+from craft_sim.data.dataset import PairData
+from craft_sim.data.replay import NO_EVENT, demo_events, demo_world, next_event
+from craft_sim.oneshot.split import TEST
+from craft_sim.world.tasks import required_events
+
+heldout_breakdown = load_script("heldout_breakdown")
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # see tests/conftest.py
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tiny_data(tmp_path_factory.mktemp("breakdown") / "tiny", n_train=30, n_test=20)
+
+
+def test_replayed_events_are_the_demos_own(data: Path) -> None:
+    pd = PairData(str(data), TEST)
+    for demo in range(2 * len(pd)):
+        events = demo_events(pd, demo)
+        assert len(events) == pd.demo_length[demo]
+        start, end = demo_world(pd, demo, int(pd.demo_length[demo]))
+        done = np.array(end.events) - np.array(start.events)
+        # Each event once per action that caused it, and every task of the list is done.
+        assert np.array_equal(np.bincount(events[events != NO_EVENT], minlength=len(done)),
+                              done)
+        assert np.all(done >= required_events(pd.tasks(demo // 2)))
+        first = int(np.flatnonzero(events != NO_EVENT)[0])
+        assert next_event(events, 0) == events[first] == next_event(events, first)
+        assert next_event(events, len(events)) == NO_EVENT
+    damaged = PairData(str(data), TEST)
+    s = int(damaged.demo_start[0])
+    damaged.actions[s:s + 3] = 5  # drops instead of the expert's first moves
+    with pytest.raises(ValueError, match="demo 0"):
+        demo_events(damaged, 0)
+
+
+def test_breakdown_scores_the_heldout_states(data: Path, tmp_path: Path) -> None:
+    paths = []
+    for seed in (0, 1):
+        train(TrainConfig.from_dict(dict(
+            data=str(data), variant="case_ci", samples=256, batch_size=64, seed=seed,
+            channels=(4, 4, 4), embed_dim=16, runs_dir=str(tmp_path / "runs"),
+            name=f"s{seed}", threads=1, progress_bar=False)))
+        paths.append(tmp_path / "runs" / f"s{seed}" / "model.pt")
+    out = tmp_path / "breakdown.json"
+    argv = ["--data", str(data), "--states", "200", "--out", str(out), "--checkpoints"]
+    assert heldout_breakdown.main(argv + [str(p) for p in paths]) == 0
+    figures = json.loads(out.read_text())
+    held = HeldOutStates(str(data), 200, 4)
+    for row, path in zip(figures["models"], paths):
+        model = model_from_checkpoint(load_checkpoint(path)).eval()
+        assert row["accuracy"] == pytest.approx(held.evaluate(model)["accuracy"], abs=1e-6)
+        share = figures["same_subtask_share"]
+        parts = [(row["accuracy_same_subtask"] or 0.0) * share,
+                 (row["accuracy_other_subtask"] or 0.0) * (1 - share)]
+        assert sum(parts) == pytest.approx(row["accuracy"], abs=1e-6)
+    assert 0 < figures["same_subtask_share"] < 1
+    assert figures["wrong_by_all"] <= 1 - max(row["accuracy"] for row in figures["models"])
+    assert figures["ensemble_accuracy"] <= 1 - figures["wrong_by_all"]
+    # One model twice: its own accuracy, and every error shared.
+    assert heldout_breakdown.main(argv + [str(paths[0])] * 2) == 0
+    twice = json.loads(out.read_text())
+    assert twice["ensemble_accuracy"] == pytest.approx(figures["models"][0]["accuracy"])
+    assert twice["wrong_by_all"] == pytest.approx(1 - figures["models"][0]["accuracy"])
+
+
+def test_checkpoints_of_different_k_are_refused(data: Path, tmp_path: Path,
+                                                capsys: pytest.CaptureFixture) -> None:
+    paths = []
+    for k in (2, 4):
+        train(TrainConfig.from_dict(dict(
+            data=str(data), variant="case_ci", samples=64, batch_size=64, k=k,
+            channels=(4, 4, 4), embed_dim=16, runs_dir=str(tmp_path / "runs"),
+            name=f"k{k}", threads=1, progress_bar=False)))
+        paths.append(str(tmp_path / "runs" / f"k{k}" / "model.pt"))
+    assert heldout_breakdown.main(["--data", str(data), "--checkpoints", *paths]) == 2
+    assert "different k ([2, 4])" in capsys.readouterr().err
