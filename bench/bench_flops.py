@@ -9,6 +9,7 @@ a 2-process run. Random frames: the cost does not depend on what the frames show
 
     python bench/bench_flops.py --out runs/bench_flops.json
     python bench/bench_flops.py --profile     # where a bf16 step of the first model goes
+    python bench/bench_flops.py --compile     # fp32 steps: eager against torch.compile
 
 Timings alternate between the settings over the repeats (machine noise hits all alike);
 each figure is the median of the repeats.
@@ -38,6 +39,8 @@ MODELS = {  # name -> ModelConfig
                                                          channels=(16, 32, 64)),
     "CASE+CI 32/64/128 (the shipped recipe's)": ModelConfig(variant="case_ci",
                                                             channels=(32, 64, 128)),
+    "CASE+CI 32/64/128, strides 2 1 (the sweep's st21)": ModelConfig(
+        variant="case_ci", channels=(32, 64, 128), strides=(2, 1)),
 }
 PRECISIONS = ("fp32", "bf16")
 
@@ -93,6 +96,55 @@ def time_matmul(precision: str, n: int = 1024, reps: int = 20) -> float:
     return 2 * n ** 3 * reps / (time.perf_counter() - t0) / 1e9
 
 
+def compare_compile(batch: dict[str, torch.Tensor], steps: int, repeats: int,
+                    out: Path | None) -> int:
+    """fp32 training steps of each model, eager against torch.compile of the whole loss
+    (CaseModel.loss_tensors: forward, frame gathers, losses in one graph), alternated over
+    the repeats; the same initial weights and batch, so the first losses must agree."""
+    rows = []
+    print("| model | eager samples/s | compiled samples/s | ratio | compile s | "
+          "first loss eager / compiled |", file=sys.stderr)
+    print("|---|---:|---:|---:|---:|---|", file=sys.stderr)
+    for name, cfg in MODELS.items():
+        rates: dict[str, list[float]] = {"eager": [], "compiled": []}
+        first: dict[str, float] = {}
+        compile_s = 0.0
+        for _ in range(repeats):
+            for mode in rates:
+                torch.manual_seed(0)
+                model = CaseModel(cfg)
+                optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+                loss_fn = (torch.compile(model.loss_tensors) if mode == "compiled"
+                           else model.loss_tensors)
+
+                def one() -> float:
+                    loss, _ = loss_fn(batch)
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    optimizer.step()
+                    return float(loss.detach())
+
+                t0 = time.perf_counter()
+                first[mode] = one()  # compiles, in the compiled mode
+                if mode == "compiled":
+                    compile_s = max(compile_s, time.perf_counter() - t0)
+                for _ in range(2):
+                    one()
+                t0 = time.perf_counter()
+                for _ in range(steps):
+                    one()
+                rates[mode].append(len(batch["action"]) * steps / (time.perf_counter() - t0))
+        eager, compiled = (statistics.median(rates[m]) for m in ("eager", "compiled"))
+        rows.append({"model": name, "config": cfg.to_dict(), "eager_samples_per_s": eager,
+                     "compiled_samples_per_s": compiled, "ratio": compiled / eager,
+                     "compile_s": compile_s, "first_loss": first, "repeats": rates})
+        print(f"| {name} | {eager:,.0f} | {compiled:,.0f} | {compiled / eager:.2f} | "
+              f"{compile_s:.1f} | {first['eager']:.5f} / {first['compiled']:.5f} |",
+              file=sys.stderr)
+    emit({"compile": rows}, out)
+    return 0
+
+
 def profile(models: dict[str, CaseModel], optimizers: dict[str, torch.optim.Optimizer],
             batch: dict[str, torch.Tensor]) -> int:
     from torch.profiler import ProfilerActivity
@@ -117,12 +169,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--profile", action="store_true",
                         help="print torch.profiler's table of 5 bf16 steps of the first model "
                              "(by self CPU time) and exit")
+    parser.add_argument("--compile", action="store_true",
+                        help="time fp32 steps eager against torch.compile, then exit")
     args = parser.parse_args(argv)
     if args.batch_size < 2 or args.steps < 1 or args.repeats < 1:
         parser.error("--batch-size must be >= 2, --steps and --repeats >= 1")
     torch.set_num_threads(1)
     torch.manual_seed(0)
     batch = random_batch(args.batch_size, seed=0)
+    if args.compile:
+        return compare_compile(batch, args.steps, args.repeats, args.out)
     models = {name: CaseModel(cfg) for name, cfg in MODELS.items()}
     optimizers = {name: torch.optim.Adam(m.parameters(), lr=1e-3) for name, m in models.items()}
     if args.profile:

@@ -220,12 +220,19 @@ class CaseModel(nn.Module):
         has one entry per sample (P = B). The assistive losses are means over pairs
         (each pair weighs the same as when its samples are listed one by one), with the
         next pair of the batch (a roll by one) as negative."""
+        total, parts = self.loss_tensors(batch)
+        return total, {key: float(value.detach()) for key, value in parts.items()}
+
+    def loss_tensors(self, batch: dict[str, torch.Tensor]
+                     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """`loss` with its parts as 0-d tensors: no host value read on the way (one graph
+        for torch.compile; bench/bench_flops.py --compile)."""
         cfg = self.config
         logits, g, per_pair, group = self._forward(batch)
         n_step, n_pair = batch["action"].shape[0], batch["U0"].shape[0]
         loss_a = F.cross_entropy(logits, batch["action"])
-        parts = {"loss_a": float(loss_a.detach()),
-                 "accuracy": float((logits.argmax(1) == batch["action"]).float().mean())}
+        parts = {"loss_a": loss_a,
+                 "accuracy": (logits.argmax(1) == batch["action"]).float().mean()}
         total = loss_a
         if cfg.uses_assistive_losses:
             whole_u, whole_r = per_pair(("U0", "UN")), per_pair(("R0", "RT"))
@@ -240,8 +247,8 @@ class CaseModel(nn.Module):
             loss_p = F.triplet_margin_loss(whole_u, whole_r, whole_r.roll(1, 0),
                                            margin=cfg.margin)
             total = total + cfg.lambda_h * loss_h + cfg.lambda_p * loss_p
-            parts.update(loss_h=float(loss_h.detach()), loss_p=float(loss_p.detach()))
-        parts["loss"] = float(total.detach())
+            parts.update(loss_h=loss_h, loss_p=loss_p)
+        parts["loss"] = total
         return total, parts
 
 
