@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from agent_helpers import tiny_model
 from sim_helpers import load_script, tiny_data
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.heldout import HeldOutStates
-from case_agent.train import TrainConfig, train
 from craft_sim.data.dataset import PairData
 from craft_sim.data.replay import NO_EVENT, demo_events, demo_world, next_event
 from craft_sim.oneshot.split import TEST
@@ -51,13 +51,7 @@ def test_replayed_events_are_the_demos_own(data: Path) -> None:
 
 
 def test_breakdown_scores_the_heldout_states(data: Path, tmp_path: Path) -> None:
-    paths = []
-    for seed in (0, 1):
-        train(TrainConfig.from_dict(dict(
-            data=str(data), variant="case_ci", samples=256, batch_size=64, seed=seed,
-            channels=(4, 4, 4), embed_dim=16, runs_dir=str(tmp_path / "runs"),
-            name=f"s{seed}", threads=1, progress_bar=False)))
-        paths.append(tmp_path / "runs" / f"s{seed}" / "model.pt")
+    paths = [tiny_model(data, tmp_path / "runs", f"s{seed}", seed=seed) for seed in (0, 1)]
     out = tmp_path / "breakdown.json"
     argv = ["--data", str(data), "--states", "200", "--out", str(out), "--checkpoints"]
     assert heldout_breakdown.main(argv + [str(p) for p in paths]) == 0
@@ -82,12 +76,7 @@ def test_breakdown_scores_the_heldout_states(data: Path, tmp_path: Path) -> None
 
 def test_checkpoints_of_different_k_are_refused(data: Path, tmp_path: Path,
                                                 capsys: pytest.CaptureFixture) -> None:
-    paths = []
-    for k in (2, 4):
-        train(TrainConfig.from_dict(dict(
-            data=str(data), variant="case_ci", samples=64, batch_size=64, k=k,
-            channels=(4, 4, 4), embed_dim=16, runs_dir=str(tmp_path / "runs"),
-            name=f"k{k}", threads=1, progress_bar=False)))
-        paths.append(str(tmp_path / "runs" / f"k{k}" / "model.pt"))
+    paths = [str(tiny_model(data, tmp_path / "runs", f"k{k}", samples=64, k=k))
+             for k in (2, 4)]
     assert heldout_breakdown.main(["--data", str(data), "--checkpoints", *paths]) == 2
     assert "different k ([2, 4])" in capsys.readouterr().err

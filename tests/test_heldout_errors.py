@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from agent_helpers import tiny_model
 from sim_helpers import load_script, tiny_data
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.heldout import HeldOutStates
-from case_agent.train import TrainConfig, train
 from craft_sim.oneshot.expert import Unsolvable, solve
 from craft_sim.world.rules import RULES
 from craft_sim.world.tasks import sample_tasks
@@ -26,11 +26,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")  # see tests/conftest.py
 
 def test_the_errors_are_heldout_accuracy_s_and_each_is_classified(tmp_path: Path) -> None:
     data = tiny_data(tmp_path / "tiny", n_train=30, n_test=20)
-    train(TrainConfig.from_dict(dict(
-        data=str(data), variant="case_ci", samples=256, batch_size=64, channels=(4, 4, 4),
-        embed_dim=16, runs_dir=str(tmp_path / "runs"), name="t", threads=1,
-        progress_bar=False)))
-    model_path = tmp_path / "runs" / "t" / "model.pt"
+    model_path = tiny_model(data, tmp_path / "runs", "t")
     out = tmp_path / "errors.json"
     assert heldout_errors.main(["--checkpoint", str(model_path), "--data", str(data),
                                 "--states", "200", "--out", str(out)]) == 0

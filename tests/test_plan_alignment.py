@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from agent_helpers import tiny_model
 from sim_helpers import load_script, tiny_data
 
 from case_agent.alignment import pair_embeddings, plan_alignment
 from case_agent.heldout import heldout_draw
 from case_agent.model import CaseModel, ModelConfig
-from case_agent.train import TrainConfig, train
 from craft_sim.data.dataset import PairData
 from craft_sim.oneshot.split import TEST
 
@@ -60,10 +60,7 @@ def test_a_reference_equal_to_the_goal_is_at_distance_0_and_changes_no_action(st
 def test_the_script_writes_its_figures_and_refuses_a_bad_checkpoint(states, tmp_path: Path,
                                                                     capsys) -> None:
     data = states[0]
-    train(TrainConfig.from_dict(dict(
-        data=str(data), variant="cpv_full", samples=128, batch_size=64, channels=(4, 4, 4),
-        embed_dim=16, runs_dir=str(tmp_path / "runs"), name="t", threads=1,
-        progress_bar=False)))
+    tiny_model(data, tmp_path / "runs", "t", variant="cpv_full", samples=128)
     out = tmp_path / "alignment.json"
     assert plan_alignment_script.main([
         "--checkpoint", str(tmp_path / "runs" / "t" / "model.pt"), "--data", str(data),

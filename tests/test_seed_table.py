@@ -8,11 +8,11 @@ import statistics
 from pathlib import Path
 
 import pytest
+from agent_helpers import tiny_model
 from sim_helpers import load_script, tiny_data
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.heldout import HeldOutStates
-from case_agent.train import TrainConfig, train
 
 ROOT = Path(__file__).resolve().parent.parent
 seed_table = load_script("seed_table")
@@ -22,13 +22,8 @@ pytestmark = pytest.mark.usefixtures("one_thread")  # see tests/conftest.py
 
 def test_rows_are_the_evaluations_and_the_summary_their_statistics(tmp_path: Path) -> None:
     data = tiny_data(tmp_path / "tiny", n_train=30, n_test=20)
-    models = []
-    for seed in (0, 1):
-        train(TrainConfig.from_dict(dict(
-            data=str(data), variant="case_ci", samples=128, batch_size=64, seed=seed,
-            channels=(4, 4, 4), embed_dim=16, runs_dir=str(tmp_path / "runs"),
-            name=f"s{seed}", threads=1, progress_bar=False)))
-        models.append(tmp_path / "runs" / f"s{seed}" / "model.pt")
+    models = [tiny_model(data, tmp_path / "runs", f"s{seed}", samples=128, seed=seed)
+              for seed in (0, 1)]
     out, work = tmp_path / "table.json", tmp_path / "work"
     argv = [*map(str, models), "--episodes", "14", "--data", str(data), "--heldout-states",
             "100", "--work", str(work), "--out", str(out)]
