@@ -7,9 +7,10 @@ heldout/accuracy (case_agent.heldout):
   expert is on (the next event of U at or after t), against the states where it is not.
   If accuracy is about the same on both, the reference's order of subtasks is not what
   limits the imitation;
-- the seed: with several checkpoints, the states that all of them get wrong (no ensemble
-  of these models can get those right) and the accuracy of their ensemble (the mean of
-  their log-probabilities).
+- the seed: with several checkpoints, the states that all of them get wrong (1 minus that
+  is the accuracy of an oracle that picks, per state, a model that is right: the most that
+  choosing among their answers can give) and the accuracy of their ensemble (the argmax of
+  the mean of their log-probabilities, which may also be right where all are wrong).
 
     python scripts/heldout_breakdown.py --checkpoints case_agent/checkpoints/default.pt \
         runs/agent/case_ci_w128_dart10_s0/model.pt
@@ -25,7 +26,7 @@ import numpy as np
 import torch
 import tyro
 
-from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
+from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
 from case_agent.heldout import heldout_draw
 from case_agent.model import FRAMES, CaseModel
 from craft_sim.data.dataset import PairData
@@ -82,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
                    description=__doc__.splitlines()[0])
     torch.set_num_threads(cmd.threads)
     payloads = [load_checkpoint(path) for path in cmd.checkpoints]
-    ks = {int(p["train_config"]["k"]) for p in payloads}
+    ks = {policy_defaults(p, path).k for p, path in zip(payloads, cmd.checkpoints)}
     if len(ks) != 1:
         print(f"error: the checkpoints were trained with different k ({sorted(ks)}); "
               "their held-out states differ", file=sys.stderr)
@@ -114,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
                        wrong_by_all=float(wrong_by_all.mean()))
         print(f"ensemble of the {len(all_lp)} (mean log-probability): accuracy "
               f"{ensemble.mean():.4f}; all of them wrong on {wrong_by_all.mean():.4f} of the "
-              f"states (at most {1 - wrong_by_all.mean():.4f} for any ensemble of them)")
+              f"states (an oracle picking a right one where there is one: "
+              f"{1 - wrong_by_all.mean():.4f})")
     if cmd.out is not None:
         atomic_write_json(cmd.out, figures)
     return 0

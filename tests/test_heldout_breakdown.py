@@ -13,7 +13,7 @@ from agent_helpers import tiny_model
 from sim_helpers import load_script, tiny_data
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
-from case_agent.heldout import HeldOutStates
+from case_agent.heldout import HeldOutStates, argmax_actions, heldout_draw
 from craft_sim.data.dataset import PairData
 from craft_sim.data.replay import NO_EVENT, demo_events, demo_world, next_event
 from craft_sim.oneshot.split import TEST
@@ -52,21 +52,23 @@ def test_replayed_events_are_the_demos_own(data: Path) -> None:
 
 def test_breakdown_scores_the_heldout_states(data: Path, tmp_path: Path) -> None:
     paths = [tiny_model(data, tmp_path / "runs", f"s{seed}", seed=seed) for seed in (0, 1)]
+    _, held_batch = heldout_draw(PairData(str(data), TEST), 200, 4)
     out = tmp_path / "breakdown.json"
     argv = ["--data", str(data), "--states", "200", "--out", str(out), "--checkpoints"]
     assert heldout_breakdown.main(argv + [str(p) for p in paths]) == 0
     figures = json.loads(out.read_text())
     held = HeldOutStates(str(data), 200, 4)
+    wrong = []
     for row, path in zip(figures["models"], paths):
         model = model_from_checkpoint(load_checkpoint(path)).eval()
         assert row["accuracy"] == pytest.approx(held.evaluate(model)["accuracy"], abs=1e-6)
+        wrong.append(argmax_actions(model, held_batch) != held_batch["action"])
         share = figures["same_subtask_share"]
         parts = [(row["accuracy_same_subtask"] or 0.0) * share,
                  (row["accuracy_other_subtask"] or 0.0) * (1 - share)]
         assert sum(parts) == pytest.approx(row["accuracy"], abs=1e-6)
     assert 0 < figures["same_subtask_share"] < 1
-    assert figures["wrong_by_all"] <= 1 - max(row["accuracy"] for row in figures["models"])
-    assert figures["ensemble_accuracy"] <= 1 - figures["wrong_by_all"]
+    assert figures["wrong_by_all"] == pytest.approx(float((wrong[0] & wrong[1]).mean()))
     # One model twice: its own accuracy, and every error shared.
     assert heldout_breakdown.main(argv + [str(paths[0])] * 2) == 0
     twice = json.loads(out.read_text())

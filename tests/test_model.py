@@ -192,6 +192,25 @@ def test_loss_parts_per_variant(variant: str) -> None:
         assert any(bool(p.grad.abs().sum() > 0) for p in module.parameters()), name
 
 
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_loss_is_loss_tensors_read_out(variant: str) -> None:
+    """loss gives the very values of loss_tensors (the form torch.compile takes), as
+    floats, and the same total and gradients."""
+    model = make_model(variant)
+    batch = random_batch()
+    total, parts = model.loss(batch)
+    total.backward()
+    grads = [p.grad.clone() for p in model.parameters()]
+    model.zero_grad()
+    total_t, parts_t = model.loss_tensors(batch)
+    total_t.backward()
+    assert set(parts_t) == set(parts)
+    assert all(v.shape == () for v in parts_t.values())
+    assert {k: float(v.detach()) for k, v in parts_t.items()} == parts
+    assert torch.equal(total, total_t)
+    assert all(torch.equal(a, p.grad) for a, p in zip(grads, model.parameters()))
+
+
 def use_encoder(model: CaseModel, enc) -> None:
     """Replace g by `enc(first, second)` wherever the model encodes pairs."""
     model.encode_pairs = enc

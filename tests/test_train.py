@@ -550,20 +550,24 @@ def test_train_script_names_the_run_after_its_config(data_dir: Path, tmp_path: P
 # --- the fast loop: grouped samples, bf16, held-out accuracy, DDP -----------------------
 def test_a_checkpoint_of_before_the_new_fields_resumes_as_the_old_loop(
         data_dir: Path, tmp_path: Path) -> None:
-    """A resume point written before channels / steps_per_pair / precision existed resumes
-    as the loop of then (CPV sizes, one step per pair, fp32), and is refused otherwise."""
+    """A resume point written before channels / strides / steps_per_pair / precision
+    existed resumes as the loop of then (CPV sizes and strides, one step per pair, fp32),
+    and is refused otherwise."""
     cfg = config(data_dir, tmp_path, "old", 2)
     train(cfg)
     ckpt = tmp_path / "old" / "checkpoint.pt"
     payload = load_checkpoint(ckpt)
-    for key in ("channels", "steps_per_pair", "precision", "heldout_every",
+    for key in ("channels", "strides", "steps_per_pair", "precision", "heldout_every",
                 "heldout_states", "world_size", "precision_used"):
         del payload["train_config"][key]
+    del payload["model_config"]["strides"]
     torch.save(payload, ckpt)
     assert train(replace(cfg, samples=4 * BATCH))["resumed_from"] == 2
-    torch.save(payload, ckpt)
-    with pytest.raises(ValueError, match="precision"):
-        train(replace(cfg, samples=4 * BATCH, precision="bf16"))
+    for change, field in (({"precision": "bf16"}, "precision"), ({"strides": (2, 1)},
+                                                                 "strides")):
+        torch.save(payload, ckpt)
+        with pytest.raises(ValueError, match=rf"checkpoint.pt.*'{field}'"):
+            train(changed(cfg, samples=4 * BATCH, **change))
 
 
 def test_heldout_accuracy_is_logged_and_matches_the_model(data_dir: Path,

@@ -50,7 +50,8 @@ class ModelConfig:
     lambda_p: float = 1.0  # weight of L_P (variants with the assistive losses)
     channels: tuple[int, int, int] = CPV_CHANNELS  # the three convs' widths (g and f)
     # The second and third convs' strides (g and f; the first conv is one output per cell):
-    # 1 keeps that layer at the resolution of its input, at about twice the arithmetic.
+    # 1 keeps that layer at the resolution of its input, at more arithmetic (1.84x for the
+    # recipe's widths with the third unstrided: docs/diagnostics.md, "The sweep").
     strides: tuple[int, int] = CPV_STRIDES
 
     def __post_init__(self) -> None:
@@ -225,8 +226,10 @@ class CaseModel(nn.Module):
 
     def loss_tensors(self, batch: dict[str, torch.Tensor]
                      ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """`loss` with its parts as 0-d tensors: no host value read on the way (one graph
-        for torch.compile; bench/bench_flops.py --compile)."""
+        """`loss` with its parts as 0-d tensors, read out by nobody on the way: what
+        torch.compile takes (bench/bench_flops.py --compile). One graph for the variants
+        without the assistive losses; L_H's mean over the pairs present (a boolean mask)
+        breaks it in two."""
         cfg = self.config
         logits, g, per_pair, group = self._forward(batch)
         n_step, n_pair = batch["action"].shape[0], batch["U0"].shape[0]
