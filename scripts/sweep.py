@@ -86,6 +86,29 @@ def finished(path: Path, config: SweepConfig, setting: str) -> bool:
     return trained_to(path, config.samples, int(flags(config, setting)["batch-size"]))
 
 
+def flag_mismatches(path: Path, config: SweepConfig, setting: str) -> list[str]:
+    """The flags of the setting (overrides included) that the run's recorded config.json
+    does not have ("name: recorded X, wanted Y"); none for a run not started yet."""
+    recorded = _read(path / "config.json")
+    if recorded is None:
+        return []
+    out = []
+    for name, value in flags(config, setting).items():
+        key = name.replace("-", "_")
+        if key not in recorded:
+            continue
+        got = recorded[key]
+        got_words = [str(x) for x in got] if isinstance(got, list) else [str(got)]
+        want_words = value.split()
+        try:
+            same = [float(w) for w in want_words] == [float(w) for w in got_words]
+        except ValueError:
+            same = want_words == got_words
+        if not same:
+            out.append(f"--{name}: recorded {' '.join(got_words)}, wanted {value}")
+    return out
+
+
 def train_command(config: SweepConfig, setting: str, seed: int) -> list[str]:
     cmd = [PY, "scripts/train.py", "--data", config.data, "--seed", str(seed),
            "--samples", str(config.samples), "--runs-dir", config.runs,
@@ -99,6 +122,11 @@ def train_command(config: SweepConfig, setting: str, seed: int) -> list[str]:
 def pipeline(config: SweepConfig, setting: str, seed: int, env: dict[str, str]) -> None:
     """Train one run (resuming if interrupted), then evaluate it."""
     path = run_dir(config, setting, seed)
+    mismatches = flag_mismatches(path, config, setting)
+    if mismatches:
+        raise ValueError(f"{path} was trained with other flags than setting {setting!r} "
+                         f"with these overrides ({'; '.join(mismatches)}): give the sweep "
+                         "another --runs folder or the same --override")
     if not finished(path, config, setting):
         run_script(train_command(config, setting, seed), ROOT, env)
     out = path / "eval_latent.json"
@@ -116,7 +144,9 @@ def table(config: SweepConfig) -> str:
         f"Sweep at {config.samples:,} samples per run, seeds {list(config.seeds)}: held-out "
         "per-step accuracy (test-split expert states, the end of training) and unseen-task "
         f"success ({config.episodes} episodes, evaluation seed {config.eval_seed}, latent "
-        "waypoints, sampled actions), mean over seeds (each seed in brackets).",
+        "waypoints, sampled actions), mean over seeds (each seed in brackets)."
+        + (" Every run with " + " ".join(f"`--{k} {v}`" for k, v in config.override.items())
+           + " over its setting's flags." if config.override else ""),
         "",
         "| setting | flags changed | held-out accuracy | success | 8 tasks | train min/run |",
         "|---|---|---:|---:|---:|---:|",
@@ -126,8 +156,9 @@ def table(config: SweepConfig) -> str:
         for seed in config.seeds:
             path = run_dir(config, setting, seed)
             summary = _read(path / "train_summary.json")
-            if summary is None or not finished(path, config, setting):
-                continue
+            if summary is None or not finished(path, config, setting) \
+                    or flag_mismatches(path, config, setting):
+                continue  # not done, or another setting's run (other overrides)
             if "accuracy" in summary.get("heldout", {}):
                 acc.append(summary["heldout"]["accuracy"])
             minutes.append(summary["train_seconds"] / 60)
@@ -161,8 +192,12 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         env = single_thread_env()
         todo = [(s, seed) for s in config.settings for seed in config.seeds]
-        run_pool(todo, lambda item: pipeline(config, *item, env), config.jobs,
-                 Deadline(config.max_minutes))
+        try:
+            run_pool(todo, lambda item: pipeline(config, *item, env), config.jobs,
+                     Deadline(config.max_minutes))
+        except ValueError as e:  # a run folder of other flags: nothing was started in it
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     text = table(config)
     Path(config.runs).mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(Path(config.runs) / "sweep.md", text.encode())

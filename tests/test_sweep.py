@@ -32,8 +32,8 @@ def test_settings_change_one_flag_each_and_unknown_ones_are_refused() -> None:
     assert exit_.value.code == 2
 
 
-def test_a_tiny_sweep_trains_evaluates_tables_and_resumes(sweep_data: Path,
-                                                         tmp_path: Path) -> None:
+def test_a_tiny_sweep_trains_evaluates_tables_and_resumes(
+        sweep_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     runs = tmp_path / "sweep"
     argv = ["--data", str(sweep_data), "--runs", str(runs), "--samples", "64",
             "--settings", "base", "b128", "--seeds", "0", "--jobs", "1",
@@ -46,6 +46,16 @@ def test_a_tiny_sweep_trains_evaluates_tables_and_resumes(sweep_data: Path,
         assert json.loads((runs / name / "eval_latent.json").read_text())["episodes"] == 7
     table = (runs / "sweep.md").read_text()
     assert "| base |" in table and "| b128 | `--batch-size 128` |" in table
+    assert "Every run with `--channels 4 4 4` `--heldout-states 16`" in table
     first = {p: p.stat().st_mtime_ns for p in runs.glob("*/model.pt")}
     assert sweep.main(argv) == 0  # nothing left to do: no model is rewritten
     assert first == {p: p.stat().st_mtime_ns for p in runs.glob("*/model.pt")}
+    # Other overrides over the same folder: refused by name, nothing retrained, and the
+    # table does not pass the runs off as the setting with those overrides.
+    other = [*argv[:-1], "32"]
+    assert sweep.main(other) == 2
+    assert "--heldout-states: recorded 16, wanted 32" in capsys.readouterr().err
+    assert first == {p: p.stat().st_mtime_ns for p in runs.glob("*/model.pt")}
+    assert "| base | `(recipe)` | - | - | - | - |" in sweep.table(
+        sweep.SweepConfig(runs=str(runs), samples=64, seeds=(0,), settings=("base",),
+                          override={"channels": "4 4 4", "heldout-states": "32"}))
