@@ -27,8 +27,7 @@ import torch
 import tyro
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
-from case_agent.heldout import heldout_draw
-from case_agent.model import FRAMES, CaseModel
+from case_agent.heldout import batch_logits, heldout_draw
 from craft_sim.data.dataset import PairData
 from craft_sim.data.replay import demo_events, next_event
 from craft_sim.files import atomic_write_json
@@ -64,16 +63,6 @@ def same_subtask(data: PairData, idx: dict[str, np.ndarray]) -> np.ndarray:
     return out
 
 
-@torch.no_grad()
-def log_probs(model: CaseModel, batch: dict[str, np.ndarray], chunk: int = 512
-              ) -> torch.Tensor:
-    out = []
-    for lo in range(0, len(batch["action"]), chunk):
-        part = {k: torch.from_numpy(batch[k][lo:lo + chunk]) for k in FRAMES}
-        out.append(torch.log_softmax(model.batch_logits(part), dim=1))
-    return torch.cat(out)
-
-
 def _fmt(x: float | None) -> str:
     return "-" if x is None else f"{x:.4f}"
 
@@ -98,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
           f"in {same.mean():.3f} of them")
     all_lp, wrong_by_all = [], np.ones(cmd.states, dtype=bool)
     for path, payload in zip(cmd.checkpoints, payloads):
-        lp = log_probs(model_from_checkpoint(payload, path).eval(), batch)
+        lp = torch.log_softmax(batch_logits(model_from_checkpoint(payload, path).eval(),
+                                            batch), dim=1)
         right = (lp.argmax(1) == label).numpy()
         all_lp.append(lp)
         wrong_by_all &= ~right

@@ -50,12 +50,19 @@ class HeldOutStates:
 
 
 @torch.no_grad()
+def batch_logits(model: CaseModel, batch: dict[str, np.ndarray], chunk: int = 512
+                 ) -> torch.Tensor:
+    """The model's action logits for each state of a PairData.batch (numpy), `chunk`
+    states at a time, as training's loss computes them."""
+    out = []
+    for lo in range(0, len(batch["action"]), chunk):
+        part = {k: torch.from_numpy(batch[k][lo:lo + chunk]) for k in FRAMES}
+        out.append(model.batch_logits(part))
+    return torch.cat(out)
+
+
 def argmax_actions(model: CaseModel, batch: dict[str, np.ndarray], chunk: int = 512
                    ) -> np.ndarray:
     """The model's argmax action for each state of a PairData.batch, scored as training's
     loss scores it."""
-    out = []
-    for lo in range(0, len(batch["action"]), chunk):
-        part = {k: torch.from_numpy(batch[k][lo:lo + chunk]) for k in FRAMES}
-        out.append(model.batch_logits(part).argmax(1).numpy())
-    return np.concatenate(out)
+    return batch_logits(model, batch, chunk).argmax(1).numpy()
