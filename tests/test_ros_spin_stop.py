@@ -212,5 +212,7 @@ def test_a_real_sigint_lets_go_only_once_the_context_is_shut_down(executor, case
         reports = [line for line in out.splitlines() if " with ok=" in line]
         assert reports[-1] == "exit with ok=False", out
         assert all(line.endswith("ok=False") for line in reports), out
-        if case != "twice":  # there the second KeyboardInterrupt may cut the cleanup short
-            assert "destroy_node with ok=False" in reports, out
+        # twice: the second Ctrl-C is ignored once the stop is known (let_the_stop_finish);
+        # before that it cut the cleanup short (CI: no exit report) or killed the process
+        # after it (exit -2), in 1 of 6 to 20 runs of these cases.
+        assert "destroy_node with ok=False" in reports, out

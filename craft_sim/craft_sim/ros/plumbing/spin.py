@@ -25,7 +25,9 @@ from __future__ import annotations
 
 import inspect
 import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable
 
@@ -149,6 +151,7 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
               f"{kind!r}", file=sys.stderr)
         return 2
     context = rclpy.utilities.get_default_context()  # the one rclpy.init() initializes
+    stop = False
     try:
         with rclpy.init(args=args):
             node: Node | None = None
@@ -173,6 +176,8 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
                 # with "context is not valid"): a stop, once rclpy has shut the context down.
                 if not stopped(e, context):
                     raise
+                stop = True
+                let_the_stop_finish()
             finally:
                 # After stopped()'s wait. One order for every executor, as demo_nodes_py's
                 # main(): the executor lets go of the entities it holds (lean keeps their
@@ -183,5 +188,21 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
                 if node is not None:
                     node.destroy_node()
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        stop = True
+    if stop:
+        let_the_stop_finish()
     return 0
+
+
+def let_the_stop_finish() -> None:
+    """Ignore any further SIGINT: once a stop has shut the context down, only the bounded
+    cleanup is left (the executor, the node, leaving ``rclpy.init()``, the interpreter's
+    exit). A second Ctrl-C (a terminal's, besides the one ``ros2 run`` forwards) would
+    otherwise cut the cleanup short, escape ``main()``, or land after Python's finalization
+    has put SIGINT back to its default action, which kills the process: exit status -2,
+    measured in tests/test_ros_spin_stop.py's ``twice`` cases, once in CI and in 1 of 14
+    local runs. Called again once ``rclpy.init()`` is left, since rclpy puts back the
+    handler it found on leaving. rclpy's own handler has done its work by then: it shut
+    the context down. SIG_IGN and not a Python no-op, since finalization resets the latter."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
