@@ -1,8 +1,10 @@
 #!/usr/bin/env python3
 """Latency of one `NetworkPolicy.act` (a batch of one, what the policy node does per step) with 1
-thread against torch's default number of threads, in the same run, blocks interleaved.
+thread against torch's default number of threads, in the same run, blocks interleaved; or,
+with --against, of two checkpoints on 1 thread (the policy node's torch_threads).
 
     python bench/bench_agent.py --checkpoint case_agent/checkpoints/default.pt --steps 300
+    python bench/bench_agent.py --against PEER.pt --steps 300
 """
 
 from __future__ import annotations
@@ -45,38 +47,56 @@ def time_block(agent: NetworkPolicy, episodes: list, steps: int) -> list[float]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
+    p.add_argument("--against", type=Path, default=None,
+                   help="a second checkpoint: time both on 1 thread instead of 1 thread "
+                        "against the default")
     p.add_argument("--steps", type=int, default=300, help="acts per timed block")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args(argv)
     if a.steps < 1 or a.repeats < 1:
         p.error("--steps and --repeats must be >= 1")
+    paths = {"checkpoint": a.checkpoint} | ({"against": a.against} if a.against else {})
     try:
-        agent = NetworkPolicy.from_checkpoint(a.checkpoint, progress="latent", seed=0)
+        agents = {k: NetworkPolicy.from_checkpoint(v, progress="latent", seed=0)
+                  for k, v in paths.items()}
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     episodes = make_episodes(EvalConfig(episodes=14))
     default_threads = torch.get_num_threads()
-    settings = sorted({1, default_threads})
-    times: dict[int, list[float]] = {n: [] for n in settings}
-    time_block(agent, episodes, 20)  # warm-up
+    # (label, agent, threads), timed in turn, repeat after repeat.
+    if a.against:
+        settings = [(k, agents[k], 1) for k in paths]
+    else:
+        settings = [(str(n), agents["checkpoint"], n) for n in sorted({1, default_threads})]
+    times: dict[str, list[float]] = {label: [] for label, _, _ in settings}
+    for agent in agents.values():
+        time_block(agent, episodes, 20)  # warm-up
     for _ in range(a.repeats):
-        for n in settings:
+        for label, agent, n in settings:
             torch.set_num_threads(n)
-            times[n] += time_block(agent, episodes, a.steps)
+            times[label] += time_block(agent, episodes, a.steps)
     torch.set_num_threads(default_threads)
     result = {"checkpoint": str(a.checkpoint), "default_threads": default_threads,
               "steps_per_setting": a.steps * a.repeats, "settings": {}}
-    for n, ts in times.items():
+    if a.against:
+        result["against"] = str(a.against)
+    for label, ts in times.items():
         ms = np.array(ts) * 1e3
-        result["settings"][str(n)] = {"p50_ms": round(float(np.percentile(ms, 50)), 3),
-                                      "p99_ms": round(float(np.percentile(ms, 99)), 3),
-                                      "max_ms": round(float(ms.max()), 3)}
-        print(f"{n} thread(s): p50 {result['settings'][str(n)]['p50_ms']:.2f} ms, "
-              f"p99 {result['settings'][str(n)]['p99_ms']:.2f} ms over {len(ts)} acts")
-    if len(settings) == 2:
-        one, many = (result["settings"][str(n)]["p50_ms"] for n in settings)
+        row = {"p50_ms": round(float(np.percentile(ms, 50)), 3),
+               "p99_ms": round(float(np.percentile(ms, 99)), 3),
+               "max_ms": round(float(ms.max()), 3)}
+        result["settings"][label] = row
+        what = f"{paths[label]}, 1 thread" if a.against else f"{label} thread(s)"
+        print(f"{what}: p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms over "
+              f"{len(ts)} acts")
+    if a.against:
+        mine, peer = (result["settings"][k]["p50_ms"] for k in ("checkpoint", "against"))
+        ratio = result["p50_ratio_checkpoint_over_against"] = round(mine / peer, 2)
+        print(f"p50 ratio, checkpoint / against: {ratio:.2f}")
+    elif len(settings) == 2:
+        one, many = (result["settings"][label]["p50_ms"] for label, _, _ in settings)
         result["p50_ratio_default_over_1"] = round(many / one, 2)
         print(f"p50 ratio, {default_threads} threads / 1 thread: "
               f"{result['p50_ratio_default_over_1']:.2f}")

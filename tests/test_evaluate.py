@@ -602,12 +602,12 @@ def test_diagnose_script_reports_the_failures(tmp_path: Path) -> None:
 # json.dumps(per-episode action lists)[:16], successes, total steps. A change of the policy
 # code that changes a single action fails here. First recorded before the policy redesign
 # (issue 10) and held through it; re-recorded, by the same code, when default.pt became
-# the recipe's seed 1 (issue 9: the best of 3 seeds).
+# the recipe's seed 1 (issue 9: the best of 3 seeds), and again when it became st21.
 PINNED = {
-    "default": ({}, "6668197b4fb7abb2", 14, 687),
-    "greedy": ({"greedy": True}, "9ae2766acf55aca3", 10, 1427),
-    "lookahead latent": ({"lookahead": "latent"}, "a9ec928cc47ae0bd", 14, 782),
-    "oracle": ({"progress": "oracle"}, "9d4190a9cebe793c", 13, 745),
+    "default": ({}, "4e2d4b6a57676b48", 13, 781),
+    "greedy": ({"greedy": True}, "569d3e0bf4121e19", 11, 1161),
+    "lookahead latent": ({"lookahead": "latent"}, "5ec90b5931df925b", 13, 770),
+    "oracle": ({"progress": "oracle"}, "20ea1b16106b6c74", 13, 678),
     "expert": (None, "2dd0ddda23b77f6b", 14, 430),
 }
 

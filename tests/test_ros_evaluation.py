@@ -31,7 +31,7 @@ from ros_helpers import (KEEP_ALL, NodeProcess, Probe, probe_fixture,
 
 ROOT = Path(__file__).resolve().parents[1]
 CHECKPOINT = ROOT / "case_agent" / "checkpoints" / "default.pt"
-# EvalConfig's seed; with default.pt, greedy: 6 successes (sizes 2-7), 1 failure (size 8).
+# EvalConfig's seed; with default.pt, greedy: 6 successes, 1 failure (size 7).
 SEED, EPISODES = 10_000, 7
 NAMESPACES = [system.pair_namespace(i) for i in range(2)]
 
