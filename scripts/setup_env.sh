@@ -113,14 +113,25 @@ fi
 # --- 6. ros2 stand-in ----------------------------------------------------------------------
 # ros2cli is not on PyPI. scripts/ros2 implements `ros2 run` and `ros2 bag info`; it is
 # installed as .venv/bin/ros2 only when no ros2 is found on the PATH outside the venv (a
-# real ROS 2 install wins), and removed again once one is. See docs/ros.md.
+# real ROS 2 install wins), and removed again once one is. Another checkout's stand-in (its
+# venv active in this shell) is not a real ros2, as scripts/ros2 itself judges at run time.
+# See docs/ros.md.
 STANDIN="$VENV/bin/ros2"
 STANDIN_WANT="$(printf '#!/bin/sh\n# ros2-standin: written by scripts/setup_env.sh; see docs/ros.md\nexec "%s" "%s" "$@"' \
     "$VPY" "$ROOT/scripts/ros2")"
 SYS_PATH="$(printf '%s' "${PATH:-}" | tr ':' '\n' | grep -vxF "$VENV/bin" | paste -sd: - || true)"
-if (PATH="$SYS_PATH"; command -v ros2 >/dev/null 2>&1); then
+REAL_ROS2=""
+IFS=: read -ra SYS_DIRS <<< "$SYS_PATH"
+for dir in "${SYS_DIRS[@]}"; do
+    cand="${dir:-.}/ros2"
+    if [ -f "$cand" ] && [ -x "$cand" ] && ! grep -q 'ros2-standin' "$cand" 2>/dev/null; then
+        REAL_ROS2="$cand"
+        break
+    fi
+done
+if [ -n "$REAL_ROS2" ]; then
     if [ -f "$STANDIN" ] && grep -q 'ros2-standin' "$STANDIN"; then
-        log "a real ros2 is on PATH: removing the stand-in $STANDIN"
+        log "a real ros2 is on PATH ($REAL_ROS2): removing the stand-in $STANDIN"
         rm -f "$STANDIN"
     fi
 elif [ "$(cat "$STANDIN" 2>/dev/null)" != "$STANDIN_WANT" ]; then

@@ -22,7 +22,7 @@ import pytest
 import rclpy
 from rclpy.context import Context
 
-from craft_sim.ros.plumbing.spin import EXECUTORS, await_signal_shutdown, stopped
+from craft_sim.ros.plumbing.spin import EXECUTORS, await_signal_shutdown, let_go, stopped
 
 SCRIPT = textwrap.dedent("""
     import sys
@@ -118,6 +118,37 @@ def test_the_wait_for_a_signal_shutdown_is_bounded():
     finally:
         context.shutdown()
     assert await_signal_shutdown(context, timeout=0.0)
+
+
+def test_a_ctrl_c_during_the_cleanup_skips_no_step():
+    """spin_node's cleanup (let_go): a real SIGINT raised inside a step (here the first
+    step sends it to this process) makes that step run again and the next one still run,
+    and SIGINT is ignored from then on. Once the context is shut down (a stop is known)
+    SIGINT is ignored before the first step, so the same signal interrupts nothing."""
+    for shut_down, interrupted, runs in ((False, True, ["shutdown", "shutdown", "destroy"]),
+                                         (True, False, ["shutdown", "destroy"])):
+        calls: list[str] = []
+
+        def shutdown():
+            calls.append("shutdown")
+            if len(calls) == 1:
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(1.0)  # the KeyboardInterrupt is raised here, if SIGINT is handled
+
+        context = Context()
+        rclpy.init(context=context)
+        before = signal.signal(signal.SIGINT, signal.default_int_handler)
+        try:
+            if shut_down:
+                context.shutdown()
+            start = time.monotonic()
+            assert let_go([shutdown, lambda: calls.append("destroy")], context) is interrupted
+            assert calls == runs
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            assert time.monotonic() - start >= (0.0 if interrupted else 1.0)
+        finally:
+            signal.signal(signal.SIGINT, before)
+            context.try_shutdown()
 
 
 # Ctrl-C for real. rclpy's signal thread is put on SCHED_IDLE, so that the busy main thread

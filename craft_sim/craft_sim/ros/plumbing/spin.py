@@ -171,6 +171,11 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
                         executor.spin_once(timeout_sec=0.1)
                 else:
                     executor.spin()
+                # spin() also returns when rclpy's signal thread shut the context down
+                # before the main thread's KeyboardInterrupt was raised: a stop too.
+                stop = not context.ok()
+                if stop:
+                    let_the_stop_finish()
             except (Exception, KeyboardInterrupt) as e:
                 # Ctrl-C anywhere in there (while the node is built, its next rcl call fails
                 # with "context is not valid"): a stop, once rclpy has shut the context down.
@@ -183,15 +188,36 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
                 # main(): the executor lets go of the entities it holds (lean keeps their
                 # handles in use between waits), then the node is destroyed here, not in the
                 # context's cleanup.
-                if executor is not None:
-                    executor.shutdown()
-                if node is not None:
-                    node.destroy_node()
+                steps = ([executor.shutdown] if executor is not None else []) + (
+                    [node.destroy_node] if node is not None else [])
+                stop = let_go(steps, context) or stop
     except (KeyboardInterrupt, ExternalShutdownException):
         stop = True
     if stop:
         let_the_stop_finish()
     return 0
+
+
+def let_go(steps: list[Callable[[], object]], context: Context) -> bool:
+    """Run the cleanup `steps` in order, each to its end, whatever Ctrl-C does meanwhile;
+    whether one came (a stop). A KeyboardInterrupt can still be raised once the spin is
+    over and before `let_the_stop_finish` ignores SIGINT: the first Ctrl-C's own, when
+    rclpy's signal thread shut the context down and spin() returned first, or a second
+    one. Escaping here it skipped the rest of the cleanup (tests/test_ros_spin_stop.py's
+    ``twice`` cases: no destroy_node, once in a full run with both cores busy); here the
+    step it cut short runs again (an executor's shutdown and a node's destroy_node may
+    run twice) and the others follow."""
+    interrupted = False
+    while steps:
+        try:
+            if not context.ok():
+                let_the_stop_finish()
+            steps[0]()
+            steps.pop(0)
+        except KeyboardInterrupt:
+            interrupted = True
+            let_the_stop_finish()
+    return interrupted
 
 
 def let_the_stop_finish() -> None:
