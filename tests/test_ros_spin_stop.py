@@ -213,11 +213,15 @@ SIGINT_SCRIPT = textwrap.dedent("""
             print("ready", flush=True)
         return node
 
-    sys.exit(spin.spin_node(make, "sigint_probe"))
+    rc = spin.spin_node(make, "sigint_probe")
+    if case == "term_after":  # what is left after the return: the interpreter's exit
+        print("returned", flush=True)
+        time.sleep(0.5)
+    sys.exit(rc)
 """)
 
 
-@pytest.mark.parametrize("case", ["once", "twice", "while_starting"])
+@pytest.mark.parametrize("case", ["once", "twice", "while_starting", "term_after"])
 @pytest.mark.parametrize("executor", ["single", "lean", "events"])  # the nodes' defaults
 def test_a_real_sigint_lets_go_only_once_the_context_is_shut_down(executor, case):
     for i in range(2):
@@ -235,7 +239,13 @@ def test_a_real_sigint_lets_go_only_once_the_context_is_shut_down(executor, case
             if case == "twice":  # a terminal's Ctrl-C and the one ros2 run forwards
                 time.sleep(0.003)
                 proc.send_signal(signal.SIGINT)
-            out = proc.communicate(timeout=30)[0]
+            if case == "term_after":  # a process manager's SIGTERM after the Ctrl-C
+                while lines[-1] != "returned":
+                    line = proc.stdout.readline()
+                    assert line, "".join(lines)
+                    lines.append(line.strip())
+                proc.send_signal(signal.SIGTERM)
+            out = "\n".join(lines) + "\n" + proc.communicate(timeout=30)[0]
         finally:
             proc.kill()
             proc.wait()
@@ -245,5 +255,6 @@ def test_a_real_sigint_lets_go_only_once_the_context_is_shut_down(executor, case
         assert all(line.endswith("ok=False") for line in reports), out
         # twice: the second Ctrl-C is ignored once the stop is known (let_the_stop_finish);
         # before that it cut the cleanup short (CI: no exit report) or killed the process
-        # after it (exit -2), in 1 of 6 to 20 runs of these cases.
+        # after it (exit -2), in 1 of 6 to 20 runs of these cases. term_after: a SIGTERM
+        # once spin_node has returned is ignored too; before, it killed the process (-15).
         assert "destroy_node with ok=False" in reports, out

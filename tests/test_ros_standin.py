@@ -68,3 +68,38 @@ def test_a_real_ros2_later_on_path_wins(tmp_path):
     env["PATH"] = os.pathsep.join([venv_bin, str(tmp_path), env.get("PATH", "")])
     r = run("run", "pkg", "exe", "--ros-args", "-p", "a:=1", env=env)
     assert r.returncode == 0 and r.stdout.strip() == "real ros2 run pkg exe --ros-args -p a:=1"
+
+
+def test_a_burst_of_ctrl_c_leaves_ros2_run_with_the_nodes_status(tmp_path):
+    """Ctrl-C, then more of them once the node has finished (a terminal's burst): the node
+    and the stand-in exit 0. Before, both put their old handlers back on the way out and a
+    late SIGINT killed one of them (-2) in 3 of 38 bursts of an adversarial round."""
+    import signal
+    import time
+
+    env = {**os.environ, "ROS_DOMAIN_ID": str(150 + os.getpid() % 50)}
+    for _ in range(2):
+        proc = subprocess.Popen([ros2(), "run", "craft_sim", "bag_recorder", "--ros-args",
+                                 "-p", f"out_dir:={tmp_path / 'bags'}"],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                env=env)
+        lines: list[str] = []
+        try:
+            for want in ("recording", "finished"):
+                while not lines or want not in lines[-1]:
+                    line = proc.stdout.readline()
+                    assert line, "".join(lines)
+                    lines.append(line)
+                if want == "recording":
+                    proc.send_signal(signal.SIGINT)
+            for _ in range(10):  # the rest of the burst, to the stand-in
+                if proc.poll() is not None:
+                    break
+                proc.send_signal(signal.SIGINT)
+                time.sleep(0.02)
+            out = "".join(lines) + proc.communicate(timeout=30)[0]
+        finally:
+            proc.kill()
+            proc.wait()
+        assert proc.returncode == 0, out
+        assert "Traceback" not in out, out

@@ -299,7 +299,9 @@ def main(args: list[str] | None = None) -> int:
         if rclpy.ok():
             rclpy.shutdown()
         for s, h in old.items():
-            signal.signal(s, h)
+            # After a stop signal only the exit is left: a later one of a burst must not
+            # kill the process (-2) once its bags are finished.
+            signal.signal(s, signal.SIG_IGN if stop["signal"] is not None else h)
 
 
 if __name__ == "__main__":

@@ -49,6 +49,8 @@ DEFAULT_EXECUTOR = "lean"
 # How long a stop waits for rclpy's signal thread to shut the context down
 # (await_signal_shutdown); it takes milliseconds.
 SIGNAL_SHUTDOWN_WAIT_S = 2.0
+# What stops a node (rclpy's handlers shut the context down on either).
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def make_executor(kind: str) -> Executor:
@@ -221,14 +223,19 @@ def let_go(steps: list[Callable[[], object]], context: Context) -> bool:
 
 
 def let_the_stop_finish() -> None:
-    """Ignore any further SIGINT: once a stop has shut the context down, only the bounded
-    cleanup is left (the executor, the node, leaving ``rclpy.init()``, the interpreter's
-    exit). A second Ctrl-C (a terminal's, besides the one ``ros2 run`` forwards) would
-    otherwise cut the cleanup short, escape ``main()``, or land after Python's finalization
-    has put SIGINT back to its default action, which kills the process: exit status -2,
-    measured in tests/test_ros_spin_stop.py's ``twice`` cases, once in CI and in 1 of 14
-    local runs. Called again once ``rclpy.init()`` is left, since rclpy puts back the
-    handler it found on leaving. rclpy's own handler has done its work by then: it shut
-    the context down. SIG_IGN and not a Python no-op, since finalization resets the latter."""
+    """Ignore any further SIGINT and SIGTERM: once a stop has shut the context down, only
+    the bounded cleanup is left (the executor, the node, leaving ``rclpy.init()``, the
+    interpreter's exit). A second Ctrl-C (a terminal's, besides the one ``ros2 run``
+    forwards) would otherwise cut the cleanup short, escape ``main()``, or land after
+    Python's finalization has put SIGINT back to its default action, which kills the
+    process: exit status -2, measured in tests/test_ros_spin_stop.py's ``twice`` cases,
+    once in CI and in 1 of 14 local runs. A SIGTERM after the stop (a process manager's,
+    after the Ctrl-C) killed it the same way (-15) in about half of such runs of an
+    adversarial round, since leaving ``rclpy.init()`` puts SIGTERM's default back. Called
+    again once ``rclpy.init()`` is left, since rclpy puts back the handlers it found on
+    leaving. rclpy's own handler has done its work by then: it shut the context down.
+    SIG_IGN and not a Python no-op, since finalization resets the latter. A SIGKILL still
+    ends a cleanup that does not."""
     if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        for signum in STOP_SIGNALS:
+            signal.signal(signum, signal.SIG_IGN)
