@@ -120,6 +120,43 @@ def test_the_wait_for_a_signal_shutdown_is_bounded():
     assert await_signal_shutdown(context, timeout=0.0)
 
 
+TERM_SCRIPT = textwrap.dedent("""
+    import sys, time
+    import rclpy
+    from craft_sim.ros.plumbing.spin import spin_node
+
+    def make():
+        node = rclpy.create_node("term_probe")
+        print("ready", flush=True)
+        start = time.perf_counter()
+        while time.perf_counter() - start < 20:  # a constructor's long Python work
+            pass
+        print("built", flush=True)
+        return node
+
+    sys.exit(spin_node(make, "term_probe"))
+""")
+
+
+def test_a_sigterm_while_the_node_is_built_stops_it_at_once():
+    """SIGTERM interrupts the constructor as Ctrl-C does (spin.sigterm_interrupts): exit 0
+    without waiting for it. Before, rclpy only shut the context down and the constructor
+    ran to its end: policy_node loading its checkpoint took 6 to 11 s to stop, here 20."""
+    proc = subprocess.Popen([sys.executable, "-c", TERM_SCRIPT], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        start = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        out = proc.communicate(timeout=60)[0]
+        took = time.monotonic() - start
+    finally:
+        proc.kill()
+        proc.wait()
+    assert proc.returncode == 0, out
+    assert "built" not in out and took < 10, (took, out)
+
+
 def test_a_ctrl_c_during_the_cleanup_skips_no_step():
     """spin_node's cleanup (let_go): a real SIGINT raised inside a step (here the first
     step sends it to this process) makes that step run again and the next one still run,

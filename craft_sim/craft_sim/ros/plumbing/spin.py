@@ -94,13 +94,14 @@ def stopped(exc: BaseException, context: Context) -> bool:
 
     For a stop it first waits, up to SIGNAL_SHUTDOWN_WAIT_S, for the context to be shut
     down (`await_signal_shutdown`): call it before destroying anything."""
-    try:
-        stop = _is_stop(exc, context)
-    except KeyboardInterrupt:  # a second Ctrl-C while it looked
-        stop = True
-    if stop:
-        await_signal_shutdown(context)
-    return stop
+    while True:
+        try:
+            stop = _is_stop(exc, context)
+            if stop:
+                await_signal_shutdown(context)
+            return stop
+        except KeyboardInterrupt:  # a second Ctrl-C while it looked or waited: a stop
+            exc = KeyboardInterrupt()
 
 
 def _is_stop(exc: BaseException | None, context: Context) -> bool:
@@ -154,6 +155,39 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
         return 2
     context = rclpy.utilities.get_default_context()  # the one rclpy.init() initializes
     stop = False
+    previous = sigterm_interrupts()
+    try:
+        rc, stop = _spin_node(make, name, args, kind, context)
+        return rc
+    except (KeyboardInterrupt, ExternalShutdownException):
+        stop = True
+        return 0
+    finally:
+        if stop:
+            let_the_stop_finish()
+        elif previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def sigterm_interrupts() -> object:
+    """Make SIGTERM interrupt Python as SIGINT does (a KeyboardInterrupt in the main
+    thread), besides rclpy's handler shutting the context down, which calls this one after
+    its own. Without it a SIGTERM while a node is still being built (policy_node loading
+    its checkpoint) waited for the constructor to end: 6 to 11 s in an adversarial round.
+    The handler that was there before, or None off the main thread (signals go to it)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def interrupt(_signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt
+
+    return signal.signal(signal.SIGTERM, interrupt)
+
+
+def _spin_node(make: Callable[[], Node], name: str, args: list[str] | None, kind: str,
+               context: Context) -> tuple[int, bool]:
+    """spin_node's work: (exit status, whether it was a stop)."""
+    stop = False
     try:
         with rclpy.init(args=args):
             node: Node | None = None
@@ -163,7 +197,7 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
                     node = make()
                 except ConfigError as e:
                     print(f"{name}: refused: {e}", file=sys.stderr)
-                    return 2
+                    return 2, False
                 executor = make_executor(kind)
                 executor.add_node(node)
                 node.get_logger().info(f"executor: {kind}")
@@ -197,7 +231,7 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
         stop = True
     if stop:
         let_the_stop_finish()
-    return 0
+    return 0, stop
 
 
 def let_go(steps: list[Callable[[], object]], context: Context) -> bool:
