@@ -208,10 +208,9 @@ def _spin_node(make: Callable[[], Node], name: str, args: list[str] | None, kind
                 else:
                     executor.spin()
                 # spin() also returns when rclpy's signal thread shut the context down
-                # before the main thread's KeyboardInterrupt was raised: a stop too.
+                # before the main thread's KeyboardInterrupt was raised: a stop too
+                # (let_go below then ignores further signals).
                 stop = not context.ok()
-                if stop:
-                    let_the_stop_finish()
             except (Exception, KeyboardInterrupt) as e:
                 # Ctrl-C anywhere in there (while the node is built, its next rcl call fails
                 # with "context is not valid"): a stop, once rclpy has shut the context down.
@@ -229,9 +228,7 @@ def _spin_node(make: Callable[[], Node], name: str, args: list[str] | None, kind
                 stop = let_go(steps, context) or stop
     except (KeyboardInterrupt, ExternalShutdownException):
         stop = True
-    if stop:
-        let_the_stop_finish()
-    return 0, stop
+    return 0, stop  # spin_node ignores further signals after a stop
 
 
 def let_go(steps: list[Callable[[], object]], context: Context) -> bool:
