@@ -22,7 +22,8 @@ import pytest
 import rclpy
 from rclpy.context import Context
 
-from craft_sim.ros.plumbing.spin import EXECUTORS, await_signal_shutdown, let_go, stopped
+from craft_sim.ros.plumbing.spin import (EXECUTORS, SIGNAL_SHUTDOWN_WAIT_S, await_signal_shutdown,
+                                         let_go, stopped)
 
 SCRIPT = textwrap.dedent("""
     import sys
@@ -139,7 +140,7 @@ TERM_SCRIPT = textwrap.dedent("""
 
 
 def test_a_sigterm_while_the_node_is_built_stops_it_at_once():
-    """SIGTERM interrupts the constructor as Ctrl-C does (spin.sigterm_interrupts): exit 0
+    """SIGTERM interrupts the constructor as Ctrl-C does (spin.StopSignals): exit 0
     without waiting for it. Before, rclpy only shut the context down and the constructor
     ran to its end: policy_node loading its checkpoint took 6 to 11 s to stop, here 20."""
     proc = subprocess.Popen([sys.executable, "-c", TERM_SCRIPT], stdout=subprocess.PIPE,
@@ -155,6 +156,68 @@ def test_a_sigterm_while_the_node_is_built_stops_it_at_once():
         proc.wait()
     assert proc.returncode == 0, out
     assert "built" not in out and took < 10, (took, out)
+
+
+CALLBACK_SCRIPT = textwrap.dedent("""
+    import os, signal, sys, time
+    import rclpy
+    from rclpy.node import Node
+    from craft_sim.ros.plumbing.spin import spin_node
+
+    stuck = sys.argv[1] == "stuck"
+
+    def make():
+        node = Node("callback_stop_probe")
+
+        def fire():
+            timer.cancel()
+            os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C while the callback runs
+            print("signalled", flush=True)
+            start = time.monotonic()
+            while stuck or time.monotonic() - start < 0.5:  # its Python work
+                sum(range(100))
+            print("callback finished", flush=True)
+
+        timer = node.create_timer(0.05, fire)
+        return node
+
+    sys.exit(spin_node(make, "callback_stop_probe"))
+""")
+
+
+@pytest.mark.parametrize("executor", EXECUTORS)
+def test_a_ctrl_c_inside_a_callback_is_a_quiet_stop(executor):
+    """On the EventsExecutor (sim_node's) the callback runs to its end and the node stops:
+    a KeyboardInterrupt raised inside a callback that its C++ loop runs was logged as a
+    FATAL "Exception in 'timers' callback" with a stack (sim_node's service callbacks in an
+    adversarial round), though nothing had failed. The Python executors stop at once."""
+    out = subprocess.run([sys.executable, "-c", CALLBACK_SCRIPT, "work"], capture_output=True,
+                         text=True, timeout=60, env={**os.environ, "CRAFT_ROS_EXECUTOR": executor})
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "Exception in" not in out.stderr and "Traceback" not in out.stderr, out.stderr
+    if executor == "events":
+        assert "signalled\ncallback finished" in out.stdout, out.stdout + out.stderr
+
+
+def test_a_second_ctrl_c_interrupts_a_callback_that_does_not_return():
+    """The stop the EventsExecutor's loop waits for (above) does not wait for ever: a
+    second Ctrl-C, once the first has waited SIGNAL_SHUTDOWN_WAIT_S, interrupts the
+    callback."""
+    proc = subprocess.Popen([sys.executable, "-c", CALLBACK_SCRIPT, "stuck"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env={**os.environ, "CRAFT_ROS_EXECUTOR": "events"})
+    try:
+        assert proc.stdout.readline().strip().endswith("executor: events")
+        assert proc.stdout.readline().strip() == "signalled"
+        time.sleep(SIGNAL_SHUTDOWN_WAIT_S + 0.5)
+        assert proc.poll() is None  # the first Ctrl-C waits for the callback
+        proc.send_signal(signal.SIGINT)
+        out = proc.communicate(timeout=30)[0]
+    finally:
+        proc.kill()
+        proc.wait()
+    assert proc.returncode == 0, out
+    assert "callback finished" not in out, out
 
 
 def test_a_ctrl_c_during_the_cleanup_skips_no_step():

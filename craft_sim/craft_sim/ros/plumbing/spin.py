@@ -23,13 +23,14 @@ with SingleThreadedExecutor (docs/benchmarks.md).
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import os
 import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 
 import rclpy
 from rclpy.context import Context
@@ -155,7 +156,7 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
         return 2
     context = rclpy.utilities.get_default_context()  # the one rclpy.init() initializes
     stop = False
-    previous = sigterm_interrupts()
+    previous = STOP.install()
     try:
         rc, stop = _spin_node(make, name, args, kind, context)
         return rc
@@ -165,23 +166,61 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
     finally:
         if stop:
             let_the_stop_finish()
-        elif previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        else:
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
 
 
-def sigterm_interrupts() -> object:
-    """Make SIGTERM interrupt Python as SIGINT does (a KeyboardInterrupt in the main
-    thread), besides rclpy's handler shutting the context down, which calls this one after
-    its own. Without it a SIGTERM while a node is still being built (policy_node loading
-    its checkpoint) waited for the constructor to end: 6 to 11 s in an adversarial round.
-    The handler that was there before, or None off the main thread (signals go to it)."""
-    if threading.current_thread() is not threading.main_thread():
-        return None
+class StopSignals:
+    """The Python handler of SIGINT and SIGTERM while a node runs, installed before
+    ``rclpy.init()`` so that rclpy's own handler (which shuts the context down) calls it
+    after its own work.
 
-    def interrupt(_signum: int, _frame: object) -> None:
-        raise KeyboardInterrupt
+    Outside `deferred()` it raises KeyboardInterrupt, as Python's SIGINT handler does; for
+    SIGTERM that is what makes a node still being built stop at once (policy_node loading
+    its checkpoint waited 6 to 11 s for its constructor in an adversarial round).
 
-    return signal.signal(signal.SIGTERM, interrupt)
+    Inside `deferred()` (the EventsExecutor's spin loop) it only notes the stop, and the
+    loop ends on it: a KeyboardInterrupt raised inside a callback that the C++ executor
+    runs is caught there and logged as a FATAL "Exception in 'services' callback" with a
+    stack (7 of 36 stops of sim_node under a service flood), though nothing had failed.
+    A second signal more than SIGNAL_SHUTDOWN_WAIT_S after the first raises all the same,
+    so a callback that never returns can still be interrupted."""
+
+    def __init__(self) -> None:
+        self._deferring = False
+        self.pending_since: float | None = None
+
+    def install(self) -> dict[int, object]:
+        """Install the handler for both signals; the handlers that were there before
+        (none off the main thread, where signals do not go)."""
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+        return {signum: signal.signal(signum, self._handle) for signum in STOP_SIGNALS}
+
+    @contextlib.contextmanager
+    def deferred(self) -> Iterator[StopSignals]:
+        """Note SIGINT and SIGTERM instead of raising, inside the block; a signal noted
+        there raises KeyboardInterrupt when the block ends."""
+        self._deferring, self.pending_since = True, None
+        try:
+            yield self
+        finally:
+            self._deferring = False
+        if self.pending_since is not None:
+            raise KeyboardInterrupt
+
+    def _handle(self, _signum: int, _frame: object) -> None:
+        if not self._deferring:
+            raise KeyboardInterrupt
+        now = time.monotonic()
+        if self.pending_since is None:
+            self.pending_since = now
+        elif now - self.pending_since > SIGNAL_SHUTDOWN_WAIT_S:
+            raise KeyboardInterrupt
+
+
+STOP = StopSignals()
 
 
 def _spin_node(make: Callable[[], Node], name: str, args: list[str] | None, kind: str,
@@ -203,8 +242,10 @@ def _spin_node(make: Callable[[], Node], name: str, args: list[str] | None, kind
                 node.get_logger().info(f"executor: {kind}")
                 if kind == "events":
                     # Its spin() runs no service callback (and no signal handler): see above.
-                    while context.ok():
-                        executor.spin_once(timeout_sec=0.1)
+                    # Ctrl-C only ends the loop (STOP.deferred), not the callback it lands in.
+                    with STOP.deferred() as signals:
+                        while context.ok() and signals.pending_since is None:
+                            executor.spin_once(timeout_sec=0.1)
                 else:
                     executor.spin()
                 # spin() also returns when rclpy's signal thread shut the context down
