@@ -23,7 +23,7 @@ import rclpy
 from rclpy.context import Context
 
 from craft_sim.ros.plumbing.spin import (EXECUTORS, SIGNAL_SHUTDOWN_WAIT_S, await_signal_shutdown,
-                                         let_go, stopped)
+                                         let_go, quiet_when_stopped, stopped)
 
 SCRIPT = textwrap.dedent("""
     import sys
@@ -164,10 +164,13 @@ CALLBACK_SCRIPT = textwrap.dedent("""
     from rclpy.node import Node
     from craft_sim.ros.plumbing.spin import spin_node
 
+    from std_msgs.msg import String
+
     stuck = sys.argv[1] == "stuck"
 
     def make():
         node = Node("callback_stop_probe")
+        pub = node.create_publisher(String, "callback_stop_probe", 10)
 
         def fire():
             timer.cancel()
@@ -177,6 +180,9 @@ CALLBACK_SCRIPT = textwrap.dedent("""
             while stuck or time.monotonic() - start < 0.5:  # its Python work
                 sum(range(100))
             print("callback finished", flush=True)
+            if sys.argv[1] == "publish":  # as sim_node's reset does, on a shut-down context
+                pub.publish(String(data="after the stop"))
+                print("published", flush=True)
 
         timer = node.create_timer(0.05, fire)
         return node
@@ -185,18 +191,60 @@ CALLBACK_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.parametrize("case", ["work", "publish"])
 @pytest.mark.parametrize("executor", EXECUTORS)
-def test_a_ctrl_c_inside_a_callback_is_a_quiet_stop(executor):
-    """On the EventsExecutor (sim_node's) the callback runs to its end and the node stops:
-    a KeyboardInterrupt raised inside a callback that its C++ loop runs was logged as a
-    FATAL "Exception in 'timers' callback" with a stack (sim_node's service callbacks in an
-    adversarial round), though nothing had failed. The Python executors stop at once."""
-    out = subprocess.run([sys.executable, "-c", CALLBACK_SCRIPT, "work"], capture_output=True,
+def test_a_ctrl_c_inside_a_callback_is_a_quiet_stop(executor, case):
+    """On the EventsExecutor (sim_node's) the callback runs on and the node stops: a
+    KeyboardInterrupt raised inside a callback that its C++ loop runs was logged as a
+    FATAL "Exception in 'timers' callback" with a stack, and so was the failure of a
+    publish once rclpy's signal thread had shut the context down (sim_node's service
+    callbacks in adversarial rounds), though nothing had failed. The Python executors
+    stop at once."""
+    out = subprocess.run([sys.executable, "-c", CALLBACK_SCRIPT, case], capture_output=True,
                          text=True, timeout=60, env={**os.environ, "CRAFT_ROS_EXECUTOR": executor})
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "Exception in" not in out.stderr and "Traceback" not in out.stderr, out.stderr
+    for bad in ("FATAL", "Exception in", "Traceback", "Error occurred at"):
+        assert bad not in out.stderr, out.stderr
     if executor == "events":
         assert "signalled\ncallback finished" in out.stdout, out.stdout + out.stderr
+        if case == "publish":  # the publish failed on the shut-down context, and said so
+            assert "published" not in out.stdout, out.stdout
+            assert "a timer callback was cut short by the shutdown" in out.stderr, out.stderr
+
+
+def test_a_quiet_callback_still_raises_while_the_context_is_up():
+    """quiet_when_stopped only quiets a failure once the context is shut down; a service's
+    callback cut short then returns the response it was given."""
+    from rcl_interfaces.srv import GetParameters
+
+    context = Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("quiet_probe", context=context)
+    try:
+        calls = []
+
+        def answer(request, response):
+            calls.append(request)
+            raise ValueError("a real bug")
+
+        def tick():
+            raise ValueError("a timer bug")
+
+        service = node.create_service(GetParameters, "quiet_probe", answer)
+        timer = node.create_timer(10.0, tick)
+        quiet_when_stopped(node, context)
+        request, response = GetParameters.Request(), GetParameters.Response()
+        with pytest.raises(ValueError, match="a real bug"):
+            service.callback(request, response)
+        with pytest.raises(ValueError, match="a timer bug"):
+            timer.callback()
+        context.shutdown()
+        assert service.callback(request, response) is response
+        assert timer.callback() is None
+        assert calls == [request, request]
+    finally:
+        node.destroy_node()
+        context.try_shutdown()
 
 
 def test_a_second_ctrl_c_interrupts_a_callback_that_does_not_return():

@@ -24,6 +24,7 @@ with SingleThreadedExecutor (docs/benchmarks.md).
 from __future__ import annotations
 
 import contextlib
+import functools
 import inspect
 import os
 import signal
@@ -83,6 +84,42 @@ def takes_info(subscriptions: Iterable[Subscription]) -> None:
 
         either.__signature__ = inspect.signature(callback)  # type: ignore[attr-defined]
         sub.callback = either
+
+
+def quiet_when_stopped(node: Node, context: Context) -> None:
+    """Make each callback of `node` (its services, subscriptions and timers) that fails
+    once `context` is shut down (a stop) log one line and return, instead of raising into
+    the EventsExecutor's C++ loop, which logs any exception as a FATAL "Exception in
+    'services' callback" with a stack before passing it on. A Ctrl-C that lands in
+    sim_node's reset shuts the context down under it (rclpy's signal thread) and its next
+    publish fails ("publisher's context is invalid"): 24 of 30 stops under a service
+    flood in an adversarial round. A failure while the context is up still raises. A
+    service's callback then returns the fresh response the executor passed it; sending it
+    fails on the shut-down context, outside the callback, and spin_node takes that as the
+    stop it is. For the EventsExecutor only: the Python executors log nothing and let
+    spin_node judge the exception (`stopped`)."""
+    logger = node.get_logger()
+    for kind, entities in (("service", node.services), ("subscription", node.subscriptions),
+                           ("timer", node.timers)):
+        for entity in entities:
+            entity.callback = _quiet(entity.callback, kind, kind == "service", context,
+                                     logger)
+
+
+def _quiet(callback: Callable, kind: str, service: bool, context: Context,
+           logger: object) -> Callable:
+    @functools.wraps(callback)  # keeps the signature, from which executors read the info
+    def quiet(*args):
+        try:
+            return callback(*args)
+        except (Exception, KeyboardInterrupt) as e:
+            if context.ok():
+                raise
+            logger.info(f"stopping: a {kind} callback was cut short by the shutdown "
+                        f"({type(e).__name__}: {e})")
+            return args[1] if service else None
+
+    return quiet
 
 
 def stopped(exc: BaseException, context: Context) -> bool:
@@ -238,6 +275,8 @@ def _spin_node(make: Callable[[], Node], name: str, args: list[str] | None, kind
                     print(f"{name}: refused: {e}", file=sys.stderr)
                     return 2, False
                 executor = make_executor(kind)
+                if kind == "events":
+                    quiet_when_stopped(node, context)
                 executor.add_node(node)
                 node.get_logger().info(f"executor: {kind}")
                 if kind == "events":
