@@ -602,12 +602,13 @@ def test_diagnose_script_reports_the_failures(tmp_path: Path) -> None:
 # json.dumps(per-episode action lists)[:16], successes, total steps. A change of the policy
 # code that changes a single action fails here. First recorded before the policy redesign
 # (issue 10) and held through it; re-recorded, by the same code, when default.pt became
-# the recipe's seed 1 (issue 9: the best of 3 seeds), and again when it became st21.
+# the recipe's seed 1 (issue 9: the best of 3 seeds), again when it became st21, and
+# when it became st21's seed 1.
 PINNED = {
-    "default": ({}, "4e2d4b6a57676b48", 13, 781),
-    "greedy": ({"greedy": True}, "569d3e0bf4121e19", 11, 1161),
-    "lookahead latent": ({"lookahead": "latent"}, "5ec90b5931df925b", 13, 770),
-    "oracle": ({"progress": "oracle"}, "20ea1b16106b6c74", 13, 678),
+    "default": ({}, "a1163eb01868d6f4", 13, 562),
+    "greedy": ({"greedy": True}, "7ab6de955ea36670", 13, 556),
+    "lookahead latent": ({"lookahead": "latent"}, "98a4b6938c2c46d9", 13, 694),
+    "oracle": ({"progress": "oracle"}, "55d55c9709ebcd9d", 13, 702),
     "expert": (None, "2dd0ddda23b77f6b", 14, 430),
 }
 

@@ -31,8 +31,9 @@ from ros_helpers import (KEEP_ALL, NodeProcess, Probe, probe_fixture,
 
 ROOT = Path(__file__).resolve().parents[1]
 CHECKPOINT = ROOT / "case_agent" / "checkpoints" / "default.pt"
-# EvalConfig's seed; with default.pt, greedy: 6 successes, 1 failure (size 7).
-SEED, EPISODES = 10_000, 7
+# The second evaluation seed (with EvalConfig's, 10000, default.pt's greedy policy solves
+# all 7 since st21's seed 1 shipped); greedy: 6 successes, 1 failure (size 8).
+SEED, EPISODES = 20_000, 7
 NAMESPACES = [system.pair_namespace(i) for i in range(2)]
 
 
