@@ -22,7 +22,7 @@ from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy
 from case_agent.evaluate import (EvalConfig, format_table, make_episodes, run_episodes,
                                  summarize, training_test_fraction)
 from case_agent.expert_policy import ExpertPolicy
-from case_agent.network_policy import NetworkPolicy
+from case_agent.network_policy import EnsemblePolicy, NetworkPolicy
 from case_agent.policy import LOOKAHEADS, Policy
 from craft_sim.files import atomic_write_json
 
@@ -34,6 +34,9 @@ class EvaluateCommand:
     records (its trained k, its progress mode, the split it was trained on)."""
 
     checkpoint: Path | None = None  # the agent's checkpoint (or --expert-replay)
+    # More checkpoints (the same variant, k and split) acting with --checkpoint as one:
+    # the mean of their log-probabilities (network_policy.EnsemblePolicy)
+    ensemble: tuple[Path, ...] = ()
     # Play the PRIVILEGED expert (it plans from the world state) instead of a model: it
     # replays each episode's own solution, which checks the harness.
     expert_replay: bool = False
@@ -68,12 +71,22 @@ def main(argv: list[str] | None = None) -> int:
     a = parse_args(argv)
     if (a.checkpoint is None) == (not a.expert_replay):
         return fail("give --checkpoint or --expert-replay (one of them)")
+    if a.ensemble and a.checkpoint is None:
+        return fail("--ensemble needs --checkpoint (the first member)")
     payload: dict[str, Any] | None = None
     if a.checkpoint is not None:
         try:
             payload = load_checkpoint(a.checkpoint)
             model = model_from_checkpoint(payload, a.checkpoint)
             recorded = policy_defaults(payload, a.checkpoint)
+            members = [model]
+            for path in a.ensemble:
+                other = load_checkpoint(path)
+                members.append(model_from_checkpoint(other, path))
+                if (policy_defaults(other, path).k, training_test_fraction(other)) != (
+                        recorded.k, training_test_fraction(payload)):
+                    raise ValueError(f"--ensemble {path}: trained with another k or split "
+                                     f"than {a.checkpoint}")
         except ValueError as e:
             return fail(str(e))
         trained_fraction = training_test_fraction(payload)
@@ -95,13 +108,16 @@ def main(argv: list[str] | None = None) -> int:
         policy = ExpertPolicy()
         extra["actor"] = "expert replay"
     else:
+        how = dict(k=a.k, progress=config.progress, greedy=config.greedy, seed=config.seed,
+                   plan_source=a.plan_source, mask_noop=a.mask_noop, lookahead=a.lookahead,
+                   temperature=a.temperature)
         try:
-            policy = NetworkPolicy(model, k=a.k, progress=config.progress, greedy=config.greedy,
-                                   seed=config.seed, plan_source=a.plan_source,
-                                   mask_noop=a.mask_noop, lookahead=a.lookahead,
-                                   temperature=a.temperature)
+            policy = (EnsemblePolicy(members, **how) if a.ensemble
+                      else NetworkPolicy(model, **how))
         except ValueError as e:
             return fail(str(e))
+        if a.ensemble:
+            extra["ensemble"] = [str(p) for p in a.ensemble]
         extra.update(checkpoint=str(a.checkpoint), variant=model.config.variant, k=a.k,
                      plan_source=policy.plan_source if model.config.is_cpv else None,
                      mask_noop=a.mask_noop, lookahead=a.lookahead, temperature=a.temperature)

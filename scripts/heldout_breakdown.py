@@ -28,6 +28,7 @@ import tyro
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
 from case_agent.heldout import batch_logits, heldout_draw
+from case_agent.network_policy import ensemble_logits
 from craft_sim.data.dataset import PairData
 from craft_sim.data.replay import demo_events, next_event
 from craft_sim.files import atomic_write_json
@@ -100,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{_fmt(row['accuracy_same_subtask'])}, on another "
               f"{_fmt(row['accuracy_other_subtask'])}")
     if len(all_lp) > 1:
-        ensemble = (torch.stack(all_lp).mean(0).argmax(1) == label).numpy()
+        ensemble = (ensemble_logits(all_lp).argmax(1) == label).numpy()
         figures.update(ensemble_accuracy=float(ensemble.mean()),
                        wrong_by_all=float(wrong_by_all.mean()))
         print(f"ensemble of the {len(all_lp)} (mean log-probability): accuracy "

@@ -22,7 +22,7 @@ from case_agent.evaluate import (EvalConfig, Episode, format_table, make_episode
                                  summarize)
 from case_agent.expert_policy import ExpertPolicy
 from case_agent.model import CaseModel, ModelConfig
-from case_agent.network_policy import NetworkPolicy
+from case_agent.network_policy import EnsemblePolicy, NetworkPolicy, ensemble_logits
 from case_agent.policy import PROGRESS_MODES, Policy
 from craft_sim import CraftConfig, CraftEnv
 from craft_sim.world.rules import RULES
@@ -386,6 +386,49 @@ def test_network_policy_basics(tmp_path: Path, episodes: list[Episode]) -> None:
     cpv.begin([e], initial_obs(e)[None])
     actions, idx = cpv.act(initial_obs(e)[None], 0)
     assert idx is None and actions.shape == (1,)  # CPV uses no waypoint
+
+
+def test_an_ensemble_acts_on_the_mean_of_its_members_log_probabilities(
+        tmp_path: Path, episodes: list[Episode]) -> None:
+    """EnsemblePolicy: its logits are ensemble_logits of its members' (each with its own
+    waypoints); two copies of one model act as that model does, greedy and sampled with
+    the same seed. Refused, with the reason: one model, or models of two variants."""
+    a, b = lively_model(seed=1), lively_model(seed=2)
+    eps = episodes[:3]
+    first = np.stack([initial_obs(e) for e in eps])
+
+    def begun(policy: Policy) -> Policy:
+        policy.begin(eps, first)
+        return policy
+
+    pair = begun(EnsemblePolicy([a, b], k=3, progress="latent"))
+    alone = [begun(NetworkPolicy(m, k=3, progress="latent")) for m in (a, b)]
+    logits, idx = pair.logits(first, 0)
+    each = [p.logits(first, 0) for p in alone]
+    torch.testing.assert_close(logits, ensemble_logits([x for x, _ in each]))
+    assert idx.tolist() == each[0][1].tolist()  # the first member's waypoints
+    for greedy in (True, False):
+        twice = run_episodes(eps, EnsemblePolicy([a, a], k=3, greedy=greedy, seed=5))
+        once = run_episodes(eps, NetworkPolicy(a, k=3, greedy=greedy, seed=5))
+        assert [x.tolist() for x in twice["actions"]] == [x.tolist() for x in once["actions"]]
+    with pytest.raises(ValueError, match="at least 2 models"):
+        EnsemblePolicy([a], k=3)
+    with pytest.raises(ValueError, match="one variant"):
+        EnsemblePolicy([a, lively_model("cpv_full")], k=3)
+    # From checkpoints: k from the first; scripts/evaluate.py --ensemble refuses another k.
+    paths = [tmp_path / "a.pt", tmp_path / "b.pt", tmp_path / "b_k5.pt"]
+    save_checkpoint(paths[0], a, train_config={"k": 2})
+    save_checkpoint(paths[1], b, train_config={"k": 2})
+    save_checkpoint(paths[2], b, train_config={"k": 5})
+    assert EnsemblePolicy.from_checkpoints(paths[:2]).k == 2
+    out = tmp_path / "ensemble.json"
+    ok = run_script("--checkpoint", str(paths[0]), "--ensemble", str(paths[1]),
+                    "--episodes", "7", "--out", str(out))
+    assert ok.returncode == 0, ok.stderr[-3000:]
+    assert json.loads(out.read_text())["ensemble"] == [str(paths[1])]
+    refused = run_script("--checkpoint", str(paths[0]), "--ensemble", str(paths[2]),
+                         "--episodes", "7")
+    assert refused.returncode == 2 and "b_k5.pt" in refused.stderr, refused.stderr
 
 
 def test_sampling_temperature(episodes: list[Episode]) -> None:

@@ -238,3 +238,73 @@ class NetworkPolicy(Policy):
             return logits.argmax(dim=1).numpy()
         probs = torch.softmax(logits / self.temperature, dim=1)
         return torch.multinomial(probs, 1, generator=self.generator)[:, 0].numpy()
+
+
+def ensemble_logits(logits: Sequence[torch.Tensor]) -> torch.Tensor:
+    """The logits of several networks acting as one: the mean of their log-probabilities,
+    whose softmax is the renormalized geometric mean of their action distributions."""
+    return torch.stack([torch.log_softmax(x, dim=1) for x in logits]).mean(0)
+
+
+class EnsemblePolicy(NetworkPolicy):
+    """Several trained networks of one variant and k acting as one (a measurement: the
+    ensemble's held-out accuracy is above each member's, docs/diagnostics.md). Each member
+    keeps its own g, so its own waypoints; the action comes from `ensemble_logits` of their
+    logits, sampled (or argmax) as NetworkPolicy does. The waypoint indices it reports are
+    the first member's."""
+
+    def __init__(self, models: Sequence[CaseModel], k: int, progress: str = "latent",
+                 greedy: bool = False, seed: int = 0, plan_source: str | None = None,
+                 mask_noop: bool = False, lookahead: str = "fixed",
+                 temperature: float = 1.0) -> None:
+        if len(models) < 2:
+            raise ValueError(f"an ensemble needs at least 2 models, got {len(models)}")
+        variants = {m.config.variant for m in models}
+        if len(variants) > 1:
+            raise ValueError(f"an ensemble's models must share one variant, got "
+                             f"{sorted(variants)}")
+        shared = dict(k=k, progress=progress, plan_source=plan_source, lookahead=lookahead)
+        super().__init__(models[0], greedy=greedy, seed=seed, mask_noop=mask_noop,
+                         temperature=temperature, **shared)
+        # The members only give logits; sampling is the ensemble's own (its generator).
+        self.members = [NetworkPolicy(m, **shared) for m in models]
+
+    @classmethod
+    def from_checkpoints(cls, paths: Sequence[str | Path], k: int | None = None,
+                         progress: str | None = None, **kwargs: object) -> EnsemblePolicy:
+        """Load the checkpoints (ValueError naming a missing or bad file). k and progress
+        default to what the first records."""
+        payloads = [load_checkpoint(p) for p in paths]
+        recorded = policy_defaults(payloads[0], paths[0])
+        models = [model_from_checkpoint(payload, p) for payload, p in zip(payloads, paths)]
+        return cls(models, k=recorded.k if k is None else k,
+                   progress=recorded.progress if progress is None else progress, **kwargs)
+
+    def prepare(self, goals: np.ndarray, references: Sequence[np.ndarray],
+                expert_lengths: np.ndarray | None = None,
+                sample_seed: int | None = None) -> None:
+        self._prepared = self._started = False
+        for member in self.members:
+            member.prepare(goals, references, expert_lengths)
+        if sample_seed is not None:
+            self.generator.manual_seed(int(sample_seed))
+        self.goal = self.members[0].goal
+        self._prepared = True
+
+    def start(self, first_obs: np.ndarray) -> None:
+        if not self._prepared:
+            raise RuntimeError("EnsemblePolicy: call prepare() (or begin()) first")
+        for member in self.members:
+            member.start(first_obs)
+        self._prepared, self._started = False, True
+
+    @torch.no_grad()
+    def logits(self, obs: np.ndarray, t: np.ndarray | int, rows: np.ndarray | None = None
+               ) -> tuple[torch.Tensor, np.ndarray | None]:
+        if not self._started:
+            raise RuntimeError("EnsemblePolicy: call begin() (or prepare() and start()) first")
+        each = [member.logits(obs, t, rows) for member in self.members]
+        return ensemble_logits([logits for logits, _ in each]), each[0][1]
+
+    def n_estimate(self, row: int = 0) -> int:
+        return self.members[0].n_estimate(row)
