@@ -389,7 +389,7 @@ def test_network_policy_basics(tmp_path: Path, episodes: list[Episode]) -> None:
 
 
 def test_an_ensemble_acts_on_the_mean_of_its_members_log_probabilities(
-        tmp_path: Path, episodes: list[Episode]) -> None:
+        tmp_path: Path, episodes: list[Episode], capsys: pytest.CaptureFixture) -> None:
     """EnsemblePolicy: its logits are ensemble_logits of its members' (each with its own
     waypoints); two copies of one model act as that model does, greedy and sampled with
     the same seed. Refused, with the reason: one model, or models of two variants."""
@@ -422,13 +422,14 @@ def test_an_ensemble_acts_on_the_mean_of_its_members_log_probabilities(
     save_checkpoint(paths[2], b, train_config={"k": 5})
     assert EnsemblePolicy.from_checkpoints(paths[:2]).k == 2
     out = tmp_path / "ensemble.json"
-    ok = run_script("--checkpoint", str(paths[0]), "--ensemble", str(paths[1]),
-                    "--episodes", "7", "--out", str(out))
-    assert ok.returncode == 0, ok.stderr[-3000:]
+    script = load_script("evaluate")  # in this process: no second torch import
+    assert script.main(["--checkpoint", str(paths[0]), "--ensemble", str(paths[1]),
+                        "--episodes", "7", "--out", str(out)]) == 0
     assert json.loads(out.read_text())["ensemble"] == [str(paths[1])]
-    refused = run_script("--checkpoint", str(paths[0]), "--ensemble", str(paths[2]),
-                         "--episodes", "7")
-    assert refused.returncode == 2 and "b_k5.pt" in refused.stderr, refused.stderr
+    capsys.readouterr()
+    assert script.main(["--checkpoint", str(paths[0]), "--ensemble", str(paths[2]),
+                        "--episodes", "7"]) == 2
+    assert "b_k5.pt: trained with another k" in capsys.readouterr().err
 
 
 def test_sampling_temperature(episodes: list[Episode]) -> None:
