@@ -15,6 +15,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+from collections.abc import Iterator
 import threading
 import time
 
@@ -162,59 +163,153 @@ CALLBACK_SCRIPT = textwrap.dedent("""
     import os, signal, sys, time
     import rclpy
     from rclpy.node import Node
+    from rcl_interfaces.srv import GetParameters
+    from std_msgs.msg import String
     from craft_sim.ros.plumbing.spin import spin_node
 
-    from std_msgs.msg import String
-
-    stuck = sys.argv[1] == "stuck"
+    case = sys.argv[1]
 
     def make():
         node = Node("callback_stop_probe")
         pub = node.create_publisher(String, "callback_stop_probe", 10)
 
-        def fire():
-            timer.cancel()
+        def work():
             os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C while the callback runs
             print("signalled", flush=True)
             start = time.monotonic()
-            while stuck or time.monotonic() - start < 0.5:  # its Python work
+            while case == "stuck" or time.monotonic() - start < 0.5:  # its Python work
                 sum(range(100))
             print("callback finished", flush=True)
-            if sys.argv[1] == "publish":  # as sim_node's reset does, on a shut-down context
+            if case != "work":  # as sim_node's reset does, on a shut-down context
                 pub.publish(String(data="after the stop"))
                 print("published", flush=True)
 
+        def fire():
+            timer.cancel()
+            if case == "late_publish":  # a timer the node creates later (sim_node's auto-reset)
+                late = node.create_timer(0.01, lambda: (late.cancel(), work()))
+            elif case != "service":
+                work()
+
+        def answer(request, response):
+            work()
+            return response
+
+        node.create_service(GetParameters, "callback_stop_probe", answer)
         timer = node.create_timer(0.05, fire)
+        print("ready", flush=True)
         return node
 
     sys.exit(spin_node(make, "callback_stop_probe"))
 """)
 
+CALLBACK_FAILURES = ("FATAL", "Exception in", "Traceback", "Error occurred at")
 
-@pytest.mark.parametrize("case", ["work", "publish"])
-@pytest.mark.parametrize("executor", EXECUTORS)
+
+def run_callback_case(case: str, executor: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-c", CALLBACK_SCRIPT, case], capture_output=True,
+                          text=True, timeout=60,
+                          env={**os.environ, "CRAFT_ROS_EXECUTOR": executor})
+
+
+# late_publish on events only: the Python executors stop before any publish ("publish").
+@pytest.mark.parametrize("executor,case", [(e, c) for e in EXECUTORS for c in (
+    "work", "publish", "late_publish") if e == "events" or c != "late_publish"])
 def test_a_ctrl_c_inside_a_callback_is_a_quiet_stop(executor, case):
     """On the EventsExecutor (sim_node's) the callback runs on and the node stops: a
     KeyboardInterrupt raised inside a callback that its C++ loop runs was logged as a
     FATAL "Exception in 'timers' callback" with a stack, and so was the failure of a
     publish once rclpy's signal thread had shut the context down (sim_node's service
-    callbacks in adversarial rounds), though nothing had failed. The Python executors
-    stop at once."""
-    out = subprocess.run([sys.executable, "-c", CALLBACK_SCRIPT, case], capture_output=True,
-                         text=True, timeout=60, env={**os.environ, "CRAFT_ROS_EXECUTOR": executor})
+    callbacks in adversarial rounds), though nothing had failed; also in a timer the node
+    created after it was built. The Python executors stop at once."""
+    out = run_callback_case(case, executor)
     assert out.returncode == 0, out.stdout + out.stderr
-    for bad in ("FATAL", "Exception in", "Traceback", "Error occurred at"):
+    for bad in CALLBACK_FAILURES:
         assert bad not in out.stderr, out.stderr
     if executor == "events":
         assert "signalled\ncallback finished" in out.stdout, out.stdout + out.stderr
-        if case == "publish":  # the publish failed on the shut-down context, and said so
+        if case != "work":  # the publish failed on the shut-down context, and said so
             assert "published" not in out.stdout, out.stdout
             assert "a timer callback was cut short by the shutdown" in out.stderr, out.stderr
 
 
+def test_a_service_cut_short_by_a_ctrl_c_sends_no_answer(probe_context):
+    """A request whose callback a Ctrl-C cuts short (EventsExecutor) gets no answer, not a
+    blank response (run_episodes took one for a refused reset), and nothing is logged as
+    FATAL."""
+    from rcl_interfaces.srv import GetParameters
+
+    proc = subprocess.Popen([sys.executable, "-c", CALLBACK_SCRIPT, "service"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "CRAFT_ROS_EXECUTOR": "events"})
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        node = rclpy.create_node("callback_stop_client", context=probe_context)
+        try:
+            client = node.create_client(GetParameters, "callback_stop_probe")
+            assert client.wait_for_service(timeout_sec=20)
+            future = client.call_async(GetParameters.Request())
+            executor = rclpy.executors.SingleThreadedExecutor(context=probe_context)
+            executor.add_node(node)
+            deadline = time.monotonic() + 20
+            while proc.poll() is None and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.05)
+            for _ in range(10):  # an answer sent at the last moment is on its way
+                executor.spin_once(timeout_sec=0.05)
+            executor.shutdown()
+        finally:
+            node.destroy_node()
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert proc.returncode == 0, out + err
+    assert "signalled\ncallback finished" in out, out + err
+    assert not future.done(), future.result()
+    for bad in CALLBACK_FAILURES:
+        assert bad not in err, err
+    assert "a service callback was cut short by the shutdown" in err, err
+
+
+@pytest.fixture
+def probe_context() -> Iterator[Context]:
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        yield context
+    finally:
+        context.try_shutdown()
+
+
+def test_a_second_ctrl_c_interrupts_a_callback_that_does_not_return():
+    """The stop the EventsExecutor's loop waits for (above) does not wait for ever: a
+    second Ctrl-C, once the first has waited SIGNAL_SHUTDOWN_WAIT_S, interrupts the
+    callback; one sooner does not."""
+    proc = subprocess.Popen([sys.executable, "-c", CALLBACK_SCRIPT, "stuck"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env={**os.environ, "CRAFT_ROS_EXECUTOR": "events"})
+    try:
+        lines = [proc.stdout.readline().strip() for _ in range(3)]
+        assert lines[0] == "ready" and lines[1].endswith("executor: events"), lines
+        assert lines[2] == "signalled", lines
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)  # too soon: ignored
+        time.sleep(SIGNAL_SHUTDOWN_WAIT_S + 0.5)
+        assert proc.poll() is None  # the callback still runs
+        proc.send_signal(signal.SIGINT)
+        out = proc.communicate(timeout=30)[0]
+    finally:
+        proc.kill()
+        proc.wait()
+    assert proc.returncode == 0, out
+    assert "callback finished" not in out, out
+    assert "a timer callback was cut short by the shutdown" in out, out
+
+
 def test_a_quiet_callback_still_raises_while_the_context_is_up():
-    """quiet_when_stopped only quiets a failure once the context is shut down; a service's
-    callback cut short then returns the response it was given."""
+    """quiet_when_stopped only quiets a failure once the context is shut down (a service's
+    callback cut short then returns None: no answer); a timer created later is covered,
+    and a callback is wrapped once."""
     from rcl_interfaces.srv import GetParameters
 
     context = Context()
@@ -238,34 +333,18 @@ def test_a_quiet_callback_still_raises_while_the_context_is_up():
             service.callback(request, response)
         with pytest.raises(ValueError, match="a timer bug"):
             timer.callback()
+        late = node.create_timer(10.0, tick)
+        assert getattr(late.callback, "quiet_when_stopped", False)
+        wrapped = timer.callback
+        quiet_when_stopped(node, context)
+        assert timer.callback.__wrapped__ is wrapped.__wrapped__  # not wrapped twice
         context.shutdown()
-        assert service.callback(request, response) is response
-        assert timer.callback() is None
+        assert service.callback(request, response) is None  # no answer is sent
+        assert timer.callback() is None and late.callback() is None
         assert calls == [request, request]
     finally:
         node.destroy_node()
         context.try_shutdown()
-
-
-def test_a_second_ctrl_c_interrupts_a_callback_that_does_not_return():
-    """The stop the EventsExecutor's loop waits for (above) does not wait for ever: a
-    second Ctrl-C, once the first has waited SIGNAL_SHUTDOWN_WAIT_S, interrupts the
-    callback."""
-    proc = subprocess.Popen([sys.executable, "-c", CALLBACK_SCRIPT, "stuck"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env={**os.environ, "CRAFT_ROS_EXECUTOR": "events"})
-    try:
-        assert proc.stdout.readline().strip().endswith("executor: events")
-        assert proc.stdout.readline().strip() == "signalled"
-        time.sleep(SIGNAL_SHUTDOWN_WAIT_S + 0.5)
-        assert proc.poll() is None  # the first Ctrl-C waits for the callback
-        proc.send_signal(signal.SIGINT)
-        out = proc.communicate(timeout=30)[0]
-    finally:
-        proc.kill()
-        proc.wait()
-    assert proc.returncode == 0, out
-    assert "callback finished" not in out, out
 
 
 def test_a_ctrl_c_during_the_cleanup_skips_no_step():

@@ -37,6 +37,7 @@ import rclpy
 from rclpy.context import Context
 from rclpy.executors import (Executor, ExternalShutdownException, MultiThreadedExecutor,
                              SingleThreadedExecutor)
+from rclpy.impl.rcutils_logger import RcutilsLogger
 from rclpy.node import Node
 from rclpy.subscription import Subscription
 
@@ -86,39 +87,56 @@ def takes_info(subscriptions: Iterable[Subscription]) -> None:
         sub.callback = either
 
 
+# What quiet_when_stopped covers: the node's entities with a callback, by their kind.
+QUIET_KINDS = {"service": "services", "subscription": "subscriptions", "timer": "timers"}
+
+
 def quiet_when_stopped(node: Node, context: Context) -> None:
-    """Make each callback of `node` (its services, subscriptions and timers) that fails
-    once `context` is shut down (a stop) log one line and return, instead of raising into
-    the EventsExecutor's C++ loop, which logs any exception as a FATAL "Exception in
-    'services' callback" with a stack before passing it on. A Ctrl-C that lands in
-    sim_node's reset shuts the context down under it (rclpy's signal thread) and its next
-    publish fails ("publisher's context is invalid"): 24 of 30 stops under a service
-    flood in an adversarial round. A failure while the context is up still raises. A
-    service's callback then returns the fresh response the executor passed it; sending it
-    fails on the shut-down context, outside the callback, and spin_node takes that as the
-    stop it is. For the EventsExecutor only: the Python executors log nothing and let
-    spin_node judge the exception (`stopped`)."""
+    """For the EventsExecutor only: make each callback of `node` (its services,
+    subscriptions and timers, those it creates later included: sim_node's auto-reset and
+    held-step timers) that fails once `context` is shut down (a stop) log one line and
+    return None, instead of raising into the executor's C++ loop, which logs any exception
+    as a FATAL "Exception in 'services' callback" with a stack before passing it on. A
+    Ctrl-C that lands in sim_node's reset shuts the context down under it (rclpy's signal
+    thread) and its next publish fails ("publisher's context is invalid"): 24 of 30 stops
+    under a service flood in an adversarial round. A failure while the context is up still
+    raises. A service's callback returning None sends no answer (rclpy's send_response
+    refuses it, outside the callback, and spin_node takes that as the stop it is), so a
+    client never gets a blank response for a request cut short. The Python executors need
+    none of it: they log nothing and let spin_node judge the exception (`stopped`)."""
     logger = node.get_logger()
-    for kind, entities in (("service", node.services), ("subscription", node.subscriptions),
-                           ("timer", node.timers)):
-        for entity in entities:
-            entity.callback = _quiet(entity.callback, kind, kind == "service", context,
-                                     logger)
+    for kind, attribute in QUIET_KINDS.items():
+        for entity in getattr(node, attribute):
+            entity.callback = _quiet(entity.callback, kind, context, logger)
+        create = getattr(node, f"create_{kind}")
+
+        def create_quiet(*args, create=create, kind=kind, **kwargs):
+            entity = create(*args, **kwargs)
+            entity.callback = _quiet(entity.callback, kind, context, logger)
+            return entity
+
+        setattr(node, f"create_{kind}", create_quiet)
 
 
-def _quiet(callback: Callable, kind: str, service: bool, context: Context,
-           logger: object) -> Callable:
-    @functools.wraps(callback)  # keeps the signature, from which executors read the info
-    def quiet(*args):
+def _quiet(callback: Callable, kind: str, context: Context, logger: RcutilsLogger
+           ) -> Callable:
+    if getattr(callback, "quiet_when_stopped", False):
+        return callback
+
+    # functools.wraps keeps the signature, from which the EventsExecutor reads whether a
+    # timer takes its TimerInfo (passed by position there) and rclpy a subscription's info.
+    @functools.wraps(callback)
+    def quiet(*args, **kwargs):
         try:
-            return callback(*args)
+            return callback(*args, **kwargs)
         except (Exception, KeyboardInterrupt) as e:
             if context.ok():
                 raise
             logger.info(f"stopping: a {kind} callback was cut short by the shutdown "
                         f"({type(e).__name__}: {e})")
-            return args[1] if service else None
+            return None
 
+    quiet.quiet_when_stopped = True  # type: ignore[attr-defined]
     return quiet
 
 
@@ -210,8 +228,9 @@ def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None
 
 class StopSignals:
     """The Python handler of SIGINT and SIGTERM while a node runs, installed before
-    ``rclpy.init()`` so that rclpy's own handler (which shuts the context down) calls it
-    after its own work.
+    ``rclpy.init()`` so that rclpy's own handler (which has its signal thread shut the
+    context down) chains to it; in which order the two take effect is not fixed
+    (`await_signal_shutdown`).
 
     Outside `deferred()` it raises KeyboardInterrupt, as Python's SIGINT handler does; for
     SIGTERM that is what makes a node still being built stop at once (policy_node loading
