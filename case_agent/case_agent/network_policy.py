@@ -288,7 +288,6 @@ class EnsemblePolicy(NetworkPolicy):
             member.prepare(goals, references, expert_lengths)
         if sample_seed is not None:
             self.generator.manual_seed(int(sample_seed))
-        self.goal = self.members[0].goal
         self._prepared = True
 
     def start(self, first_obs: np.ndarray) -> None:

@@ -87,8 +87,9 @@ def takes_info(subscriptions: Iterable[Subscription]) -> None:
         sub.callback = either
 
 
-# What quiet_when_stopped covers: the node's entities with a callback, by their kind.
-QUIET_KINDS = {"service": "services", "subscription": "subscriptions", "timer": "timers"}
+# What quiet_when_stopped covers: the kinds of a node's entities with a callback (its
+# ``services`` ..., made by ``create_service`` ...).
+QUIET_KINDS = ("service", "subscription", "timer")
 
 
 def quiet_when_stopped(node: Node, context: Context) -> None:
@@ -105,8 +106,8 @@ def quiet_when_stopped(node: Node, context: Context) -> None:
     client never gets a blank response for a request cut short. The Python executors need
     none of it: they log nothing and let spin_node judge the exception (`stopped`)."""
     logger = node.get_logger()
-    for kind, attribute in QUIET_KINDS.items():
-        for entity in getattr(node, attribute):
+    for kind in QUIET_KINDS:
+        for entity in getattr(node, f"{kind}s"):
             entity.callback = _quiet(entity.callback, kind, context, logger)
         create = getattr(node, f"create_{kind}")
 
