@@ -40,7 +40,7 @@ from case_agent.evaluate import EvalConfig, best_mean_std
 from case_agent.run_jobs import (PY, Deadline, evaluate_command, evaluation_current,
                                  file_sha256, keep_run, kept_record, kept_scalars, run_pool,
                                  run_script, single_thread_env, steps_done, trained_to)
-from case_agent.train import LR_SCHEDULES, PRECISIONS, logged_scalars
+from case_agent.train import LR_SCHEDULES, PRECISIONS, TrainConfig, logged_scalars
 from craft_sim.files import atomic_path, atomic_write_bytes
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -65,6 +65,8 @@ class ReportConfig:
     precision: Literal[PRECISIONS] = "fp32"
     # train.py --heldout-every: held-out accuracy in each run's logs
     heldout_every: int = 2000
+    # train.py --heldout-states: the sample those figures (and plan_alignment.py's) are of
+    heldout_states: int = TrainConfig.heldout_states
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])  # seeds of the table
     k_seeds: list[int] = field(default_factory=lambda: [0])  # seeds of the k ablation
     ks: list[int] = field(default_factory=lambda: [1, 2, 3, 4, 6, 8])  # the k ablation's k
@@ -140,7 +142,8 @@ def train_command(args: ReportConfig, job: Job) -> list[str]:
             "--k", str(job.k), "--seed", str(job.seed), "--samples", str(args.samples),
             "--lr-schedule", args.lr_schedule, "--runs-dir", args.runs,
             "--precision", args.precision, "--heldout-every", str(args.heldout_every),
-            "--threads", "1", "--no-progress-bar"]
+            "--heldout-states", str(args.heldout_states), "--threads", "1",
+            "--no-progress-bar"]
 
 
 def eval_path(run: Path, progress: str, plan_source: str | None) -> Path:
@@ -213,8 +216,13 @@ def protocol_record(args: ReportConfig) -> dict[str, object]:
     meta = Path(args.data) / "meta.json"
     return {"samples": args.samples, "lr_schedule": args.lr_schedule,
             "precision": args.precision, "heldout_every": args.heldout_every,
-            "episodes": args.episodes, "eval_seed": args.eval_seed,
+            "heldout_states": args.heldout_states, "episodes": args.episodes,
+            "eval_seed": args.eval_seed,
             "data_meta_sha256": file_sha256(meta) if meta.exists() else None}
+
+
+# what a run kept before its protocol record had a field was made with
+KEPT_BEFORE_RECORDED = {"heldout_states": TrainConfig.heldout_states}
 
 
 def check_kept(args: ReportConfig, jobs: list[Job]) -> None:
@@ -228,9 +236,9 @@ def check_kept(args: ReportConfig, jobs: list[Job]) -> None:
         record = kept_record(Path(args.keep) / job.name)
         if record is None:
             continue
-        diffs = [f"{key} {record['protocol'].get(key)!r} there, {value!r} here"
-                 for key, value in now.items()
-                 if value is not None and record["protocol"].get(key) != value]
+        then = {**KEPT_BEFORE_RECORDED, **record["protocol"]}
+        diffs = [f"{key} {then.get(key)!r} there, {value!r} here"
+                 for key, value in now.items() if value is not None and then.get(key) != value]
         if diffs:
             raise ValueError(f"{Path(args.keep) / job.name} was kept under another protocol: "
                              + "; ".join(diffs) + " (another --keep folder, or the same flags)")
@@ -308,7 +316,9 @@ def write_results(args: ReportConfig, jobs: list[Job], evals: list,
     train_cmd = (f"python scripts/train.py --data {args.data} --variant VARIANT --k K --seed S "
                  f"--samples {args.samples} --lr-schedule {args.lr_schedule} --threads 1 "
                  f"--precision {args.precision} --heldout-every {args.heldout_every} "
-                 f"--runs-dir {args.runs}")
+                 + (f"--heldout-states {args.heldout_states} "
+                    if args.heldout_states != TrainConfig.heldout_states else "")
+                 + f"--runs-dir {args.runs}")
     eval_cmd = (f"python scripts/evaluate.py --checkpoint {args.runs}/NAME/model.pt "
                 f"--episodes {args.episodes} --seed {args.eval_seed} --progress MODE "
                 f"[--plan-source reference|goal] --threads 1 "

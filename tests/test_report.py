@@ -125,8 +125,26 @@ def _tiny_protocol(tmp_path: Path, *more: str) -> tuple[list[str], Path, Path, P
     results = tmp_path / "docs" / "results_9m.md"
     argv = ["--data", str(data), "--runs", str(runs), "--keep", str(keep), "--samples", "256",
             "--seeds", "0", "--k-seeds", "0", "--ks", "4", "--episodes", "7",
-            "--heldout-every", "0", "--results", str(results), *more]
+            "--heldout-every", "0", "--heldout-states", "64", "--results", str(results),
+            *more]
     return argv, runs, keep, results
+
+
+def _in_this_process(cmd: list[str], root: Path, env: dict[str, str] | None = None) -> None:
+    """run_jobs.run_script's contract (a failure raises CalledProcessError) without a
+    process per command: each would import torch again (2-3 s, a test's most of 100 s). The
+    first test below keeps the real subprocesses; a test that uses this runs one job at a
+    time (--jobs 1), so the threads a script sets are restored before the next."""
+    import torch
+
+    assert cmd[0] == report.PY and cmd[1].startswith("scripts/"), cmd
+    threads = torch.get_num_threads()
+    try:
+        code = load_script(Path(cmd[1]).stem).main(cmd[2:])
+    finally:
+        torch.set_num_threads(threads)
+    if code:
+        raise subprocess.CalledProcessError(code, cmd)
 
 
 def test_a_protocol_kept_in_a_folder_goes_on_without_its_run_folders(tmp_path: Path) -> None:
@@ -209,6 +227,15 @@ def test_a_protocol_kept_in_a_folder_goes_on_without_its_run_folders(tmp_path: P
     assert proc.returncode == 2 and "kept under another protocol: episodes 7 there, 5 here" \
         in proc.stderr, proc.stderr
     assert not runs.exists()
+    # A run kept before the record had heldout_states was made with train.py's default.
+    record_path = keep / jobs[0].name / "kept.json"
+    record = json.loads(record_path.read_text())
+    assert record["protocol"].pop("heldout_states") == 64
+    record_path.write_text(json.dumps(record))
+    args = report.tyro.cli(report.ReportConfig, args=argv)
+    with pytest.raises(ValueError, match="heldout_states 4096 there, 64 here"):
+        report.check_kept(args, jobs[:1])
+    report.check_kept(replace(args, heldout_states=4096), jobs[:1])  # the default: counts
 
 
 def test_a_run_started_before_the_deadline_is_evaluated_and_kept_after_it(
@@ -226,7 +253,7 @@ def test_a_run_started_before_the_deadline_is_evaluated_and_kept_after_it(
 
     monkeypatch.setattr(report, "Deadline", PassesAfterTheFirstCheck)
     # A failing alignment does not keep the run from being kept (without it).
-    real_run_script = report.run_script
+    real_run_script = _in_this_process
 
     def alignment_fails(cmd: list[str], *rest: object) -> None:
         if "scripts/plan_alignment.py" in cmd:
@@ -253,7 +280,7 @@ def test_a_run_that_does_not_fit_gets_a_head_start_and_is_finished_in_the_next_s
     more = ["--jobs", "1", "--max-minutes", "0", "--end-minutes", "30", "--head-start"]
     argv, runs, keep, results = _tiny_protocol(tmp_path, *more)
     seen: list[list[str]] = []
-    real_run_script, real_expected = report.run_script, report.expected_minutes
+    real_run_script, real_expected = _in_this_process, report.expected_minutes
     real_deadline = report.Deadline
 
     def spy(cmd: list[str], *rest: object) -> None:
