@@ -545,27 +545,43 @@ def test_evaluate_script_defaults_to_the_policy_the_checkpoint_records(tmp_path:
         proc.stderr
 
 
-def test_evaluate_script_errors(tmp_path: Path) -> None:
+def test_evaluate_script_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Each bad input exits 2 naming what was wrong. The first case runs the script as a
+    user does (the status passed on by sys.exit); the others call its main() in this
+    process, as a subprocess each would import torch again (2-3 s each)."""
     missing = tmp_path / "missing.pt"
     proc = run_script("--checkpoint", str(missing), "--episodes", "2")
     assert proc.returncode == 2 and str(missing) in proc.stderr, proc.stderr
+    script = load_script("evaluate")
+    threads = torch.get_num_threads()
+
+    def status_and_stderr(*args: str) -> tuple[int, str]:
+        capsys.readouterr()
+        try:
+            code = script.main(list(args))
+        except SystemExit as e:  # tyro's refusals of the command line
+            code = e.code
+        finally:
+            torch.set_num_threads(threads)
+        return code, capsys.readouterr().err
+
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
-    proc = run_script("--checkpoint", str(bad), "--episodes", "2")
-    assert proc.returncode == 2 and str(bad) in proc.stderr, proc.stderr
+    code, err = status_and_stderr("--checkpoint", str(bad), "--episodes", "2")
+    assert code == 2 and str(bad) in err, err
     for args, message in (((), "give --checkpoint or --expert-replay"),
                           (("--expert-replay", "--checkpoint", str(bad)), "one of them"),
                           (("--expert-replay", "--episodes", "0"), "episodes and batch must"),
                           (("--expert-replay", "--split", "dev"), "split must be"),
                           (("--expert-replay", "--sizes"), "sizes must name"),
                           (("--expert-replay", "--no-such-flag"), "Unrecognized options")):
-        proc = run_script(*args)
-        assert proc.returncode == 2 and message in proc.stderr, (args, proc.stderr)
+        code, err = status_and_stderr(*args)
+        assert code == 2 and message in err, (args, err)
     good = tmp_path / "good.pt"
     save_checkpoint(good, lively_model("case"), train_config={"k": 3})
-    proc = run_script("--checkpoint", str(good), "--episodes", "2", "--temperature", "0")
-    assert proc.returncode == 2 and "temperature must be a finite number > 0" in proc.stderr, (
-        proc.stderr)
+    code, err = status_and_stderr("--checkpoint", str(good), "--episodes", "2",
+                                  "--temperature", "0")
+    assert code == 2 and "temperature must be a finite number > 0" in err, err
 
 
 def test_own_map_reference_is_the_episodes_own_solution_and_privileged() -> None:

@@ -636,12 +636,14 @@ def run_torchrun(nproc: int, *args: str) -> subprocess.CompletedProcess:
 
 def test_ddp_two_processes_deterministic_and_resumable(data_dir: Path,
                                                        tmp_path: Path) -> None:
-    """torchrun with 2 processes: the same weights twice, a run extended to a larger budget
-    equals one made with it, and the world size is part of a run's identity."""
+    """torchrun with 2 processes: a run extended to a larger budget, in sittings, ends with
+    the very weights of one made with it at once (so runs are deterministic too: a second
+    identical run would add a launch and nothing a test can see), and the world size is part
+    of a run's identity."""
     common = ("--data", str(data_dir), "--runs-dir", str(tmp_path), "--batch-size", "16",
               "--embed-dim", "8", "--threads", "1", "--no-progress-bar",
               "--steps-per-pair", "2", "--precision", "bf16", "--checkpoint-every", "2")
-    for name, samples in (("a", 96), ("b", 96), ("c", 48)):
+    for name, samples in (("a", 96), ("c", 48)):
         proc = run_torchrun(2, *common, "--name", name, "--samples", str(samples))
         assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.count('"world_size": 2') == 1  # one report, from rank 0
@@ -653,8 +655,7 @@ def test_ddp_two_processes_deterministic_and_resumable(data_dir: Path,
     assert load_checkpoint(tmp_path / "c" / "checkpoint.pt")["step"] == 4
     proc = run_torchrun(2, *common, "--name", "c", "--samples", "96")
     assert proc.returncode == 0, proc.stderr[-3000:]
-    a, b, c = (weights(tmp_path / n / "model.pt") for n in "abc")
-    assert_same_tensors(a, b)
+    a, c = (weights(tmp_path / n / "model.pt") for n in "ac")
     assert_same_tensors(a, c)
     ckpt = load_checkpoint(tmp_path / "a" / "checkpoint.pt")
     assert ckpt["train_config"]["world_size"] == 2 and len(json.loads(ckpt["data_rng"])) == 2
