@@ -122,3 +122,19 @@ def load_script(name: str) -> Any:
     sys.modules[spec.name] = module
     spec.loader.exec_module(module)
     return module
+
+
+def script_status(name: str, args: Sequence[str]) -> int:
+    """scripts/<name>.py run in this process, as `python scripts/<name>.py ARGS` would exit:
+    main()'s status, or that of a SystemExit (tyro's refusals of a command line). A test
+    calls this instead of a subprocess, which would import torch again (2-3 s each); the
+    thread count a script sets is put back."""
+    import torch  # here: the simulator's tests need no torch
+
+    threads = torch.get_num_threads()
+    try:
+        return load_script(name).main(list(args))
+    except SystemExit as e:
+        return e.code
+    finally:
+        torch.set_num_threads(threads)

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from sim_helpers import load_script
+from sim_helpers import load_script, script_status
 
 from case_agent.checkpoint import save_checkpoint
 from case_agent.evaluate import (EvalConfig, Episode, format_table, make_episodes, run_episodes,
@@ -552,17 +552,10 @@ def test_evaluate_script_errors(tmp_path: Path, capsys: pytest.CaptureFixture[st
     missing = tmp_path / "missing.pt"
     proc = run_script("--checkpoint", str(missing), "--episodes", "2")
     assert proc.returncode == 2 and str(missing) in proc.stderr, proc.stderr
-    script = load_script("evaluate")
-    threads = torch.get_num_threads()
 
     def status_and_stderr(*args: str) -> tuple[int, str]:
         capsys.readouterr()
-        try:
-            code = script.main(list(args))
-        except SystemExit as e:  # tyro's refusals of the command line
-            code = e.code
-        finally:
-            torch.set_num_threads(threads)
+        code = script_status("evaluate", args)
         return code, capsys.readouterr().err
 
     bad = tmp_path / "bad.pt"

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from sim_helpers import load_script
+from sim_helpers import load_script, script_status
 
 ROOT = Path(__file__).resolve().parents[1]
 report = load_script("report")
@@ -131,18 +131,11 @@ def _tiny_protocol(tmp_path: Path, *more: str) -> tuple[list[str], Path, Path, P
 
 
 def _in_this_process(cmd: list[str], root: Path, env: dict[str, str] | None = None) -> None:
-    """run_jobs.run_script's contract (a failure raises CalledProcessError) without a
-    process per command: each would import torch again (2-3 s, a test's most of 100 s). The
-    first test below keeps the real subprocesses; a test that uses this runs one job at a
-    time (--jobs 1), so the threads a script sets are restored before the next."""
-    import torch
-
+    """run_jobs.run_script's contract (a failure raises CalledProcessError) without a process
+    per command. The first test below keeps the real subprocesses; a test that uses this
+    runs one job at a time (--jobs 1)."""
     assert cmd[0] == report.PY and cmd[1].startswith("scripts/"), cmd
-    threads = torch.get_num_threads()
-    try:
-        code = load_script(Path(cmd[1]).stem).main(cmd[2:])
-    finally:
-        torch.set_num_threads(threads)
+    code = script_status(Path(cmd[1]).stem, cmd[2:])
     if code:
         raise subprocess.CalledProcessError(code, cmd)
 
