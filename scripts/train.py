@@ -16,13 +16,25 @@ Killing it and rerunning the same command resumes from the last checkpoint. Both
 --stop-after-minutes M ends the sitting at the first checkpoint after M minutes of training
 (exit status 0, no model.pt: torchrun takes any other status for a failure); the same command
 resumes it.
+
+SIGINT (Ctrl-C) or SIGTERM ends the sitting at the end of the step in progress, after a
+checkpoint of that step, so that nothing trained is lost (exit status 128 + the signal's
+number: 130, 143); the same command resumes it exactly. Under torchrun, signal the torchrun
+process: it passes the signal on to every worker, all stop at one step, and torchrun then
+ends with a SignalException traceback of its own (its way of saying it was signalled). A
+second signal of the same kind stops a single process at once (its last checkpoint stays);
+under torchrun it is ignored, since torchrun passes Ctrl-C on too and kills what is still
+running after its --shutdown-timeout (30 s).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
+import threading
+from collections.abc import Callable
 
 import tyro
 
@@ -38,16 +50,59 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
                     config=(tyro.conf.OmitArgPrefixes,))
 
 
+class StopRequest:
+    """SIGINT and SIGTERM, while installed, ask train() to stop after the step in progress
+    (the handler only notes the signal: printing from it could break into tqdm's writes)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, repeat_stops_at_once: bool) -> None:
+        self.signum: int | None = None
+        self._repeat_stops_at_once = repeat_stops_at_once
+        self._previous: dict[int, Callable | int | None] = {}
+
+    def __call__(self) -> bool:
+        return self.signum is not None
+
+    def _handle(self, signum: int, _frame: object) -> None:
+        if self.signum is None:
+            self.signum = signum
+        elif signum == self.signum and self._repeat_stops_at_once:
+            self.uninstall()  # what the signal does by default: Ctrl-C raises, SIGTERM ends
+            signal.raise_signal(signum)
+
+    def install(self) -> None:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+
+    def uninstall(self) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous = {}
+
+
 def main(argv: list[str] | None = None) -> int:
     config = parse_args(argv)
+    # torchrun passes the signal it gets on to its workers: a Ctrl-C reaches them twice.
+    stop = StopRequest(repeat_stops_at_once="TORCHELASTIC_RUN_ID" not in os.environ)
+    stop.install()
     try:
-        summary = train(config)
+        summary = train(config, stop_requested=stop)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    finally:
+        stop.uninstall()
     leader = os.environ.get("RANK", "0") == "0"  # torchrun: one report, from rank 0
     if leader:
         print(json.dumps(summary, indent=2))
+    if summary.get("stop") == "requested":
+        name = signal.Signals(stop.signum).name if stop.signum else "another process's signal"
+        if leader:
+            print(f"{name}: stopped at step {summary['stopped_at']} of {summary['steps']} "
+                  f"after its checkpoint; the same command resumes it from "
+                  f"{config.run_dir / 'checkpoint.pt'}", file=sys.stderr)
+        return 128 + (stop.signum or signal.SIGTERM)
     if summary.get("stopped_at") is not None:
         if leader:
             print(f"stopped at step {summary['stopped_at']} of {summary['steps']} "

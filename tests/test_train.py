@@ -7,8 +7,10 @@ from __future__ import annotations
 import json
 import re
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -360,6 +362,67 @@ def test_a_sitting_stopped_on_time_resumes_to_the_same_weights(data_dir: Path,
     assert "stop_after_minutes" not in load_checkpoint(run / "model.pt")["train_config"]
 
 
+def test_a_requested_stop_saves_its_step_and_resumes_to_the_same_weights(
+        data_dir: Path, tmp_path: Path) -> None:
+    """stop_requested (a signal, in scripts/train.py) ends the sitting after the step in
+    progress, with a checkpoint of that step though it is none of the periodic ones; the
+    run resumes from it to the weights of a run made in one go."""
+    steps = 7
+    whole = config(data_dir, tmp_path, "whole", steps, checkpoint_every=3)
+    train(whole)
+    asked = [0]
+
+    def after_five() -> bool:
+        asked[0] += 1
+        return asked[0] >= 5
+
+    cut = replace(whole, name="cut")
+    summary = train(cut, stop_requested=after_five)
+    run = tmp_path / "cut"
+    assert summary["stopped_at"] == 5 and summary["stop"] == "requested"
+    assert load_checkpoint(run / "checkpoint.pt")["step"] == 5
+    assert not (run / "model.pt").exists()
+    last = train(cut, stop_requested=lambda: False)
+    assert last["resumed_from"] == 5 and "stopped_at" not in last
+    assert_same_tensors(weights(tmp_path / "whole" / "model.pt"), weights(run / "model.pt"))
+    # Asked at the last step, there is nothing left to stop: the run ends with its model.
+    done = train(replace(whole, name="late"), stop_requested=lambda: asked[0] > 100)
+    assert "stopped_at" not in done and (tmp_path / "late" / "model.pt").exists()
+
+
+def start_long_run(args: list[str], run: Path) -> subprocess.Popen:
+    """A run far longer than a test, started, and waited for until it trains (its
+    config.json is written after scripts/train.py installs its signal handlers)."""
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not (run / "config.json").exists():
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        assert time.monotonic() < deadline, "the run never started"
+        time.sleep(0.05)
+    time.sleep(0.5)  # some steps in
+    return proc
+
+
+@pytest.mark.parametrize("signum", (signal.SIGINT, signal.SIGTERM), ids=("INT", "TERM"))
+def test_a_signal_stops_the_script_after_a_checkpoint_of_its_step(
+        data_dir: Path, tmp_path: Path, signum: int) -> None:
+    proc = start_long_run(
+        [sys.executable, str(ROOT / "scripts" / "train.py"), "--data", str(data_dir),
+         "--runs-dir", str(tmp_path), "--name", "long", "--samples", "10000000",
+         "--batch-size", str(BATCH), "--embed-dim", "8", "--checkpoint-every", "100000",
+         "--threads", "1", "--no-progress-bar"], tmp_path / "long")
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signum, err[-3000:]
+    found = re.search(rf"{signal.Signals(signum).name}: stopped at step (\d+) of 625000 "
+                      r"after its checkpoint; the same command resumes it", err)
+    assert found, err[-3000:]
+    step = int(found.group(1))
+    assert 0 < step < 100000 and "Traceback" not in err
+    assert load_checkpoint(tmp_path / "long" / "checkpoint.pt")["step"] == step
+    assert not (tmp_path / "long" / "model.pt").exists()
+
+
 def test_same_seed_same_run(data_dir: Path, tmp_path: Path) -> None:
     for variant in ("case", "cpv_full"):
         runs = [config(data_dir, tmp_path, f"{variant}_{i}", 4, variant=variant, seed=seed,
@@ -666,6 +729,32 @@ def test_ddp_two_processes_deterministic_and_resumable(data_dir: Path,
     # ... and may not resume a 2-process run.
     proc = run_script(*common, "--name", "a", "--samples", "128")
     assert proc.returncode == 2 and "nproc-per-node" in proc.stderr, proc.stderr[-2000:]
+
+
+def test_a_signal_to_torchrun_stops_both_ranks_at_one_checkpointed_step(
+        data_dir: Path, tmp_path: Path) -> None:
+    """SIGINT to the torchrun process (what `pkill -INT torchrun` or Ctrl-C sends): torchrun
+    passes it on, both workers stop at one step, rank 0 saves it, and the run resumes from
+    there with 2 processes."""
+    common = ["--data", str(data_dir), "--runs-dir", str(tmp_path), "--name", "long",
+              "--batch-size", "16", "--embed-dim", "8", "--threads", "1",
+              "--no-progress-bar", "--samples", "10000000"]
+    proc = start_long_run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2",
+         str(ROOT / "scripts" / "train.py"), *common, "--checkpoint-every", "100000"],
+        tmp_path / "long")
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    found = re.findall(r"SIGINT: stopped at step (\d+) of 625000 after its checkpoint", err)
+    assert len(found) == 1, err[-3000:]  # one report, from rank 0
+    ckpt = load_checkpoint(tmp_path / "long" / "checkpoint.pt")
+    assert ckpt["step"] == int(found[0]) > 0 and len(json.loads(ckpt["data_rng"])) == 2
+    # Resumed there (and stopped on time at its next checkpoint, 2 steps on).
+    proc = run_torchrun(2, *common, "--checkpoint-every", "2", "--stop-after-minutes", "1e-9")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    step = int(found[0])
+    assert f"stopped at step {step + 2 - step % 2} of 625000" in proc.stderr, \
+        proc.stderr[-3000:]
 
 
 def test_ranks_stop_together_when_one_of_them_is_past_its_time(tmp_path: Path) -> None:

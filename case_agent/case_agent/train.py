@@ -17,6 +17,7 @@ import math
 import os
 import time
 import warnings
+from collections.abc import Callable
 from contextlib import nullcontext
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -265,16 +266,22 @@ def data_seed(seed: int, world: _World) -> np.random.SeedSequence:
     return np.random.SeedSequence(seed, spawn_key=(world.rank,))
 
 
-def train(config: TrainConfig) -> dict[str, Any]:
+def train(config: TrainConfig,
+          stop_requested: Callable[[], bool] | None = None) -> dict[str, Any]:
     """Train (or resume) a run; returns a summary. Same config (and world size), same
-    result."""
+    result.
+
+    stop_requested (scripts/train.py: a signal arrived) is asked after every step; once it
+    is true on any process, the sitting ends there after a checkpoint of that step, as
+    --stop-after-minutes does (summary["stopped_at"], summary["stop"] == "requested"), and
+    the same config resumes it exactly. Every process must pass one or none."""
     world = _join_world()
     if world.size == 1:
-        return _train(config, world)
+        return _train(config, world, stop_requested)
     import torch.distributed as dist
 
     try:
-        summary = _train(config, world)
+        summary = _train(config, world, stop_requested)
         # Every process waits for rank 0's last writes: no rank tears the group down while
         # another still uses it (one did abort at exit without this).
         dist.barrier()
@@ -283,7 +290,8 @@ def train(config: TrainConfig) -> dict[str, Any]:
         dist.destroy_process_group()
 
 
-def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
+def _train(config: TrainConfig, world: _World,
+           stop_requested: Callable[[], bool] | None) -> dict[str, Any]:
     if config.threads:
         torch.set_num_threads(config.threads)
     if config.batch_size % (world.size * config.steps_per_pair):
@@ -359,7 +367,7 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
     step = start
     heldout_last: dict[str, float] = {}
     stop_seconds = None if config.stop_after_minutes is None else 60 * config.stop_after_minutes
-    stopped_at, stopped_seconds = None, 0.0
+    stopped_at, stopped_seconds, stop_reason = None, 0.0, ""
 
     def measure_heldout(done: int) -> None:
         nonlocal heldout_last
@@ -402,13 +410,21 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
                 if (stop_seconds is not None and done < config.steps
                         and _any_rank(world, time.perf_counter() - t0 > stop_seconds)):
                     # right after its checkpoint: resumes exactly here, at this time
-                    stopped_at, stopped_seconds = done, seconds
+                    stopped_at, stopped_seconds, stop_reason = done, seconds, "time"
             if config.snapshot_every and done % config.snapshot_every == 0 and world.leader:
                 save_checkpoint(run_dir / "snapshots" / f"model_{done * config.batch_size}.pt",
                                 model, train_config=record, policy=policy, step=done,
                                 train_seconds=seconds,
                                 data_split={"test_fraction":
                                             float(data.meta.config["test_fraction"])})
+            # Asked on every process at every step (one tiny all_reduce under DDP, next to
+            # the gradients' own), so that all stop at this step, with its checkpoint.
+            if (stopped_at is None and stop_requested is not None and done < config.steps
+                    and _any_rank(world, stop_requested())):
+                if done % config.checkpoint_every:
+                    _save(ckpt_path, model, optimizer, rng, done, record, policy, parts,
+                          world, seconds)
+                stopped_at, stopped_seconds, stop_reason = done, seconds, "requested"
             bar.update(1)
             if stopped_at is not None:
                 break
@@ -421,7 +437,7 @@ def _train(config: TrainConfig, world: _World) -> dict[str, Any]:
                "samples_per_s": ran * config.batch_size / elapsed if ran else None,
                "train_seconds": seconds_before + elapsed, "final": last}
     if stopped_at is not None:  # the time its checkpoint holds, where the next sitting starts
-        summary.update(stopped_at=stopped_at, train_seconds=stopped_seconds)
+        summary.update(stopped_at=stopped_at, stop=stop_reason, train_seconds=stopped_seconds)
         if writer is not None:
             writer.close()
         return summary
