@@ -37,7 +37,7 @@ from typing import Literal
 import tyro
 
 from case_agent.evaluate import EvalConfig, best_mean_std
-from case_agent.run_jobs import (PY, Deadline, evaluate_command, evaluation_current,
+from case_agent.run_jobs import (PY, Deadline, Interrupted, evaluate_command, evaluation_current,
                                  file_sha256, keep_run, kept_record, kept_scalars, run_pool,
                                  run_script, single_thread_env, steps_done, trained_to)
 from case_agent.train import LR_SCHEDULES, PRECISIONS, TrainConfig, logged_scalars
@@ -638,9 +638,14 @@ def main(argv: list[str] | None = None) -> int:
                     expected_minutes(args, jobs, evals, job)):
                 pipeline(job)
 
-        run_pool(jobs, pipeline, args.jobs, deadline,
-                 lambda job: expected_minutes(args, jobs, evals, job),
-                 head_start if args.head_start else None)
+        try:
+            run_pool(jobs, pipeline, args.jobs, deadline,
+                     lambda job: expected_minutes(args, jobs, evals, job),
+                     head_start if args.head_start else None)
+        except Interrupted as e:
+            write_results(args, jobs, evals, given)  # what is done so far
+            print(f"interrupted: {e}", file=sys.stderr)
+            return 130
     write_results(args, jobs, evals, given)
     return 0
 

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import tyro
 
-from case_agent.run_jobs import (PY, Deadline, evaluate_command, evaluation_current, run_pool,
-                                 run_script, single_thread_env, trained_to)
+from case_agent.run_jobs import (PY, Deadline, Interrupted, evaluate_command, evaluation_current,
+                                 run_pool, run_script, single_thread_env, trained_to)
 from craft_sim.files import atomic_write_bytes
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -198,6 +198,9 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as e:  # a run folder of other flags: nothing was started in it
             print(f"error: {e}", file=sys.stderr)
             return 2
+        except Interrupted as e:
+            print(f"interrupted: {e}", file=sys.stderr)
+            return 130
     text = table(config)
     Path(config.runs).mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(Path(config.runs) / "sweep.md", text.encode())

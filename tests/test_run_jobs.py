@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
+import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
 
-from case_agent.run_jobs import (HEAD_START_MINUTES, KEPT, Deadline, evaluate_command,
-                                 evaluation_current, keep_run, kept_scalars, run_pool,
+from case_agent.run_jobs import (HEAD_START_MINUTES, KEPT, Deadline, Interrupted,
+                                 evaluate_command, evaluation_current, keep_run, kept_scalars,
+                                 run_pool,
                                  run_script, single_thread_env, steps_done, trained_to)
 
 
@@ -116,6 +120,65 @@ def test_run_pool_runs_everything_side_by_side_and_raises_a_failure() -> None:
 
     with pytest.raises(RuntimeError, match="job 1 failed"):
         run_pool(range(3), failing, 1, Deadline(None))
+
+
+def test_a_command_stopped_by_a_signal_stops_the_pool(tmp_path: Path) -> None:
+    """scripts/train.py stopped by a signal exits 130 or 143 after its checkpoint (a killed
+    command: -2, -15): that is a stop of the batch, not a failure to go on past."""
+    for code in (130, 143):
+        with pytest.raises(Interrupted, match=f"exit status {code}"):
+            run_script([sys.executable, "-c", f"raise SystemExit({code})"], tmp_path)
+    with pytest.raises(Interrupted, match="exit status -15"):
+        run_script([sys.executable, "-c", "import os, signal; os.kill(os.getpid(), "
+                    "signal.SIGTERM)"], tmp_path)
+    seen = []
+
+    def job(item: int) -> None:
+        seen.append(item)
+        run_script([sys.executable, "-c", f"raise SystemExit({130 if item == 1 else 0})"],
+                   tmp_path)
+
+    with pytest.raises(Interrupted, match="the same command goes on"):
+        run_pool(range(4), job, 1, Deadline(None))
+    assert seen == [0, 1]  # nothing started after the stop
+
+
+SLEEPER = """
+import pathlib, signal, sys, time
+def stop(signum, frame):
+    pathlib.Path(sys.argv[1], "got").write_text(signal.Signals(signum).name)
+    sys.exit(128 + signum)
+signal.signal(signal.SIGTERM, stop)
+pathlib.Path(sys.argv[1], "started").write_text("")
+time.sleep(60)
+"""
+
+
+@pytest.mark.parametrize("signum", (signal.SIGINT, signal.SIGTERM), ids=("INT", "TERM"))
+def test_a_signal_to_the_pool_stops_its_commands_and_starts_no_more(
+        tmp_path: Path, signum: int) -> None:
+    """Ctrl-C (or SIGTERM) to report.py or sweep.py: the running command is sent SIGTERM
+    (train.py then stops after a checkpoint), no other item starts, Interrupted is raised;
+    before, the pool's other workers went on starting runs after a Ctrl-C."""
+    seen = []
+
+    def job(item: int) -> None:
+        seen.append(item)
+        run_script([sys.executable, "-c", SLEEPER, str(tmp_path)], tmp_path)
+
+    def signal_once_started() -> None:
+        deadline = time.monotonic() + 60
+        while not (tmp_path / "started").exists() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        os.kill(os.getpid(), signum)  # the main thread is waiting in run_pool by now
+
+    killer = threading.Thread(target=signal_once_started)
+    killer.start()
+    with pytest.raises(Interrupted):
+        run_pool(range(3), job, 1, Deadline(None))
+    killer.join()
+    assert seen == [0] and (tmp_path / "got").read_text() == "SIGTERM"
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # put back as it was
 
 
 def test_run_pool_starts_nothing_after_the_deadline() -> None:

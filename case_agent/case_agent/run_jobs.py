@@ -13,6 +13,7 @@ import hashlib
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -43,11 +44,53 @@ def single_thread_env() -> dict[str, str]:
     return {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 
 
+# A command stopped by SIGINT or SIGTERM: killed by it, or as scripts/train.py stops on it,
+# after a checkpoint (exit status 128 + the signal's number).
+STOP_STATUSES = frozenset(code for s in (signal.SIGINT, signal.SIGTERM) for code in (-s, 128 + s))
+
+
+class Interrupted(Exception):
+    """A batch stopped by a signal (Ctrl-C or SIGTERM, to it or to one of its commands):
+    what was finished is kept, and the same command goes on from there."""
+
+
+_running: set[subprocess.Popen] = set()  # the commands run_script is waiting for
+_running_lock = threading.Lock()
+_stop_signal: list[int] = []  # set by a pool's stop: a command started after it gets it too
+
+
 def run_script(cmd: list[str], root: Path, env: dict[str, str] | None = None) -> None:
     """Run one of the repository's commands from its root, echoed; its own output (progress
-    bars) is dropped, a failure raises CalledProcessError naming the command."""
+    bars) is dropped. A failure raises CalledProcessError naming the command; a command
+    stopped by a signal raises Interrupted."""
     print("$", " ".join(cmd), flush=True)
-    subprocess.run(cmd, check=True, cwd=root, env=env, stdout=subprocess.DEVNULL)
+    with subprocess.Popen(cmd, cwd=root, env=env, stdout=subprocess.DEVNULL) as proc:
+        with _running_lock:
+            _running.add(proc)
+            if _stop_signal:
+                proc.send_signal(_stop_signal[0])
+        try:
+            code = proc.wait()
+        except KeyboardInterrupt:  # here in the main thread: pass the stop on, then wait
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+            raise
+        finally:
+            with _running_lock:
+                _running.discard(proc)
+    if code in STOP_STATUSES:
+        raise Interrupted(f"stopped by a signal (exit status {code}): {' '.join(cmd)}")
+    if code:
+        raise subprocess.CalledProcessError(code, cmd)
+
+
+def _signal_running(signum: int | None) -> None:
+    """Send signum to the running commands and to any started from now on; None: no more."""
+    with _running_lock:
+        _stop_signal[:] = [] if signum is None else [signum]
+        for proc in _running if signum is not None else ():
+            if proc.poll() is None:
+                proc.send_signal(signum)
 
 
 def trained_to(run_dir: Path, samples: int, batch_size: int = 256) -> bool:
@@ -180,7 +223,12 @@ def run_pool(items: Iterable[T], job: Callable[[T], None], workers: int,
     head_start(item, minutes left to the end), if at least HEAD_START_MINUTES are left, to
     make what progress it can by the end (a run trained part of the way, resumed in the next
     sitting) instead of leaving its core idle. A failed item does not stop the others; the
-    first failure is raised at the end."""
+    first failure is raised at the end.
+
+    A stop (Ctrl-C or SIGTERM to this process, or a command of an item stopped by a signal)
+    starts no further item: the running commands are sent SIGTERM (scripts/train.py stops
+    after a checkpoint; one that had the terminal's Ctrl-C already takes the second signal
+    for the same stop), the pool waits for them and raises Interrupted."""
     pending: deque[T] = deque(items)
     skipped: deque[T] = deque()
     lock = threading.Lock()
@@ -199,8 +247,10 @@ def run_pool(items: Iterable[T], job: Callable[[T], None], workers: int,
             else:
                 print(f"no head start for {item}: {left} min left", file=sys.stderr)
 
+    stopping = threading.Event()
+
     def worker() -> None:
-        while True:
+        while not stopping.is_set():
             with lock:
                 if pending:
                     item, first = pending.popleft(), True
@@ -210,13 +260,32 @@ def run_pool(items: Iterable[T], job: Callable[[T], None], workers: int,
                     return
             try:
                 offer(item, first)
+            except Interrupted as e:
+                print(f"interrupted: {item}: {e}", file=sys.stderr, flush=True)
+                stopping.set()
             except Exception as e:  # kept, raised at the end; the other items go on
                 print(f"failed: {item}: {e!r}", file=sys.stderr, flush=True)
                 with lock:
                     failures.append(e)
 
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        for future in [pool.submit(worker) for _ in range(workers)]:
-            future.result()
+    main = threading.current_thread() is threading.main_thread()
+    # SIGTERM (a scheduler's stop) taken as Ctrl-C, not as an exit that orphans the commands
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler) if main else None
+    try:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            futures = [pool.submit(worker) for _ in range(workers)]
+            try:
+                for future in futures:
+                    future.result()
+            except KeyboardInterrupt:
+                stopping.set()
+                _signal_running(signal.SIGTERM)
+    finally:
+        _signal_running(None)
+        if main:
+            signal.signal(signal.SIGTERM, previous)
+    if stopping.is_set():
+        raise Interrupted("stopped by a signal: the items finished are kept, and the same "
+                          "command goes on from there")
     if failures:
         raise failures[0]
