@@ -291,9 +291,9 @@ def train_accuracy(run_dir: Path, last: int = 25) -> float | None:
 
 def write_results(args: ReportConfig, jobs: list[Job], evals: list,
                   argv: list[str] | None = None) -> Path:
-    """Write the report from the runs; argv: the command line that made it (cited)."""
-    """docs/results.md and its plots, from the run folders only (every figure is read from a
-    run's config, training summary or evaluation file)."""
+    """Write docs/results.md and its plots from the run folders only (every figure is read
+    from a run's config, training summary or evaluation file); argv: the command line that
+    made it (cited)."""
     from craft_sim.world.rules import RULES
 
     # (label, progress, k) -> [(seed, evaluation)], only from runs at this budget whose

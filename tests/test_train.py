@@ -495,8 +495,9 @@ def test_train_script_bad_args(args: tuple[str, ...], message: str, tmp_path: Pa
 
 
 
-# The command the shipped agent was trained with (docs/results.md, the checkpoints' README)
-# and the record that the argparse command line of before tyro made of it: its config.json.
+# The command the recipe's seed 0 (default.pt in session 13) was trained with
+# (docs/results.md, "This project's agent") and the record that the argparse command line
+# of before tyro made of it: its config.json.
 SHIPPED_COMMAND = ("--data data/paper --variant case_ci --channels 32 64 128 --k 4 --seed 0 "
                    "--samples 10000000 --lr-schedule cosine --precision bf16 --threads 1 "
                    "--heldout-every 1000 --checkpoint-every 500 --snapshot-every 4000 "
