@@ -18,9 +18,10 @@ from typing import Any, Literal
 import torch
 import tyro
 
-from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
+from case_agent.checkpoint import (load_checkpoint, model_from_checkpoint, policy_defaults,
+                                   training_test_fraction)
 from case_agent.evaluate import (EvalConfig, format_table, make_episodes, run_episodes,
-                                 summarize, training_test_fraction)
+                                 summarize)
 from case_agent.expert_policy import ExpertPolicy
 from case_agent.network_policy import EnsemblePolicy, NetworkPolicy
 from case_agent.policy import LOOKAHEADS, Policy

@@ -38,10 +38,10 @@ import tyro
 
 from case_agent.evaluate import EvalConfig, best_mean_std
 from case_agent.run_jobs import (PY, Deadline, Interrupted, evaluate_command, evaluation_current,
-                                 file_sha256, keep_run, kept_record, kept_scalars, run_pool,
-                                 run_script, single_thread_env, steps_done, trained_to)
+                                 keep_run, kept_record, kept_scalars, run_pool, run_script,
+                                 single_thread_env, steps_done, trained_to)
 from case_agent.train import LR_SCHEDULES, PRECISIONS, TrainConfig, logged_scalars
-from craft_sim.files import atomic_path, atomic_write_bytes
+from craft_sim.files import atomic_path, atomic_write_bytes, file_sha256
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -20,9 +20,9 @@ from typing import Annotated
 import torch
 import tyro
 
-from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
-from case_agent.evaluate import (EvalConfig, make_episodes, run_episodes, summarize,
-                                 training_test_fraction)
+from case_agent.checkpoint import (load_checkpoint, model_from_checkpoint, policy_defaults,
+                                   training_test_fraction)
+from case_agent.evaluate import EvalConfig, make_episodes, run_episodes, summarize
 from case_agent.network_policy import NetworkPolicy
 from craft_sim.files import atomic_path, atomic_write_json
 

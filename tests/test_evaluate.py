@@ -597,7 +597,7 @@ def test_own_map_reference_is_the_episodes_own_solution_and_privileged() -> None
 
 
 def test_evaluation_uses_the_split_the_checkpoint_was_trained_on(tmp_path: Path) -> None:
-    from case_agent.evaluate import training_test_fraction
+    from case_agent.checkpoint import training_test_fraction
 
     path = tmp_path / "m.pt"
     save_checkpoint(path, lively_model("case"), train_config={"k": 3},
@@ -671,7 +671,7 @@ def test_the_shipped_checkpoints_evaluation_is_unchanged(run: str) -> None:
     import hashlib
 
     from case_agent.checkpoint import load_checkpoint, policy_defaults
-    from case_agent.evaluate import training_test_fraction
+    from case_agent.checkpoint import training_test_fraction
     from case_agent.policy import DEFAULT_CHECKPOINT
 
     flags, digest, successes, steps = PINNED[run]

@@ -4,6 +4,7 @@ same seed same run, refused resumes, bad checkpoint files, and scripts/train.py'
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 import shutil
@@ -423,6 +424,54 @@ def test_a_signal_stops_the_script_after_a_checkpoint_of_its_step(
     assert not (tmp_path / "long" / "model.pt").exists()
 
 
+def test_init_from_starts_from_a_models_weights_and_resumes(data_dir: Path,
+                                                             tmp_path: Path) -> None:
+    """--init-from: the weights of a model file (a fresh optimizer), recorded with the
+    file's sha256; resumed in sittings to the weights of one go."""
+    base = config(data_dir, tmp_path, "base", 4)
+    train(base)
+    source = tmp_path / "base" / "model.pt"
+    # At a rate too small to move fp32 weights, training keeps exactly the initial ones.
+    still = train(changed(base, name="still", init_from=str(source), lr=1e-30, samples=2 * BATCH))
+    assert "stopped_at" not in still
+    assert_same_tensors(weights(source), weights(tmp_path / "still" / "model.pt"))
+    tuned = changed(base, name="tuned", init_from=str(source), samples=5 * BATCH, seed=7)
+    train(tuned)
+    record = load_checkpoint(tmp_path / "tuned" / "model.pt")["train_config"]
+    assert record["init_from"] == str(source)
+    assert record["init_sha256"] == hashlib.sha256(source.read_bytes()).hexdigest()
+    assert differs(weights(tmp_path / "tuned" / "model.pt"),
+                   weights(train_scratch(changed(tuned, name="scratch", init_from=""))))
+    cut = replace(tuned, name="cut")
+    assert train(cut, stop_requested=lambda: True)["stopped_at"] == 1
+    # Resumed from its checkpoint (the init file named another way: the same run).
+    train(replace(cut, init_from=str(tmp_path / "base" / ".." / "base" / "model.pt")))
+    assert_same_tensors(weights(tmp_path / "tuned" / "model.pt"),
+                        weights(tmp_path / "cut" / "model.pt"))
+    assert load_checkpoint(tmp_path / "cut" / "model.pt")["train_config"]["init_sha256"] \
+        == record["init_sha256"]
+
+
+def train_scratch(cfg: TrainConfig) -> Path:
+    train(cfg)
+    return cfg.run_dir / "model.pt"
+
+
+def test_init_from_refuses_another_network_or_split(data_dir: Path, tmp_path: Path) -> None:
+    base = config(data_dir, tmp_path, "base", 2)
+    train(base)
+    source = tmp_path / "base" / "model.pt"
+    with pytest.raises(ValueError, match=r"differs from this run's in embed_dim \(16, here 8\)"):
+        train(changed(base, name="wide", init_from=str(source), embed_dim=8))
+    other = tmp_path / "other_split.pt"
+    save_checkpoint(other, load_model(source), data_split={"test_fraction": 0.5})
+    with pytest.raises(ValueError, match="test fraction 0.5, this data's is .*unseen task"):
+        train(changed(base, name="leak", init_from=str(other)))
+    with pytest.raises(ValueError, match="--init-from .*gone.pt: checkpoint file not found"):
+        train(changed(base, name="gone", init_from=str(tmp_path / "gone.pt")))
+    assert not any((tmp_path / n).exists() for n in ("wide", "leak", "gone"))
+
+
 def test_same_seed_same_run(data_dir: Path, tmp_path: Path) -> None:
     for variant in ("case", "cpv_full"):
         runs = [config(data_dir, tmp_path, f"{variant}_{i}", 4, variant=variant, seed=seed,
@@ -519,7 +568,7 @@ def test_the_cited_train_command_parses_as_before() -> None:
     # The keys that command line did not have: the values the code of then used.
     assert {k: record[k] for k in set(record) - set(SHIPPED_RECORD)} == {
         "hidden": 256, "margin": 1.0, "lambda_h": 1.0, "lambda_p": 1.0, "progress": "latent",
-        "strides": [2, 2]}
+        "strides": [2, 2], "init_from": ""}
     assert cfg == TrainConfig.from_dict(SHIPPED_RECORD)
     # Every model field is a flag of its own; the boolean has both spellings.
     more = script.parse_args(["--hidden", "64", "--margin", "0.5", "--lambda-h", "2",

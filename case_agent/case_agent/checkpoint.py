@@ -7,6 +7,7 @@ their defaults (``policy_defaults``)."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -106,3 +107,16 @@ def load_model(path: str | Path) -> CaseModel:
     model = model_from_checkpoint(load_checkpoint(path), path)
     model.eval()
     return model
+
+
+def training_test_fraction(payload: dict[str, Any]) -> float | None:
+    """The test fraction of the split a checkpoint was trained on: recorded in it, or read
+    from its training data's meta.json when that is at hand; None when neither is."""
+    split = payload.get("data_split")
+    if isinstance(split, dict) and "test_fraction" in split:
+        return float(split["test_fraction"])
+    data = payload.get("train_config", {}).get("data")
+    meta = Path(data) / "meta.json" if data else None
+    if meta is not None and meta.is_file():
+        return float(json.loads(meta.read_text())["config"]["test_fraction"])
+    return None

@@ -10,11 +10,9 @@ that checks the harness).
 
 from __future__ import annotations
 
-import json
 import statistics
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -56,19 +54,6 @@ class EvalConfig:
         if self.split not in (TRAIN, TEST):
             raise ValueError(f"split must be {TRAIN!r} or {TEST!r}, got {self.split!r}")
         object.__setattr__(self, "sizes", tuple(int(s) for s in self.sizes))
-
-
-def training_test_fraction(payload: dict[str, Any]) -> float | None:
-    """The test fraction of the split a checkpoint was trained on: recorded in it, or read
-    from its training data's meta.json when that is at hand; None when neither is."""
-    split = payload.get("data_split")
-    if isinstance(split, dict) and "test_fraction" in split:
-        return float(split["test_fraction"])
-    data = payload.get("train_config", {}).get("data")
-    meta = Path(data) / "meta.json" if data else None
-    if meta is not None and meta.is_file():
-        return float(json.loads(meta.read_text())["config"]["test_fraction"])
-    return None
 
 
 def make_episodes(config: EvalConfig) -> list[Episode]:

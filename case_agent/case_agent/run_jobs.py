@@ -9,7 +9,6 @@ over sessions whose runs/ folder is not kept."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -24,7 +23,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
 
-from craft_sim.files import atomic_write_bytes, atomic_write_json
+from craft_sim.files import atomic_write_bytes, atomic_write_json, file_sha256
 
 PY = sys.executable
 # A run kept without its weights: its record (the model's sha256, the protocol, the
@@ -124,10 +123,6 @@ def evaluation_current(evaluation: Path, run_dir: Path, model: str = "model.pt")
         return evaluation.stat().st_mtime >= (run_dir / model).stat().st_mtime
     record = kept_record(run_dir)
     return record is not None and evaluation.name in record["evaluations"]
-
-
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def keep_run(run_dir: Path, kept_dir: Path, evaluations: Iterable[Path],

@@ -28,10 +28,10 @@ import torch
 from torch import nn
 
 from craft_sim.data.dataset import PairData
-from craft_sim.files import atomic_write_json
+from craft_sim.files import atomic_write_json, file_sha256
 
 from .checkpoint import (PolicyDefaults, load_checkpoint, model_from_checkpoint,
-                         save_checkpoint)
+                         save_checkpoint, training_test_fraction)
 from .heldout import HeldOutStates
 from .model import CPV_CHANNELS, CPV_STRIDES, FRAMES, CaseModel, ModelConfig
 from .policy import PROGRESS_MODES
@@ -85,6 +85,11 @@ class TrainConfig:
     # checkpoints with k; scripts/evaluate.py --progress and the policy node's progress_mode
     # override it). Training does not use it.
     progress: Literal[PROGRESS_MODES] = "latent"
+    # Start from the weights of this model file (a run's model.pt, a snapshot, default.pt)
+    # instead of the seed's: its network must be this run's, trained on this data's split;
+    # a fresh optimizer and schedule (fine-tuning, e.g. a second cosine cycle). The seed
+    # still sets the data stream. Recorded with the file's sha256 (init_sha256).
+    init_from: str = ""
 
     def __post_init__(self) -> None:
         if not isinstance(self.model, ModelConfig):
@@ -154,7 +159,7 @@ class TrainConfig:
 
 
 # Keys of a run's record that describe the run rather than configure it.
-_RECORD_ONLY = ("world_size", "precision_used")
+_RECORD_ONLY = ("world_size", "precision_used", "init_sha256")
 # Keys of the record that may differ between a run and its resumption without changing its
 # result. Settings that do not change what is computed (runs_dir: a run folder may be
 # moved; the held-out measurement reads the weights only; progress is for acting later).
@@ -168,7 +173,7 @@ _BEFORE_THE_FIELD = {"channels": list(CPV_CHANNELS), "strides": list(CPV_STRIDES
                      "steps_per_pair": 1,
                      "precision": "fp32", "heldout_every": 0, "heldout_states": 4096,
                      "snapshot_every": 0, "hidden": 256, "margin": 1.0, "lambda_h": 1.0,
-                     "lambda_p": 1.0, "progress": "latent"}
+                     "lambda_p": 1.0, "progress": "latent", "init_from": ""}
 
 
 def bf16_supported() -> bool:
@@ -306,6 +311,10 @@ def _train(config: TrainConfig, world: _World,
                       "on an AVX2-only CPU, docs/benchmarks.md); 'auto' picks fp32 here",
                       RuntimeWarning, stacklevel=2)
     data = PairData(config.data, "train")  # first: bad data leaves no empty run folder
+    test_fraction = float(data.meta.config["test_fraction"])
+    # A run resumed has its weights in its checkpoint (and init_sha256 in its record).
+    init = (_initial_weights(config, test_fraction)
+            if config.init_from and not (config.run_dir / "checkpoint.pt").exists() else None)
     heldout = None
     if world.leader and config.heldout_every:
         heldout = HeldOutStates(config.data, config.heldout_states, config.k)
@@ -320,6 +329,8 @@ def _train(config: TrainConfig, world: _World,
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
         model = CaseModel(config.model)
+    if init is not None:
+        model.load_state_dict(init[0])
     rng = np.random.default_rng(data_seed(config.seed, world))
     start = 0
     seconds_before = 0.0  # training time of the earlier sittings of a resumed run
@@ -348,6 +359,9 @@ def _train(config: TrainConfig, world: _World,
 
         step_module = DistributedDataParallel(step_module)
     record = {**config.to_dict(), "world_size": world.size, "precision_used": precision}
+    if config.init_from:
+        record["init_sha256"] = (init[1] if init is not None
+                                 else resumed["train_config"].get("init_sha256"))
     # How the trained policy acts by default (scripts/evaluate.py, the policy node).
     policy = PolicyDefaults(k=config.k, progress=config.progress).to_dict()
     if world.leader:
@@ -415,8 +429,7 @@ def _train(config: TrainConfig, world: _World,
                 save_checkpoint(run_dir / "snapshots" / f"model_{done * config.batch_size}.pt",
                                 model, train_config=record, policy=policy, step=done,
                                 train_seconds=seconds,
-                                data_split={"test_fraction":
-                                            float(data.meta.config["test_fraction"])})
+                                data_split={"test_fraction": test_fraction})
             # Asked on every process at every step (one tiny all_reduce under DDP, next to
             # the gradients' own), so that all stop at this step, with its checkpoint.
             if (stopped_at is None and stop_requested is not None and done < config.steps
@@ -450,9 +463,34 @@ def _train(config: TrainConfig, world: _World,
         # The split it was trained on, so that evaluation can check it tests unseen tasks.
         save_checkpoint(run_dir / "model.pt", model, train_config=record, policy=policy,
                         train_seconds=seconds_before + elapsed,
-                        data_split={"test_fraction": float(data.meta.config["test_fraction"])})
+                        data_split={"test_fraction": test_fraction})
         atomic_write_json(run_dir / "train_summary.json", summary)
     return summary
+
+
+def _initial_weights(config: TrainConfig, test_fraction: float
+                     ) -> tuple[dict[str, torch.Tensor], str]:
+    """The weights of config.init_from and its sha256, once they are known to fit the run:
+    the same network, trained on the same split (else its training may have seen this
+    run's unseen task lists)."""
+    path = Path(config.init_from)
+    try:
+        payload = load_checkpoint(path)
+        model = model_from_checkpoint(payload, path)
+    except ValueError as e:
+        raise ValueError(f"--init-from {e}") from e
+    ours, theirs = config.model.to_dict(), model.config.to_dict()
+    differ = sorted(k for k in ours if ours[k] != theirs.get(k))
+    if differ:
+        raise ValueError(f"--init-from {path}: its network differs from this run's in "
+                         + ", ".join(f"{k} ({theirs.get(k)!r}, here {ours[k]!r})"
+                                     for k in differ))
+    trained = training_test_fraction(payload)
+    if trained != test_fraction:
+        raise ValueError(f"--init-from {path}: trained on a split of test fraction "
+                         f"{trained}, this data's is {test_fraction}: its training may "
+                         f"have seen this run's unseen task lists")
+    return model.state_dict(), file_sha256(path)
 
 
 def _check_resumable(payload: dict[str, Any], config: TrainConfig, world: _World,
@@ -465,10 +503,11 @@ def _check_resumable(payload: dict[str, Any], config: TrainConfig, world: _World
     now = config.to_dict()
     changed = {k for k in set(defaults) if saved.get(k) != now.get(k)}
     changed -= _RESUMABLE_DIFFERENCES
-    # The same data folder named another way (data/paper, /work/main/data/paper).
-    if "data" in changed and os.path.realpath(str(saved["data"])) == os.path.realpath(
-            config.data):
-        changed.discard("data")
+    # The same file or folder named another way (data/paper, /work/main/data/paper).
+    for key in ("data", "init_from"):
+        if key in changed and saved[key] and now[key] and os.path.realpath(
+                str(saved[key])) == os.path.realpath(now[key]):
+            changed.discard(key)
     # A larger sample budget extends a constant-rate run: the data stream and the steps
     # are the same as a run made with that budget from the start.
     if ("samples" in changed and int(saved.get("samples", 0)) <= config.samples

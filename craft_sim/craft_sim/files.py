@@ -1,9 +1,11 @@
 """Atomic file writes: the one way this project writes a file that others read. A file is
 either its old self or complete, never half-written (a killed process leaves only a
-hidden temporary beside it, which the next write replaces)."""
+hidden temporary beside it, which the next write replaces). And a file's sha256, the
+identity of a model in the records that name one."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Iterator
@@ -39,3 +41,8 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
 
 def atomic_write_json(path: str | Path, obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
+
+
+def file_sha256(path: str | Path) -> str:
+    """The hex sha256 of a file's bytes (a model's identity in records)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
