@@ -645,7 +645,7 @@ def main(argv: list[str] | None = None) -> int:
         except Interrupted as e:
             write_results(args, jobs, evals, given)  # what is done so far
             print(f"interrupted: {e}", file=sys.stderr)
-            return 130
+            return 128 + e.signum
     write_results(args, jobs, evals, given)
     return 0
 

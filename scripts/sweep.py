@@ -200,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         except Interrupted as e:
             print(f"interrupted: {e}", file=sys.stderr)
-            return 130
+            return 128 + e.signum
     text = table(config)
     Path(config.runs).mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(Path(config.runs) / "sweep.md", text.encode())

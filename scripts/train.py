@@ -22,9 +22,9 @@ checkpoint of that step, so that nothing trained is lost (exit status 128 + the 
 number: 130, 143); the same command resumes it exactly. Under torchrun, signal the torchrun
 process: it passes the signal on to every worker, all stop at one step, and torchrun then
 ends with a SignalException traceback of its own (its way of saying it was signalled). A
-second signal of the same kind stops a single process at once (its last checkpoint stays);
-under torchrun it is ignored, since torchrun passes Ctrl-C on too and kills what is still
-running after its --shutdown-timeout (30 s).
+second signal more than 2 s after the first stops at once (its last checkpoint stays; one
+sooner is the same stop arriving twice, as torchrun passes a Ctrl-C on to workers that
+had it already); torchrun kills what still runs after its --shutdown-timeout (30 s).
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 
 import tyro
@@ -52,13 +53,21 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
 
 class StopRequest:
     """SIGINT and SIGTERM, while installed, ask train() to stop after the step in progress
-    (the handler only notes the signal: printing from it could break into tqdm's writes)."""
+    (the handler only notes the signal: printing from it could break into tqdm's writes).
+
+    A signal more than REPEAT_AFTER_S after the first stops at once, as it would without
+    this handler; one sooner is the same stop reaching the process twice (torchrun passes a
+    Ctrl-C on to workers that the terminal signalled already; `timeout`, systemd or a batch
+    pool may signal both a process and its group). The handler replaces an inherited
+    SIG_IGN too: torchrun's workers started in the background ignore SIGINT, yet torchrun
+    stops them with it."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    REPEAT_AFTER_S = 2.0
 
-    def __init__(self, repeat_stops_at_once: bool) -> None:
+    def __init__(self) -> None:
         self.signum: int | None = None
-        self._repeat_stops_at_once = repeat_stops_at_once
+        self._since = 0.0
         self._previous: dict[int, Callable | int | None] = {}
 
     def __call__(self) -> bool:
@@ -66,9 +75,12 @@ class StopRequest:
 
     def _handle(self, signum: int, _frame: object) -> None:
         if self.signum is None:
-            self.signum = signum
-        elif signum == self.signum and self._repeat_stops_at_once:
-            self.uninstall()  # what the signal does by default: Ctrl-C raises, SIGTERM ends
+            self.signum, self._since = signum, time.monotonic()
+        elif time.monotonic() - self._since > self.REPEAT_AFTER_S:
+            self.uninstall()
+            # what the signal does by default: Ctrl-C raises, SIGTERM ends the process
+            signal.signal(signum, signal.default_int_handler if signum == signal.SIGINT
+                          else signal.SIG_DFL)
             signal.raise_signal(signum)
 
     def install(self) -> None:
@@ -83,8 +95,7 @@ class StopRequest:
 
 def main(argv: list[str] | None = None) -> int:
     config = parse_args(argv)
-    # torchrun passes the signal it gets on to its workers: a Ctrl-C reaches them twice.
-    stop = StopRequest(repeat_stops_at_once="TORCHELASTIC_RUN_ID" not in os.environ)
+    stop = StopRequest()
     stop.install()
     try:
         summary = train(config, stop_requested=stop)
@@ -92,22 +103,31 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     finally:
-        stop.uninstall()
+        if stop.signum is None:
+            stop.uninstall()
+        else:  # exiting: a late copy of the stop must not kill it now
+            for signum in StopRequest.SIGNALS:
+                signal.signal(signum, signal.SIG_IGN)
     leader = os.environ.get("RANK", "0") == "0"  # torchrun: one report, from rank 0
     if leader:
         print(json.dumps(summary, indent=2))
-    if summary.get("stop") == "requested":
-        name = signal.Signals(stop.signum).name if stop.signum else "another process's signal"
+    resume = f"the same command resumes it from {config.run_dir / 'checkpoint.pt'}"
+    if stop.signum is not None or summary.get("stop") == "requested":
+        # (stop.signum None: another rank's signal stopped this one) Stopped by a signal:
+        # its status says so, even where the run got to its end or to its time first.
+        signum = signal.SIGTERM if stop.signum is None else stop.signum
         if leader:
+            name = signal.Signals(signum).name
             print(f"{name}: stopped at step {summary['stopped_at']} of {summary['steps']} "
-                  f"after its checkpoint; the same command resumes it from "
-                  f"{config.run_dir / 'checkpoint.pt'}", file=sys.stderr)
-        return 128 + (stop.signum or signal.SIGTERM)
+                  f"after its checkpoint; {resume}" if "stopped_at" in summary else
+                  f"{name}: the run had got to its end: {config.run_dir / 'model.pt'}",
+                  file=sys.stderr)
+        return 128 + signum
     if summary.get("stopped_at") is not None:
         if leader:
             print(f"stopped at step {summary['stopped_at']} of {summary['steps']} "
-                  f"(--stop-after-minutes {config.stop_after_minutes}); the same command "
-                  f"resumes it from {config.run_dir / 'checkpoint.pt'}", file=sys.stderr)
+                  f"(--stop-after-minutes {config.stop_after_minutes}); {resume}",
+                  file=sys.stderr)
         return 0  # what was asked (torchrun takes any other status for a failed worker)
     if leader:
         print(f"model: {config.run_dir / 'model.pt'}")

@@ -138,9 +138,28 @@ def test_a_command_stopped_by_a_signal_stops_the_pool(tmp_path: Path) -> None:
         run_script([sys.executable, "-c", f"raise SystemExit({130 if item == 1 else 0})"],
                    tmp_path)
 
-    with pytest.raises(Interrupted, match="the same command goes on"):
+    with pytest.raises(Interrupted, match="the same command goes on") as stopped:
         run_pool(range(4), job, 1, Deadline(None))
-    assert seen == [0, 1]  # nothing started after the stop
+    assert seen == [0, 1] and stopped.value.signum == signal.SIGINT  # nothing started after
+
+
+def test_a_command_stopped_by_a_signal_stops_the_other_workers_commands(
+        tmp_path: Path) -> None:
+    seen = []
+
+    def job(item: int) -> None:
+        seen.append(item)
+        if item == 0:
+            run_script([sys.executable, "-c", SLEEPER, str(tmp_path)], tmp_path)
+        else:  # stopped (by SIGTERM, as train.py exits) while item 0 still runs
+            while not (tmp_path / "started").exists():
+                time.sleep(0.02)
+            run_script([sys.executable, "-c", "raise SystemExit(143)"], tmp_path)
+
+    with pytest.raises(Interrupted) as stopped:
+        run_pool(range(5), job, 2, Deadline(None))
+    assert sorted(seen) == [0, 1] and stopped.value.signum == signal.SIGTERM
+    assert (tmp_path / "got").read_text() == "SIGTERM"
 
 
 SLEEPER = """
@@ -171,13 +190,15 @@ def test_a_signal_to_the_pool_stops_its_commands_and_starts_no_more(
         while not (tmp_path / "started").exists() and time.monotonic() < deadline:
             time.sleep(0.02)
         os.kill(os.getpid(), signum)  # the main thread is waiting in run_pool by now
+        os.kill(os.getpid(), signum)  # twice (impatient): still one stop, no escape
 
     killer = threading.Thread(target=signal_once_started)
     killer.start()
-    with pytest.raises(Interrupted):
+    with pytest.raises(Interrupted) as stopped:
         run_pool(range(3), job, 1, Deadline(None))
     killer.join()
     assert seen == [0] and (tmp_path / "got").read_text() == "SIGTERM"
+    assert stopped.value.signum == signum
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # put back as it was
 
 

@@ -387,8 +387,14 @@ def test_a_requested_stop_saves_its_step_and_resumes_to_the_same_weights(
     assert last["resumed_from"] == 5 and "stopped_at" not in last
     assert_same_tensors(weights(tmp_path / "whole" / "model.pt"), weights(run / "model.pt"))
     # Asked at the last step, there is nothing left to stop: the run ends with its model.
-    done = train(replace(whole, name="late"), stop_requested=lambda: asked[0] > 100)
-    assert "stopped_at" not in done and (tmp_path / "late" / "model.pt").exists()
+    late = replace(whole, name="late")
+    assert train(late, stop_requested=lambda: True)["stopped_at"] == 1
+    for step in range(2, steps):
+        assert train(late, stop_requested=lambda: True)["stopped_at"] == step
+    done = train(late, stop_requested=lambda: True)
+    assert "stopped_at" not in done and done["resumed_from"] == steps - 1
+    assert_same_tensors(weights(tmp_path / "whole" / "model.pt"),
+                        weights(late.run_dir / "model.pt"))
 
 
 def start_long_run(args: list[str], run: Path) -> subprocess.Popen:
@@ -413,6 +419,9 @@ def test_a_signal_stops_the_script_after_a_checkpoint_of_its_step(
          "--batch-size", str(BATCH), "--embed-dim", "8", "--checkpoint-every", "100000",
          "--threads", "1", "--no-progress-bar"], tmp_path / "long")
     proc.send_signal(signum)
+    if signum == signal.SIGTERM:  # the same stop twice (a process and its group signalled)
+        time.sleep(0.05)
+        proc.send_signal(signum)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 128 + signum, err[-3000:]
     found = re.search(rf"{signal.Signals(signum).name}: stopped at step (\d+) of 625000 "
@@ -444,8 +453,12 @@ def test_init_from_starts_from_a_models_weights_and_resumes(data_dir: Path,
                    weights(train_scratch(changed(tuned, name="scratch", init_from=""))))
     cut = replace(tuned, name="cut")
     assert train(cut, stop_requested=lambda: True)["stopped_at"] == 1
-    # Resumed from its checkpoint (the init file named another way: the same run).
-    train(replace(cut, init_from=str(tmp_path / "base" / ".." / "base" / "model.pt")))
+    # Another init file is another run; the same one moved (the same bytes) is this one.
+    with pytest.raises(ValueError, match=r"checkpoint.pt.*'init_from'"):
+        train(replace(cut, init_from=str(tmp_path / "still" / "model.pt")))
+    moved = tmp_path / "moved.pt"
+    shutil.copy(source, moved)
+    train(replace(cut, init_from=str(moved)))
     assert_same_tensors(weights(tmp_path / "tuned" / "model.pt"),
                         weights(tmp_path / "cut" / "model.pt"))
     assert load_checkpoint(tmp_path / "cut" / "model.pt")["train_config"]["init_sha256"] \

@@ -19,7 +19,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -50,7 +50,12 @@ STOP_STATUSES = frozenset(code for s in (signal.SIGINT, signal.SIGTERM) for code
 
 class Interrupted(Exception):
     """A batch stopped by a signal (Ctrl-C or SIGTERM, to it or to one of its commands):
-    what was finished is kept, and the same command goes on from there."""
+    what was finished is kept, and the same command goes on from there. signum: the signal
+    (a script exits 128 + signum)."""
+
+    def __init__(self, message: str, signum: int) -> None:
+        super().__init__(message)
+        self.signum = signum
 
 
 _running: set[subprocess.Popen] = set()  # the commands run_script is waiting for
@@ -71,14 +76,16 @@ def run_script(cmd: list[str], root: Path, env: dict[str, str] | None = None) ->
         try:
             code = proc.wait()
         except KeyboardInterrupt:  # here in the main thread: pass the stop on, then wait
-            if proc.poll() is None:
+            if proc.poll() is None:  # (train.py takes a second signal this soon as the same)
                 proc.send_signal(signal.SIGTERM)
+            proc.wait()  # Popen's own exit would wait 0.25 s only
             raise
         finally:
             with _running_lock:
                 _running.discard(proc)
     if code in STOP_STATUSES:
-        raise Interrupted(f"stopped by a signal (exit status {code}): {' '.join(cmd)}")
+        raise Interrupted(f"stopped by a signal (exit status {code}): {' '.join(cmd)}",
+                          -code if code < 0 else code - 128)
     if code:
         raise subprocess.CalledProcessError(code, cmd)
 
@@ -243,6 +250,12 @@ def run_pool(items: Iterable[T], job: Callable[[T], None], workers: int,
                 print(f"no head start for {item}: {left} min left", file=sys.stderr)
 
     stopping = threading.Event()
+    stopped_by: list[int] = []  # the signal of the first stop
+
+    def note_stop(signum: int) -> None:  # also a signal handler: no locks, no raise
+        if not stopped_by:
+            stopped_by.append(signum)
+        stopping.set()
 
     def worker() -> None:
         while not stopping.is_set():
@@ -257,30 +270,37 @@ def run_pool(items: Iterable[T], job: Callable[[T], None], workers: int,
                 offer(item, first)
             except Interrupted as e:
                 print(f"interrupted: {item}: {e}", file=sys.stderr, flush=True)
-                stopping.set()
+                note_stop(e.signum)
             except Exception as e:  # kept, raised at the end; the other items go on
                 print(f"failed: {item}: {e!r}", file=sys.stderr, flush=True)
                 with lock:
                     failures.append(e)
 
+    # While the pool runs, SIGINT and SIGTERM (a scheduler's stop) only note the stop, so
+    # that neither an exit nor a KeyboardInterrupt (a second Ctrl-C) leaves the commands
+    # orphaned or the pool half-way; the loop below passes the stop on.
     main = threading.current_thread() is threading.main_thread()
-    # SIGTERM (a scheduler's stop) taken as Ctrl-C, not as an exit that orphans the commands
-    previous = signal.signal(signal.SIGTERM, signal.default_int_handler) if main else None
+    previous = ({s: signal.signal(s, lambda signum, _frame: note_stop(signum))
+                 for s in (signal.SIGINT, signal.SIGTERM)} if main else {})
     try:
         with ThreadPoolExecutor(max_workers=workers) as pool:
             futures = [pool.submit(worker) for _ in range(workers)]
-            try:
-                for future in futures:
-                    future.result()
-            except KeyboardInterrupt:
-                stopping.set()
-                _signal_running(signal.SIGTERM)
+            passed_on = False
+            while not all(f.done() for f in futures):
+                wait(futures, timeout=0.2)
+                if stopping.is_set() and not passed_on:
+                    passed_on = True
+                    print("stopping: the running commands are sent SIGTERM (train.py saves "
+                          "a checkpoint first); waiting for them", file=sys.stderr, flush=True)
+                    _signal_running(signal.SIGTERM)
+            for future in futures:
+                future.result()
     finally:
         _signal_running(None)
-        if main:
-            signal.signal(signal.SIGTERM, previous)
-    if stopping.is_set():
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    if stopped_by:
         raise Interrupted("stopped by a signal: the items finished are kept, and the same "
-                          "command goes on from there")
+                          "command goes on from there", stopped_by[0])
     if failures:
         raise failures[0]

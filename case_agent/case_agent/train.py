@@ -420,7 +420,7 @@ def _train(config: TrainConfig, world: _World,
             seconds = seconds_before + time.perf_counter() - t0
             if done % config.checkpoint_every == 0 or done == config.steps:
                 _save(ckpt_path, model, optimizer, rng, done, record, policy, parts, world,
-                      seconds)
+                      seconds, test_fraction)
                 if (stop_seconds is not None and done < config.steps
                         and _any_rank(world, time.perf_counter() - t0 > stop_seconds)):
                     # right after its checkpoint: resumes exactly here, at this time
@@ -436,7 +436,7 @@ def _train(config: TrainConfig, world: _World,
                     and _any_rank(world, stop_requested())):
                 if done % config.checkpoint_every:
                     _save(ckpt_path, model, optimizer, rng, done, record, policy, parts,
-                          world, seconds)
+                          world, seconds, test_fraction)
                 stopped_at, stopped_seconds, stop_reason = done, seconds, "requested"
             bar.update(1)
             if stopped_at is not None:
@@ -468,6 +468,9 @@ def _train(config: TrainConfig, world: _World,
     return summary
 
 
+_LOSS_WEIGHTS = ("margin", "lambda_h", "lambda_p")  # ModelConfig fields outside the network
+
+
 def _initial_weights(config: TrainConfig, test_fraction: float
                      ) -> tuple[dict[str, torch.Tensor], str]:
     """The weights of config.init_from and its sha256, once they are known to fit the run:
@@ -480,12 +483,17 @@ def _initial_weights(config: TrainConfig, test_fraction: float
     except ValueError as e:
         raise ValueError(f"--init-from {e}") from e
     ours, theirs = config.model.to_dict(), model.config.to_dict()
-    differ = sorted(k for k in ours if ours[k] != theirs.get(k))
+    # The loss weights may change from one run to the next; the network may not.
+    differ = sorted(k for k in ours if ours[k] != theirs.get(k) and k not in _LOSS_WEIGHTS)
     if differ:
         raise ValueError(f"--init-from {path}: its network differs from this run's in "
                          + ", ".join(f"{k} ({theirs.get(k)!r}, here {ours[k]!r})"
                                      for k in differ))
     trained = training_test_fraction(payload)
+    if trained is None:
+        raise ValueError(f"--init-from {path}: records no data split (and its training data "
+                         f"is not at hand): its training may have seen this run's unseen "
+                         f"task lists")
     if trained != test_fraction:
         raise ValueError(f"--init-from {path}: trained on a split of test fraction "
                          f"{trained}, this data's is {test_fraction}: its training may "
@@ -508,6 +516,11 @@ def _check_resumable(payload: dict[str, Any], config: TrainConfig, world: _World
         if key in changed and saved[key] and now[key] and os.path.realpath(
                 str(saved[key])) == os.path.realpath(now[key]):
             changed.discard(key)
+    # ... or the init file moved: the same bytes (its weights are in the checkpoint anyway).
+    if ("init_from" in changed and saved["init_from"] and now["init_from"]
+            and Path(now["init_from"]).is_file()
+            and file_sha256(now["init_from"]) == saved.get("init_sha256")):
+        changed.discard("init_from")
     # A larger sample budget extends a constant-rate run: the data stream and the steps
     # are the same as a run made with that budget from the start.
     if ("samples" in changed and int(saved.get("samples", 0)) <= config.samples
@@ -529,14 +542,15 @@ def _check_resumable(payload: dict[str, Any], config: TrainConfig, world: _World
 def _save(path: Path, model: CaseModel, optimizer: torch.optim.Optimizer,
           rng: np.random.Generator, step: int, record: dict[str, Any],
           policy: dict[str, Any], parts: dict[str, float], world: _World,
-          seconds: float) -> None:
+          seconds: float, test_fraction: float) -> None:
     states = _gather(world, rng.bit_generator.state)
     if not world.leader:
         return
     data_rng = json.dumps(states[0] if world.size == 1 else states)
     save_checkpoint(path, model, optimizer=optimizer.state_dict(), step=step,
                     data_rng=data_rng, train_config=record, policy=policy,
-                    last_parts=json.dumps(parts), train_seconds=seconds)
+                    last_parts=json.dumps(parts), train_seconds=seconds,
+                    data_split={"test_fraction": test_fraction})
 
 
 def logged_scalars(run_dir: str | Path, tag: str) -> dict[int, float]:
