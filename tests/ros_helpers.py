@@ -164,6 +164,18 @@ def run_episodes(summary: Path, *args: str, probe: Probe | None = None, timeout:
     return proc.returncode, log.read_text(), data
 
 
+def assert_no_episode_played(summary: dict, problem: str) -> None:
+    """A runner's summary that played no episode to a result because of `problem`: refused
+    before the first one (the error and no episodes), or, when discovery showed the problem
+    only after the first reset, every episode given up at once (at least one)."""
+    episodes = summary["episodes"]
+    if "error" in summary:
+        assert problem in summary["error"] and episodes == [], summary
+    else:
+        assert episodes and all(not e["ok"] and "steps" not in e for e in episodes), \
+            episodes[:3]
+
+
 def refused_at_start_up(package: str, executable: str, *ros_args: str,
                         timeout: float = 60) -> str:
     """`ros2 run PACKAGE EXECUTABLE --ros-args ROS_ARGS`, which must refuse to start: exit

@@ -558,9 +558,8 @@ def test_decode_inverts_the_render_exactly_and_resolves_the_held_object():
         for k in ("codes", "agent", "holding", "hunger"):
             assert np.array_equal(d[k], getattr(demo, k)), k
         frames += len(images)
-    # Random play: many pickups and drops (the held object over another pickupable one).
+    # Random play: many pickups and drops.
     env = CraftEnv()
-    ambiguous = 0
     for seed in range(12):
         obs, _ = env.reset(seed=seed)
         world0 = env.world.copy()
@@ -571,15 +570,26 @@ def test_decode_inverts_the_render_exactly_and_resolves_the_held_object():
         for k in ("codes", "agent", "holding", "hunger"):
             assert np.array_equal(d[k], getattr(demo, k)), (seed, k)
         assert check_actions(d, actions) == ""
-        for i, img in enumerate(images):
-            try:
-                decode_observation(img)
-            except AmbiguousObservation:
-                ambiguous += 1
-                f = decode_observation(img, holding=int(d["holding"][i]) - 1)
-                assert f.held_code == d["holding"][i]
         frames += len(images)
     assert frames > 1000
+    # The held object over another pickupable one (random play above never gets there):
+    # pick up a hammer, step onto an axe, back, onto it again. Frames 3 and 5 are ambiguous
+    # alone; decode_frames takes the held type from the frame before.
+    world0 = World([()] * 100, agent=11)
+    world0.cells[12], world0.cells[13] = (1,), (3,)  # hammer, axe
+    actions = [1, 4, 1, 3, 1]  # right, pickup, right, left, right
+    demo = record(world0, ("ChopTree",), actions)
+    images = render_frames(demo.codes, demo.agent, demo.holding, demo.hunger)
+    ambiguous = []
+    for i, img in enumerate(images):
+        try:
+            decode_observation(img)
+        except AmbiguousObservation:
+            ambiguous.append(i)
+    assert ambiguous == [3, 5]
+    d = decode_frames(images)
+    for k in ("codes", "agent", "holding", "hunger"):
+        assert np.array_equal(d[k], getattr(demo, k)), k
 
 
 def test_the_ambiguous_cell_and_invalid_images():

@@ -102,9 +102,9 @@ def test_make_episodes_is_deterministic(episodes: list[Episode]) -> None:
     assert len(again) == 14 and all(a.same_as(b) for a, b in zip(episodes, again))
     # Episode i does not depend on how many episodes are made, nor on the batch size.
     fewer = make_episodes(EvalConfig(episodes=3, sizes=SIZES, seed=123, batch=2))
-    assert all(a.same_as(b) for a, b in zip(episodes, fewer))
+    assert len(fewer) == 3 and all(a.same_as(b) for a, b in zip(episodes, fewer))
     other = make_episodes(EvalConfig(episodes=14, sizes=SIZES, seed=124))
-    assert not any(a.same_as(b) for a, b in zip(episodes, other))
+    assert len(other) == 14 and not any(a.same_as(b) for a, b in zip(episodes, other))
 
 
 def test_episodes_use_unseen_tasks_and_another_map(episodes: list[Episode]) -> None:

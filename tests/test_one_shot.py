@@ -295,7 +295,9 @@ def test_evaluation_sizes_cycle_and_key_seeds_are_apart() -> None:
     seeds = {episode.key_seed(s, i, stream) for s in (0, 1) for i in (0, 1, 2)
              for stream in (episode.SIZE_STREAM, episode.SAMPLER_STREAM)}
     assert len(seeds) == 12 and all(0 <= x < 2**32 for x in seeds)
-    assert episode.key_seed(5, 3, episode.SAMPLER_STREAM) == episode.key_seed(
-        5, 3, episode.SAMPLER_STREAM)
+    # Pinned: the scheme that draws every evaluation's episodes (a change to it changes the
+    # episodes behind every reported figure).
+    assert (episode.key_seed(5, 3, episode.SAMPLER_STREAM),
+            episode.key_seed(5, 3, episode.SIZE_STREAM)) == (878337433, 111352413)
     with pytest.raises(ValueError, match="stream >= 1"):
         episode.key_seed(5, 3, 0)  # streams are numbered from 1

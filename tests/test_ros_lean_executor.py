@@ -149,7 +149,10 @@ def test_a_lean_node_serves_every_kind_of_entity(tmp_path, probe):
         late = probe.publisher(String, "lean/late", DEPTH)
         late.publish(String(data="x"))
         probe.spin_until(lambda: said(out, "late x"), 10, "the late subscription")
-        assert said(out, "late x")[0].split()[2] != ""
+        # its message info came with it: the probe's gid (the same participant as a's and b's)
+        late_gid = bytes.fromhex(said(out, "late x")[0].split()[2])
+        assert late_gid[:PARTICIPANT_BYTES] == gids["a"][:PARTICIPANT_BYTES], late_gid
+        assert late_gid not in gids.values(), (late_gid, gids)
         late_srv = probe.client(GetEpisodeResult, "lean/late_srv")
         assert probe.call(late_srv, GetEpisodeResult.Request(episode_id=3)).message == \
             "late 3"

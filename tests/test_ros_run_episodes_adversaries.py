@@ -23,7 +23,8 @@ from rcl_interfaces.srv import SetParameters
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.parameter import Parameter
 
-from ros_helpers import Probe, node, probe_fixture, ros2, run_episodes, stopped_cleanly
+from ros_helpers import (Probe, assert_no_episode_played, node, probe_fixture, ros2, run_episodes,
+                         stopped_cleanly)
 
 NS = "/runeps_adv"
 probe = probe_fixture("runeps_adv_probe")
@@ -86,7 +87,7 @@ def test_a_second_server_is_refused_before_the_first_episode(
         probe.node.destroy_service(service)
     assert rc == 1, text
     assert f"2 servers of {NS}/{name}: a second server in {NS}" in text, text
-    assert all(not e["ok"] and "steps" not in e for e in data["episodes"]), data
+    assert_no_episode_played(data, f"2 servers of {NS}/{name}")
 
 
 def test_a_second_record_server_during_the_run_ends_the_pair(

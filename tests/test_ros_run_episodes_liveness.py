@@ -12,7 +12,7 @@ from pathlib import Path
 
 from case_agent.ros.run_episodes import GONE_AFTER
 
-from ros_helpers import node, ros2, stopped_cleanly
+from ros_helpers import assert_no_episode_played, node, ros2, stopped_cleanly
 
 # Long lists (step limit 280): an episode nobody plays would wait 80 s for its result; more
 # episodes than are played before the kill (the expert plays one in well under a second).
@@ -78,10 +78,8 @@ def test_two_simulators_in_one_namespace_are_refused_before_the_first_episode(
         assert proc.wait(timeout=60) == 1, out.read_text()
     text = out.read_text()
     assert f"2 nodes publish {ns}/craft/observation: a second simulator" in text, text
-    # Refused before the first episode, or (when discovery showed the second simulator only
-    # after the first reset) given up at once: no episode is played to a result.
-    episodes = json.loads(summary.read_text())["episodes"]
-    assert all(not e["ok"] and "steps" not in e for e in episodes), episodes[:3]
+    assert_no_episode_played(json.loads(summary.read_text()),
+                             f"2 nodes publish {ns}/craft/observation")
 
 
 def test_two_policies_in_one_namespace_are_refused(tmp_path: Path) -> None:
@@ -99,8 +97,8 @@ def test_two_policies_in_one_namespace_are_refused(tmp_path: Path) -> None:
         assert proc.wait(timeout=60) == 1, out.read_text()
     text = out.read_text()
     assert f"2 nodes publish {ns}/craft/action: a second policy" in text, text
-    episodes = json.loads(summary.read_text())["episodes"]
-    assert all(not e["ok"] and "steps" not in e for e in episodes), episodes[:3]
+    assert_no_episode_played(json.loads(summary.read_text()),
+                             f"2 nodes publish {ns}/craft/action")
 
 
 def test_a_result_the_simulator_does_not_confirm_is_not_taken(tmp_path: Path) -> None:

@@ -82,8 +82,9 @@ def test_run_episodes_arguments_for_several_pairs():
     for bad in (["--pairs", "0"], ["--pairs", "2"],  # several pairs need --seed >= 0
                 ["--namespaces", "a", "--seed", "0"], ["--namespaces", "/a", "/a"],
                 ["--pairs", "2", "--namespaces", "/a", "--seed", "0"]):
-        with pytest.raises(SystemExit):
+        with pytest.raises(SystemExit) as exit_:
             parse_args(bad)
+        assert exit_.value.code == 2, bad
 
 
 
@@ -141,5 +142,6 @@ def test_run_episodes_asks_for_the_episodes_of_batch_evaluation():
         (-1, 0, 0, "test", ["ChopTree"])]
     assert asked(n=2) == [(-1, 0, 2, "test", []), (-1, 0, 3, "test", [])]
     for bad in (["--sizes", "17"], ["--sizes", "-1"], ["--sizes"]):
-        with pytest.raises(SystemExit):
+        with pytest.raises(SystemExit) as exit_:
             parse_args(bad)
+        assert exit_.value.code == 2, bad

@@ -275,19 +275,32 @@ def test_config_integers_must_be_integers(field: str, value: object) -> None:
 def test_a_task_list_longer_than_the_rules_know_is_refused_before_its_names_are_read():
     """No size limit once: a reset, get_reference or goal with 100,000 skill names blocked
     a node for about a minute."""
-    import time
+    from collections.abc import Sequence
 
     from craft_sim.world.tasks import MAX_LIST_SIZE, parse_tasks
+
+    class Untouchable(Sequence):
+        """A list from outside of n names, none of which may be read (too long: refused
+        before any name is looked at, however long it is)."""
+
+        def __init__(self, n: int) -> None:
+            self.n = n
+
+        def __len__(self) -> int:
+            return self.n
+
+        def __getitem__(self, i: int) -> str:
+            raise AssertionError(f"name {i} of a list too long was read")
 
     assert MAX_LIST_SIZE == 16  # the largest size with a step limit in the rules
     assert len(parse_tasks(["ChopTree"] * 16)) == 16
     for n in (17, 100_000):
-        t0 = time.monotonic()
         with pytest.raises(ValueError, match=rf"^EpisodeGoal.tasks has {n} skills: at most "
                                              r"16 \(the largest task list the rules have a "
                                              r"step limit for\)$"):
+            parse_tasks(Untouchable(n), "EpisodeGoal.tasks")
+        with pytest.raises(ValueError, match=f"has {n} skills"):
             parse_tasks(["ChopTree"] * (n - 1) + ["Fly"], "EpisodeGoal.tasks")
-        assert time.monotonic() - t0 < 0.1
     with pytest.raises(ValueError, match="at most 16"):
         CraftEnv(CraftConfig(tasks=("ChopTree",) * 17))
 

@@ -48,6 +48,7 @@ def test_a_tiny_sweep_trains_evaluates_tables_and_resumes(
     assert "| base |" in table and "| b128 | `--batch-size 128` |" in table
     assert "Every run with `--channels 4 4 4` `--heldout-states 16`" in table
     first = {p: p.stat().st_mtime_ns for p in runs.glob("*/model.pt")}
+    assert len(first) == 2
     assert sweep.main(argv) == 0  # nothing left to do: no model is rewritten
     assert first == {p: p.stat().st_mtime_ns for p in runs.glob("*/model.pt")}
     # Other overrides over the same folder: refused by name, nothing retrained, and the
