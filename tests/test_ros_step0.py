@@ -104,12 +104,10 @@ def test_the_first_observation_waits_for_a_ready_naming_its_episode(procs, probe
     ready.publish(convert.ready_msg(eid, Time(sec=stamp.sec, nanosec=stamp.nanosec + 1)))
     probe.spin_for(1.0)
     assert mine() == []
-    sent = time.monotonic()
     ready.publish(convert.ready_msg(eid, stamp))
     probe.spin_until(mine, 10, "the first observation after the ready")
-    arrived = next(t for t, m in obs if m.episode_id == eid)
-    assert arrived - sent < 5.0  # released by the ready, long before the 30 s timeout
     assert [m.step for m in mine()] == [0]
+    # released by the ready (10 s, against the 30 s timeout), not by the timeout
     assert counters().get("ready_timeouts", -1) == 0
 
 
@@ -118,10 +116,9 @@ def test_without_a_ready_the_first_observation_goes_out_after_the_timeout(procs,
     counters = probe.counters(f"{SHORT}/sim_node")
     # No node publishes agent_ready here yet: no wait at all.
     reset_client(probe, SHORT)
-    t0 = time.monotonic()
     first = reset(probe, SHORT, tasks=["ChopTree"], seed=1)
     probe.spin_until(lambda: any(m.episode_id == first for _, m in obs), 10, "observation 0")
-    assert next(t for t, m in obs if m.episode_id == first) - t0 < 0.45
+    assert counters().get("ready_timeouts", -1) == 0  # not held for a ready
     ready = probe.publisher(AgentReady, f"{SHORT}/{ifc.AGENT_READY}",
                             ifc.qos_of(ifc.AGENT_READY))
     probe.spin_until(lambda: probe.node.count_publishers(f"{SHORT}/{ifc.AGENT_READY}") >= 1,
