@@ -96,6 +96,21 @@ def stop_after(monkeypatch: pytest.MonkeyPatch, n_batches: int) -> None:
     monkeypatch.setattr(train_mod, "to_torch", to_torch)
 
 
+class Clock:
+    """train()'s clock (its time.perf_counter) for a test: each reading `tick` s on."""
+
+    def __init__(self, tick: float) -> None:
+        self.now, self.tick = 0.0, tick
+
+    def perf_counter(self) -> float:
+        self.now += self.tick
+        return self.now
+
+
+def use_clock(monkeypatch: pytest.MonkeyPatch, tick: float) -> None:
+    monkeypatch.setattr(train_mod, "time", Clock(tick))
+
+
 # --- config ----------------------------------------------------------------------------
 def test_train_config_checks() -> None:
     assert TrainConfig(samples=1000, batch_size=256).steps == 4
@@ -330,8 +345,8 @@ def test_resume_after_a_kill_gives_identical_weights(data_dir: Path, tmp_path: P
     assert_same_tensors(weights(run / "model.pt"), a["model"])
 
 
-def test_a_sitting_stopped_on_time_resumes_to_the_same_weights(data_dir: Path,
-                                                               tmp_path: Path) -> None:
+def test_a_sitting_stopped_on_time_resumes_to_the_same_weights(
+        data_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """--stop-after-minutes ends the sitting at the first checkpoint past the time (here at
     once: the first one, step 3), leaving no model; the run then resumes from it to the
     weights of a run made in one go."""
@@ -339,14 +354,18 @@ def test_a_sitting_stopped_on_time_resumes_to_the_same_weights(data_dir: Path,
     whole = config(data_dir, tmp_path, "whole", steps, checkpoint_every=3)
     train(whole)
     cut = replace(whole, name="cut", stop_after_minutes=1e-9)
+    use_clock(monkeypatch, 100.0)  # a slow first sitting ...
     summary = train(cut)
     run = tmp_path / "cut"
     assert summary["stopped_at"] == 3 and summary["steps"] == steps
+    assert summary["train_seconds"] >= 100
     assert load_checkpoint(run / "checkpoint.pt")["step"] == 3
     assert not (run / "model.pt").exists() and not (run / "train_summary.json").exists()
+    use_clock(monkeypatch, 1e-6)  # ... and a fast second one: its time adds to the first's
     again = train(cut)  # the same command: one more sitting, stopped at the next checkpoint
     assert again["resumed_from"] == 3 and again["stopped_at"] == 6
-    assert again["train_seconds"] > summary["train_seconds"]
+    assert summary["train_seconds"] < again["train_seconds"] < summary["train_seconds"] + 1
+    monkeypatch.undo()
     last = train(replace(cut, stop_after_minutes=60.0))  # time enough to finish
     assert last["resumed_from"] == 6 and "stopped_at" not in last
     assert_same_tensors(weights(tmp_path / "whole" / "model.pt"), weights(run / "model.pt"))
@@ -840,9 +859,10 @@ def test_ranks_stop_together_when_one_of_them_is_past_its_time(tmp_path: Path) -
     assert [(tmp_path / f"rank{r}").read_text() for r in (0, 1)] == ["True False"] * 2
 
 
-def test_snapshots_keep_the_weights_and_the_training_time(data_dir: Path,
-                                                          tmp_path: Path) -> None:
+def test_snapshots_keep_the_weights_and_the_training_time(
+        data_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = config(data_dir, tmp_path, "snap", 6, snapshot_every=3, checkpoint_every=3)
+    use_clock(monkeypatch, 10.0)
     summary = train(cfg)
     snaps = sorted((tmp_path / "snap" / "snapshots").glob("model_*.pt"))
     assert [p.name for p in snaps] == [f"model_{3 * BATCH}.pt", f"model_{6 * BATCH}.pt"]
@@ -853,10 +873,14 @@ def test_snapshots_keep_the_weights_and_the_training_time(data_dir: Path,
     assert differs(first["model"], last["model"])
     assert load_model(snaps[0]).config == cfg.model  # evaluable as a model
     # A resumed run counts the time of its earlier sittings.
+    # ... from its checkpoint's time (the final held-out measurement and save are after it)
+    before = load_checkpoint(tmp_path / "snap" / "checkpoint.pt")["train_seconds"]
+    assert before == last["train_seconds"] < summary["train_seconds"]
+    use_clock(monkeypatch, 1e-6)  # a fast second sitting
     grown = train(replace(cfg, samples=9 * BATCH))
-    assert grown["train_seconds"] > summary["train_seconds"]
+    assert before < grown["train_seconds"] < before + 1
     assert load_checkpoint(tmp_path / "snap" / "checkpoint.pt")["train_seconds"] == \
-        pytest.approx(grown["train_seconds"], rel=0.5)
+        pytest.approx(grown["train_seconds"], abs=1e-3)
 
 
 def test_success_curve_evaluates_every_snapshot_once(data_dir: Path, tmp_path: Path) -> None:
