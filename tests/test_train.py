@@ -429,18 +429,19 @@ def start_long_run(args: list[str], run: Path) -> subprocess.Popen:
     return proc
 
 
-@pytest.mark.parametrize("signum", (signal.SIGINT, signal.SIGTERM), ids=("INT", "TERM"))
 def test_a_signal_stops_the_script_after_a_checkpoint_of_its_step(
-        data_dir: Path, tmp_path: Path, signum: int) -> None:
+        data_dir: Path, tmp_path: Path) -> None:
+    """SIGTERM, twice at once (a process and its group signalled): one stop, after a
+    checkpoint of its step; exit 143. (SIGINT: through torchrun, below.)"""
+    signum = signal.SIGTERM
     proc = start_long_run(
         [sys.executable, str(ROOT / "scripts" / "train.py"), "--data", str(data_dir),
          "--runs-dir", str(tmp_path), "--name", "long", "--samples", "10000000",
          "--batch-size", str(BATCH), "--embed-dim", "8", "--checkpoint-every", "100000",
          "--threads", "1", "--no-progress-bar"], tmp_path / "long")
     proc.send_signal(signum)
-    if signum == signal.SIGTERM:  # the same stop twice (a process and its group signalled)
-        time.sleep(0.05)
-        proc.send_signal(signum)
+    time.sleep(0.05)
+    proc.send_signal(signum)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 128 + signum, err[-3000:]
     found = re.search(rf"{signal.Signals(signum).name}: stopped at step (\d+) of 625000 "
