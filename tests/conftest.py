@@ -8,6 +8,7 @@ processes the tests start inherit it. Set CASE_TEST_ROS_DOMAIN_ID to choose it.
 from __future__ import annotations
 
 import os
+import signal
 
 import pytest
 
@@ -43,3 +44,14 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture(autouse=True)
+def stop_signals_restored():
+    """SIGINT and SIGTERM as they were before each test: code under test may ignore them
+    on purpose (spin.let_the_stop_finish, train.py after a stop), and a disposition left
+    behind would reach later tests and the processes they start (SIG_IGN is inherited)."""
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for signum, handler in before.items():
+        signal.signal(signum, handler)

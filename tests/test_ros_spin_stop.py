@@ -372,6 +372,7 @@ def test_a_ctrl_c_during_the_cleanup_skips_no_step():
             assert let_go([shutdown, lambda: calls.append("destroy")], context) is interrupted
             assert calls == runs
             assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            assert signal.getsignal(signal.SIGTERM) is signal.SIG_IGN  # (conftest restores)
             if not interrupted:  # it waited out its grace period
                 assert time.monotonic() - start >= 1.0
         finally:

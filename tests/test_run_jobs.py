@@ -129,8 +129,8 @@ def test_a_command_stopped_by_a_signal_stops_the_pool(tmp_path: Path) -> None:
         with pytest.raises(Interrupted, match=f"exit status {code}"):
             run_script([sys.executable, "-c", f"raise SystemExit({code})"], tmp_path)
     with pytest.raises(Interrupted, match="exit status -15"):
-        run_script([sys.executable, "-c", "import os, signal; os.kill(os.getpid(), "
-                    "signal.SIGTERM)"], tmp_path)
+        run_script([sys.executable, "-c", "import os, signal; signal.signal(signal.SIGTERM, "
+                    "signal.SIG_DFL); os.kill(os.getpid(), signal.SIGTERM)"], tmp_path)
     seen = []
 
     def job(item: int) -> None:
@@ -192,6 +192,7 @@ def test_a_signal_to_the_pool_stops_its_commands_and_starts_no_more(
         os.kill(os.getpid(), signum)  # the main thread is waiting in run_pool by now
         os.kill(os.getpid(), signum)  # twice (impatient): still one stop, no escape
 
+    before = signal.getsignal(signal.SIGTERM)
     killer = threading.Thread(target=signal_once_started)
     killer.start()
     with pytest.raises(Interrupted) as stopped:
@@ -199,7 +200,7 @@ def test_a_signal_to_the_pool_stops_its_commands_and_starts_no_more(
     killer.join()
     assert seen == [0] and (tmp_path / "got").read_text() == "SIGTERM"
     assert stopped.value.signum == signum
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # put back as it was
+    assert signal.getsignal(signal.SIGTERM) is before  # put back as it was
 
 
 def test_run_pool_starts_nothing_after_the_deadline() -> None:
