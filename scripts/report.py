@@ -577,6 +577,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     deadline = Deadline(args.max_minutes, args.end_minutes)
+    interrupted: Interrupted | None = None
 
     if not args.write_only:
         env = single_thread_env()
@@ -642,11 +643,12 @@ def main(argv: list[str] | None = None) -> int:
             run_pool(jobs, pipeline, args.jobs, deadline,
                      lambda job: expected_minutes(args, jobs, evals, job),
                      head_start if args.head_start else None)
-        except Interrupted as e:
-            write_results(args, jobs, evals, given)  # what is done so far
-            print(f"interrupted: {e}", file=sys.stderr)
-            return 128 + e.signum
+        except Interrupted as e:  # the report of what is done so far, all the same
+            interrupted = e
     write_results(args, jobs, evals, given)
+    if interrupted is not None:
+        print(f"interrupted: {interrupted}", file=sys.stderr)
+        return 128 + interrupted.signum
     return 0
 
 

@@ -94,7 +94,9 @@ def _signal_running(signum: int | None) -> None:
     """Send signum to the running commands and to any started from now on; None: no more."""
     with _running_lock:
         _stop_signal[:] = [] if signum is None else [signum]
-        for proc in _running if signum is not None else ():
+        if signum is None:
+            return
+        for proc in _running:
             if proc.poll() is None:
                 proc.send_signal(signum)
 

@@ -312,6 +312,9 @@ def _train(config: TrainConfig, world: _World,
                       RuntimeWarning, stacklevel=2)
     data = PairData(config.data, "train")  # first: bad data leaves no empty run folder
     test_fraction = float(data.meta.config["test_fraction"])
+    # The split it is trained on, in every file of its weights, so that evaluation (and
+    # --init-from) can check that it tests unseen tasks.
+    data_split = {"test_fraction": test_fraction}
     # A run resumed has its weights in its checkpoint (and init_sha256 in its record).
     init = (_initial_weights(config, test_fraction)
             if config.init_from and not (config.run_dir / "checkpoint.pt").exists() else None)
@@ -420,7 +423,7 @@ def _train(config: TrainConfig, world: _World,
             seconds = seconds_before + time.perf_counter() - t0
             if done % config.checkpoint_every == 0 or done == config.steps:
                 _save(ckpt_path, model, optimizer, rng, done, record, policy, parts, world,
-                      seconds, test_fraction)
+                      seconds, data_split)
                 if (stop_seconds is not None and done < config.steps
                         and _any_rank(world, time.perf_counter() - t0 > stop_seconds)):
                     # right after its checkpoint: resumes exactly here, at this time
@@ -428,15 +431,14 @@ def _train(config: TrainConfig, world: _World,
             if config.snapshot_every and done % config.snapshot_every == 0 and world.leader:
                 save_checkpoint(run_dir / "snapshots" / f"model_{done * config.batch_size}.pt",
                                 model, train_config=record, policy=policy, step=done,
-                                train_seconds=seconds,
-                                data_split={"test_fraction": test_fraction})
+                                train_seconds=seconds, data_split=data_split)
             # Asked on every process at every step (one tiny all_reduce under DDP, next to
             # the gradients' own), so that all stop at this step, with its checkpoint.
             if (stopped_at is None and stop_requested is not None and done < config.steps
                     and _any_rank(world, stop_requested())):
                 if done % config.checkpoint_every:
                     _save(ckpt_path, model, optimizer, rng, done, record, policy, parts,
-                          world, seconds, test_fraction)
+                          world, seconds, data_split)
                 stopped_at, stopped_seconds, stop_reason = done, seconds, "requested"
             bar.update(1)
             if stopped_at is not None:
@@ -460,10 +462,8 @@ def _train(config: TrainConfig, world: _World,
             writer.close()
         if heldout_last:
             summary["heldout"] = heldout_last
-        # The split it was trained on, so that evaluation can check it tests unseen tasks.
         save_checkpoint(run_dir / "model.pt", model, train_config=record, policy=policy,
-                        train_seconds=seconds_before + elapsed,
-                        data_split={"test_fraction": test_fraction})
+                        train_seconds=seconds_before + elapsed, data_split=data_split)
         atomic_write_json(run_dir / "train_summary.json", summary)
     return summary
 
@@ -511,12 +511,12 @@ def _check_resumable(payload: dict[str, Any], config: TrainConfig, world: _World
     now = config.to_dict()
     changed = {k for k in set(defaults) if saved.get(k) != now.get(k)}
     changed -= _RESUMABLE_DIFFERENCES
-    # The same file or folder named another way (data/paper, /work/main/data/paper).
-    for key in ("data", "init_from"):
-        if key in changed and saved[key] and now[key] and os.path.realpath(
-                str(saved[key])) == os.path.realpath(now[key]):
-            changed.discard(key)
-    # ... or the init file moved: the same bytes (its weights are in the checkpoint anyway).
+    # The same data folder named another way (data/paper, /work/main/data/paper).
+    if "data" in changed and os.path.realpath(str(saved["data"])) == os.path.realpath(
+            config.data):
+        changed.discard("data")
+    # The same init file, named another way or moved: the same bytes (its weights are in
+    # the checkpoint anyway).
     if ("init_from" in changed and saved["init_from"] and now["init_from"]
             and Path(now["init_from"]).is_file()
             and file_sha256(now["init_from"]) == saved.get("init_sha256")):
@@ -542,7 +542,7 @@ def _check_resumable(payload: dict[str, Any], config: TrainConfig, world: _World
 def _save(path: Path, model: CaseModel, optimizer: torch.optim.Optimizer,
           rng: np.random.Generator, step: int, record: dict[str, Any],
           policy: dict[str, Any], parts: dict[str, float], world: _World,
-          seconds: float, test_fraction: float) -> None:
+          seconds: float, data_split: dict[str, float]) -> None:
     states = _gather(world, rng.bit_generator.state)
     if not world.leader:
         return
@@ -550,7 +550,7 @@ def _save(path: Path, model: CaseModel, optimizer: torch.optim.Optimizer,
     save_checkpoint(path, model, optimizer=optimizer.state_dict(), step=step,
                     data_rng=data_rng, train_config=record, policy=policy,
                     last_parts=json.dumps(parts), train_seconds=seconds,
-                    data_split={"test_fraction": test_fraction})
+                    data_split=data_split)
 
 
 def logged_scalars(run_dir: str | Path, tag: str) -> dict[int, float]:
