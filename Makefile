@@ -16,15 +16,17 @@ setup:
 	@bash scripts/setup_env.sh
 
 # --durations: the slowest tests in every run's log, to keep the suite under 15 minutes.
+PYTEST := python -m pytest -q --durations=20 tests
+
 test: setup
 	$(ROS_ENV) ruff check .
-	$(ROS_ENV) python -m pytest -q --durations=20 tests
+	$(ROS_ENV) $(PYTEST)
 
 lint: setup
 	$(ROS_ENV) ruff check .
 
 pytest: setup
-	$(ROS_ENV) python -m pytest -q --durations=20 tests
+	$(ROS_ENV) $(PYTEST)
 
 # The main job: the whole ROS 2 system (scripts/main_job.py).
 demo: setup
