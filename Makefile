@@ -15,8 +15,11 @@ all: test
 setup:
 	@bash scripts/setup_env.sh
 
-# --durations: the slowest tests in every run's log, to keep the suite under 15 minutes.
-PYTEST := python -m pytest -q --durations=20 tests
+# -n: pytest-xdist workers (one per core of the 2-core CI machine; `make test PYTEST_WORKERS=0`
+# runs the suite in one process). --durations: the slowest tests in every run's log, to keep
+# the suite under 15 minutes.
+PYTEST_WORKERS ?= 2
+PYTEST := python -m pytest -q -n $(PYTEST_WORKERS) --durations=20 tests
 
 test: setup
 	$(ROS_ENV) ruff check .

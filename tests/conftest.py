@@ -1,7 +1,8 @@
 """Shared pytest configuration (generic).
 
 ROS isolation: every test run (each pytest process, and each pytest-xdist worker) uses its
-own ROS_DOMAIN_ID, derived from the process id, set before any test creates a ROS context;
+own ROS_DOMAIN_ID, set before any test creates a ROS context: from the process id, or under
+pytest-xdist from the run's id plus the worker's number (`make test` runs two workers);
 processes the tests start inherit it. Set CASE_TEST_ROS_DOMAIN_ID to choose it.
 """
 
@@ -19,9 +20,12 @@ _DOMAIN_LO, _DOMAIN_N = 1, 200
 def _domain_id() -> int:
     if os.environ.get("CASE_TEST_ROS_DOMAIN_ID"):
         return int(os.environ["CASE_TEST_ROS_DOMAIN_ID"])
-    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
-    n = int(worker[2:]) if worker[2:].isdigit() else 0
-    return _DOMAIN_LO + (os.getpid() + 53 * n) % _DOMAIN_N
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")  # gw0, gw1, ...
+    run = os.environ.get("PYTEST_XDIST_TESTRUNUID", "")  # one hex id shared by the workers
+    if worker[2:].isdigit() and run:
+        # consecutive ids from one base per run: the workers of a run never share a domain
+        return _DOMAIN_LO + (int(run, 16) + int(worker[2:])) % _DOMAIN_N
+    return _DOMAIN_LO + os.getpid() % _DOMAIN_N
 
 
 def pytest_configure(config: pytest.Config) -> None:

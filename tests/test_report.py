@@ -132,23 +132,27 @@ def _tiny_protocol(tmp_path: Path, *more: str) -> tuple[list[str], Path, Path, P
 
 def _in_this_process(cmd: list[str], root: Path, env: dict[str, str] | None = None) -> None:
     """run_jobs.run_script's contract (a failure raises CalledProcessError) without a process
-    per command. The first test below keeps the real subprocesses; a test that uses this
-    runs one job at a time (--jobs 1)."""
+    per command; a test that uses this runs one job at a time (--jobs 1)."""
     assert cmd[0] == report.PY and cmd[1].startswith("scripts/"), cmd
     code = script_status(Path(cmd[1]).stem, cmd[2:])
     if code:
         raise subprocess.CalledProcessError(code, cmd)
 
 
-def test_a_protocol_kept_in_a_folder_goes_on_without_its_run_folders(tmp_path: Path) -> None:
+def test_a_protocol_kept_in_a_folder_goes_on_without_its_run_folders(
+        tmp_path: Path, monkeypatch) -> None:
     """--keep: every run whose evaluations are done is kept there without its weights; in a
     later session whose runs/ folder is gone, the kept runs count as done (nothing is
     trained or evaluated again) and the report is made from them alone, the same as from
-    the run folders; a kept folder of another protocol is refused, naming the difference."""
+    the run folders; a kept folder of another protocol is refused, naming the difference.
+    Its commands run in this process (a torch import per command made it the suite's
+    slowest test); the refusal at the end is the real script's, and tests/test_sweep.py runs
+    run_jobs' pool of real subprocesses."""
     import shutil
     from dataclasses import replace
 
-    argv, runs, keep, results = _tiny_protocol(tmp_path)
+    monkeypatch.setattr(report, "run_script", _in_this_process)
+    argv, runs, keep, results = _tiny_protocol(tmp_path, "--jobs", "1")
     assert report.main(argv) == 0
     jobs, evals = report.protocol([0], [0], [4])
     for job in jobs:

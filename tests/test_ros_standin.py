@@ -77,7 +77,8 @@ def test_a_burst_of_ctrl_c_leaves_ros2_run_with_the_nodes_status(tmp_path):
     import signal
     import time
 
-    env = {**os.environ, "ROS_DOMAIN_ID": str(150 + os.getpid() % 50)}
+    # a domain of its own, outside conftest's 1..200 of the test workers (Fast DDS: <= 232)
+    env = {**os.environ, "ROS_DOMAIN_ID": str(201 + os.getpid() % 32)}
     for _ in range(2):
         proc = subprocess.Popen([ros2(), "run", "craft_sim", "bag_recorder", "--ros-args",
                                  "-p", f"out_dir:={tmp_path / 'bags'}"],

@@ -569,11 +569,23 @@ def run_script(*args: str) -> subprocess.CompletedProcess:
     (("--channels", "8", "8"), "Expected 3 values"),
     (("--no-such-flag",), "Unrecognized options: --no-such-flag"),
 ])
-def test_train_script_bad_args(args: tuple[str, ...], message: str, tmp_path: Path) -> None:
-    proc = run_script(*args, "--runs-dir", str(tmp_path))
-    assert proc.returncode != 0
-    assert message in proc.stderr, proc.stderr
+def test_train_script_bad_args(args: tuple[str, ...], message: str, tmp_path: Path,
+                               capsys: pytest.CaptureFixture[str]) -> None:
+    # In this process (a subprocess importing torch per case cost 5-6 s each); the
+    # subprocess test below shows the same refusal from the script as a user runs it.
+    with pytest.raises(SystemExit) as exit_info:
+        load_script("train").main([*args, "--runs-dir", str(tmp_path)])
+    assert exit_info.value.code != 0
+    stderr = capsys.readouterr().err
+    assert message in stderr, stderr
     assert not any(tmp_path.iterdir())  # nothing was started
+
+
+def test_train_script_bad_args_from_the_command_line(tmp_path: Path) -> None:
+    proc = run_script("--variant", "nope", "--runs-dir", str(tmp_path))
+    assert proc.returncode == 2
+    assert "invalid choice 'nope' for argument '--variant'" in proc.stderr, proc.stderr
+    assert not any(tmp_path.iterdir())
 
 
 
