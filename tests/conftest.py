@@ -3,7 +3,8 @@
 ROS isolation: every test run (each pytest process, and each pytest-xdist worker) uses its
 own ROS_DOMAIN_ID, set before any test creates a ROS context: from the process id, or under
 pytest-xdist from the run's id plus the worker's number (`make test` runs two workers);
-processes the tests start inherit it. Set CASE_TEST_ROS_DOMAIN_ID to choose it.
+processes the tests start inherit it. Set CASE_TEST_ROS_DOMAIN_ID to choose it (worker n
+of pytest-xdist then uses that id + n).
 """
 
 from __future__ import annotations
@@ -18,13 +19,14 @@ _DOMAIN_LO, _DOMAIN_N = 1, 200
 
 
 def _domain_id() -> int:
-    if os.environ.get("CASE_TEST_ROS_DOMAIN_ID"):
-        return int(os.environ["CASE_TEST_ROS_DOMAIN_ID"])
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")  # gw0, gw1, ...
+    n = int(worker[2:]) if worker[2:].isdigit() else 0
+    if os.environ.get("CASE_TEST_ROS_DOMAIN_ID"):
+        return int(os.environ["CASE_TEST_ROS_DOMAIN_ID"]) + n  # a worker's own, from there
     run = os.environ.get("PYTEST_XDIST_TESTRUNUID", "")  # one hex id shared by the workers
-    if worker[2:].isdigit() and run:
+    if worker and run:
         # consecutive ids from one base per run: the workers of a run never share a domain
-        return _DOMAIN_LO + (int(run, 16) + int(worker[2:])) % _DOMAIN_N
+        return _DOMAIN_LO + (int(run, 16) + n) % _DOMAIN_N
     return _DOMAIN_LO + os.getpid() % _DOMAIN_N
 
 

@@ -23,7 +23,8 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 # For the tests:
-from craft_sim.ros.plumbing.processes import NodeProcess, ros2, wait_for  # noqa: F401
+from craft_sim.ros.plumbing.processes import (  # noqa: F401
+    NodeProcess, kill_with_children, ros2, wait_for)
 from case_agent.ros.run_episodes import DISCOVERY_SETTLE
 from case_msgs.srv import ResetEpisode
 from craft_sim.ros.plumbing import interface as ifc
@@ -158,8 +159,7 @@ def run_episodes(summary: Path, *args: str, probe: Probe | None = None, timeout:
             proc.wait(timeout=timeout)
     finally:
         if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+            kill_with_children(proc)
     data = json.loads(summary.read_text()) if summary.exists() else {}
     return proc.returncode, log.read_text(), data
 

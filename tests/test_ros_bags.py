@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -157,11 +158,18 @@ def replay_and_compare(bag) -> tuple[np.ndarray, np.ndarray]:
     return images, actions
 
 
-def test_bags_convert_to_training_data_equal_to_what_the_env_produced(tmp, recorded):
-    episodes, bags = recorded
+@pytest.fixture(scope="module")
+def converted(tmp, recorded) -> tuple[Path, subprocess.CompletedProcess]:
+    """The per-episode bags converted to a dataset (a fixture: two tests read it, and either
+    may run without the other, under -k or on another pytest-xdist worker)."""
     out = tmp / "data"
     r = subprocess.run([sys.executable, str(TO_DATASET), str(tmp / "bags"), "--out", str(out)],
                        capture_output=True, text=True, timeout=120)
+    return out, r
+
+
+def test_bags_convert_to_training_data_equal_to_what_the_env_produced(converted):
+    out, r = converted
     assert r.returncode == 0, r.stdout + r.stderr
     assert f"{N_EPISODES // 2} pairs" in r.stdout and "0 unpaired, 0 skipped" in r.stdout
     data = PairData(out, split_of(TASKS))
@@ -177,7 +185,9 @@ def test_bags_convert_to_training_data_equal_to_what_the_env_produced(tmp, recor
 
 
 def test_recorders_stopped_by_sigint_and_sigterm_mid_episode_leave_complete_bags(
-        tmp, system, recorded, probe):
+        tmp, system, recorded, converted, probe):
+    per_episode, conversion = converted  # before the recorders get this test's episode
+    assert conversion.returncode == 0, conversion.stdout + conversion.stderr
     assert system["policy"].stop(signal.SIGINT) == 0  # from now on the episode is by hand
     seen = probe.collect(Observation, "craft/observation", DEFAULT)
     action = probe.publisher(Action, "craft/action", DEFAULT, subscribers=3)  # sim, two recorders
@@ -223,7 +233,7 @@ def test_recorders_stopped_by_sigint_and_sigterm_mid_episode_leave_complete_bags
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     assert f"{N_EPISODES // 2} pairs" in r.stdout and "1 skipped" in r.stdout
-    a, b = PairData(out, split_of(TASKS)), PairData(tmp / "data", split_of(TASKS))
+    a, b = PairData(out, split_of(TASKS)), PairData(per_episode, split_of(TASKS))
     assert np.array_equal(a.codes, b.codes) and np.array_equal(a.actions, b.actions)
 
 

@@ -43,7 +43,8 @@ from craft_sim.ros.plumbing.interface import SERVICES
 from craft_sim.oneshot.session import EpisodeSettings, SimSession, make_reference
 from craft_sim.world.world import World
 
-from ros_helpers import KEEP_ALL, NodeProcess, Probe, node, probe_fixture, ros2, stopped_cleanly
+from ros_helpers import (KEEP_ALL, NodeProcess, Probe, kill_with_children, node, probe_fixture,
+                         ros2, stopped_cleanly)
 
 MODES = ("latent", "reference", "oracle")
 K = 4
@@ -150,7 +151,7 @@ def record_ros_run(probe: Probe, mode: str, tmp_path: Path) -> tuple[dict, dict[
         probe.spin_until(lambda: runner.poll() is not None, 120, "run_episodes to finish")
     finally:
         if runner.poll() is None:
-            runner.kill()
+            kill_with_children(runner)
     assert runner.returncode == 0, log.read_text()
     summary = json.loads(summary_path.read_text())
     probe.spin_until(lambda: len(results) >= EPISODES, 10, "every episode_result")

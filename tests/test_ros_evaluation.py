@@ -26,7 +26,7 @@ from craft_sim.ros.plumbing import interface as ifc
 from craft_sim.ros import system
 from craft_sim.world.rules import RULES
 
-from ros_helpers import (KEEP_ALL, NodeProcess, Probe, probe_fixture,
+from ros_helpers import (KEEP_ALL, NodeProcess, Probe, kill_with_children, probe_fixture,
                         run_episodes, stopped_cleanly, wait_pairs_ready)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -78,7 +78,7 @@ def run(probe: Probe, command: list[str], what: str) -> str:
         probe.spin_until(lambda: proc.poll() is not None, 300, what)
     finally:
         if proc.poll() is None:
-            proc.kill()
+            kill_with_children(proc)
     out = proc.stdout.read()
     assert proc.returncode == 0, out
     return out

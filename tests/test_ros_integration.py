@@ -30,8 +30,8 @@ from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
 
-from ros_helpers import (NodeProcess, node, probe_fixture, refused_at_start_up, ros2,
-                         run_episodes, stopped_cleanly, wait_for)
+from ros_helpers import (NodeProcess, kill_with_children, node, probe_fixture,
+                         refused_at_start_up, ros2, run_episodes, stopped_cleanly, wait_for)
 
 # The expert teacher (the policy node's default is the network), retrying fast.
 EXPERT = node("policy_node", mode="expert", service_timeout=1.0, retry_period=0.2)
@@ -390,7 +390,7 @@ def test_run_episodes_ignores_a_forged_result_and_takes_the_simulators(tmp_path,
     finally:
         probe.node.destroy_publisher(forger)
         if runner.poll() is None:
-            runner.kill()
+            kill_with_children(runner)
         set_probe_params(probe, ("max_steps", 30))
     text = out.read_text()
     assert runner.returncode == 0, text
@@ -423,7 +423,7 @@ def test_run_episodes_waits_about_as_long_as_the_step_limit_takes(tmp_path, stac
         assert runner.wait(timeout=60) == 1, out.read_text()
     finally:
         if runner.poll() is None:
-            runner.kill()
+            kill_with_children(runner)
     (ep,) = json.loads(summary.read_text())["episodes"]
     assert ep["reason"] == "no result within 2 s", ep  # 0.5 + 0.05 x 30
     assert time.monotonic() - t0 < 30
@@ -521,7 +521,7 @@ def test_run_goes_on_when_the_reference_server_is_killed_and_restarted(tmp_path,
         assert runner.wait(timeout=120) == 0, out.read_text()
     finally:
         if runner.poll() is None:
-            runner.kill()
+            kill_with_children(runner)
     data = json.loads(summary.read_text())
     assert data["n_success"] == 25, data
     probe.spin_for(0.6)  # the counters are published twice a second

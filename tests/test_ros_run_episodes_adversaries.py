@@ -23,8 +23,8 @@ from rcl_interfaces.srv import SetParameters
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.parameter import Parameter
 
-from ros_helpers import (Probe, assert_no_episode_played, node, probe_fixture, ros2, run_episodes,
-                         stopped_cleanly)
+from ros_helpers import (Probe, assert_no_episode_played, kill_with_children, node,
+                         probe_fixture, ros2, run_episodes, stopped_cleanly)
 
 NS = "/runeps_adv"
 probe = probe_fixture("runeps_adv_probe")
@@ -105,7 +105,7 @@ def test_a_second_record_server_during_the_run_ends_the_pair(
         if service is not None:
             probe.node.destroy_service(service)
         if proc.poll() is None:
-            proc.kill()
+            kill_with_children(proc)
     text = log.read_text()
     assert proc.returncode == 1, text
     assert f"2 servers of {NS}/craft/get_episode_result" in text, text
@@ -158,7 +158,7 @@ def test_a_flood_of_forged_results_neither_grows_the_runner_nor_loses_a_result(
     finally:
         probe.node.destroy_publisher(flood)
         if proc.poll() is None:
-            proc.kill()
+            kill_with_children(proc)
     # Kept, every message would be 200 KB more (the old runner grew by hundreds of MB).
     assert len(rss) >= 3 and max(rss) - rss[0] < 60, (rss, sent)
     text = log.read_text()
@@ -233,7 +233,7 @@ def test_a_policy_parameter_changed_during_the_run_is_in_the_summary(
     finally:
         set_seed(0)  # the module's policy, as it was
         if proc.poll() is None:
-            proc.kill()
+            kill_with_children(proc)
     text = log.read_text()
     assert proc.returncode == 0, text
     assert (f"warning: the policy's parameters in {NS} changed during the run "

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from case_agent.ros.run_episodes import GONE_AFTER
 
-from ros_helpers import assert_no_episode_played, node, ros2, stopped_cleanly
+from ros_helpers import assert_no_episode_played, kill_with_children, node, ros2, stopped_cleanly
 
 # Long lists (step limit 280): an episode nobody plays would wait 80 s for its result; more
 # episodes than are played before the kill (the expert plays one in well under a second).
@@ -49,7 +49,7 @@ def test_a_pair_whose_simulator_dies_is_given_up_at_once(tmp_path: Path) -> None
             took = time.monotonic() - killed
         finally:
             if proc.poll() is None:
-                proc.kill()
+                kill_with_children(proc)
     # The killed participant leaves the graph when its lease (5 s, config/fastdds_localhost.xml)
     # runs out; then GONE_AFTER: well under the 80 s episode timeout.
     assert took < 5 + GONE_AFTER + 10, (took, out.read_text())
@@ -142,7 +142,7 @@ def test_a_result_the_simulator_does_not_confirm_is_not_taken(tmp_path: Path) ->
             assert proc.wait(timeout=60) == 1, out.read_text()
         finally:
             if proc.poll() is None:
-                proc.kill()
+                kill_with_children(proc)
     finally:
         probe.close()
     (ep,) = json.loads(summary.read_text())["episodes"]

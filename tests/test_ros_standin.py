@@ -8,7 +8,7 @@ import os
 import subprocess
 from pathlib import Path
 
-from ros_helpers import REPO, ros2
+from ros_helpers import REPO, kill_with_children, ros2, wait_for
 
 
 def run(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
@@ -100,7 +100,37 @@ def test_a_burst_of_ctrl_c_leaves_ros2_run_with_the_nodes_status(tmp_path):
                 time.sleep(0.02)
             out = "".join(lines) + proc.communicate(timeout=30)[0]
         finally:
-            proc.kill()
-            proc.wait()
+            kill_with_children(proc)
         assert proc.returncode == 0, out
         assert "Traceback" not in out, out
+
+
+
+def _running(pid: int) -> bool:
+    """Alive and not a zombie (a killed orphan waits for init to reap it)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_kill_with_children_kills_the_node_under_the_stand_in(tmp_path):
+    """A test's clean-up after a failure: the stand-in and the node it runs, not the stand-in
+    alone (an orphaned node would go on in the worker's ROS domain)."""
+    import signal
+
+    from craft_sim.ros.plumbing.processes import child_pids
+
+    proc = subprocess.Popen([ros2(), "run", "craft_sim", "bag_recorder", "--ros-args",
+                             "-p", f"out_dir:={tmp_path / 'bags'}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        while "recording" not in (line := proc.stdout.readline()):
+            assert line, "bag_recorder ended before recording"
+        (node,) = child_pids(proc.pid)
+        assert _running(node)
+    finally:
+        kill_with_children(proc)
+    assert proc.returncode == -signal.SIGKILL
+    wait_for(lambda: not _running(node), 5, f"the node {node} to be gone")
+    kill_with_children(proc)  # ended: nothing to do, and no error

@@ -123,6 +123,9 @@ def test_without_a_ready_the_first_observation_goes_out_after_the_timeout(procs,
                             ifc.qos_of(ifc.AGENT_READY))
     probe.spin_until(lambda: probe.node.count_publishers(f"{SHORT}/{ifc.AGENT_READY}") >= 1,
                      10, "the ready publisher in the graph")
+    # The probe's publisher has matched sim_node's reader; sim_node's side of that match can
+    # come a little later (a loaded machine): it must see the publisher to hold step 0.
+    probe.spin_for(0.3)
     # A publisher that never says ready: held for agent_ready_timeout (0.5 s), then out.
     t0 = time.monotonic()
     second = reset(probe, SHORT, tasks=["ChopTree"], seed=2)

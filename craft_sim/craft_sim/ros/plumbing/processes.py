@@ -47,6 +47,31 @@ def rss_kib(pid: int) -> int:
     raise RuntimeError(f"no VmRSS in /proc/{pid}/status")
 
 
+def child_pids(pid: int) -> list[int]:
+    """The pids of a process's children ([] once it is gone): under the ``ros2 run``
+    stand-in, the node."""
+    try:
+        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
+    except OSError:
+        return []
+    return [int(p) for p in text.split()]
+
+
+def kill_with_children(proc: subprocess.Popen, timeout: float = 5.0) -> None:
+    """SIGKILL a launched process and its children, then reap it; nothing if it has ended
+    (its pid may be another process's by now). SIGKILL to the stand-in alone would leave
+    the node running (it forwards only the signals it can catch)."""
+    if proc.poll() is not None:
+        return
+    for pid in child_pids(proc.pid):  # still its children: it has not reaped them
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    proc.kill()
+    proc.wait(timeout=timeout)
+
+
 class NodeProcess:
     """``ros2 run PKG EXE ARGS`` in the background, its output in ``<log_dir>/<name>.log``."""
 
@@ -75,11 +100,7 @@ class NodeProcess:
 
     def children(self) -> list[int]:
         """The pids of the launcher's children: the node (under the ros2 stand-in)."""
-        try:
-            text = Path(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children").read_text()
-        except OSError:
-            return []
-        return [int(p) for p in text.split()]
+        return child_pids(self.proc.pid)
 
     def node_pid(self) -> int:
         """The node's own process: the child of the ``ros2 run`` stand-in (the launched
@@ -105,11 +126,6 @@ class NodeProcess:
             try:
                 self.proc.wait(timeout=timeout)
             except subprocess.TimeoutExpired:
-                for pid in {*self.children(), self.proc.pid}:
-                    try:
-                        os.kill(pid, signal.SIGKILL)
-                    except ProcessLookupError:
-                        pass
-                self.proc.wait(timeout=5)
+                kill_with_children(self.proc)
         self._log.close()
         return self.proc.returncode
