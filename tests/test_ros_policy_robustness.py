@@ -13,6 +13,7 @@ the reference it holds, with no get_waypoint call.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 
 import numpy as np
@@ -27,7 +28,7 @@ from craft_sim.oneshot.session import EpisodeSettings, EpisodeStart, SimSession
 from craft_sim.oneshot.waypoint import waypoint_index
 from case_agent.ros.policy_node import QUIET_AFTER
 
-from ros_helpers import KEEP_ALL, NodeProcess, Probe, node, probe_fixture
+from ros_helpers import KEEP_ALL, NodeProcess, Probe, node, probe_fixture, wait_for
 
 NS = "/pp"
 K = 4
@@ -460,16 +461,27 @@ def test_a_state_with_a_cell_off_the_map_is_counted_and_the_node_goes_on(sim, no
 def test_a_flood_of_bad_states_is_counted_in_full_and_logged_throttled(sim, nodes):
     before = sim.policy_counters().get("bad_state", 0)
     sim.probe.spin_for(2.1)  # a fresh log window for bad_state
-    log_before = nodes["policy"].log().count("bad_state: WorldState:")
+    text_before = nodes["policy"].log()
+    log_before = text_before.count("bad_state: WorldState:")
     for i in range(40):  # within the 2 s window, paced so that no history drops any
         sim.state.publish(bad_state(sim, 10 + i))
         sim.probe.spin_for(0.01)
     counted(sim, "bad_state", before, 40)
     logged = nodes["policy"].log().count("bad_state: WorldState:") - log_before
-    assert 1 <= logged <= 5, logged
+    assert 1 <= logged, logged  # 5 a window; the 40 take about 1 s of one
     sim.probe.spin_for(2.1)
-    sim.state.publish(bad_state(sim, 99))
-    nodes["policy"].wait_log("bad_state: 35 more not logged in 2 s")
+    sim.state.publish(bad_state(sim, 99))  # a new window: what the last one left out
+    nodes["policy"].wait_log("more not logged in 2 s")
+    wait_for(lambda: nodes["policy"].log().count("bad_state: WorldState:") == log_before
+             + logged + 1, 10, "the line of the state that opened the window")
+    left_out = [int(n) for n in re.findall(r"bad_state: (\d+) more not logged in 2 s",
+                                           nodes["policy"].log()[len(text_before):])]
+    # Every one of the 40 logged or counted as left out, 5 logged in each window that left
+    # some out: 5 and 35 when (as on a quiet machine) all 40 came within one window.
+    assert logged + sum(left_out) == 40, (logged, left_out)
+    assert 5 * len(left_out) <= logged <= 5 * (len(left_out) + 1), (logged, left_out)
+    if logged == 5:
+        assert left_out == [35]
     sim.begin(("EatBread",), seed=8)
     assert sim.play_out()
 
