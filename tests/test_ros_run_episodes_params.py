@@ -5,7 +5,7 @@ come (a slow node, or a new client's first answer dropped by the discovery race 
 tests/test_ros_service_burst.py); the runner then asks again, up to PARAM_TRIES times, instead
 of writing an empty `policy`. Here the runner (in this process, on the default context) asks a
 stand-in policy's get_parameters (a probe node spun in a thread) whose first answer comes
-after the runner's 2 s wait.
+1 s after the runner's 2 s wait.
 """
 
 from __future__ import annotations
@@ -29,7 +29,9 @@ def test_a_late_answer_from_the_policy_is_asked_again_not_taken_as_no_parameters
     def answer(request, response):
         asked.append(time.monotonic())
         if len(asked) == 1:
-            time.sleep(2.5)  # later than the runner waits for one answer
+            # later than the runner waits for one answer (2 s), and the second answer, sent
+            # after this one, still within its second wait (4 s): 1 s to spare either way
+            time.sleep(3.0)
         response.values = [ParameterValue(type=ParameterType.PARAMETER_STRING,
                                           string_value="expert") if name == "mode"
                            else ParameterValue() for name in request.names]
