@@ -158,8 +158,7 @@ def run_episodes(summary: Path, *args: str, probe: Probe | None = None, timeout:
         else:
             proc.wait(timeout=timeout)
     finally:
-        if proc.poll() is None:
-            kill_with_children(proc)
+        kill_with_children(proc)  # if still running
     data = json.loads(summary.read_text()) if summary.exists() else {}
     return proc.returncode, log.read_text(), data
 

@@ -150,8 +150,7 @@ def record_ros_run(probe: Probe, mode: str, tmp_path: Path) -> tuple[dict, dict[
     try:
         probe.spin_until(lambda: runner.poll() is not None, 120, "run_episodes to finish")
     finally:
-        if runner.poll() is None:
-            kill_with_children(runner)
+        kill_with_children(runner)  # if still running
     assert runner.returncode == 0, log.read_text()
     summary = json.loads(summary_path.read_text())
     probe.spin_until(lambda: len(results) >= EPISODES, 10, "every episode_result")

@@ -77,8 +77,7 @@ def run(probe: Probe, command: list[str], what: str) -> str:
     try:
         probe.spin_until(lambda: proc.poll() is not None, 300, what)
     finally:
-        if proc.poll() is None:
-            kill_with_children(proc)
+        kill_with_children(proc)  # if still running
     out = proc.stdout.read()
     assert proc.returncode == 0, out
     return out

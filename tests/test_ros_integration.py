@@ -389,8 +389,7 @@ def test_run_episodes_ignores_a_forged_result_and_takes_the_simulators(tmp_path,
         probe.spin_until(lambda: runner.poll() is not None, 30, "run_episodes to finish")
     finally:
         probe.node.destroy_publisher(forger)
-        if runner.poll() is None:
-            kill_with_children(runner)
+        kill_with_children(runner)  # if still running
         set_probe_params(probe, ("max_steps", 30))
     text = out.read_text()
     assert runner.returncode == 0, text
@@ -422,8 +421,7 @@ def test_run_episodes_waits_about_as_long_as_the_step_limit_takes(tmp_path, stac
     try:
         assert runner.wait(timeout=60) == 1, out.read_text()
     finally:
-        if runner.poll() is None:
-            kill_with_children(runner)
+        kill_with_children(runner)  # if still running
     (ep,) = json.loads(summary.read_text())["episodes"]
     assert ep["reason"] == "no result within 2 s", ep  # 0.5 + 0.05 x 30
     assert time.monotonic() - t0 < 30
@@ -520,8 +518,7 @@ def test_run_goes_on_when_the_reference_server_is_killed_and_restarted(tmp_path,
         stack["ref"] = node("reference_server").start(logs, log_name="reference_server_2")
         assert runner.wait(timeout=120) == 0, out.read_text()
     finally:
-        if runner.poll() is None:
-            kill_with_children(runner)
+        kill_with_children(runner)  # if still running
     data = json.loads(summary.read_text())
     assert data["n_success"] == 25, data
     probe.spin_for(0.6)  # the counters are published twice a second

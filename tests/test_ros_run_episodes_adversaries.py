@@ -104,8 +104,7 @@ def test_a_second_record_server_during_the_run_ends_the_pair(
     finally:
         if service is not None:
             probe.node.destroy_service(service)
-        if proc.poll() is None:
-            kill_with_children(proc)
+        kill_with_children(proc)  # if still running
     text = log.read_text()
     assert proc.returncode == 1, text
     assert f"2 servers of {NS}/craft/get_episode_result" in text, text
@@ -157,8 +156,7 @@ def test_a_flood_of_forged_results_neither_grows_the_runner_nor_loses_a_result(
             assert sent < 200_000, log.read_text()
     finally:
         probe.node.destroy_publisher(flood)
-        if proc.poll() is None:
-            kill_with_children(proc)
+        kill_with_children(proc)  # if still running
     # Kept, every message would be 200 KB more (the old runner grew by hundreds of MB).
     assert len(rss) >= 3 and max(rss) - rss[0] < 60, (rss, sent)
     text = log.read_text()
@@ -232,8 +230,7 @@ def test_a_policy_parameter_changed_during_the_run_is_in_the_summary(
         probe.spin_until(lambda: proc.poll() is not None, 60, "run_episodes to end")
     finally:
         set_seed(0)  # the module's policy, as it was
-        if proc.poll() is None:
-            kill_with_children(proc)
+        kill_with_children(proc)  # if still running
     text = log.read_text()
     assert proc.returncode == 0, text
     assert (f"warning: the policy's parameters in {NS} changed during the run "

@@ -48,8 +48,7 @@ def test_a_pair_whose_simulator_dies_is_given_up_at_once(tmp_path: Path) -> None
             assert proc.wait(timeout=40) == 1, out.read_text()
             took = time.monotonic() - killed
         finally:
-            if proc.poll() is None:
-                kill_with_children(proc)
+            kill_with_children(proc)  # if still running
     # The killed participant leaves the graph when its lease (5 s, config/fastdds_localhost.xml)
     # runs out; then GONE_AFTER: well under the 80 s episode timeout.
     assert took < 5 + GONE_AFTER + 10, (took, out.read_text())
@@ -141,8 +140,7 @@ def test_a_result_the_simulator_does_not_confirm_is_not_taken(tmp_path: Path) ->
             # Not spun from here on: get_episode_result is never answered.
             assert proc.wait(timeout=60) == 1, out.read_text()
         finally:
-            if proc.poll() is None:
-                kill_with_children(proc)
+            kill_with_children(proc)  # if still running
     finally:
         probe.close()
     (ep,) = json.loads(summary.read_text())["episodes"]
