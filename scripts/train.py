@@ -4,7 +4,7 @@
     python scripts/train.py --data data/paper --variant case_ci_l --k 4 --seed 0 \
         --samples 1000000
 
-Every field of TrainConfig (case_agent/train.py) is a flag, its ModelConfig's too
+Every field of TrainConfig (case_agent/train_config.py) is a flag, its ModelConfig's too
 (--variant, --channels, --hidden, ...): --help lists them.
 
 The run lives in runs/<name>/ (config, TensorBoard logs, checkpoint.pt, model.pt).
@@ -39,7 +39,7 @@ from collections.abc import Callable
 
 import tyro
 
-from case_agent.train import TrainConfig, train
+from case_agent.train_config import TrainConfig
 
 
 def parse_args(argv: list[str] | None) -> TrainConfig:
@@ -95,6 +95,9 @@ class StopRequest:
 
 def main(argv: list[str] | None = None) -> int:
     config = parse_args(argv)
+    # Imported once the flags are good: a bad one or --help need not wait for torch.
+    from case_agent.train import train
+
     stop = StopRequest()
     stop.install()
     try:

@@ -588,6 +588,28 @@ def test_train_script_bad_args_from_the_command_line(tmp_path: Path) -> None:
     assert not any(tmp_path.iterdir())
 
 
+def test_train_script_parses_and_refuses_without_torch(tmp_path: Path) -> None:
+    # A fresh interpreter (this one has torch): the flags are parsed, and a bad one refused,
+    # before torch is imported (it costs about 5 s); train() imports it only after that.
+    code = (
+        "import sys\n"
+        f"sys.path.insert(0, {str(ROOT / 'tests')!r})\n"
+        "from sim_helpers import load_script\n"
+        "script = load_script('train')\n"
+        "config = script.parse_args(['--channels', '32', '64', '128', '--variant', 'cpv_full'])\n"
+        "print(config.model.channels, config.model.variant, 'torch' in sys.modules)\n"
+        "try:\n"
+        "    script.main(['--samples', '0', '--runs-dir', sys.argv[1]])\n"
+        "except SystemExit as e:\n"
+        "    print('exit', e.code, 'torch' in sys.modules)\n")
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.splitlines() == ["(32, 64, 128) cpv_full False", "exit 2 False"]
+    assert "samples must be >= 1, got 0" in proc.stderr
+    assert not any(tmp_path.iterdir())
+
+
 
 # The command the recipe's seed 0 (default.pt in session 13) was trained with
 # (docs/results.md, "This project's agent") and the record that the argparse command line
