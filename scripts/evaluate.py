@@ -15,15 +15,11 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
-import torch
 import tyro
 
-from case_agent.checkpoint import (load_checkpoint, model_from_checkpoint, policy_defaults,
-                                   training_test_fraction)
 from case_agent.evaluate import (EvalConfig, format_table, make_episodes, run_episodes,
                                  summarize)
 from case_agent.expert_policy import ExpertPolicy
-from case_agent.network_policy import EnsemblePolicy, NetworkPolicy
 from case_agent.policy import LOOKAHEADS, Policy
 from craft_sim.files import atomic_write_json
 
@@ -76,6 +72,12 @@ def main(argv: list[str] | None = None) -> int:
         return fail("--ensemble needs --checkpoint (the first member)")
     payload: dict[str, Any] | None = None
     if a.checkpoint is not None:
+        # torch only for a model: --help, a bad flag and --expert-replay need none (5 s)
+        import torch
+
+        from case_agent.checkpoint import (load_checkpoint, model_from_checkpoint,
+                                           policy_defaults, training_test_fraction)
+        from case_agent.network_policy import EnsemblePolicy, NetworkPolicy
         try:
             payload = load_checkpoint(a.checkpoint)
             model = model_from_checkpoint(payload, a.checkpoint)
@@ -100,8 +102,8 @@ def main(argv: list[str] | None = None) -> int:
             # Another split would put training multisets among the "unseen" ones.
             return fail(f"--test-fraction {a.evaluation.test_fraction} differs from the "
                         f"split {a.checkpoint} was trained on ({trained_fraction})")
-    if a.threads:
-        torch.set_num_threads(a.threads)
+        if a.threads:
+            torch.set_num_threads(a.threads)
     config = a.evaluation
     extra: dict[str, Any] = {}
     policy: Policy

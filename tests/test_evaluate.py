@@ -461,10 +461,27 @@ def run_script(*args: str) -> subprocess.CompletedProcess:
                            "--threads", "1"], capture_output=True, text=True, timeout=180)
 
 
+# The script as a user runs it, telling at its exit whether it imported torch.
+REPORT_TORCH = ("import atexit, runpy, sys\n"
+                "atexit.register(lambda: print('torch imported:', 'torch' in sys.modules, "
+                "file=sys.stderr))\n"
+                "sys.argv = sys.argv[1:]\n"
+                "runpy.run_path(sys.argv[0], run_name='__main__')\n")
+
+
 def test_evaluate_script_expert_replay(tmp_path: Path) -> None:
     out = tmp_path / "deep" / "eval.json"
-    proc = run_script("--expert-replay", "--episodes", "14", "--out", str(out))
+    script = str(ROOT / "scripts" / "evaluate.py")
+    proc = subprocess.run([sys.executable, "-c", REPORT_TORCH, script, "--expert-replay",
+                           "--episodes", "14", "--out", str(out)],
+                          capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    # The expert needs no torch, nor does the refusal of a bad flag (a model needs it).
+    assert proc.stderr.splitlines()[-1] == "torch imported: False", proc.stderr[-3000:]
+    refused = subprocess.run([sys.executable, "-c", REPORT_TORCH, script, "--episodes", "x"],
+                             capture_output=True, text=True, timeout=180)
+    assert refused.returncode == 2 and "--episodes" in refused.stderr, refused.stderr
+    assert refused.stderr.splitlines()[-1] == "torch imported: False", refused.stderr
     summary = json.loads(out.read_text())
     assert summary["success"] == 1.0 and summary["episodes"] == 14
     assert summary["actor"] == "expert replay"
