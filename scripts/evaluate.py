@@ -102,6 +102,12 @@ def main(argv: list[str] | None = None) -> int:
             # Another split would put training multisets among the "unseen" ones.
             return fail(f"--test-fraction {a.evaluation.test_fraction} differs from the "
                         f"split {a.checkpoint} was trained on ({trained_fraction})")
+        if trained_fraction is None:
+            # Unknown, so not checked: "unseen" may hold lists the model was trained on.
+            print(f"warning: {a.checkpoint} records no data split and its training data is "
+                  f"not at hand: cannot check that the test split "
+                  f"({a.evaluation.test_fraction}) holds only task lists it never saw",
+                  file=sys.stderr)
         if a.threads:
             torch.set_num_threads(a.threads)
     config = a.evaluation
@@ -122,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         if a.ensemble:
             extra["ensemble"] = [str(p) for p in a.ensemble]
         extra.update(checkpoint=str(a.checkpoint), variant=model.config.variant, k=a.k,
+                     split_checked=trained_fraction is not None,
                      plan_source=policy.plan_source if model.config.is_cpv else None,
                      mask_noop=a.mask_noop, lookahead=a.lookahead, temperature=a.temperature)
     t0 = time.perf_counter()

@@ -501,6 +501,10 @@ def test_evaluate_script_with_a_checkpoint(tmp_path: Path) -> None:
     assert summary["k"] == 3 and summary["episodes"] == 4 and summary["temperature"] == 1.0
     assert sorted(summary["per_size"]) == ["2", "3"]
     assert "PRIVILEGED" in proc.stdout
+    # It records no split and its data is not at hand: evaluated, but said and recorded.
+    assert summary["split_checked"] is False
+    assert (f"warning: {path} records no data split and its training data is not at hand: "
+            f"cannot check that the test split (0.2)") in proc.stderr, proc.stderr
 
 
 
@@ -624,6 +628,8 @@ def test_evaluation_uses_the_split_the_checkpoint_was_trained_on(tmp_path: Path)
                       "--out", str(out))
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert json.loads(out.read_text())["config"]["test_fraction"] == 0.3
+    assert json.loads(out.read_text())["split_checked"] is True
+    assert "warning" not in proc.stderr, proc.stderr
     # Another split would count training multisets as unseen: refused, naming both.
     proc = run_script("--checkpoint", str(path), "--episodes", "2", "--test-fraction", "0.2")
     assert proc.returncode == 2 and "0.2" in proc.stderr and "0.3" in proc.stderr, proc.stderr

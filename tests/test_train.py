@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -543,6 +544,69 @@ def test_resume_with_another_config_is_refused(data_dir: Path, tmp_path: Path,
     assert train(changed(cfg, data=Path(cfg.data).resolve().name))["resumed_from"] == 2
 
 
+def test_resume_on_data_generated_anew_is_refused(data_dir: Path, tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    # The same folder name, other content: resuming would train on other pairs (and, with
+    # another split, on task lists that are unseen ones there).
+    data = shutil.copytree(data_dir, tmp_path / "data")
+    cfg = config(data, tmp_path / "runs", "run", 4, checkpoint_every=1)
+    stop_after(monkeypatch, 2)
+    with pytest.raises(Stop):
+        train(cfg)
+    monkeypatch.undo()
+    ckpt = cfg.run_dir / "checkpoint.pt"
+    meta_path = data / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    meta_path.write_text(json.dumps({**meta, "config": {**meta["config"], "seed": 99}}))
+    with pytest.raises(ValueError, match=re.escape(f"{ckpt}: the run was trained on other "
+                                                   f"data than {data} holds now "
+                                                   f"(generated anew: seed 0, now 99)")):
+        train(cfg)
+    meta_path.write_text(json.dumps(meta))  # the data it was trained on: resumes
+    assert train(cfg)["resumed_from"] == 2
+
+
+def test_a_checkpoint_of_before_the_data_record_is_checked_by_its_split(
+        data_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    cfg = config(data_dir, tmp_path, "run", 4, checkpoint_every=1)
+    stop_after(monkeypatch, 2)
+    with pytest.raises(Stop):
+        train(cfg)
+    monkeypatch.undo()
+    ckpt = cfg.run_dir / "checkpoint.pt"
+    payload = load_checkpoint(ckpt)
+    del payload["data_record"]  # as checkpoints were written before it
+    torch.save({**payload, "data_split": {"test_fraction": 0.3}}, ckpt)
+    with pytest.raises(ValueError, match=re.escape(
+            f"{ckpt}: the run was trained on a split of test fraction 0.3, {data_dir} now "
+            f"has 0.2")):
+        train(cfg)
+    torch.save(payload, ckpt)  # its own split: resumes
+    assert train(cfg)["resumed_from"] == 2
+
+
+def test_resume_on_another_thread_count_warns_that_it_is_not_bit_exact(
+        data_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    cfg = config(data_dir, tmp_path, "run", 6, checkpoint_every=1)
+    stop_after(monkeypatch, 2)
+    with pytest.raises(Stop):
+        train(cfg)
+    monkeypatch.undo()
+    stop_after(monkeypatch, 2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the same thread count: no warning
+        with pytest.raises(Stop):
+            train(cfg)
+    monkeypatch.undo()
+    assert load_checkpoint(cfg.run_dir / "checkpoint.pt")["step"] == 4
+    try:
+        with pytest.warns(RuntimeWarning, match=r"computed with 1 thread\(s\) per process, "
+                          r"this sitting with 2: it resumes, but not bit-exactly"):
+            assert train(changed(cfg, threads=2))["resumed_from"] == 4
+    finally:
+        torch.set_num_threads(1)  # the module's setting (train() set 2)
+
+
 @pytest.mark.parametrize("damage", ("random", "truncated"))
 def test_resume_from_a_bad_checkpoint_names_the_file(data_dir: Path, tmp_path: Path,
                                                      damage: str) -> None:
@@ -677,7 +741,8 @@ def test_a_run_recorded_in_the_format_of_before_resumes_to_the_same_weights(
     assert summary["resumed_from"] == 2
     assert_same_tensors(weights(tmp_path / "whole" / "model.pt"), weights(run / "model.pt"))
     assert json.loads((run / "config.json").read_text()) == {
-        **whole.to_dict(), "name": "broken", "world_size": 1, "precision_used": "fp32"}
+        **whole.to_dict(), "name": "broken", "world_size": 1, "precision_used": "fp32",
+        "threads_used": 1}
 
 
 def test_train_script_runs_and_reports_bad_data(data_dir: Path, tmp_path: Path) -> None:

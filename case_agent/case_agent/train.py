@@ -39,7 +39,8 @@ from .train_config import LR_SCHEDULES, PRECISIONS, TrainConfig  # noqa: F401
 
 # Keys of the record that may differ between a run and its resumption without changing its
 # result. Settings that do not change what is computed (runs_dir: a run folder may be
-# moved; the held-out measurement reads the weights only; progress is for acting later).
+# moved; the held-out measurement reads the weights only; progress is for acting later),
+# and threads: the same sums in another order, to the last bits (a resume warns of it).
 _RESUMABLE_DIFFERENCES = {"checkpoint_every", "log_every", "threads", "progress_bar",
                           "runs_dir", "heldout_every", "heldout_states", "snapshot_every",
                           "progress", "stop_after_minutes"}
@@ -192,6 +193,10 @@ def _train(config: TrainConfig, world: _World,
     # The split it is trained on, in every file of its weights, so that evaluation (and
     # --init-from) can check that it tests unseen tasks.
     data_split = {"test_fraction": test_fraction}
+    # What the data folder holds (the generator's code and config set its content): a run
+    # resumes only on the same data, not on a folder of that name generated anew.
+    data_record = json.loads(json.dumps({"code_version": data.meta.code_version,
+                                         "config": data.meta.config}))
     # A run resumed has its weights in its checkpoint (and init_sha256 in its record).
     init = (_initial_weights(config, test_fraction)
             if config.init_from and not (config.run_dir / "checkpoint.pt").exists() else None)
@@ -219,7 +224,7 @@ def _train(config: TrainConfig, world: _World,
     resumed = None
     if ckpt_path.exists():
         payload = load_checkpoint(ckpt_path)
-        _check_resumable(payload, config, world, precision, ckpt_path)
+        _check_resumable(payload, config, world, precision, ckpt_path, data_record)
         model = model_from_checkpoint(payload, ckpt_path)
         resumed = payload
         start = int(payload["step"])
@@ -238,7 +243,8 @@ def _train(config: TrainConfig, world: _World,
         from torch.nn.parallel import DistributedDataParallel
 
         step_module = DistributedDataParallel(step_module)
-    record = {**config.to_dict(), "world_size": world.size, "precision_used": precision}
+    record = {**config.to_dict(), "world_size": world.size, "precision_used": precision,
+              "threads_used": torch.get_num_threads()}
     if config.init_from:
         record["init_sha256"] = (init[1] if init is not None
                                  else resumed["train_config"].get("init_sha256"))
@@ -300,7 +306,7 @@ def _train(config: TrainConfig, world: _World,
             seconds = seconds_before + time.perf_counter() - t0
             if done % config.checkpoint_every == 0 or done == config.steps:
                 _save(ckpt_path, model, optimizer, rng, done, record, policy, parts, world,
-                      seconds, data_split)
+                      seconds, data_split, data_record)
                 if (stop_seconds is not None and done < config.steps
                         and _any_rank(world, time.perf_counter() - t0 > stop_seconds)):
                     # right after its checkpoint: resumes exactly here, at this time
@@ -315,7 +321,7 @@ def _train(config: TrainConfig, world: _World,
                     and _any_rank(world, stop_requested())):
                 if done % config.checkpoint_every:
                     _save(ckpt_path, model, optimizer, rng, done, record, policy, parts,
-                          world, seconds, data_split)
+                          world, seconds, data_split, data_record)
                 stopped_at, stopped_seconds, stop_reason = done, seconds, "requested"
             bar.update(1)
             if stopped_at is not None:
@@ -379,7 +385,7 @@ def _initial_weights(config: TrainConfig, test_fraction: float
 
 
 def _check_resumable(payload: dict[str, Any], config: TrainConfig, world: _World,
-                     precision: str, path: Path) -> None:
+                     precision: str, path: Path, data_record: dict[str, Any]) -> None:
     # Every key of the flat record, with its field's default; keys added to the record
     # after a checkpoint was made take the value that reproduces the old code.
     defaults = {**{f.name: f.default for f in fields(TrainConfig) if f.name != "model"},
@@ -406,6 +412,15 @@ def _check_resumable(payload: dict[str, Any], config: TrainConfig, world: _World
     if changed:
         raise ValueError(f"{path}: belongs to a run with another config "
                          f"(differs in {sorted(changed)}); use another --name")
+    _check_same_data(payload, config, path, data_record)
+    saved_threads = payload.get("train_config", {}).get("threads_used")
+    if saved_threads is not None and saved_threads != torch.get_num_threads() and world.leader:
+        # Allowed (a run may move to another machine), but sums are then made in another
+        # order: the weights differ in the last bits from an unbroken run's.
+        warnings.warn(f"{path}: the run computed with {saved_threads} thread(s) per process, "
+                      f"this sitting with {torch.get_num_threads()}: it resumes, but not "
+                      f"bit-exactly (--threads {saved_threads} would)", RuntimeWarning,
+                      stacklevel=2)
     saved_world = int(payload.get("train_config", {}).get("world_size", 1))
     if saved_world != world.size:
         raise ValueError(f"{path}: the run was made by {saved_world} process(es), this is "
@@ -416,10 +431,37 @@ def _check_resumable(payload: dict[str, Any], config: TrainConfig, world: _World
                          f"would use {precision}; resume it where {saved_precision} is used")
 
 
+def _check_same_data(payload: dict[str, Any], config: TrainConfig, path: Path,
+                     data_record: dict[str, Any]) -> None:
+    """A run resumes on the data it was trained on: a folder generated anew under the same
+    name (another split would put its training task lists among the unseen ones) is
+    refused. A checkpoint of before data_record: its split at least."""
+    saved = payload.get("data_record")
+    if saved is None:
+        trained = training_test_fraction(payload)
+        now = data_record["config"].get("test_fraction")
+        if trained is not None and trained != now:
+            raise ValueError(f"{path}: the run was trained on a split of test fraction "
+                             f"{trained}, {config.data} now has {now}: its training has "
+                             f"seen task lists that are unseen ones here; use another --name")
+        return
+    if saved != data_record:
+        keys = sorted(set(saved["config"]) | set(data_record["config"]))
+        differ = [f"{k} {saved['config'].get(k)!r}, now {data_record['config'].get(k)!r}"
+                  for k in keys if saved["config"].get(k) != data_record["config"].get(k)]
+        if saved["code_version"] != data_record["code_version"]:
+            differ.append(f"code_version {saved['code_version']!r}, now "
+                          f"{data_record['code_version']!r}")
+        raise ValueError(f"{path}: the run was trained on other data than {config.data} "
+                         f"holds now (generated anew: {'; '.join(differ)}); use another "
+                         f"--name, or the data it was trained on")
+
+
 def _save(path: Path, model: CaseModel, optimizer: torch.optim.Optimizer,
           rng: np.random.Generator, step: int, record: dict[str, Any],
           policy: dict[str, Any], parts: dict[str, float], world: _World,
-          seconds: float, data_split: dict[str, float]) -> None:
+          seconds: float, data_split: dict[str, float], data_record: dict[str, Any]
+          ) -> None:
     states = _gather(world, rng.bit_generator.state)
     if not world.leader:
         return
@@ -427,7 +469,7 @@ def _save(path: Path, model: CaseModel, optimizer: torch.optim.Optimizer,
     save_checkpoint(path, model, optimizer=optimizer.state_dict(), step=step,
                     data_rng=data_rng, train_config=record, policy=policy,
                     last_parts=json.dumps(parts), train_seconds=seconds,
-                    data_split=data_split)
+                    data_split=data_split, data_record=data_record)
 
 
 def logged_scalars(run_dir: str | Path, tag: str) -> dict[int, float]:

@@ -134,4 +134,4 @@ class TrainConfig:
 
 
 # Keys of a run's record that describe the run rather than configure it.
-RECORD_ONLY = ("world_size", "precision_used", "init_sha256")
+RECORD_ONLY = ("world_size", "precision_used", "threads_used", "init_sha256")
