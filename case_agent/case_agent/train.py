@@ -6,8 +6,10 @@ resume point) and, at the end, ``model.pt`` (weights + model config only).
 
 One process, or several started by ``torchrun`` (DDP over gloo): each of W processes takes
 batch_size / W samples of every step from its own data stream, the gradients are averaged,
-rank 0 logs and saves. A run is deterministic for a given world size and resumes only with
-the world size it was started with.
+rank 0 logs and saves. A run is deterministic for a given world size and thread count
+(``--threads``: torch's default depends on the machine), and resumes only with the world
+size it was started with, on the data it was trained on (another thread count resumes, with
+a warning: the same sums in another order).
 """
 
 from __future__ import annotations
