@@ -13,6 +13,7 @@ argmax accuracy on case_agent.heldout's states (what TensorBoard's heldout/accur
 
 from __future__ import annotations
 
+import hashlib
 import json
 import sys
 from dataclasses import dataclass
@@ -48,8 +49,11 @@ class SeedTableCommand:
 
 
 def label(checkpoint: Path) -> str:
-    """A run's model by its run's name; any other file by its own."""
-    return checkpoint.parent.name if checkpoint.name == "model.pt" else checkpoint.stem
+    """A run's model by its run's name, any other file by its own, and the file's place:
+    two runs of one name in two folders are two models, not one evaluation."""
+    name = checkpoint.parent.name if checkpoint.name == "model.pt" else checkpoint.stem
+    place = hashlib.sha256(str(checkpoint.resolve()).encode()).hexdigest()[:8]
+    return f"{name}-{place}"
 
 
 def evaluation(cmd: SeedTableCommand, checkpoint: Path) -> dict:
@@ -75,9 +79,17 @@ def heldout_accuracy(cmd: SeedTableCommand, checkpoint: Path) -> float:
 def main(argv: list[str] | None = None) -> int:
     cmd = tyro.cli(SeedTableCommand, args=argv, prog="scripts/seed_table.py",
                    description=__doc__.splitlines()[0])
+    if not cmd.checkpoints:
+        print("error: give one checkpoint or more", file=sys.stderr)
+        return 2
     missing = [str(c) for c in cmd.checkpoints if not c.is_file()]
     if missing:
         print(f"error: no such checkpoint: {', '.join(missing)}", file=sys.stderr)
+        return 2
+    twice = sorted({str(c) for c in cmd.checkpoints
+                    if [d.resolve() for d in cmd.checkpoints].count(c.resolve()) > 1})
+    if twice:
+        print(f"error: a checkpoint given twice: {', '.join(twice)}", file=sys.stderr)
         return 2
     if not (Path(cmd.data) / "meta.json").exists():
         print(f"error: no dataset at {cmd.data} (make it with scripts/generate_data.py)",

@@ -4,6 +4,7 @@ and the summary rows are their best / mean / std."""
 from __future__ import annotations
 
 import json
+import shutil
 import statistics
 from pathlib import Path
 
@@ -30,7 +31,9 @@ def test_rows_are_the_evaluations_and_the_summary_their_statistics(tmp_path: Pat
     assert seed_table.main(argv) == 0
     table = json.loads(out.read_text())
     for row, model in zip(table["rows"], models):
-        ev = json.loads((work / f"{model.parent.name}_eval_14_seed10000.json").read_text())
+        ev = json.loads((work / f"{seed_table.label(model)}_eval_14_seed10000.json")
+                        .read_text())
+        assert ev["checkpoint"] == str(model.resolve())
         assert ev["episodes"] == 14 and row["success"] == ev["success"]
         assert row["per_size"]["8"] == ev["per_size"]["8"]["success"]
         net = model_from_checkpoint(load_checkpoint(model)).eval()
@@ -44,6 +47,20 @@ def test_rows_are_the_evaluations_and_the_summary_their_statistics(tmp_path: Pat
     before = {p: p.stat().st_mtime for p in work.iterdir()}
     assert seed_table.main(argv) == 0
     assert {p: p.stat().st_mtime for p in work.iterdir()} == before
+    # Another run of the same name (s0) in another folder is another model: its own rows.
+    twin = tmp_path / "elsewhere" / "s0" / "model.pt"
+    twin.parent.mkdir(parents=True)
+    shutil.copy2(models[1], twin)
+    assert seed_table.main([str(models[0]), str(twin), *argv[2:]]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["model"] for r in rows] == [str(models[0]), str(twin)]
+    assert [r["heldout_accuracy"] for r in rows] == acc
+    for model in (models[0], twin):  # each evaluation of its own file
+        ev = json.loads((work / f"{seed_table.label(model)}_eval_14_seed10000.json")
+                        .read_text())
+        assert ev["checkpoint"] == str(model.resolve())
+    assert [r["success"] for r in rows] == [r["success"] for r in table["rows"]]
+    assert seed_table.main([str(models[0]), str(models[0]), *argv[2:]]) == 2
 
 
 def test_a_missing_checkpoint_is_named(tmp_path: Path, capsys) -> None:
