@@ -67,6 +67,33 @@ def episode_gif(bag: Path, path: Path, fps: float = 6.0, namespace: str = "") ->
     return len(frames)
 
 
+RESULTS = ("bags", "summary.json", "episode.gif")  # one run's, replaced together
+
+
+def promote(staging: Path, out: Path) -> None:
+    """A run that succeeded: its results in staging replace the last run's in out (the last
+    GIF goes too: a new one is drawn from the new bags), and staging is removed."""
+    for name in RESULTS:
+        old = out / name
+        if old.is_dir():
+            shutil.rmtree(old)
+        elif old.exists():
+            old.unlink()
+        if (staging / name).exists():
+            (staging / name).rename(old)
+    shutil.rmtree(staging)
+
+
+def refusals(logs: Path) -> list[str]:
+    """The lines of the nodes' logs where a node refused something or failed."""
+    found = []
+    for log in sorted(logs.glob("*.log")):
+        for line in log.read_text(errors="replace").splitlines():
+            if "refused:" in line or "Error" in line:
+                found.append(f"{log.name}: {line.strip()}")
+    return found[:10]
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=6)
@@ -97,11 +124,19 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     t0 = time.monotonic()
     out = a.out
-    bags = out / "bags"
+    # The run plays into out/incomplete/ and replaces the last run's bags and summary only
+    # once it has succeeded: a failed run (a bad checkpoint, a dead node) loses nothing.
+    staging = out / "incomplete"
+    bags, summary_path = staging / "bags", staging / "summary.json"
     logs = out / "logs"
-    if bags.exists():
-        shutil.rmtree(bags)  # one run's bags: the summary below names exactly these
-    logs.mkdir(parents=True, exist_ok=True)
+    try:
+        if staging.exists():
+            shutil.rmtree(staging)  # an earlier failed run's partial output
+        staging.mkdir(parents=True)
+        logs.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        print(f"error: cannot write to --out {out}: {e}", file=sys.stderr)
+        return 2
     env = dict(os.environ)
     env.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))  # away from others' runs
     # The system's nodes; only what differs from their defaults is given here.
@@ -121,7 +156,6 @@ def main(argv: list[str] | None = None) -> int:
                                           policy_node=policy)]
         where = ["--pairs", str(a.pairs)]
     procs = system.start(specs, logs, env)
-    summary_path = out / "summary.json"
     rc = 1
     try:
         runner = subprocess.run(
@@ -138,7 +172,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"warning: nodes exited with {dead}; logs in {logs}", file=sys.stderr)
     if rc != 0 or not summary_path.exists():
         print(f"error: run_episodes failed (exit {rc}); logs in {logs}", file=sys.stderr)
+        for line in refusals(logs):  # what a node refused is most often the cause
+            print(f"  {line}", file=sys.stderr)
+        print(f"the last good run's results in {out} are kept; this run's partial output "
+              f"is in {staging}", file=sys.stderr)
         return 1
+    promote(staging, out)
+    bags, summary_path = out / "bags", out / "summary.json"
     summary = json.loads(summary_path.read_text())
     # Bags: in bags/ (one pair) or bags/pair<i>/ (several).
     folders = [bags] if a.pairs == 1 else [bags / system.pair_namespace(i).strip("/")

@@ -1,0 +1,42 @@
+"""scripts/main_job.py's files: a run replaces the last run's results only once it has
+succeeded, and a failed one names what a node refused. (The whole job, over ROS, is
+`make demo`.)"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from sim_helpers import load_script
+
+main_job = load_script("main_job")
+
+
+def test_a_successful_run_replaces_the_last_ones_results(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    (out / "bags" / "episode_000001").mkdir(parents=True)
+    (out / "summary.json").write_text("old")
+    (out / "episode.gif").write_text("old gif")
+    staging = out / "incomplete"
+    (staging / "bags" / "episode_000007").mkdir(parents=True)
+    (staging / "summary.json").write_text("new")
+    main_job.promote(staging, out)
+    assert [b.name for b in (out / "bags").iterdir()] == ["episode_000007"]
+    assert (out / "summary.json").read_text() == "new"
+    assert not (out / "episode.gif").exists()  # the last run's: drawn anew from these bags
+    assert not staging.exists()
+    # A run without bags (--no-bags) leaves none of the last run's beside its summary.
+    (staging).mkdir()
+    (staging / "summary.json").write_text("newer")
+    main_job.promote(staging, out)
+    assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
+
+
+def test_the_refusals_in_the_node_logs_are_found(tmp_path: Path) -> None:
+    (tmp_path / "policy_node.log").write_text(
+        "policy_node: ready\npolicy_node: refused: mode network: /x.pt: not a readable "
+        "checkpoint\n")
+    (tmp_path / "sim_node.log").write_text("sim_node: ready\nValueError: bad seed\n")
+    assert main_job.refusals(tmp_path) == [
+        "policy_node.log: policy_node: refused: mode network: /x.pt: not a readable "
+        "checkpoint", "sim_node.log: ValueError: bad seed"]
+    assert main_job.refusals(tmp_path / "none") == []
