@@ -27,12 +27,11 @@ import torch
 import tyro
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
-from case_agent.heldout import batch_logits, heldout_draw
+from case_agent.heldout import batch_logits, heldout_data, heldout_draw
 from case_agent.network_policy import ensemble_logits
 from craft_sim.data.dataset import PairData
 from craft_sim.data.replay import demo_events, next_event
 from craft_sim.files import atomic_write_json
-from craft_sim.oneshot.split import TEST
 from craft_sim.oneshot.waypoint import progress_index
 
 
@@ -71,14 +70,23 @@ def _fmt(x: float | None) -> str:
 def main(argv: list[str] | None = None) -> int:
     cmd = tyro.cli(HeldOutBreakdownCommand, args=argv, prog="scripts/heldout_breakdown.py",
                    description=__doc__.splitlines()[0])
-    torch.set_num_threads(cmd.threads)
-    payloads = [load_checkpoint(path) for path in cmd.checkpoints]
-    ks = {policy_defaults(p, path).k for p, path in zip(payloads, cmd.checkpoints)}
-    if len(ks) != 1:
-        print(f"error: the checkpoints were trained with different k ({sorted(ks)}); "
-              "their held-out states differ", file=sys.stderr)
+    if not cmd.checkpoints or cmd.threads < 1 or cmd.states < 1:
+        print(f"error: give one checkpoint or more, and --threads and --states >= 1 (got "
+              f"{len(cmd.checkpoints)} checkpoints, {cmd.threads} and {cmd.states})",
+              file=sys.stderr)
         return 2
-    data = PairData(cmd.data, TEST)
+    torch.set_num_threads(cmd.threads)
+    try:
+        payloads = [load_checkpoint(path) for path in cmd.checkpoints]
+        ks = {policy_defaults(p, path).k for p, path in zip(payloads, cmd.checkpoints)}
+        if len(ks) != 1:
+            raise ValueError(f"the checkpoints were trained with different k ({sorted(ks)}); "
+                             "their held-out states differ")
+        for payload, path in zip(payloads, cmd.checkpoints):
+            data = heldout_data(cmd.data, payload, path)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     idx, batch = heldout_draw(data, cmd.states, ks.pop())
     label = torch.from_numpy(batch["action"])
     same = same_subtask(data, idx)

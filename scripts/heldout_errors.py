@@ -24,15 +24,13 @@ import numpy as np
 import torch
 import tyro
 
-from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
-from case_agent.heldout import argmax_actions, heldout_draw
-from craft_sim.data.dataset import PairData
+from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
+from case_agent.heldout import argmax_actions, heldout_data, heldout_draw
 from craft_sim.data.replay import demo_world
 from craft_sim.files import atomic_write_json
 from craft_sim.oneshot.expert import ExpertFailure, Unsolvable, solve
 from craft_sim.oneshot.perturbed_demos import events_since
 from craft_sim.world.rules import RULES
-from craft_sim.oneshot.split import TEST
 from craft_sim.world.tasks import remaining_tasks
 from craft_sim.world.world import World
 
@@ -64,11 +62,19 @@ def rest_length(start: World, now: World, tasks: tuple[str, ...], action: int) -
 def main(argv: list[str] | None = None) -> int:
     cmd = tyro.cli(HeldOutErrorsCommand, args=argv, prog="scripts/heldout_errors.py",
                    description=__doc__.splitlines()[0])
+    if cmd.threads < 1 or cmd.states < 1:
+        print(f"error: --threads and --states must be >= 1, got {cmd.threads} and "
+              f"{cmd.states}", file=sys.stderr)
+        return 2
     torch.set_num_threads(cmd.threads)
-    payload = load_checkpoint(cmd.checkpoint)
-    model = model_from_checkpoint(payload, cmd.checkpoint).eval()
-    k = int(payload["train_config"]["k"])
-    data = PairData(cmd.data, TEST)
+    try:
+        payload = load_checkpoint(cmd.checkpoint)
+        model = model_from_checkpoint(payload, cmd.checkpoint).eval()
+        k = policy_defaults(payload, cmd.checkpoint).k
+        data = heldout_data(cmd.data, payload, cmd.checkpoint)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     idx, batch = heldout_draw(data, cmd.states, k)  # the very states of HeldOutStates
     predicted = argmax_actions(model, batch)
     wrong = np.flatnonzero(predicted != batch["action"])

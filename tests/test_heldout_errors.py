@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from agent_helpers import tiny_model
 from sim_helpers import load_script, tiny_data
 
@@ -35,6 +36,23 @@ def test_the_errors_are_heldout_accuracy_s_and_each_is_classified(tmp_path: Path
     want = HeldOutStates(str(data), 200, 4).evaluate(model)["accuracy"]
     assert figures["accuracy"] == pytest.approx(want, abs=1e-6)
     assert sum(figures["kinds"].values()) == figures["errors"] > 0
+
+
+def test_a_model_of_another_split_or_a_bad_file_is_refused(tmp_path: Path, capsys) -> None:
+    data = tiny_data(tmp_path / "tiny", n_train=30, n_test=20)
+    model_path = tiny_model(data, tmp_path / "runs", "t")
+    other = tmp_path / "other_split.pt"
+    torch.save({**load_checkpoint(model_path), "data_split": {"test_fraction": 0.3}}, other)
+    common = ["--data", str(data), "--states", "50", "--out", str(tmp_path / "e.json")]
+    assert heldout_errors.main(["--checkpoint", str(other), *common]) == 2
+    assert (f"error: {other} was trained on a split of test fraction 0.3, {data}'s is 0.2"
+            in capsys.readouterr().err)
+    assert heldout_errors.main(["--checkpoint", str(tmp_path / "nope.pt"), *common]) == 2
+    assert "nope.pt: checkpoint file not found" in capsys.readouterr().err
+    assert heldout_errors.main(["--checkpoint", str(model_path), *common,
+                                "--threads", "0"]) == 2
+    assert "--threads and --states must be >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "e.json").exists()
 
 
 def test_rest_length_counts_the_steps_left_and_a_wrong_way() -> None:

@@ -5,6 +5,7 @@ The same states for every run on the same data (a seed of their own)."""
 from __future__ import annotations
 
 from contextlib import AbstractContextManager, nullcontext
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -12,6 +13,7 @@ import torch
 from craft_sim.data.dataset import PairData
 from craft_sim.oneshot.split import TEST
 
+from .checkpoint import training_test_fraction
 from .model import FRAMES, CaseModel
 
 HELDOUT_SEED = 20_261_215  # apart from training and evaluation seeds
@@ -25,6 +27,20 @@ def heldout_draw(data: PairData, n: int, k: int, seed: int = HELDOUT_SEED
     rng = np.random.default_rng(np.random.SeedSequence(seed))
     idx = data.sample_indices(rng, n, k)
     return idx, data.batch(idx)
+
+
+def heldout_data(data_dir: str, payload: dict, path: str | Path) -> PairData:
+    """The test split of data_dir, to measure the model of checkpoint `path` (its loaded
+    payload) on: refused (a ValueError naming both) where the model was trained on a split
+    of another test fraction, whose training lists may be among these "held-out" ones."""
+    data = PairData(data_dir, TEST)
+    trained = training_test_fraction(payload)
+    here = float(data.meta.config["test_fraction"])
+    if trained is not None and trained != here:
+        raise ValueError(f"{path} was trained on a split of test fraction {trained}, "
+                         f"{data_dir}'s is {here}: its test split may hold task lists "
+                         f"the model was trained on")
+    return data
 
 
 class HeldOutStates:
