@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from sim_helpers import load_script
 
 from craft_sim import CraftConfig, CraftEnv
 from craft_sim.data.dataset import (CHUNK_KEYS, FORMAT_VERSION, NO_ACTION, PairData, read_chunk,
@@ -467,3 +468,20 @@ def test_meta_format_version_mismatch(damaged: Path) -> None:
 def test_unknown_split(tiny: Path) -> None:
     expect_error(lambda: PairData(tiny, "validation"), str(tiny), "validation")
 
+
+
+@pytest.mark.parametrize("flags,message", [
+    (("--test-fraction", "2"), "test_fraction must be in (0, 1), got 2.0"),
+    (("--test-fraction", "0"), "test_fraction must be in (0, 1), got 0.0"),
+    (("--seed", "-1"), "seed must be >= 0, got -1"),
+])
+def test_generate_data_refuses_a_bad_config_before_writing(
+        flags: tuple[str, ...], message: str, tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # Refused while parsing: the folder is not made, so the corrected command runs in it.
+    out = tmp_path / "data"
+    with pytest.raises(SystemExit) as exit_info:
+        load_script("generate_data").main(["--out", str(out), *flags])
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()

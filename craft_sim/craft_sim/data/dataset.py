@@ -68,6 +68,10 @@ class GenerationConfig:
             raise ValueError(f"sizes must be a non-empty list of 1..16, got {self.sizes}")
         if self.chunk_pairs < 1:
             raise ValueError(f"chunk_pairs must be >= 1, got {self.chunk_pairs}")
+        if not 0.0 < self.test_fraction < 1.0:  # both splits must hold task lists
+            raise ValueError(f"test_fraction must be in (0, 1), got {self.test_fraction}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
         object.__setattr__(self, "sizes", tuple(int(s) for s in self.sizes))
 
     def chunks(self) -> list[tuple[str, int, int]]:
