@@ -22,6 +22,7 @@ from case_agent.evaluate import (EvalConfig, format_table, make_episodes, run_ep
 from case_agent.expert_policy import ExpertPolicy
 from case_agent.policy import LOOKAHEADS, Policy
 from craft_sim.files import atomic_write_json
+from craft_sim.oneshot.episode import NoSolvableMap
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,10 @@ class EvaluateCommand:
     temperature: float = 1.0
     threads: int = 0  # torch intra-op threads; 0 = torch's default
     out: Path | None = None  # write the summary here as JSON
+
+    def __post_init__(self) -> None:
+        if self.threads < 0:
+            raise ValueError(f"threads must be >= 0, got {self.threads}")
 
 
 def parse_args(argv: list[str] | None, default: EvaluateCommand | None = None
@@ -132,7 +137,10 @@ def main(argv: list[str] | None = None) -> int:
                      plan_source=policy.plan_source if model.config.is_cpv else None,
                      mask_noop=a.mask_noop, lookahead=a.lookahead, temperature=a.temperature)
     t0 = time.perf_counter()
-    episodes = make_episodes(config)
+    try:
+        episodes = make_episodes(config)
+    except NoSolvableMap as e:  # e.g. a list size the world has no room for
+        return fail(f"--sizes {' '.join(map(str, config.sizes))}: {e}")
     t1 = time.perf_counter()
     result = run_episodes(episodes, policy, batch=config.batch)
     t2 = time.perf_counter()

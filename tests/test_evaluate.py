@@ -577,7 +577,8 @@ def test_evaluate_script_errors(tmp_path: Path, capsys: pytest.CaptureFixture[st
     def status_and_stderr(*args: str) -> tuple[int, str]:
         capsys.readouterr()
         code = script_status("evaluate", args)
-        return code, capsys.readouterr().err
+        # tyro's box, unwrapped: its frame and line breaks fall anywhere in a message
+        return code, " ".join(capsys.readouterr().err.replace("\u2502", " ").split())
 
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
@@ -588,6 +589,12 @@ def test_evaluate_script_errors(tmp_path: Path, capsys: pytest.CaptureFixture[st
                           (("--expert-replay", "--episodes", "0"), "episodes and batch must"),
                           (("--expert-replay", "--split", "dev"), "split must be"),
                           (("--expert-replay", "--sizes"), "sizes must name"),
+                          (("--expert-replay", "--sizes", "0"), "each 1..16 (the rules' "
+                           "largest), got [0]"),
+                          (("--expert-replay", "--sizes", "3", "60"), "got [3, 60]"),
+                          (("--expert-replay", "--seed", "-1"), "seed must be >= 0, got -1"),
+                          (("--expert-replay", "--threads", "-1"),
+                           "threads must be >= 0, got -1"),
                           (("--expert-replay", "--no-such-flag"), "Unrecognized options")):
         code, err = status_and_stderr(*args)
         assert code == 2 and message in err, (args, err)

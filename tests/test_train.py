@@ -629,6 +629,8 @@ def run_script(*args: str) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize("args,message", [
     (("--variant", "nope"), "invalid choice 'nope' for argument '--variant'"),
     (("--samples", "0"), "samples must be >= 1, got 0"),
+    (("--seed", "-1"), "seed must be >= 0, got -1"),
+    (("--threads", "-2"), "threads must be >= 0, got -2"),
     (("--lr", "abc"), "Error parsing --lr"),
     (("--channels", "8", "8"), "Expected 3 values"),
     (("--no-such-flag",), "Unrecognized options: --no-such-flag"),

@@ -21,6 +21,7 @@ from craft_sim import CraftConfig, VecConfig, VecCraftEnv
 from craft_sim.oneshot.episode import (EVAL_SIZES, OTHER_MAP, OWN_MAP, Episode, evaluation_size,
                                        sample_episode)
 from craft_sim.world.rules import RULES
+from craft_sim.world.tasks import MAX_LIST_SIZE
 from craft_sim.oneshot.split import TEST, TRAIN
 
 from .policy import PRIVILEGED_MODES, PROGRESS_MODES, Policy, State
@@ -49,8 +50,11 @@ class EvalConfig:
                              f"{self.reference!r}")
         if self.episodes < 1 or self.batch < 1:
             raise ValueError("episodes and batch must be >= 1")
-        if not self.sizes:
-            raise ValueError("sizes must name at least one task-list size")
+        if not self.sizes or not all(1 <= s <= MAX_LIST_SIZE for s in self.sizes):
+            raise ValueError(f"sizes must name at least one task-list size, each 1.."
+                             f"{MAX_LIST_SIZE} (the rules' largest), got {list(self.sizes)}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
         if self.split not in (TRAIN, TEST):
             raise ValueError(f"split must be {TRAIN!r} or {TEST!r}, got {self.split!r}")
         object.__setattr__(self, "sizes", tuple(int(s) for s in self.sizes))

@@ -79,8 +79,9 @@ class TrainConfig:
         for name in ("heldout_every", "snapshot_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.k < 0:
-            raise ValueError(f"k must be >= 0, got {self.k}")
+        for name in ("k", "seed", "threads"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.stop_after_minutes is not None and not (
                 math.isfinite(self.stop_after_minutes) and self.stop_after_minutes > 0):
             raise ValueError(f"stop_after_minutes must be finite and > 0, got "

@@ -26,7 +26,7 @@ from ..oneshot.perturbed_demos import perturbed_demo
 from ..world.render import render_frames
 from ..world.rules import RULES_PATH
 from ..oneshot.split import TEST, TRAIN, sample_split_tasks, split_of
-from ..world.tasks import SKILLS
+from ..world.tasks import MAX_LIST_SIZE, SKILLS
 from ..oneshot.waypoint import waypoint_index
 
 FORMAT_VERSION = 1
@@ -64,8 +64,9 @@ class GenerationConfig:
             raise ValueError(f"noise must be a probability in [0, 1), got {self.noise}")
         if self.n_train < 0 or self.n_test < 0:
             raise ValueError("n_train and n_test must be >= 0")
-        if not self.sizes or any(not 1 <= s <= 16 for s in self.sizes):
-            raise ValueError(f"sizes must be a non-empty list of 1..16, got {self.sizes}")
+        if not self.sizes or any(not 1 <= s <= MAX_LIST_SIZE for s in self.sizes):
+            raise ValueError(f"sizes must be a non-empty list of 1..{MAX_LIST_SIZE}, got "
+                             f"{self.sizes}")
         if self.chunk_pairs < 1:
             raise ValueError(f"chunk_pairs must be >= 1, got {self.chunk_pairs}")
         if not 0.0 < self.test_fraction < 1.0:  # both splits must hold task lists
