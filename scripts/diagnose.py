@@ -42,6 +42,9 @@ class DiagnoseCommand:
 
 def main(argv: list[str] | None = None) -> int:
     a = tyro.cli(DiagnoseCommand, args=argv, prog="scripts/diagnose.py")
+    if a.threads < 1:
+        print(f"error: --threads must be >= 1, got {a.threads}", file=sys.stderr)
+        return 2
     torch.set_num_threads(a.threads)
     try:
         payload = load_checkpoint(a.checkpoint)

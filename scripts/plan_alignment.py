@@ -40,6 +40,9 @@ class PlanAlignmentCommand:
 def main(argv: list[str] | None = None) -> int:
     cmd = tyro.cli(PlanAlignmentCommand, args=argv, prog="scripts/plan_alignment.py",
                    description=__doc__.splitlines()[0])
+    if cmd.threads < 1:
+        print(f"error: --threads must be >= 1, got {cmd.threads}", file=sys.stderr)
+        return 2
     torch.set_num_threads(cmd.threads)
     try:
         payload = load_checkpoint(cmd.checkpoint)

@@ -76,6 +76,9 @@ def main(argv: list[str] | None = None) -> int:
     if not a.runs:
         print("error: give one run folder or more", file=sys.stderr)
         return 2
+    if a.threads < 1:
+        print(f"error: --threads must be >= 1, got {a.threads}", file=sys.stderr)
+        return 2
     torch.set_num_threads(a.threads)
     known = []
     for item in a.known:
