@@ -88,6 +88,12 @@ class ReportConfig:
     # are done; a run kept there counts as done (see the module's docstring)
     keep: str | None = None
 
+    def __post_init__(self) -> None:
+        # Checked here, not by the first child that gets them hours later.
+        for name in ("samples", "jobs", "episodes", "heldout_states"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
 
 @dataclass(frozen=True)
 class Job:
@@ -645,6 +651,10 @@ def main(argv: list[str] | None = None) -> int:
                      head_start if args.head_start else None)
         except Interrupted as e:  # the report of what is done so far, all the same
             interrupted = e
+        except subprocess.CalledProcessError as e:  # its own message is on stderr above
+            write_results(args, jobs, evals, given)
+            print(f"error: a job failed: {e}", file=sys.stderr)
+            return 1
     write_results(args, jobs, evals, given)
     if interrupted is not None:
         print(f"interrupted: {interrupted}", file=sys.stderr)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import statistics
+import subprocess
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -71,6 +72,9 @@ class SweepConfig:
         unknown = [s for s in self.settings if s not in SETTINGS]
         if unknown:
             raise ValueError(f"unknown settings {unknown}; known: {list(SETTINGS)}")
+        for name in ("samples", "jobs", "episodes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
 
 def flags(config: SweepConfig, setting: str) -> dict[str, str]:
@@ -201,6 +205,9 @@ def main(argv: list[str] | None = None) -> int:
         except Interrupted as e:
             print(f"interrupted: {e}", file=sys.stderr)
             return 128 + e.signum
+        except subprocess.CalledProcessError as e:  # its own message is on stderr above
+            print(f"error: a run failed: {e}", file=sys.stderr)
+            return 1
     text = table(config)
     Path(config.runs).mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(Path(config.runs) / "sweep.md", text.encode())

@@ -97,6 +97,12 @@ def test_results_are_read_from_the_runs(tmp_path: Path) -> None:
     assert plot[..., :3].std() > 0.05  # lines and text, not a blank image
 
 
+def test_counts_below_one_are_refused_before_any_job() -> None:
+    for name in ("samples", "jobs", "episodes", "heldout_states"):
+        with pytest.raises(ValueError, match=f"{name} must be >= 1, got 0"):
+            report.ReportConfig(**{name: 0})
+
+
 def test_the_cited_report_command_lines_parse() -> None:
     """The flags the docs cite (argparse's of before tyro) give the same protocol; a bad
     value is refused, naming the flag, with exit status 2."""

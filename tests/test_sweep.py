@@ -30,6 +30,18 @@ def test_settings_change_one_flag_each_and_unknown_ones_are_refused() -> None:
     with pytest.raises(SystemExit) as exit_:
         sweep.main(["--settings", "bogus", "--write-only"])
     assert exit_.value.code == 2
+    with pytest.raises(ValueError, match="jobs must be >= 1, got 0"):
+        sweep.SweepConfig(jobs=0)
+
+
+def test_a_run_that_fails_ends_the_sweep_with_its_error(
+        sweep_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    # train.py refuses the flag (before torch loads): the sweep says so, exit status 1.
+    argv = ["--data", str(sweep_data), "--runs", str(tmp_path / "sweep"), "--samples", "64",
+            "--settings", "base", "--seeds", "0", "--jobs", "1", "--override", "nope", "3"]
+    assert sweep.main(argv) == 1
+    err = capsys.readouterr().err
+    assert "error: a run failed: Command" in err and "returned non-zero exit status 2" in err
 
 
 def test_a_tiny_sweep_trains_evaluates_tables_and_resumes(
