@@ -138,6 +138,9 @@ def test_config_checks() -> None:
         NetworkPolicy(lively_model(), k=-1)
     with pytest.raises(ValueError, match="plan_source"):
         NetworkPolicy(lively_model("cpv_full"), k=4, plan_source="nope")
+    # A CASE model has no to-do to take from the goal: said, not ignored.
+    with pytest.raises(ValueError, match="plan_source is a CPV model's .*this model is case"):
+        NetworkPolicy(lively_model("case"), k=4, plan_source="goal")
     with pytest.raises(ValueError, match="k must be"):
         ExpertPolicy(k=-1)
 

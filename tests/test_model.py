@@ -46,6 +46,11 @@ def test_bad_config_raises() -> None:
     for bad in ({"embed_dim": 0}, {"hidden": 0}):
         with pytest.raises(ValueError, match=">= 1"):
             ModelConfig(variant="case", **bad)
+    for name in ("margin", "lambda_h", "lambda_p"):
+        for value in (-1.0, float("nan")):
+            with pytest.raises(ValueError, match=f"{name} must be >= 0, got"):
+                ModelConfig(**{name: value})
+    assert ModelConfig(margin=0.0, lambda_h=0.0, lambda_p=0.0).lambda_p == 0.0
 
 
 def test_variant_properties() -> None:

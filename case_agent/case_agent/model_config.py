@@ -32,6 +32,9 @@ class ModelConfig:
             raise ValueError(f"model variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.embed_dim < 1 or self.hidden < 1:
             raise ValueError("embed_dim and hidden must be >= 1")
+        for name in ("margin", "lambda_h", "lambda_p"):  # a triplet loss's margin, weights
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         channels = tuple(int(c) for c in self.channels)
         if len(channels) != 3 or min(channels) < 1:
             raise ValueError(f"channels must be three widths >= 1, got {self.channels!r}")

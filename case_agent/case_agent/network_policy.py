@@ -71,6 +71,9 @@ class NetworkPolicy(Policy):
         self.mask_noop = mask_noop  # this project's option: see craft_sim.world.affordance
         self.cpv = model.config.is_cpv
         # CPV plans from the reference (cpv_full) or from the episode's own goal (cpv_goal).
+        if plan_source is not None and not model.config.is_cpv:
+            raise ValueError(f"plan_source is a CPV model's (its to-do from the reference or "
+                             f"the goal); this model is {model.config.variant}")
         if plan_source is None:
             plan_source = "goal" if model.config.variant == "cpv_goal" else "reference"
         if plan_source not in ("reference", "goal"):
