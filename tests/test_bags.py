@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from case_msgs.msg import Observation, ReferenceTrajectory
 from craft_sim import CraftEnv
-from craft_sim.data.bag_dataset import check_actions, read_episodes
+from craft_sim.data.bag_dataset import check_actions, convert_bags, read_episodes
 from craft_sim.data.bags import (BagReadError, BagWriter, TopicQos, bag_topics, case_msgs_dir,
                                  find_bags, partial_path, read_bag, ros_distro, type_hash,
                                  typestore)
@@ -725,6 +725,10 @@ def test_bags_to_dataset_pairs_equal_multisets_and_reports_the_rest(tmp_path):
                         str(tmp_path / "x")], capture_output=True, text=True, timeout=120,
                        env=dict(os.environ))
     assert r.returncode == 1 and "no bags found" in r.stderr
+    # Bags of another namespace's topics: said, not "no pairs" of nothing.
+    with pytest.raises(ValueError, match=r"no episodes under namespace '/pair3' in 7 bag\(s\)"):
+        convert_bags([bags], tmp_path / "y", namespace="/pair3")
+    assert not (tmp_path / "y").exists()
 
 
 def test_unreadable_bags_and_messages_are_skipped_and_the_rest_converted(tmp_path):

@@ -313,13 +313,17 @@ def convert_bags(paths: Iterable[str | Path], out: str | Path, pairing: str = "e
             unreadable.append({"bag": str(b), "skipped": "bag", "problem": str(err)})
             continue
         read.append(b)
+    if not episodes and not unreadable:
+        raise ValueError(f"no episodes under namespace {namespace!r} in {len(read)} bag(s): "
+                         f"none records that namespace's craft/ topics (a recorder of pair i "
+                         f"records under /pair<i>: --namespace)")
     conversion = pair_episodes(episodes, pairing)
     conversion.report["unreadable"] = unreadable
     conversion.report["n_unreadable"] = len(unreadable)
     if not conversion.pairs:
         raise ValueError(f"no pairs: {conversion.report['n_skipped']} episode(s) skipped, "
                          f"{conversion.report['n_unpaired']} unpaired, {len(unreadable)} "
-                         "unreadable (see the report)\n"
+                         "unreadable:\n"
                          + "\n".join([f"  {r['bag']} episode {r['episode_id']}: "
                                       f"{r.get('problem', r['used'])}"
                                       for r in conversion.report["episodes"]]
