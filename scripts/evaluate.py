@@ -149,8 +149,12 @@ def main(argv: list[str] | None = None) -> int:
     print(format_table(summary))
     print(f"episodes made in {t1 - t0:.1f} s, rolled out in {t2 - t1:.1f} s")
     if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(a.out, summary)
+        try:
+            a.out.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(a.out, summary)
+        except OSError as e:  # the table above is the result all the same
+            print(json.dumps({k: summary[k] for k in ("success", "episodes")}))
+            return fail(f"--out {a.out}: cannot write it: {e}")
         print(f"wrote {a.out}")
     else:
         print(json.dumps({k: summary[k] for k in ("success", "episodes")}))

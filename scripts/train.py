@@ -105,6 +105,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # e.g. a --runs-dir that cannot be written, a full disk
+        print(f"error: {e} (its last checkpoint, if any, is kept: the same command resumes "
+              f"from it)", file=sys.stderr)
+        return 1
     finally:
         if stop.signum is None:
             stop.uninstall()

@@ -598,6 +598,8 @@ def test_evaluate_script_errors(tmp_path: Path, capsys: pytest.CaptureFixture[st
                           (("--expert-replay", "--seed", "-1"), "seed must be >= 0, got -1"),
                           (("--expert-replay", "--threads", "-1"),
                            "threads must be >= 0, got -1"),
+                          (("--expert-replay", "--episodes", "2", "--out", "/proc/x/e.json"),
+                           "error: --out /proc/x/e.json: cannot write it"),
                           (("--expert-replay", "--no-such-flag"), "Unrecognized options")):
         code, err = status_and_stderr(*args)
         assert code == 2 and message in err, (args, err)

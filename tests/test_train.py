@@ -647,6 +647,15 @@ def test_train_script_bad_args(args: tuple[str, ...], message: str, tmp_path: Pa
     assert not any(tmp_path.iterdir())  # nothing was started
 
 
+def test_train_script_names_a_runs_dir_it_cannot_write(data_dir: Path,
+                                                       capsys: pytest.CaptureFixture[str]
+                                                       ) -> None:
+    assert load_script("train").main(["--data", str(data_dir), "--runs-dir", "/proc/x",
+                                      "--samples", "16", "--batch-size", "16", "--threads",
+                                      "1", "--no-progress-bar"]) == 1
+    assert "error: [Errno 2] No such file or directory: '/proc/x'" in capsys.readouterr().err
+
+
 def test_train_script_bad_args_from_the_command_line(tmp_path: Path) -> None:
     proc = run_script("--variant", "nope", "--runs-dir", str(tmp_path))
     assert proc.returncode == 2
