@@ -83,6 +83,12 @@ def main(argv: list[str] | None = None) -> int:
     if not cmd.checkpoints:
         print("error: give one checkpoint or more", file=sys.stderr)
         return 2
+    if cmd.episodes < len(EVAL_SIZES) or cmd.heldout_states < 1:
+        # the table has a column per list size: at least one episode of each
+        print(f"error: --episodes must be >= {len(EVAL_SIZES)} (one per list size) and "
+              f"--heldout-states >= 1, got {cmd.episodes} and {cmd.heldout_states}",
+              file=sys.stderr)
+        return 2
     missing = [str(c) for c in cmd.checkpoints if not c.is_file()]
     if missing:
         print(f"error: no such checkpoint: {', '.join(missing)}", file=sys.stderr)

@@ -66,3 +66,5 @@ def test_rows_are_the_evaluations_and_the_summary_their_statistics(tmp_path: Pat
 def test_a_missing_checkpoint_is_named(tmp_path: Path, capsys) -> None:
     assert seed_table.main([str(tmp_path / "nope.pt")]) == 2
     assert "nope.pt" in capsys.readouterr().err
+    assert seed_table.main([str(tmp_path / "nope.pt"), "--episodes", "2"]) == 2
+    assert "--episodes must be >= 7 (one per list size)" in capsys.readouterr().err
