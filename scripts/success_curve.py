@@ -28,9 +28,10 @@ from craft_sim.files import atomic_path, atomic_write_json
 
 
 def snapshots(run: Path) -> list[Path]:
-    found = sorted((run / "snapshots").glob("model_*.pt"),
-                   key=lambda p: int(p.stem.split("_")[1]))
-    return found
+    """train.py's snapshots of a run, model_<samples>.pt, by samples (other files left)."""
+    found = [p for p in (run / "snapshots").glob("model_*.pt")
+             if p.stem.split("_", 1)[1].isdigit()]
+    return sorted(found, key=lambda p: int(p.stem.split("_")[1]))
 
 
 def evaluate_snapshot(path: Path, episodes_config: EvalConfig, cache: dict) -> dict:
@@ -95,11 +96,11 @@ def main(argv: list[str] | None = None) -> int:
         if not snaps:
             print(f"error: {run}: no snapshots (train with --snapshot-every)", file=sys.stderr)
             return 2
-        fraction = training_test_fraction(load_checkpoint(snaps[0]))
-        config = EvalConfig(episodes=a.episodes, seed=a.seed,
-                            test_fraction=fraction if fraction is not None
-                            else EvalConfig.test_fraction)
         try:
+            fraction = training_test_fraction(load_checkpoint(snaps[0]))
+            config = EvalConfig(episodes=a.episodes, seed=a.seed,
+                                test_fraction=fraction if fraction is not None
+                                else EvalConfig.test_fraction)
             curves[str(run)] = [evaluate_snapshot(s, config, cache) for s in snaps]
         except ValueError as e:
             print(f"error: {e}", file=sys.stderr)

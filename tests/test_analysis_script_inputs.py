@@ -1,7 +1,9 @@
-"""The analysis scripts refuse a thread count torch cannot take (they set it before
-anything else), naming the flag, instead of torch's traceback."""
+"""The analysis scripts' bad inputs: a message naming what was wrong and exit status 2, not
+a traceback (a thread count torch cannot take, a snapshot that cannot be read)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import pytest
 from sim_helpers import load_script
@@ -21,3 +23,17 @@ def test_a_thread_count_below_one_is_refused(script: str, args: list[str], messa
                                              capsys: pytest.CaptureFixture[str]) -> None:
     assert load_script(script).main([*args, "--threads", "0"]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_success_curve_names_an_unreadable_snapshot_and_leaves_other_files(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    snaps = tmp_path / "run" / "snapshots"
+    snaps.mkdir(parents=True)
+    (snaps / "model_abc.pt").write_bytes(b"")  # not a snapshot's name: left out
+    script = load_script("success_curve")
+    assert script.snapshots(tmp_path / "run") == []
+    (snaps / "model_256.pt").write_bytes(b"truncated")
+    assert script.snapshots(tmp_path / "run") == [snaps / "model_256.pt"]
+    assert script.main([str(tmp_path / "run"), "--episodes", "7"]) == 2
+    assert f"error: {snaps / 'model_256.pt'}: not a readable checkpoint" in \
+        capsys.readouterr().err
