@@ -463,6 +463,13 @@ def test_meta_format_version_mismatch(damaged: Path) -> None:
     expect_error(lambda: PairData(damaged, TEST), str(path), "format version")
     path.write_text("{not json")
     expect_error(lambda: read_meta(damaged), str(path), "JSON")
+    path.write_text("[1]")  # JSON, not an object
+    expect_error(lambda: read_meta(damaged), str(path), "expected a JSON object, got list")
+    path.write_text(json.dumps({**raw, "format_version": FORMAT_VERSION, "config": [1]}))
+    expect_error(lambda: PairData(damaged, TEST), str(path), "must be JSON objects")
+    path.unlink()
+    path.mkdir()  # a folder by that name
+    expect_error(lambda: read_meta(damaged), str(path), "cannot be read")
 
 
 def test_unknown_split(tiny: Path) -> None:

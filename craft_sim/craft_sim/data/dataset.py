@@ -223,13 +223,20 @@ def read_meta(directory: Path) -> Meta:
         raw = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from e
+    except (OSError, UnicodeDecodeError) as e:  # a folder by that name, unreadable bytes
+        raise ValueError(f"{path}: cannot be read ({e})") from e
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(raw).__name__}")
     if raw.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{path}: format version {raw.get('format_version')!r}, this code "
                          f"reads version {FORMAT_VERSION}; regenerate the data")
     try:
-        return Meta(**raw)
+        meta = Meta(**raw)
     except TypeError as e:
         raise ValueError(f"{path}: unexpected metadata fields ({e})") from e
+    if not isinstance(meta.config, dict) or not isinstance(meta.chunks, dict):
+        raise ValueError(f"{path}: its config and chunks must be JSON objects")
+    return meta
 
 
 def summarize(directory: Path, config: GenerationConfig) -> Meta:
