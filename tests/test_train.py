@@ -97,6 +97,14 @@ def stop_after(monkeypatch: pytest.MonkeyPatch, n_batches: int) -> None:
     monkeypatch.setattr(train_mod, "to_torch", to_torch)
 
 
+def killed_after(cfg: TrainConfig, monkeypatch: pytest.MonkeyPatch, n_batches: int) -> None:
+    """Run cfg until it dies asking for batch n_batches + 1 (its checkpoints stay)."""
+    stop_after(monkeypatch, n_batches)
+    with pytest.raises(Stop):
+        train(cfg)
+    monkeypatch.undo()
+
+
 class Clock:
     """train()'s clock (its time.perf_counter) for a test: each reading `tick` s on."""
 
@@ -522,10 +530,7 @@ def test_same_seed_same_run(data_dir: Path, tmp_path: Path) -> None:
 def test_resume_with_another_config_is_refused(data_dir: Path, tmp_path: Path,
                                                monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = config(data_dir, tmp_path, "run", 4, checkpoint_every=1)
-    stop_after(monkeypatch, 2)
-    with pytest.raises(Stop):
-        train(cfg)
-    monkeypatch.undo()
+    killed_after(cfg, monkeypatch, 2)
     ckpt = tmp_path / "run" / "checkpoint.pt"
     before = ckpt.read_bytes()
     for change, field in (({"lr": 3e-3}, "lr"), ({"seed": 1}, "seed"), ({"k": 2}, "k"),
@@ -550,10 +555,7 @@ def test_resume_on_data_generated_anew_is_refused(data_dir: Path, tmp_path: Path
     # another split, on task lists that are unseen ones there).
     data = shutil.copytree(data_dir, tmp_path / "data")
     cfg = config(data, tmp_path / "runs", "run", 4, checkpoint_every=1)
-    stop_after(monkeypatch, 2)
-    with pytest.raises(Stop):
-        train(cfg)
-    monkeypatch.undo()
+    killed_after(cfg, monkeypatch, 2)
     ckpt = cfg.run_dir / "checkpoint.pt"
     meta_path = data / "meta.json"
     meta = json.loads(meta_path.read_text())
@@ -569,10 +571,7 @@ def test_resume_on_data_generated_anew_is_refused(data_dir: Path, tmp_path: Path
 def test_a_checkpoint_of_before_the_data_record_is_checked_by_its_split(
         data_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = config(data_dir, tmp_path, "run", 4, checkpoint_every=1)
-    stop_after(monkeypatch, 2)
-    with pytest.raises(Stop):
-        train(cfg)
-    monkeypatch.undo()
+    killed_after(cfg, monkeypatch, 2)
     ckpt = cfg.run_dir / "checkpoint.pt"
     payload = load_checkpoint(ckpt)
     del payload["data_record"]  # as checkpoints were written before it
@@ -588,10 +587,7 @@ def test_a_checkpoint_of_before_the_data_record_is_checked_by_its_split(
 def test_resume_on_another_thread_count_warns_that_it_is_not_bit_exact(
         data_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = config(data_dir, tmp_path, "run", 6, checkpoint_every=1)
-    stop_after(monkeypatch, 2)
-    with pytest.raises(Stop):
-        train(cfg)
-    monkeypatch.undo()
+    killed_after(cfg, monkeypatch, 2)
     stop_after(monkeypatch, 2)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the same thread count: no warning
