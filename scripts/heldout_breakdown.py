@@ -27,11 +27,12 @@ import torch
 import tyro
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
-from case_agent.heldout import batch_logits, heldout_data, heldout_draw
+from case_agent.heldout import batch_logits, check_heldout_split, heldout_draw
 from case_agent.network_policy import ensemble_logits
 from craft_sim.data.dataset import PairData
 from craft_sim.data.replay import demo_events, next_event
 from craft_sim.files import atomic_write_json
+from craft_sim.oneshot.split import TEST
 from craft_sim.oneshot.waypoint import progress_index
 
 
@@ -83,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"the checkpoints were trained with different k ({sorted(ks)}); "
                              "their held-out states differ")
         for payload, path in zip(payloads, cmd.checkpoints):
-            data = heldout_data(cmd.data, payload, path)
+            check_heldout_split(cmd.data, payload, path)
+        data = PairData(cmd.data, TEST)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

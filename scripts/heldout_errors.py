@@ -25,12 +25,14 @@ import torch
 import tyro
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
-from case_agent.heldout import argmax_actions, heldout_data, heldout_draw
+from case_agent.heldout import argmax_actions, check_heldout_split, heldout_draw
+from craft_sim.data.dataset import PairData
 from craft_sim.data.replay import demo_world
 from craft_sim.files import atomic_write_json
 from craft_sim.oneshot.expert import ExpertFailure, Unsolvable, solve
 from craft_sim.oneshot.perturbed_demos import events_since
 from craft_sim.world.rules import RULES
+from craft_sim.oneshot.split import TEST
 from craft_sim.world.tasks import remaining_tasks
 from craft_sim.world.world import World
 
@@ -71,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
         payload = load_checkpoint(cmd.checkpoint)
         model = model_from_checkpoint(payload, cmd.checkpoint).eval()
         k = policy_defaults(payload, cmd.checkpoint).k
-        data = heldout_data(cmd.data, payload, cmd.checkpoint)
+        check_heldout_split(cmd.data, payload, cmd.checkpoint)
+        data = PairData(cmd.data, TEST)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

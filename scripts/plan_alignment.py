@@ -21,9 +21,11 @@ import tyro
 
 from case_agent.alignment import plan_alignment
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
-from case_agent.heldout import heldout_data, heldout_draw
+from case_agent.heldout import check_heldout_split, heldout_draw
 from case_agent.train import TrainConfig
+from craft_sim.data.dataset import PairData
 from craft_sim.files import atomic_write_json
+from craft_sim.oneshot.split import TEST
 
 
 @dataclass(frozen=True)
@@ -47,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         payload = load_checkpoint(cmd.checkpoint)
         model = model_from_checkpoint(payload, cmd.checkpoint).eval()
-        data = heldout_data(cmd.data, payload, cmd.checkpoint)
+        check_heldout_split(cmd.data, payload, cmd.checkpoint)
+        data = PairData(cmd.data, TEST)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -25,7 +25,7 @@ import tyro
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.evaluate import EvalConfig, best_mean_std
-from case_agent.heldout import HeldOutStates, heldout_data
+from case_agent.heldout import HeldOutStates, check_heldout_split
 from case_agent.run_jobs import (evaluate_command, evaluation_current, run_script,
                                  single_thread_env)
 from craft_sim.files import atomic_write_json
@@ -71,7 +71,7 @@ def heldout_accuracy(cmd: SeedTableCommand, checkpoint: Path) -> float:
     payload = load_checkpoint(checkpoint)
     model = model_from_checkpoint(payload, checkpoint).eval()
     k = int(payload["train_config"]["k"])
-    heldout_data(cmd.data, payload, checkpoint)  # refuses a model of another split
+    check_heldout_split(cmd.data, payload, checkpoint)
     accuracy = HeldOutStates(cmd.data, cmd.heldout_states, k).evaluate(model)["accuracy"]
     atomic_write_json(out, {"checkpoint": str(checkpoint), "accuracy": accuracy})
     return accuracy

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from craft_sim.data.dataset import PairData
+from craft_sim.data.dataset import PairData, read_meta
 from craft_sim.oneshot.split import TEST
 
 from .checkpoint import training_test_fraction
@@ -29,18 +29,17 @@ def heldout_draw(data: PairData, n: int, k: int, seed: int = HELDOUT_SEED
     return idx, data.batch(idx)
 
 
-def heldout_data(data_dir: str, payload: dict, path: str | Path) -> PairData:
-    """The test split of data_dir, to measure the model of checkpoint `path` (its loaded
-    payload) on: refused (a ValueError naming both) where the model was trained on a split
-    of another test fraction, whose training lists may be among these "held-out" ones."""
-    data = PairData(data_dir, TEST)
+def check_heldout_split(data_dir: str, payload: dict, path: str | Path) -> None:
+    """Refuse (a ValueError naming both) to measure the model of checkpoint `path` (its
+    loaded payload) on data_dir's test split where it was trained on a split of another
+    test fraction, whose training lists may be among these "held-out" ones. Reads the
+    data's meta.json only."""
     trained = training_test_fraction(payload)
-    here = float(data.meta.config["test_fraction"])
+    here = float(read_meta(Path(data_dir)).config["test_fraction"])
     if trained is not None and trained != here:
         raise ValueError(f"{path} was trained on a split of test fraction {trained}, "
                          f"{data_dir}'s is {here}: its test split may hold task lists "
                          f"the model was trained on")
-    return data
 
 
 class HeldOutStates:

@@ -76,10 +76,7 @@ class TrainConfig:
         if self.batch_size % self.steps_per_pair:
             raise ValueError(f"steps_per_pair ({self.steps_per_pair}) must divide "
                              f"batch_size ({self.batch_size})")
-        for name in ("heldout_every", "snapshot_every"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("k", "seed", "threads"):
+        for name in ("heldout_every", "snapshot_every", "k", "seed", "threads"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.stop_after_minutes is not None and not (
