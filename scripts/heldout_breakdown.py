@@ -29,9 +29,10 @@ import tyro
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
 from case_agent.heldout import batch_logits, check_heldout_split, heldout_draw
 from case_agent.network_policy import ensemble_logits
+from case_agent.train_config import MAX_HELDOUT_STATES
 from craft_sim.data.dataset import PairData
 from craft_sim.data.replay import demo_events, next_event
-from craft_sim.files import atomic_write_json
+from craft_sim.files import atomic_write_json, check_writable
 from craft_sim.oneshot.split import TEST
 from craft_sim.oneshot.waypoint import progress_index
 
@@ -71,11 +72,17 @@ def _fmt(x: float | None) -> str:
 def main(argv: list[str] | None = None) -> int:
     cmd = tyro.cli(HeldOutBreakdownCommand, args=argv, prog="scripts/heldout_breakdown.py",
                    description=__doc__.splitlines()[0])
-    if not cmd.checkpoints or cmd.threads < 1 or cmd.states < 1:
-        print(f"error: give one checkpoint or more, and --threads and --states >= 1 (got "
-              f"{len(cmd.checkpoints)} checkpoints, {cmd.threads} and {cmd.states})",
-              file=sys.stderr)
+    if not cmd.checkpoints or cmd.threads < 1 or not 1 <= cmd.states <= MAX_HELDOUT_STATES:
+        print(f"error: give one checkpoint or more, --threads >= 1 and --states in "
+              f"1..{MAX_HELDOUT_STATES} (got {len(cmd.checkpoints)} checkpoints, {cmd.threads} "
+              f"and {cmd.states})", file=sys.stderr)
         return 2
+    if cmd.out is not None:
+        try:
+            check_writable(cmd.out)
+        except OSError as e:  # before the work, not after it
+            print(f"error: --out {e}", file=sys.stderr)
+            return 2
     torch.set_num_threads(cmd.threads)
     try:
         payloads = [load_checkpoint(path) for path in cmd.checkpoints]

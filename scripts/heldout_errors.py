@@ -26,9 +26,10 @@ import tyro
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
 from case_agent.heldout import argmax_actions, check_heldout_split, heldout_draw
+from case_agent.train_config import MAX_HELDOUT_STATES
 from craft_sim.data.dataset import PairData
 from craft_sim.data.replay import demo_world
-from craft_sim.files import atomic_write_json
+from craft_sim.files import atomic_write_json, check_writable
 from craft_sim.oneshot.expert import ExpertFailure, Unsolvable, solve
 from craft_sim.oneshot.perturbed_demos import events_since
 from craft_sim.world.rules import RULES
@@ -64,10 +65,16 @@ def rest_length(start: World, now: World, tasks: tuple[str, ...], action: int) -
 def main(argv: list[str] | None = None) -> int:
     cmd = tyro.cli(HeldOutErrorsCommand, args=argv, prog="scripts/heldout_errors.py",
                    description=__doc__.splitlines()[0])
-    if cmd.threads < 1 or cmd.states < 1:
-        print(f"error: --threads and --states must be >= 1, got {cmd.threads} and "
-              f"{cmd.states}", file=sys.stderr)
+    if cmd.threads < 1 or not 1 <= cmd.states <= MAX_HELDOUT_STATES:
+        print(f"error: --threads must be >= 1 and --states in 1..{MAX_HELDOUT_STATES}, got "
+              f"{cmd.threads} and {cmd.states}", file=sys.stderr)
         return 2
+    if cmd.out is not None:
+        try:
+            check_writable(cmd.out)
+        except OSError as e:  # before the work, not after it
+            print(f"error: --out {e}", file=sys.stderr)
+            return 2
     torch.set_num_threads(cmd.threads)
     try:
         payload = load_checkpoint(cmd.checkpoint)

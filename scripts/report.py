@@ -582,6 +582,13 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if args.write_only and not any(finished(run_dir_of(args, j), args.samples) for j in jobs):
+        # (a mistyped --keep or --runs would otherwise replace the report's figures by 0/N)
+        source = args.keep if args.keep is not None else args.runs
+        print(f"error: --write-only: none of the protocol's {len(jobs)} runs is trained to "
+              f"{args.samples} samples in {source}; {args.results} is left as it is",
+              file=sys.stderr)
+        return 2
     deadline = Deadline(args.max_minutes, args.end_minutes)
     interrupted: Interrupted | None = None
 

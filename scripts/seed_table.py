@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +29,8 @@ from case_agent.evaluate import EvalConfig, best_mean_std
 from case_agent.heldout import HeldOutStates, check_heldout_split
 from case_agent.run_jobs import (evaluate_command, evaluation_current, run_script,
                                  single_thread_env)
-from craft_sim.files import atomic_write_json
+from case_agent.train_config import MAX_HELDOUT_STATES
+from craft_sim.files import atomic_write_json, check_writable
 from craft_sim.oneshot.episode import EVAL_SIZES
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -83,12 +85,18 @@ def main(argv: list[str] | None = None) -> int:
     if not cmd.checkpoints:
         print("error: give one checkpoint or more", file=sys.stderr)
         return 2
-    if cmd.episodes < len(EVAL_SIZES) or cmd.heldout_states < 1:
+    if cmd.episodes < len(EVAL_SIZES) or not 1 <= cmd.heldout_states <= MAX_HELDOUT_STATES:
         # the table has a column per list size: at least one episode of each
         print(f"error: --episodes must be >= {len(EVAL_SIZES)} (one per list size) and "
-              f"--heldout-states >= 1, got {cmd.episodes} and {cmd.heldout_states}",
-              file=sys.stderr)
+              f"--heldout-states in 1..{MAX_HELDOUT_STATES}, got {cmd.episodes} and "
+              f"{cmd.heldout_states}", file=sys.stderr)
         return 2
+    if cmd.out is not None:
+        try:
+            check_writable(cmd.out)
+        except OSError as e:  # before the work, not after it
+            print(f"error: --out {e}", file=sys.stderr)
+            return 2
     missing = [str(c) for c in cmd.checkpoints if not c.is_file()]
     if missing:
         print(f"error: no such checkpoint: {', '.join(missing)}", file=sys.stderr)
@@ -103,10 +111,21 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     torch.set_num_threads(1)
-    cmd.work.mkdir(parents=True, exist_ok=True)
+    try:
+        for checkpoint in cmd.checkpoints:  # every refusal before the first evaluation
+            check_heldout_split(cmd.data, load_checkpoint(checkpoint), checkpoint)
+        cmd.work.mkdir(parents=True, exist_ok=True)
+    except (ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     rows = []
     for checkpoint in cmd.checkpoints:
-        ev = evaluation(cmd, checkpoint)
+        try:
+            ev = evaluation(cmd, checkpoint)
+        except subprocess.CalledProcessError as e:  # its own message is above
+            print(f"error: scripts/evaluate.py failed on {checkpoint} (exit status "
+                  f"{e.returncode})", file=sys.stderr)
+            return 1
         rows.append({"model": str(checkpoint), "success": ev["success"],
                      "per_size": {s: ev["per_size"][str(s)]["success"] for s in EVAL_SIZES},
                      "heldout_accuracy": heldout_accuracy(cmd, checkpoint)})

@@ -371,3 +371,18 @@ def test_a_run_starts_only_if_its_measured_time_fits_before_the_end(tmp_path: Pa
                           text=True, timeout=60)
     assert proc.returncode == 2 and "--end-minutes 30.0 needs --max-minutes at most it" in \
         proc.stderr, proc.stderr
+
+
+def test_write_only_with_no_run_found_leaves_the_report(tmp_path: Path, capsys) -> None:
+    results = tmp_path / "results.md"
+    results.write_text("the report\n")
+    for where in (["--keep", str(tmp_path / "no_such_folder")],
+                  ["--runs", str(tmp_path / "no_runs")]):
+        assert report.main(["--write-only", "--results", str(results), *where]) == 2
+        err = capsys.readouterr().err
+        assert "none of the protocol's 17 runs is trained" in err and where[1] in err, err
+        assert results.read_text() == "the report\n"
+    _fake_run(tmp_path / "runs", "case_k4_s0", 10, {"eval_latent.json": 0.5})
+    assert report.main(["--write-only", "--results", str(results), "--runs",
+                        str(tmp_path / "runs"), "--samples", "2560"]) == 0
+    assert "Incomplete: 1/17 training runs" in results.read_text()

@@ -68,3 +68,15 @@ def test_a_missing_checkpoint_is_named(tmp_path: Path, capsys) -> None:
     assert "nope.pt" in capsys.readouterr().err
     assert seed_table.main([str(tmp_path / "nope.pt"), "--episodes", "2"]) == 2
     assert "--episodes must be >= 7 (one per list size)" in capsys.readouterr().err
+
+
+def test_a_bad_checkpoint_is_refused_before_any_evaluation(tmp_path: Path, capsys) -> None:
+    data = tiny_data(tmp_path / "tiny", n_train=30, n_test=20)
+    good = tiny_model(data, tmp_path / "runs", "s0", samples=64, seed=0)
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(good.read_bytes()[:1000])  # a copy cut short
+    work = tmp_path / "work"
+    argv = [str(good), str(bad), "--episodes", "7", "--data", str(data), "--work", str(work)]
+    assert seed_table.main(argv) == 2
+    assert f"{bad}" in capsys.readouterr().err
+    assert not work.exists()  # the good one was not evaluated first

@@ -627,6 +627,7 @@ def run_script(*args: str) -> subprocess.CompletedProcess:
     (("--samples", "0"), "samples must be >= 1, got 0"),
     (("--seed", "-1"), "seed must be >= 0, got -1"),
     (("--threads", "-2"), "threads must be >= 0, got -2"),
+    (("--heldout-states", "200000"), "heldout_states must be at most 131072, got 200000"),
     (("--lr", "abc"), "Error parsing --lr"),
     (("--channels", "8", "8"), "Expected 3 values"),
     (("--no-such-flag",), "Unrecognized options: --no-such-flag"),

@@ -15,6 +15,11 @@ PRECISIONS = ("fp32", "bf16", "auto")
 LR_SCHEDULES = ("constant", "cosine")
 
 
+# The held-out sample's largest size: each state holds six 33x30 RGB frames (18 KB), so this
+# is 2.3 GB in memory, and an accuracy near 0.96 is then known to a standard error of 0.0005.
+MAX_HELDOUT_STATES = 1 << 17
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """One training run. On the command line (scripts/train.py) every field is a flag, the
@@ -73,6 +78,9 @@ class TrainConfig:
                      "steps_per_pair", "heldout_states"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.heldout_states > MAX_HELDOUT_STATES:
+            raise ValueError(f"heldout_states must be at most {MAX_HELDOUT_STATES}, got "
+                             f"{self.heldout_states}")
         if self.batch_size % self.steps_per_pair:
             raise ValueError(f"steps_per_pair ({self.steps_per_pair}) must divide "
                              f"batch_size ({self.batch_size})")

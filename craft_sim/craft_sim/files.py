@@ -43,6 +43,22 @@ def atomic_write_json(path: str | Path, obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
 
 
+def check_writable(path: str | Path) -> None:
+    """Refuse (an OSError naming `path`) a file this process could not write, before the
+    work whose result it is to hold: creates its folder, then writes and removes the
+    temporary that atomic_path would use."""
+    path = Path(path)
+    try:
+        if path.is_dir():
+            raise IsADirectoryError(21, "it is a folder")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
+        tmp.write_bytes(b"")
+        tmp.unlink()
+    except OSError as e:
+        raise OSError(f"{path}: cannot write it: {e.strerror or e}") from e
+
+
 def file_sha256(path: str | Path) -> str:
     """The hex sha256 of a file's bytes (a model's identity in records)."""
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
