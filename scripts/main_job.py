@@ -29,12 +29,14 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Mapping
 from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
 
 from craft_sim.ros import system
+from craft_sim.ros.plumbing.processes import NodeProcess
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CHECKPOINT = ROOT / "case_agent" / "checkpoints" / "default.pt"
@@ -92,6 +94,20 @@ def refusals(logs: Path) -> list[str]:
             if "refused:" in line or "Error" in line:
                 found.append(f"{log.name}: {line.strip()}")
     return found[:10]
+
+
+def play(runner: subprocess.Popen, procs: Mapping[str, NodeProcess],
+         poll: float = 0.5) -> dict[str, int]:
+    """Wait for run_episodes; a node that exits first (a policy node refusing its
+    checkpoint, a crash) stops it at once instead of after its wait for the system (30 s)
+    or an episode's timeout. Returns the nodes that exited early: name -> exit status."""
+    while runner.poll() is None:
+        early = {n: p.proc.poll() for n, p in procs.items() if not p.alive()}
+        if early:
+            runner.send_signal(signal.SIGINT)
+            return early
+        time.sleep(poll)
+    return {}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -156,22 +172,29 @@ def main(argv: list[str] | None = None) -> int:
                                           policy_node=policy)]
         where = ["--pairs", str(a.pairs)]
     procs = system.start(specs, logs, env)
-    rc = 1
+    rc, early = 1, {}
     try:
-        runner = subprocess.run(
+        runner = subprocess.Popen(
             ["ros2", "run", "case_agent", "run_episodes", "--episodes", str(a.episodes),
              "--split", "test", "--seed", str(a.seed), "--summary", str(summary_path),
              *(["--timeout", str(a.timeout)] if a.timeout is not None else []), *where],
             env=env, cwd=ROOT)
-        rc = runner.returncode
+        try:
+            early = play(runner, procs)
+        finally:
+            if runner.poll() is None:  # (a KeyboardInterrupt: stop it as a user would)
+                runner.send_signal(signal.SIGINT)
+            rc = runner.wait()
     finally:
         time.sleep(1.0)  # let the recorder close the last episode's bag
         codes = system.stop(procs)
     dead = {n: c for n, c in codes.items() if c not in (0, -signal.SIGINT, 130)}
-    if dead:
+    if dead and not early:
         print(f"warning: nodes exited with {dead}; logs in {logs}", file=sys.stderr)
-    if rc != 0 or not summary_path.exists():
-        print(f"error: run_episodes failed (exit {rc}); logs in {logs}", file=sys.stderr)
+    if early or rc != 0 or not summary_path.exists():
+        why = (f"{', '.join(f'{n} exited (status {c})' for n, c in early.items())} before "
+               f"the episodes were done" if early else f"run_episodes failed (exit {rc})")
+        print(f"error: {why}; logs in {logs}", file=sys.stderr)
         for line in refusals(logs):  # what a node refused is most often the cause
             print(f"  {line}", file=sys.stderr)
         print(f"the last good run's results in {out} are kept; this run's partial output "

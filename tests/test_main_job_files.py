@@ -1,11 +1,12 @@
 """scripts/main_job.py's files: a run replaces the last run's results only once it has
 succeeded, and a failed one names what a node refused. (The whole job, over ROS, is
-`make demo`.)"""
+`make demo`; its failure over ROS is the last test here.)"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from sim_helpers import load_script
 
 main_job = load_script("main_job")
@@ -40,3 +41,21 @@ def test_the_refusals_in_the_node_logs_are_found(tmp_path: Path) -> None:
         "policy_node.log: policy_node: refused: mode network: /x.pt: not a readable "
         "checkpoint", "sim_node.log: ValueError: bad seed"]
     assert main_job.refusals(tmp_path / "none") == []
+
+
+def test_a_policy_node_refusing_its_checkpoint_stops_the_job_and_loses_nothing(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "summary.json").write_text("the last good run")
+    bad = tmp_path / "cut.pt"
+    bad.write_bytes(main_job.DEFAULT_CHECKPOINT.read_bytes()[:4096])  # a copy cut short
+    assert main_job.main(["--episodes", "1", "--no-bags", "--out", str(out),
+                          "--checkpoint", str(bad)]) == 1
+    err = capsys.readouterr().err
+    # Seen as the node's exit (not run_episodes' failure after its 30 s wait for a policy),
+    # with the node's own words.
+    assert "error: policy_node exited (status" in err and "before the episodes were done" \
+        in err, err
+    assert f"{bad}" in err.split("before the episodes were done", 1)[1], err
+    assert (out / "summary.json").read_text() == "the last good run"
