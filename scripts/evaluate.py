@@ -21,7 +21,7 @@ from case_agent.evaluate import (EvalConfig, format_table, make_episodes, run_ep
                                  summarize)
 from case_agent.expert_policy import ExpertPolicy
 from case_agent.policy import LOOKAHEADS, Policy
-from craft_sim.files import atomic_write_json, check_writable
+from craft_sim.files import atomic_write_json, why_unwritable
 from craft_sim.oneshot.episode import NoSolvableMap
 
 
@@ -75,11 +75,8 @@ def main(argv: list[str] | None = None) -> int:
         return fail("give --checkpoint or --expert-replay (one of them)")
     if a.ensemble and a.checkpoint is None:
         return fail("--ensemble needs --checkpoint (the first member)")
-    if a.out:
-        try:
-            check_writable(a.out)
-        except OSError as e:  # before the episodes, not after them
-            return fail(f"--out {e}")
+    if (why := why_unwritable(a.out)) is not None:  # before the episodes, not after them
+        return fail(f"--out {why}")
     payload: dict[str, Any] | None = None
     if a.checkpoint is not None:
         # torch only for a model: --help, a bad flag and --expert-replay need none (5 s)

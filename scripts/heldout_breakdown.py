@@ -32,7 +32,7 @@ from case_agent.network_policy import ensemble_logits
 from case_agent.train_config import MAX_HELDOUT_STATES
 from craft_sim.data.dataset import PairData
 from craft_sim.data.replay import demo_events, next_event
-from craft_sim.files import atomic_write_json, check_writable
+from craft_sim.files import atomic_write_json, why_unwritable
 from craft_sim.oneshot.split import TEST
 from craft_sim.oneshot.waypoint import progress_index
 
@@ -77,12 +77,9 @@ def main(argv: list[str] | None = None) -> int:
               f"1..{MAX_HELDOUT_STATES} (got {len(cmd.checkpoints)} checkpoints, {cmd.threads} "
               f"and {cmd.states})", file=sys.stderr)
         return 2
-    if cmd.out is not None:
-        try:
-            check_writable(cmd.out)
-        except OSError as e:  # before the work, not after it
-            print(f"error: --out {e}", file=sys.stderr)
-            return 2
+    if (why := why_unwritable(cmd.out)) is not None:  # before the work, not after it
+        print(f"error: --out {why}", file=sys.stderr)
+        return 2
     torch.set_num_threads(cmd.threads)
     try:
         payloads = [load_checkpoint(path) for path in cmd.checkpoints]

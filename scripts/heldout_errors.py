@@ -29,7 +29,7 @@ from case_agent.heldout import argmax_actions, check_heldout_split, heldout_draw
 from case_agent.train_config import MAX_HELDOUT_STATES
 from craft_sim.data.dataset import PairData
 from craft_sim.data.replay import demo_world
-from craft_sim.files import atomic_write_json, check_writable
+from craft_sim.files import atomic_write_json, why_unwritable
 from craft_sim.oneshot.expert import ExpertFailure, Unsolvable, solve
 from craft_sim.oneshot.perturbed_demos import events_since
 from craft_sim.world.rules import RULES
@@ -69,12 +69,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --threads must be >= 1 and --states in 1..{MAX_HELDOUT_STATES}, got "
               f"{cmd.threads} and {cmd.states}", file=sys.stderr)
         return 2
-    if cmd.out is not None:
-        try:
-            check_writable(cmd.out)
-        except OSError as e:  # before the work, not after it
-            print(f"error: --out {e}", file=sys.stderr)
-            return 2
+    if (why := why_unwritable(cmd.out)) is not None:  # before the work, not after it
+        print(f"error: --out {why}", file=sys.stderr)
+        return 2
     torch.set_num_threads(cmd.threads)
     try:
         payload = load_checkpoint(cmd.checkpoint)

@@ -24,7 +24,7 @@ from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.heldout import check_heldout_split, heldout_draw
 from case_agent.train import TrainConfig
 from craft_sim.data.dataset import PairData
-from craft_sim.files import atomic_write_json, check_writable
+from craft_sim.files import atomic_write_json, why_unwritable
 from craft_sim.oneshot.split import TEST
 
 
@@ -45,12 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     if cmd.threads < 1:
         print(f"error: --threads must be >= 1, got {cmd.threads}", file=sys.stderr)
         return 2
-    if cmd.out is not None:
-        try:
-            check_writable(cmd.out)
-        except OSError as e:  # before the work, not after it
-            print(f"error: --out {e}", file=sys.stderr)
-            return 2
+    if (why := why_unwritable(cmd.out)) is not None:  # before the work, not after it
+        print(f"error: --out {why}", file=sys.stderr)
+        return 2
     torch.set_num_threads(cmd.threads)
     try:
         payload = load_checkpoint(cmd.checkpoint)

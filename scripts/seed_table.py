@@ -30,7 +30,7 @@ from case_agent.heldout import HeldOutStates, check_heldout_split
 from case_agent.run_jobs import (evaluate_command, evaluation_current, run_script,
                                  single_thread_env)
 from case_agent.train_config import MAX_HELDOUT_STATES
-from craft_sim.files import atomic_write_json, check_writable
+from craft_sim.files import atomic_write_json, why_unwritable
 from craft_sim.oneshot.episode import EVAL_SIZES
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -91,12 +91,9 @@ def main(argv: list[str] | None = None) -> int:
               f"--heldout-states in 1..{MAX_HELDOUT_STATES}, got {cmd.episodes} and "
               f"{cmd.heldout_states}", file=sys.stderr)
         return 2
-    if cmd.out is not None:
-        try:
-            check_writable(cmd.out)
-        except OSError as e:  # before the work, not after it
-            print(f"error: --out {e}", file=sys.stderr)
-            return 2
+    if (why := why_unwritable(cmd.out)) is not None:  # before the work, not after it
+        print(f"error: --out {why}", file=sys.stderr)
+        return 2
     missing = [str(c) for c in cmd.checkpoints if not c.is_file()]
     if missing:
         print(f"error: no such checkpoint: {', '.join(missing)}", file=sys.stderr)

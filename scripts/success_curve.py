@@ -24,7 +24,7 @@ from case_agent.checkpoint import (load_checkpoint, model_from_checkpoint, polic
                                    training_test_fraction)
 from case_agent.evaluate import EvalConfig, make_episodes, run_episodes, summarize
 from case_agent.network_policy import NetworkPolicy
-from craft_sim.files import atomic_path, atomic_write_json, check_writable
+from craft_sim.files import atomic_path, atomic_write_json, why_unwritable
 
 
 def snapshots(run: Path) -> list[Path]:
@@ -80,12 +80,9 @@ def main(argv: list[str] | None = None) -> int:
     if a.threads < 1:
         print(f"error: --threads must be >= 1, got {a.threads}", file=sys.stderr)
         return 2
-    if a.plot:
-        try:
-            check_writable(a.plot)
-        except OSError as e:  # before the evaluations, not after them
-            print(f"error: --plot {e}", file=sys.stderr)
-            return 2
+    if (why := why_unwritable(a.plot)) is not None:  # before the evaluations, not after
+        print(f"error: --plot {why}", file=sys.stderr)
+        return 2
     torch.set_num_threads(a.threads)
     known = []
     for item in a.known:

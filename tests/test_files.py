@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from craft_sim.files import atomic_path, atomic_write_json, check_writable
+from craft_sim.files import atomic_path, atomic_write_json, why_unwritable
 
 
 def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path: Path) -> None:
@@ -31,13 +31,15 @@ def test_the_temporary_keeps_the_extension_and_the_file_is_readable_by_others(
     assert target.stat().st_mode & 0o044  # not mkstemp's private 0600
 
 
-def test_check_writable_names_the_file_it_could_not_write_and_leaves_nothing(
+def test_why_unwritable_names_the_file_it_could_not_write_and_leaves_nothing(
         tmp_path: Path) -> None:
     (tmp_path / "a_file").write_text("x")
-    for bad in (tmp_path / "a_file" / "out.json", tmp_path):  # under a file; a folder
-        with pytest.raises(OSError, match=f"{bad}: cannot write it"):
-            check_writable(bad)
+    for bad, why in ((tmp_path / "a_file" / "sub" / "out.json",
+                      f"{tmp_path / 'a_file'} is a file, not a folder"),
+                     (tmp_path, "it is a folder"), (Path("/proc/x/out.json"),
+                                                    "No such file or directory")):
+        assert why_unwritable(bad) == f"{bad}: cannot write it: {why}"
     good = tmp_path / "new" / "out.json"
-    check_writable(good)  # its folder is made, no file is left in it
-    assert good.parent.is_dir() and list(good.parent.iterdir()) == []
+    assert why_unwritable(good) is None and why_unwritable(None) is None
+    assert good.parent.is_dir() and list(good.parent.iterdir()) == []  # its folder, empty
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "new"]

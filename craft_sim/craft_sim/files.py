@@ -43,20 +43,26 @@ def atomic_write_json(path: str | Path, obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
 
 
-def check_writable(path: str | Path) -> None:
-    """Refuse (an OSError naming `path`) a file this process could not write, before the
-    work whose result it is to hold: creates its folder, then writes and removes the
-    temporary that atomic_path would use."""
+def why_unwritable(path: str | Path | None) -> str | None:
+    """Why this process could not write the file `path` ("PATH: cannot write it: ..."), or
+    None when it can (or `path` is None): asked before the work whose result the file is to
+    hold. Creates its folder, then writes and removes the temporary atomic_path uses."""
+    if path is None:
+        return None
     path = Path(path)
     try:
         if path.is_dir():
-            raise IsADirectoryError(21, "it is a folder")
+            return f"{path}: cannot write it: it is a folder"
+        above = next((d for d in path.parents if d.exists()), None)
+        if above is not None and not above.is_dir():
+            return f"{path}: cannot write it: {above} is a file, not a folder"
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
         tmp.write_bytes(b"")
         tmp.unlink()
     except OSError as e:
-        raise OSError(f"{path}: cannot write it: {e.strerror or e}") from e
+        return f"{path}: cannot write it: {e.strerror or e}"
+    return None
 
 
 def file_sha256(path: str | Path) -> str:
