@@ -96,18 +96,44 @@ def refusals(logs: Path) -> list[str]:
     return found[:10]
 
 
-def play(runner: subprocess.Popen, procs: Mapping[str, NodeProcess],
-         poll: float = 0.5) -> dict[str, int]:
-    """Wait for run_episodes; a node that exits first (a policy node refusing its
-    checkpoint, a crash) stops it at once instead of after its wait for the system (30 s)
-    or an episode's timeout. Returns the nodes that exited early: name -> exit status."""
-    while runner.poll() is None:
-        early = {n: p.proc.poll() for n, p in procs.items() if not p.alive()}
-        if early:
-            runner.send_signal(signal.SIGINT)
-            return early
+# What sim_node, reference_server and policy_node log once they are up (bag_recorder logs
+# none: it is not waited for).
+READY_LINE = "]: ready: "
+SAYS_READY = ("sim_node", "reference_server", "policy_node")
+
+
+def startup_exits(procs: Mapping[str, NodeProcess], specs: list[system.NodeSpec],
+                  timeout: float = 60.0, poll: float = 0.2) -> dict[str, int]:
+    """Wait until each node that says when it is up has said so (its log's READY_LINE);
+    the ones that exited instead (a policy node refusing its checkpoint, a parameter
+    refused): label -> exit status, seen at once instead of after run_episodes' 30 s wait
+    for them. Empty when all are up, or some still start after `timeout` (run_episodes'
+    own wait then tells). Once the episodes run, a lost node is run_episodes' to handle
+    (with several pairs the others take the rest)."""
+    waiting = {spec.label for spec in specs if spec.executable in SAYS_READY}
+    deadline = time.monotonic() + timeout
+    while waiting and time.monotonic() < deadline:
+        exited = {n: p.proc.returncode for n, p in procs.items() if not p.alive()}
+        if exited:
+            return exited
+        waiting = {n for n in waiting if READY_LINE not in procs[n].log()}
         time.sleep(poll)
     return {}
+
+
+def stop_runner(runner: subprocess.Popen, grace: float = 5.0) -> None:
+    """Stop run_episodes as a user would (SIGINT: it says what it did), then harder where
+    that is not heard (a process started in the background ignores SIGINT). Not
+    subprocess.run's SIGKILL, which kills `ros2` only and orphans the episodes' runner."""
+    for stop in (signal.SIGINT, signal.SIGTERM):
+        runner.send_signal(stop)  # (the `ros2` launcher passes both on)
+        try:
+            runner.wait(grace)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+    runner.kill()
+    runner.wait()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -139,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     t0 = time.monotonic()
-    out = a.out
+    out = a.out.resolve()  # run_episodes runs in the repository's root
     # The run plays into out/incomplete/ and replaces the last run's bags and summary only
     # once it has succeeded: a failed run (a bad checkpoint, a dead node) loses nothing.
     staging = out / "incomplete"
@@ -174,26 +200,29 @@ def main(argv: list[str] | None = None) -> int:
     procs = system.start(specs, logs, env)
     rc, early = 1, {}
     try:
-        runner = subprocess.Popen(
-            ["ros2", "run", "case_agent", "run_episodes", "--episodes", str(a.episodes),
-             "--split", "test", "--seed", str(a.seed), "--summary", str(summary_path),
-             *(["--timeout", str(a.timeout)] if a.timeout is not None else []), *where],
-            env=env, cwd=ROOT)
-        try:
-            early = play(runner, procs)
-        finally:
-            if runner.poll() is None:  # (a KeyboardInterrupt: stop it as a user would)
-                runner.send_signal(signal.SIGINT)
-            rc = runner.wait()
+        early = startup_exits(procs, specs)
+        if not early:
+            runner = subprocess.Popen(
+                ["ros2", "run", "case_agent", "run_episodes", "--episodes", str(a.episodes),
+                 "--split", "test", "--seed", str(a.seed), "--summary", str(summary_path),
+                 *(["--timeout", str(a.timeout)] if a.timeout is not None else []), *where],
+                env=env, cwd=ROOT)
+            try:
+                rc = runner.wait()
+            except KeyboardInterrupt:
+                stop_runner(runner)
+                raise
     finally:
         time.sleep(1.0)  # let the recorder close the last episode's bag
         codes = system.stop(procs)
-    dead = {n: c for n, c in codes.items() if c not in (0, -signal.SIGINT, 130)}
-    if dead and not early:
+    dead = {n: c for n, c in codes.items()
+            if c not in (0, -signal.SIGINT, 130) and n not in early}
+    if dead:
         print(f"warning: nodes exited with {dead}; logs in {logs}", file=sys.stderr)
     if early or rc != 0 or not summary_path.exists():
-        why = (f"{', '.join(f'{n} exited (status {c})' for n, c in early.items())} before "
-               f"the episodes were done" if early else f"run_episodes failed (exit {rc})")
+        why = (", ".join(f"{n} exited (status {c}) on starting" for n, c in early.items())
+               if early else f"run_episodes failed (exit {rc})" if rc != 0
+               else f"run_episodes exited 0 but wrote no summary at {summary_path}")
         print(f"error: {why}; logs in {logs}", file=sys.stderr)
         for line in refusals(logs):  # what a node refused is most often the cause
             print(f"  {line}", file=sys.stderr)
@@ -231,5 +260,15 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt  # main's finally stops the nodes
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    # SIGTERM (`kill`, a job scheduler) stops the job as Ctrl-C does: its nodes with it.
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:
+        print("main_job: interrupted; its nodes are stopped", file=sys.stderr)
+        sys.exit(130)

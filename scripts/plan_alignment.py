@@ -22,7 +22,7 @@ import tyro
 from case_agent.alignment import plan_alignment
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.heldout import check_heldout_split, heldout_draw
-from case_agent.train import TrainConfig
+from case_agent.train_config import MAX_HELDOUT_STATES, TrainConfig
 from craft_sim.data.dataset import PairData
 from craft_sim.files import atomic_write_json, why_unwritable
 from craft_sim.oneshot.split import TEST
@@ -42,8 +42,11 @@ class PlanAlignmentCommand:
 def main(argv: list[str] | None = None) -> int:
     cmd = tyro.cli(PlanAlignmentCommand, args=argv, prog="scripts/plan_alignment.py",
                    description=__doc__.splitlines()[0])
-    if cmd.threads < 1:
-        print(f"error: --threads must be >= 1, got {cmd.threads}", file=sys.stderr)
+    if cmd.threads < 1 or (cmd.states is not None
+                           and not 2 <= cmd.states <= MAX_HELDOUT_STATES):
+        # (at least 2: its figures are distances between states)
+        print(f"error: --threads must be >= 1 and --states in 2..{MAX_HELDOUT_STATES}, got "
+              f"{cmd.threads} and {cmd.states}", file=sys.stderr)
         return 2
     if (why := why_unwritable(cmd.out)) is not None:  # before the work, not after it
         print(f"error: --out {why}", file=sys.stderr)
@@ -60,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     train_config = payload["train_config"]
     states = cmd.states if cmd.states is not None else int(
         train_config.get("heldout_states", TrainConfig.heldout_states))
-    if states < 2:
+    if states < 2:  # the run's own, from a run of --heldout-states 1
         print(f"error: --states must be at least 2 (distances between states), got {states}",
               file=sys.stderr)
         return 2

@@ -41,6 +41,7 @@ from case_agent.run_jobs import (PY, Deadline, Interrupted, evaluate_command, ev
                                  keep_run, kept_record, kept_scalars, run_pool, run_script,
                                  single_thread_env, steps_done, trained_to)
 from case_agent.train import LR_SCHEDULES, PRECISIONS, TrainConfig, logged_scalars
+from case_agent.train_config import MAX_HELDOUT_STATES
 from craft_sim.files import atomic_path, atomic_write_bytes, file_sha256
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -93,6 +94,9 @@ class ReportConfig:
         for name in ("samples", "jobs", "episodes", "heldout_states"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.heldout_states > MAX_HELDOUT_STATES:
+            raise ValueError(f"heldout_states must be at most {MAX_HELDOUT_STATES}, got "
+                             f"{self.heldout_states}")
 
 
 @dataclass(frozen=True)

@@ -110,10 +110,16 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     try:
         for checkpoint in cmd.checkpoints:  # every refusal before the first evaluation
-            check_heldout_split(cmd.data, load_checkpoint(checkpoint), checkpoint)
-        cmd.work.mkdir(parents=True, exist_ok=True)
-    except (ValueError, OSError) as e:
+            payload = load_checkpoint(checkpoint)
+            model_from_checkpoint(payload, checkpoint)  # its weights fit its network
+            check_heldout_split(cmd.data, payload, checkpoint)
+    except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    try:
+        cmd.work.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        print(f"error: --work {cmd.work}: cannot make it: {e.strerror or e}", file=sys.stderr)
         return 2
     rows = []
     for checkpoint in cmd.checkpoints:

@@ -12,7 +12,8 @@ from sim_helpers import load_script
 CASES = [
     ("success_curve", ["runs/none"], "error: --threads must be >= 1, got 0"),
     ("diagnose", ["--checkpoint", "none.pt"], "error: --threads must be >= 1, got 0"),
-    ("plan_alignment", ["--checkpoint", "none.pt"], "error: --threads must be >= 1, got 0"),
+    ("plan_alignment", ["--checkpoint", "none.pt"], "error: --threads must be >= 1 and "
+     "--states in 2..131072, got 0 and None"),
     ("heldout_errors", ["--checkpoint", "none.pt"], "error: --threads must be >= 1 and "
      "--states in 1..131072, got 0 and 4096"),
     ("heldout_breakdown", ["--checkpoints", "none.pt"], "error: give one checkpoint or more, "
@@ -64,9 +65,10 @@ def test_an_output_that_cannot_be_written_is_refused_before_the_work(
 @pytest.mark.parametrize("script,args,flag", [
     ("heldout_errors", ["--checkpoint", "none.pt"], "--states"),
     ("heldout_breakdown", ["--checkpoints", "none.pt"], "--states"),
+    ("plan_alignment", ["--checkpoint", "none.pt"], "--states"),
     ("seed_table", ["none.pt"], "--heldout-states")])
 def test_a_held_out_sample_beyond_memory_is_refused(script: str, args: list[str], flag: str,
                                                    capsys: pytest.CaptureFixture[str]) -> None:
     assert load_script(script).main([*args, flag, "100000000"]) == 2
     err = capsys.readouterr().err
-    assert "in 1..131072" in err and "100000000" in err, err
+    assert "..131072" in err and "100000000" in err, err

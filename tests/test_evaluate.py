@@ -598,11 +598,15 @@ def test_evaluate_script_errors(tmp_path: Path, capsys: pytest.CaptureFixture[st
                           (("--expert-replay", "--seed", "-1"), "seed must be >= 0, got -1"),
                           (("--expert-replay", "--threads", "-1"),
                            "threads must be >= 0, got -1"),
-                          (("--expert-replay", "--episodes", "2", "--out", "/proc/x/e.json"),
-                           "error: --out /proc/x/e.json: cannot write it"),
                           (("--expert-replay", "--no-such-flag"), "Unrecognized options")):
         code, err = status_and_stderr(*args)
         assert code == 2 and message in err, (args, err)
+    # An output it could not write is refused before the episodes, not after them.
+    code = script_status("evaluate", ["--expert-replay", "--episodes", "2", "--out",
+                                      "/proc/x/e.json"])
+    out, err = capsys.readouterr()
+    assert code == 2 and "error: --out /proc/x/e.json: cannot write it" in err, err
+    assert "episodes made" not in out and "success" not in out, out
     good = tmp_path / "good.pt"
     save_checkpoint(good, lively_model("case"), train_config={"k": 3})
     code, err = status_and_stderr("--checkpoint", str(good), "--episodes", "2",

@@ -39,7 +39,11 @@ def test_why_unwritable_names_the_file_it_could_not_write_and_leaves_nothing(
                      (tmp_path, "it is a folder"), (Path("/proc/x/out.json"),
                                                     "No such file or directory")):
         assert why_unwritable(bad) == f"{bad}: cannot write it: {why}"
-    good = tmp_path / "new" / "out.json"
-    assert why_unwritable(good) is None and why_unwritable(None) is None
-    assert good.parent.is_dir() and list(good.parent.iterdir()) == []  # its folder, empty
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "new"]
+    (tmp_path / "link").symlink_to(tmp_path / "gone")
+    assert why_unwritable(tmp_path / "link" / "out.json") == \
+        f"{tmp_path / 'link' / 'out.json'}: cannot write it: {tmp_path / 'link'} is a broken link"
+    for good in (tmp_path / "new" / "deeper" / "out.json", tmp_path / "a_file"):
+        assert why_unwritable(good) is None
+    assert why_unwritable(None) is None
+    # nothing left: not the folders it made to try, nor its temporary
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "link"]

@@ -43,19 +43,23 @@ def test_the_refusals_in_the_node_logs_are_found(tmp_path: Path) -> None:
     assert main_job.refusals(tmp_path / "none") == []
 
 
-def test_a_policy_node_refusing_its_checkpoint_stops_the_job_and_loses_nothing(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    out = tmp_path / "out"
-    out.mkdir()
-    (out / "summary.json").write_text("the last good run")
+def test_a_run_from_another_folder_then_a_refused_checkpoint_that_loses_nothing(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # A relative --out is the caller's folder's, not the repository's (where run_episodes
+    # runs).
+    monkeypatch.chdir(tmp_path)
+    assert main_job.main(["--episodes", "1", "--no-bags", "--out", "out"]) == 0
+    summary = (tmp_path / "out" / "summary.json").read_bytes()
+    assert b'"episodes"' in summary and not (tmp_path / "out" / "incomplete").exists()
     bad = tmp_path / "cut.pt"
     bad.write_bytes(main_job.DEFAULT_CHECKPOINT.read_bytes()[:4096])  # a copy cut short
-    assert main_job.main(["--episodes", "1", "--no-bags", "--out", str(out),
+    capsys.readouterr()
+    assert main_job.main(["--episodes", "1", "--no-bags", "--out", "out",
                           "--checkpoint", str(bad)]) == 1
     err = capsys.readouterr().err
-    # Seen as the node's exit (not run_episodes' failure after its 30 s wait for a policy),
-    # with the node's own words.
-    assert "error: policy_node exited (status" in err and "before the episodes were done" \
-        in err, err
-    assert f"{bad}" in err.split("before the episodes were done", 1)[1], err
-    assert (out / "summary.json").read_text() == "the last good run"
+    # Seen as the node's exit on starting (not as run_episodes' failure after its 30 s
+    # wait for a policy), with the node's own words; the last good run's summary kept.
+    assert "error: policy_node exited (status 2) on starting" in err, err
+    assert f"{bad}" in err.split("on starting", 1)[1], err
+    assert (tmp_path / "out" / "summary.json").read_bytes() == summary

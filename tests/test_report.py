@@ -101,6 +101,8 @@ def test_counts_below_one_are_refused_before_any_job() -> None:
     for name in ("samples", "jobs", "episodes", "heldout_states"):
         with pytest.raises(ValueError, match=f"{name} must be >= 1, got 0"):
             report.ReportConfig(**{name: 0})
+    with pytest.raises(ValueError, match="heldout_states must be at most 131072, got 200000"):
+        report.ReportConfig(heldout_states=200_000)
 
 
 def test_the_cited_report_command_lines_parse() -> None:

@@ -9,6 +9,7 @@ import statistics
 from pathlib import Path
 
 import pytest
+import torch
 from agent_helpers import tiny_model
 from sim_helpers import load_script, tiny_data
 
@@ -73,10 +74,22 @@ def test_a_missing_checkpoint_is_named(tmp_path: Path, capsys) -> None:
 def test_a_bad_checkpoint_is_refused_before_any_evaluation(tmp_path: Path, capsys) -> None:
     data = tiny_data(tmp_path / "tiny", n_train=30, n_test=20)
     good = tiny_model(data, tmp_path / "runs", "s0", samples=64, seed=0)
-    bad = tmp_path / "bad.pt"
-    bad.write_bytes(good.read_bytes()[:1000])  # a copy cut short
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes(good.read_bytes()[:1000])  # a copy cut short
+    misfit = tmp_path / "misfit.pt"  # readable, but a weight of another shape
+    payload = load_checkpoint(good)
+    name = next(iter(payload["model"]))
+    payload["model"][name] = torch.zeros(3, 3)
+    torch.save(payload, misfit)
     work = tmp_path / "work"
-    argv = [str(good), str(bad), "--episodes", "7", "--data", str(data), "--work", str(work)]
-    assert seed_table.main(argv) == 2
-    assert f"{bad}" in capsys.readouterr().err
-    assert not work.exists()  # the good one was not evaluated first
+    for bad, why in ((cut, "not a readable checkpoint"), (misfit, "weights do not fit")):
+        argv = [str(good), str(bad), "--episodes", "7", "--data", str(data), "--work",
+                str(work)]
+        assert seed_table.main(argv) == 2
+        err = capsys.readouterr().err
+        assert f"{bad}" in err and why in err, err
+        assert not work.exists()  # the good one was not evaluated first
+    (tmp_path / "a_file").write_text("")
+    assert seed_table.main([str(good), "--episodes", "7", "--data", str(data), "--work",
+                            str(tmp_path / "a_file")]) == 2
+    assert f"error: --work {tmp_path / 'a_file'}: cannot make it" in capsys.readouterr().err

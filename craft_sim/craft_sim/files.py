@@ -46,22 +46,29 @@ def atomic_write_json(path: str | Path, obj: Any) -> None:
 def why_unwritable(path: str | Path | None) -> str | None:
     """Why this process could not write the file `path` ("PATH: cannot write it: ..."), or
     None when it can (or `path` is None): asked before the work whose result the file is to
-    hold. Creates its folder, then writes and removes the temporary atomic_path uses."""
+    hold. Tries it: makes the folders, writes and removes atomic_path's temporary, then
+    removes the folders it made (a refused command leaves nothing behind)."""
     if path is None:
         return None
     path = Path(path)
+    if path.is_dir():
+        return f"{path}: cannot write it: it is a folder"
+    above = next((d for d in path.parents if d.exists() or d.is_symlink()), None)
+    if above is not None and not above.is_dir():
+        what = "a broken link" if not above.exists() else "a file, not a folder"
+        return f"{path}: cannot write it: {above} is {what}"
+    made = [d for d in path.parents if not d.exists()]  # deepest first
     try:
-        if path.is_dir():
-            return f"{path}: cannot write it: it is a folder"
-        above = next((d for d in path.parents if d.exists()), None)
-        if above is not None and not above.is_dir():
-            return f"{path}: cannot write it: {above} is a file, not a folder"
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
         tmp.write_bytes(b"")
         tmp.unlink()
     except OSError as e:
         return f"{path}: cannot write it: {e.strerror or e}"
+    finally:
+        for d in made:
+            if d.is_dir():
+                d.rmdir()
     return None
 
 

@@ -82,6 +82,7 @@ class NodeProcess:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         command = [ros2(), "run", pkg, exe, *args]  # first: it raises when there is no ros2
         self._log = open(self.log_path, "ab")
+        self._log_start = self.log_path.stat().st_size  # an earlier process's lines before
         try:
             self.proc = subprocess.Popen(command, stdout=self._log, stderr=subprocess.STDOUT,
                                          env=dict(os.environ) if env is None else env)
@@ -90,7 +91,10 @@ class NodeProcess:
             raise
 
     def log(self) -> str:
-        return self.log_path.read_text(errors="replace")
+        """What this process has written to its log (not an earlier one's, in the same file)."""
+        with open(self.log_path, "rb") as f:
+            f.seek(self._log_start)
+            return f.read().decode(errors="replace")
 
     def wait_log(self, text: str, timeout: float = 10.0) -> None:
         wait_for(lambda: text in self.log(), timeout, f"{text!r} in the log of {self.name}")
