@@ -45,8 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     if cmd.threads < 1 or (cmd.states is not None
                            and not 2 <= cmd.states <= MAX_HELDOUT_STATES):
         # (at least 2: its figures are distances between states)
+        states = "the run's" if cmd.states is None else cmd.states
         print(f"error: --threads must be >= 1 and --states in 2..{MAX_HELDOUT_STATES}, got "
-              f"{cmd.threads} and {cmd.states}", file=sys.stderr)
+              f"{cmd.threads} and {states}", file=sys.stderr)
         return 2
     if (why := why_unwritable(cmd.out)) is not None:  # before the work, not after it
         print(f"error: --out {why}", file=sys.stderr)

@@ -13,7 +13,7 @@ CASES = [
     ("success_curve", ["runs/none"], "error: --threads must be >= 1, got 0"),
     ("diagnose", ["--checkpoint", "none.pt"], "error: --threads must be >= 1, got 0"),
     ("plan_alignment", ["--checkpoint", "none.pt"], "error: --threads must be >= 1 and "
-     "--states in 2..131072, got 0 and None"),
+     "--states in 2..131072, got 0 and the run's"),
     ("heldout_errors", ["--checkpoint", "none.pt"], "error: --threads must be >= 1 and "
      "--states in 1..131072, got 0 and 4096"),
     ("heldout_breakdown", ["--checkpoints", "none.pt"], "error: give one checkpoint or more, "
