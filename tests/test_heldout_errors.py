@@ -51,7 +51,8 @@ def test_a_model_of_another_split_or_a_bad_file_is_refused(tmp_path: Path, capsy
     assert "nope.pt: checkpoint file not found" in capsys.readouterr().err
     assert heldout_errors.main(["--checkpoint", str(model_path), *common,
                                 "--threads", "0"]) == 2
-    assert "--threads and --states must be >= 1" in capsys.readouterr().err
+    assert "--threads must be >= 1 and --states in 1..131072, got 0 and 50" in \
+        capsys.readouterr().err
     assert not (tmp_path / "e.json").exists()
 
 

@@ -75,4 +75,4 @@ def test_the_script_writes_its_figures_and_refuses_a_bad_checkpoint(states, tmp_
     assert plan_alignment_script.main([
         "--checkpoint", str(tmp_path / "runs" / "t" / "model.pt"), "--data", str(data),
         "--states", "1"]) == 2
-    assert "--states must be at least 2" in capsys.readouterr().err
+    assert "--states in 2..131072, got 1 and 1" in capsys.readouterr().err
