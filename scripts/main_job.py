@@ -36,7 +36,7 @@ import imageio.v3 as iio
 import numpy as np
 
 from craft_sim.ros import system
-from craft_sim.ros.plumbing.processes import NodeProcess
+from craft_sim.ros.plumbing.processes import NodeProcess, kill_with_children
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CHECKPOINT = ROOT / "case_agent" / "checkpoints" / "default.pt"
@@ -122,18 +122,14 @@ def startup_exits(procs: Mapping[str, NodeProcess], specs: list[system.NodeSpec]
 
 
 def stop_runner(runner: subprocess.Popen, grace: float = 5.0) -> None:
-    """Stop run_episodes as a user would (SIGINT: it says what it did), then harder where
-    that is not heard (a process started in the background ignores SIGINT). Not
-    subprocess.run's SIGKILL, which kills `ros2` only and orphans the episodes' runner."""
-    for stop in (signal.SIGINT, signal.SIGTERM):
-        runner.send_signal(stop)  # (the `ros2` launcher passes both on)
-        try:
-            runner.wait(grace)
-            return
-        except subprocess.TimeoutExpired:
-            continue
-    runner.kill()
-    runner.wait()
+    """Stop run_episodes as a user would (SIGINT, which the `ros2` launcher passes on),
+    then with its children where that is not heard (a process started in the background
+    ignores SIGINT). Not subprocess.run's SIGKILL of `ros2` alone, which orphans it."""
+    runner.send_signal(signal.SIGINT)
+    try:
+        runner.wait(grace)
+    except subprocess.TimeoutExpired:
+        kill_with_children(runner)
 
 
 def main(argv: list[str] | None = None) -> int:

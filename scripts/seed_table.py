@@ -72,8 +72,7 @@ def heldout_accuracy(cmd: SeedTableCommand, checkpoint: Path) -> float:
         return json.loads(out.read_text())["accuracy"]
     payload = load_checkpoint(checkpoint)
     model = model_from_checkpoint(payload, checkpoint).eval()
-    k = int(payload["train_config"]["k"])
-    check_heldout_split(cmd.data, payload, checkpoint)
+    k = int(payload["train_config"]["k"])  # (its split: checked by main before any work)
     accuracy = HeldOutStates(cmd.data, cmd.heldout_states, k).evaluate(model)["accuracy"]
     atomic_write_json(out, {"checkpoint": str(checkpoint), "accuracy": accuracy})
     return accuracy
