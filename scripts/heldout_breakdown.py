@@ -10,10 +10,17 @@ heldout/accuracy (case_agent.heldout):
 - the seed: with several checkpoints, the states that all of them get wrong (1 minus that
   is the accuracy of an oracle that picks, per state, a model that is right: the most that
   choosing among their answers can give) and the accuracy of their ensemble (the argmax of
-  the mean of their log-probabilities, which may also be right where all are wrong).
+  the mean of their log-probabilities, which may also be right where all are wrong);
+- the waypoint (`--lookaheads`): each model's accuracy on the same (pair, t) with the
+  reference waypoint R_I at other lookaheads, I = min(p + k, T), and that of the mean of
+  its log-probabilities over those k (a per-state average over the waypoint choice, the
+  cheapest ensemble one model has). If accuracy hardly moves with k, the waypoint's
+  position is not what limits the imitation.
 
     python scripts/heldout_breakdown.py --checkpoints case_agent/checkpoints/default.pt \
         runs/agent/case_ci_w128_dart10_s0/model.pt
+    python scripts/heldout_breakdown.py --checkpoints case_agent/checkpoints/default.pt \
+        --lookaheads 1 2 3 4 5 6 7 8
 """
 
 from __future__ import annotations
@@ -46,6 +53,11 @@ class HeldOutBreakdownCommand:
     states: int = 4096  # as train.py's --heldout-states
     threads: int = 1
     out: Path | None = None  # also write the figures as JSON here
+    # also score each model with the waypoints at these lookaheads k (0..MAX_LOOKAHEAD)
+    lookaheads: tuple[int, ...] = ()
+
+
+MAX_LOOKAHEAD = 1024  # far past any demo's length (I is clipped to T)
 
 
 def same_subtask(data: PairData, idx: dict[str, np.ndarray]) -> np.ndarray:
@@ -65,6 +77,17 @@ def same_subtask(data: PairData, idx: dict[str, np.ndarray]) -> np.ndarray:
     return out
 
 
+def lookahead_scores(model: torch.nn.Module, at_k: dict[int, dict[str, np.ndarray]],
+                     label: torch.Tensor) -> dict:
+    """One model's accuracy on the held-out batches of several lookaheads k (the same
+    states, other waypoints), and that of the mean of its log-probabilities over them."""
+    lps = {j: torch.log_softmax(batch_logits(model, b), dim=1) for j, b in at_k.items()}
+    mean = torch.stack(list(lps.values())).mean(0)
+    return {"accuracy_by_lookahead": {j: float((lp.argmax(1) == label).float().mean())
+                                      for j, lp in lps.items()},
+            "accuracy_over_lookaheads": float((mean.argmax(1) == label).float().mean())}
+
+
 def _fmt(x: float | None) -> str:
     return "-" if x is None else f"{x:.4f}"
 
@@ -76,6 +99,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: give one checkpoint or more, --threads >= 1 and --states in "
               f"1..{MAX_HELDOUT_STATES} (got {len(cmd.checkpoints)} checkpoints, {cmd.threads} "
               f"and {cmd.states})", file=sys.stderr)
+        return 2
+    if bad := [k for k in cmd.lookaheads if not 0 <= k <= MAX_LOOKAHEAD]:
+        print(f"error: --lookaheads must be in 0..{MAX_LOOKAHEAD}, got {bad}", file=sys.stderr)
         return 2
     if (why := why_unwritable(cmd.out)) is not None:  # before the work, not after it
         print(f"error: --out {why}", file=sys.stderr)
@@ -93,7 +119,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    idx, batch = heldout_draw(data, cmd.states, ks.pop())
+    k = ks.pop()
+    idx, batch = heldout_draw(data, cmd.states, k)
+    # The same (pair, t) at other lookaheads: the draw does not depend on k.
+    at_k = {j: heldout_draw(data, cmd.states, j)[1] for j in dict.fromkeys(cmd.lookaheads)}
     label = torch.from_numpy(batch["action"])
     same = same_subtask(data, idx)
     figures: dict = {"states": cmd.states, "same_subtask_share": float(same.mean()),
@@ -102,8 +131,8 @@ def main(argv: list[str] | None = None) -> int:
           f"in {same.mean():.3f} of them")
     all_lp, wrong_by_all = [], np.ones(cmd.states, dtype=bool)
     for path, payload in zip(cmd.checkpoints, payloads):
-        lp = torch.log_softmax(batch_logits(model_from_checkpoint(payload, path).eval(),
-                                            batch), dim=1)
+        model = model_from_checkpoint(payload, path).eval()
+        lp = torch.log_softmax(batch_logits(model, batch), dim=1)
         right = (lp.argmax(1) == label).numpy()
         all_lp.append(lp)
         wrong_by_all &= ~right
@@ -114,6 +143,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{path}: accuracy {row['accuracy']:.4f}; the reference on the same subtask "
               f"{_fmt(row['accuracy_same_subtask'])}, on another "
               f"{_fmt(row['accuracy_other_subtask'])}")
+        if at_k:
+            row.update(lookahead_scores(model, at_k, label))
+            print(f"  its trained k = {k}; with the waypoint at k = "
+                  + ", ".join(f"{j}: {a:.4f}" for j, a in row["accuracy_by_lookahead"].items())
+                  + f"; the mean of its log-probabilities over them: "
+                  f"{row['accuracy_over_lookaheads']:.4f}")
     if len(all_lp) > 1:
         ensemble = (ensemble_logits(all_lp).argmax(1) == label).numpy()
         figures.update(ensemble_accuracy=float(ensemble.mean()),

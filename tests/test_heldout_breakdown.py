@@ -9,11 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from agent_helpers import tiny_model
 from sim_helpers import load_script, tiny_data
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
-from case_agent.heldout import HeldOutStates, argmax_actions, heldout_draw
+from case_agent.heldout import HeldOutStates, argmax_actions, batch_logits, heldout_draw
 from craft_sim.data.dataset import PairData
 from craft_sim.data.replay import NO_EVENT, demo_events, demo_world, next_event
 from craft_sim.oneshot.split import TEST
@@ -82,3 +83,29 @@ def test_checkpoints_of_different_k_are_refused(data: Path, tmp_path: Path,
              for k in (2, 4)]
     assert heldout_breakdown.main(["--data", str(data), "--checkpoints", *paths]) == 2
     assert "different k ([2, 4])" in capsys.readouterr().err
+
+
+def test_lookaheads_score_the_same_states_at_other_waypoints(
+        data: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    path = tiny_model(data, tmp_path / "runs", "s0", seed=0)
+    out = tmp_path / "lookaheads.json"
+    argv = ["--data", str(data), "--states", "200", "--out", str(out),
+            "--checkpoints", str(path), "--lookaheads"]
+    assert heldout_breakdown.main(argv + ["4", "1", "4"]) == 0
+    row = json.loads(out.read_text())["models"][0]
+    assert list(row["accuracy_by_lookahead"]) == ["4", "1"]  # once each, in the given order
+    # At the trained k, the breakdown's own states; at another, HeldOutStates' of that k.
+    assert row["accuracy_by_lookahead"]["4"] == pytest.approx(row["accuracy"])
+    model = model_from_checkpoint(load_checkpoint(path)).eval()
+    assert row["accuracy_by_lookahead"]["1"] == pytest.approx(
+        HeldOutStates(str(data), 200, 1).evaluate(model)["accuracy"], abs=1e-6)
+    pd = PairData(str(data), TEST)
+    idx4, b4 = heldout_draw(pd, 200, 4)
+    idx1, b1 = heldout_draw(pd, 200, 1)
+    assert np.array_equal(idx4["t"], idx1["t"]) and not np.array_equal(idx4["I"], idx1["I"])
+    mean = sum(torch.log_softmax(batch_logits(model, b), 1) for b in (b4, b1)) / 2
+    assert row["accuracy_over_lookaheads"] == pytest.approx(
+        float((mean.argmax(1).numpy() == b4["action"]).mean()))
+    assert "with the waypoint at k = 4:" in capsys.readouterr().out
+    assert heldout_breakdown.main(argv + ["2", "-1", "5000"]) == 2
+    assert "--lookaheads must be in 0..1024, got [-1, 5000]" in capsys.readouterr().err
