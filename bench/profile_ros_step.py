@@ -32,9 +32,9 @@ message, ``NetworkPolicy.act`` alone, and ``begin`` and its two halves (prepare,
     python bench/profile_ros_step.py [--episodes 10] [--executors default single multi]
                                      [--out runs/profile_ros_step.json]
 
-``--executors``: ``default`` is each node's own (sim_node events, the others single:
-craft_sim.ros.plumbing.spin); another kind is set for every node through CRAFT_ROS_EXECUTOR
-(``events`` only for sim_node and reference_server: policy_node refuses it).
+``--executors``: ``default`` is each node's own (sim_node events, the others lean:
+craft_sim.ros.plumbing.spin); another kind (single, multi, events, lean) is set for every
+node through CRAFT_ROS_EXECUTOR.
 """
 
 from __future__ import annotations

@@ -41,7 +41,7 @@ class EvaluateCommand:
     # The episodes and how they are played (case_agent.evaluate.EvalConfig).
     evaluation: EvalConfig = field(default_factory=EvalConfig)
     k: int | None = None  # waypoint lookahead (default: the checkpoint's trained k)
-    # fixed: I = p + k; latent: k chosen per step (case_agent/policy.py)
+    # fixed: I = p + k; latent: k chosen per step (case_agent/case_agent/policy.py)
     lookahead: Literal[LOOKAHEADS] = "fixed"
     # CPV models: plan from the reference (CPV-FULL) or the own goal (default: the variant's)
     plan_source: Literal["reference", "goal"] | None = None

@@ -485,7 +485,8 @@ def heldout_section(args: ReportConfig, jobs: list[Job]) -> list[str]:
              "reference's (k = 4)", "",
              "The held-out states of TensorBoard's `heldout/accuracy` (test-split task "
              "lists); `python scripts/plan_alignment.py --checkpoint MODEL` "
-             "(`case_agent/alignment.py`): the median distance |g(U_0, U_N) - g(R_0, R_T)| "
+             "(`case_agent/case_agent/alignment.py`): the median distance "
+             "|g(U_0, U_N) - g(R_0, R_T)| "
              "of a state's own pair over that to other lists' references, the share of "
              "states whose nearest reference is of their own list, and for CPV the "
              "accuracy with the episode's goal as plan source (goal guidance) and how often "
