@@ -137,6 +137,9 @@ def test_train_config_checks() -> None:
                          ({"heldout_every": -1}, "heldout_every"),
                          ({"stop_after_minutes": 0.0}, "stop_after_minutes must be finite"),
                          ({"stop_after_minutes": float("inf")}, "finite and > 0, got inf"),
+                         ({"distill_weight": 0.0}, r"distill_weight must be in \(0, 1\]"),
+                         ({"distill_weight": 1.5}, "distill_weight must be in"),
+                         ({"distill_weight": float("nan")}, "distill_weight must be in"),
                          ({"no_such_key": 1}, "unknown training config keys.*no_such_key")):
         with pytest.raises(ValueError, match=message):
             TrainConfig.from_dict(bad)
@@ -514,6 +517,81 @@ def test_init_from_refuses_another_network_or_split(data_dir: Path, tmp_path: Pa
     assert not any((tmp_path / n).exists() for n in ("wide", "leak", "gone"))
 
 
+def test_distillation_targets_the_teachers_and_resumes(data_dir: Path,
+                                                      tmp_path: Path) -> None:
+    """--distill-from: the action loss is (1 - w) CE + w KL(teachers || model), the
+    teachers' ensemble as target; recorded with their sha256, resumed exactly, refused when
+    a teacher changed."""
+    base = config(data_dir, tmp_path, "base", 4, variant="case_ci")
+    train(base)
+    other = changed(base, name="other", seed=3)
+    train(other)
+    teachers = [tmp_path / "base" / "model.pt", tmp_path / "other" / "model.pt"]
+    # The target: the ensemble's renormalized geometric mean; the model as its own
+    # teacher adds no loss; another target is the KL to it, weighed by w.
+    model = load_model(teachers[0])
+    batch = train_mod.to_torch(train_mod.PairData(str(data_dir), "train").sample(
+        np.random.default_rng(0), BATCH, 4))
+    ensemble = [load_model(p) for p in teachers]
+    mean = sum(torch.log_softmax(t.batch_logits(batch), 1) for t in ensemble) / 2
+    target = train_mod.teacher_log_probs(ensemble, batch)
+    assert torch.allclose(target, mean - torch.logsumexp(mean, 1, keepdim=True), atol=1e-6)
+    assert torch.allclose(target.exp().sum(1), torch.ones(BATCH))
+    with torch.no_grad():
+        ce = model.loss(batch)[1]["loss_a"]
+        batch["teacher_logp"] = train_mod.teacher_log_probs([model], batch)
+        total, parts = model.loss(batch, 0.5)
+        assert parts["loss_distill"] == pytest.approx(0.0, abs=1e-6)
+        assert float(total) == pytest.approx(0.5 * ce, rel=1e-5)
+        far = torch.log_softmax(3 * torch.randn(BATCH, target.shape[1],
+                                                generator=torch.Generator().manual_seed(0)), 1)
+        batch["teacher_logp"] = far
+        own = torch.log_softmax(model.batch_logits(batch), 1)
+        kl = float((far.exp() * (far - own)).sum(1).mean())
+        total, parts = model.loss(batch, 0.25)
+    assert kl > 0.1 and parts["loss_distill"] == pytest.approx(kl, rel=1e-5)
+    assert float(total) == pytest.approx(0.75 * ce + 0.25 * kl, rel=1e-5)
+    assert "loss_distill" not in model.loss(batch)[1]  # no weight: plain behaviour cloning
+    # A run: recorded, another run than plain training, resumed to the same weights.
+    student = changed(base, name="student", seed=5, samples=5 * BATCH,
+                      distill_from=[str(p) for p in teachers], distill_weight=0.5)
+    train(student)
+    record = load_checkpoint(tmp_path / "student" / "model.pt")["train_config"]
+    assert record["distill_from"] == [str(p) for p in teachers]
+    assert record["distill_sha256"] == [hashlib.sha256(p.read_bytes()).hexdigest()
+                                        for p in teachers]
+    assert differs(weights(tmp_path / "student" / "model.pt"),
+                   weights(train_scratch(changed(student, name="plain", distill_from=[]))))
+    cut = replace(student, name="cut")
+    assert train(cut, stop_requested=lambda: True)["stopped_at"] == 1
+    moved = [tmp_path / "t0.pt", tmp_path / "t1.pt"]
+    for a, b in zip(teachers, moved):
+        shutil.copy(a, b)
+    train(replace(cut, distill_from=tuple(str(p) for p in moved)))  # the same bytes, moved
+    assert_same_tensors(weights(tmp_path / "student" / "model.pt"),
+                        weights(tmp_path / "cut" / "model.pt"))
+    cut2 = replace(student, name="cut2")
+    train(cut2, stop_requested=lambda: True)
+    shutil.copy(teachers[0], moved[1])  # a teacher file now holds another model
+    with pytest.raises(ValueError, match="distilled from teachers of other contents"):
+        train(replace(cut2, distill_from=tuple(str(p) for p in moved)))
+
+
+def test_distillation_refuses_a_teacher_it_cannot_use(data_dir: Path, tmp_path: Path) -> None:
+    base = config(data_dir, tmp_path, "base", 2, variant="case_ci")
+    train(base)
+    source = tmp_path / "base" / "model.pt"
+    leak = tmp_path / "other_split.pt"
+    save_checkpoint(leak, load_model(source), data_split={"test_fraction": 0.5})
+    for name, teacher, kw, message in (
+            ("leak", leak, {}, "test fraction 0.5, this data's is .*unseen task lists"),
+            ("k2", source, {"k": 2}, "trained with k = 4, this run has k = 2"),
+            ("gone", tmp_path / "gone.pt", {}, "--distill-from .*gone.pt: checkpoint file")):
+        with pytest.raises(ValueError, match=message):
+            train(changed(base, name=name, distill_from=[str(teacher)], **kw))
+        assert not (tmp_path / name).exists()
+
+
 def test_same_seed_same_run(data_dir: Path, tmp_path: Path) -> None:
     for variant in ("case", "cpv_full"):
         runs = [config(data_dir, tmp_path, f"{variant}_{i}", 4, variant=variant, seed=seed,
@@ -707,7 +785,7 @@ def test_the_cited_train_command_parses_as_before() -> None:
     # The keys that command line did not have: the values the code of then used.
     assert {k: record[k] for k in set(record) - set(SHIPPED_RECORD)} == {
         "hidden": 256, "margin": 1.0, "lambda_h": 1.0, "lambda_p": 1.0, "progress": "latent",
-        "strides": [2, 2], "init_from": ""}
+        "strides": [2, 2], "init_from": "", "distill_from": [], "distill_weight": 0.5}
     assert cfg == TrainConfig.from_dict(SHIPPED_RECORD)
     # Every model field is a flag of its own; the boolean has both spellings.
     more = script.parse_args(["--hidden", "64", "--margin", "0.5", "--lambda-h", "2",

@@ -160,18 +160,23 @@ class CaseModel(nn.Module):
         return logits, g, per_pair, group
 
     # --- training ----------------------------------------------------------------------
-    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+    def loss(self, batch: dict[str, torch.Tensor], distill_weight: float = 0.0
+             ) -> tuple[torch.Tensor, dict[str, float]]:
         """Total loss and its parts for a batch of uint8 frames (FRAMES) and `action`.
 
         Ut, RI and action have one entry per sample (B); U0, UN, R0, RT one per pair of
         demos (P), sample i belonging to pair ``group[i]``. Without ``group`` every frame
         has one entry per sample (P = B). The assistive losses are means over pairs
         (each pair weighs the same as when its samples are listed one by one), with the
-        next pair of the batch (a roll by one) as negative."""
-        total, parts = self.loss_tensors(batch)
+        next pair of the batch (a roll by one) as negative.
+
+        With ``teacher_logp`` in the batch (B, actions: a teacher's normalized
+        log-probabilities) and distill_weight w > 0, the action loss is (1 - w) CE + w
+        KL(teacher || model) (``loss_distill``: the KL; ``loss_a`` stays the CE)."""
+        total, parts = self.loss_tensors(batch, distill_weight)
         return total, {key: float(value.detach()) for key, value in parts.items()}
 
-    def loss_tensors(self, batch: dict[str, torch.Tensor]
+    def loss_tensors(self, batch: dict[str, torch.Tensor], distill_weight: float = 0.0
                      ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """`loss` with its parts as 0-d tensors, read out by nobody on the way: what
         torch.compile takes (bench/bench_flops.py --compile). One graph for the variants
@@ -184,6 +189,11 @@ class CaseModel(nn.Module):
         parts = {"loss_a": loss_a,
                  "accuracy": (logits.argmax(1) == batch["action"]).float().mean()}
         total = loss_a
+        if distill_weight > 0 and "teacher_logp" in batch:
+            loss_d = F.kl_div(torch.log_softmax(logits, 1), batch["teacher_logp"],
+                              reduction="batchmean", log_target=True)
+            total = (1 - distill_weight) * loss_a + distill_weight * loss_d
+            parts["loss_distill"] = loss_d
         if cfg.uses_assistive_losses:
             whole_u, whole_r = per_pair(("U0", "UN")), per_pair(("R0", "RT"))
             # Negatives: another pair of the batch (a roll by one).

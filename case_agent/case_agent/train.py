@@ -33,9 +33,10 @@ from craft_sim.data.dataset import PairData
 from craft_sim.files import atomic_write_json, file_sha256
 
 from .checkpoint import (PolicyDefaults, load_checkpoint, model_from_checkpoint,
-                         save_checkpoint, training_test_fraction)
+                         policy_defaults, save_checkpoint, training_test_fraction)
 from .heldout import HeldOutStates
 from .model import FRAMES, CaseModel
+from .network_policy import ensemble_logits
 from .model_config import CPV_CHANNELS, CPV_STRIDES, ModelConfig
 from .train_config import LR_SCHEDULES, PRECISIONS, TrainConfig  # noqa: F401
 
@@ -53,7 +54,8 @@ _BEFORE_THE_FIELD = {"channels": list(CPV_CHANNELS), "strides": list(CPV_STRIDES
                      "steps_per_pair": 1,
                      "precision": "fp32", "heldout_every": 0, "heldout_states": 4096,
                      "snapshot_every": 0, "hidden": 256, "margin": 1.0, "lambda_h": 1.0,
-                     "lambda_p": 1.0, "progress": "latent", "init_from": ""}
+                     "lambda_p": 1.0, "progress": "latent", "init_from": "",
+                     "distill_from": [], "distill_weight": 0.5}
 
 
 def bf16_supported() -> bool:
@@ -81,12 +83,21 @@ def to_torch(batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
 class _Loss(nn.Module):
     """The model's loss as a forward pass, the shape DistributedDataParallel wraps."""
 
-    def __init__(self, model: CaseModel) -> None:
+    def __init__(self, model: CaseModel, distill_weight: float = 0.0) -> None:
         super().__init__()
         self.model = model
+        self.distill_weight = distill_weight
 
     def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict]:
-        return self.model.loss(batch)
+        return self.model.loss(batch, self.distill_weight)
+
+
+@torch.no_grad()
+def teacher_log_probs(teachers: list[CaseModel], batch: dict[str, torch.Tensor]
+                      ) -> torch.Tensor:
+    """The teachers' ensemble's normalized action log-probabilities on a training batch
+    (in fp32: a target, not a step to speed up)."""
+    return torch.log_softmax(ensemble_logits([t.batch_logits(batch) for t in teachers]), 1)
 
 
 @dataclass(frozen=True)
@@ -202,6 +213,8 @@ def _train(config: TrainConfig, world: _World,
     # A run resumed has its weights in its checkpoint (and init_sha256 in its record).
     init = (_initial_weights(config, test_fraction)
             if config.init_from and not (config.run_dir / "checkpoint.pt").exists() else None)
+    # Before the run folder: a teacher that cannot be used leaves none.
+    teachers, teacher_sha = _teachers(config, test_fraction)
     heldout = None
     if world.leader and config.heldout_every:
         heldout = HeldOutStates(config.data, config.heldout_states, config.k)
@@ -227,6 +240,11 @@ def _train(config: TrainConfig, world: _World,
     if ckpt_path.exists():
         payload = load_checkpoint(ckpt_path)
         _check_resumable(payload, config, world, precision, ckpt_path, data_record)
+        saved_sha = payload.get("train_config", {}).get("distill_sha256", [])
+        if teacher_sha != saved_sha:
+            raise ValueError(f"{ckpt_path}: its run was distilled from teachers of other "
+                             f"contents (sha256 {saved_sha}, now {teacher_sha}); use "
+                             f"another --name")
         model = model_from_checkpoint(payload, ckpt_path)
         resumed = payload
         start = int(payload["step"])
@@ -240,13 +258,15 @@ def _train(config: TrainConfig, world: _World,
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     if resumed is not None:
         optimizer.load_state_dict(resumed["optimizer"])
-    step_module: nn.Module = _Loss(model)
+    step_module: nn.Module = _Loss(model, config.distill_weight if teachers else 0.0)
     if world.size > 1:
         from torch.nn.parallel import DistributedDataParallel
 
         step_module = DistributedDataParallel(step_module)
     record = {**config.to_dict(), "world_size": world.size, "precision_used": precision,
               "threads_used": torch.get_num_threads()}
+    if teachers:
+        record["distill_sha256"] = teacher_sha
     if config.init_from:
         record["init_sha256"] = (init[1] if init is not None
                                  else resumed["train_config"].get("init_sha256"))
@@ -285,6 +305,8 @@ def _train(config: TrainConfig, world: _World,
                 for group in optimizer.param_groups:
                     group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * step / config.steps))
             batch = to_torch(data.sample(rng, local_batch, config.k, config.steps_per_pair))
+            if teachers:
+                batch["teacher_logp"] = teacher_log_probs(teachers, batch)
             with autocast:
                 loss, parts = step_module(batch)
             optimizer.zero_grad(set_to_none=True)
@@ -386,6 +408,35 @@ def _initial_weights(config: TrainConfig, test_fraction: float
     return model.state_dict(), file_sha256(path)
 
 
+def _teachers(config: TrainConfig, test_fraction: float
+              ) -> tuple[list[CaseModel], list[str]]:
+    """The models of config.distill_from, in eval mode, and their files' sha256, once each
+    is known to fit: trained on this data's split (else what it learnt of this run's
+    unseen task lists would be distilled into it) and with this run's k (its waypoints are
+    the samples')."""
+    teachers, shas = [], []
+    for name in config.distill_from:
+        path = Path(name)
+        try:
+            payload = load_checkpoint(path)
+            model = model_from_checkpoint(payload, path)
+            k = policy_defaults(payload, path).k
+        except ValueError as e:
+            raise ValueError(f"--distill-from {e}") from e
+        trained = training_test_fraction(payload)
+        if trained != test_fraction:
+            raise ValueError(f"--distill-from {path}: trained on a split of test fraction "
+                             f"{trained}, this data's is {test_fraction}: it may have learnt "
+                             f"this run's unseen task lists")
+        if k != config.k:
+            raise ValueError(f"--distill-from {path}: trained with k = {k}, this run has "
+                             f"k = {config.k}")
+        model.eval().requires_grad_(False)
+        teachers.append(model)
+        shas.append(file_sha256(path))
+    return teachers, shas
+
+
 def _check_resumable(payload: dict[str, Any], config: TrainConfig, world: _World,
                      precision: str, path: Path, data_record: dict[str, Any]) -> None:
     # Every key of the flat record, with its field's default; keys added to the record
@@ -402,6 +453,10 @@ def _check_resumable(payload: dict[str, Any], config: TrainConfig, world: _World
         changed.discard("data")
     # The same init file, named another way or moved: the same bytes (its weights are in
     # the checkpoint anyway).
+    # Teachers named another way or moved: their contents are checked by their sha256.
+    if ("distill_from" in changed and len(saved["distill_from"]) == len(now["distill_from"])
+            and all(Path(p).is_file() for p in now["distill_from"])):
+        changed.discard("distill_from")
     if ("init_from" in changed and saved["init_from"] and now["init_from"]
             and Path(now["init_from"]).is_file()
             and file_sha256(now["init_from"]) == saved.get("init_sha256")):

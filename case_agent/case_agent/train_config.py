@@ -70,6 +70,14 @@ class TrainConfig:
     # a fresh optimizer and schedule (fine-tuning, e.g. a second cosine cycle). The seed
     # still sets the data stream. Recorded with the file's sha256 (init_sha256).
     init_from: str = ""
+    # Knowledge distillation: the model files of one or more teachers (any network, trained
+    # on this data's split with this k). Their ensemble's action distribution (the
+    # renormalized geometric mean, network_policy.ensemble_logits) is a soft target beside
+    # the expert's action: loss_a = (1 - w) CE(expert action) + w KL(teachers || model),
+    # w = distill_weight. Recorded with the files' sha256 (distill_sha256).
+    distill_from: tuple[str, ...] = ()
+    # w of distill_from: the teachers' share of the action loss, in (0, 1]
+    distill_weight: float = 0.5
 
     def __post_init__(self) -> None:
         if not isinstance(self.model, ModelConfig):
@@ -91,6 +99,9 @@ class TrainConfig:
                 math.isfinite(self.stop_after_minutes) and self.stop_after_minutes > 0):
             raise ValueError(f"stop_after_minutes must be finite and > 0, got "
                              f"{self.stop_after_minutes}")
+        object.__setattr__(self, "distill_from", tuple(str(p) for p in self.distill_from))
+        if not (math.isfinite(self.distill_weight) and 0 < self.distill_weight <= 1):
+            raise ValueError(f"distill_weight must be in (0, 1], got {self.distill_weight}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.lr_schedule not in LR_SCHEDULES:
@@ -118,6 +129,7 @@ class TrainConfig:
         the others (tuples as lists), as runs have always recorded them."""
         d = {f.name: getattr(self, f.name) for f in fields(self)
              if f.name not in ("model", "stop_after_minutes")}
+        d["distill_from"] = list(self.distill_from)
         d.update(self.model.to_dict())
         return d
 
@@ -140,4 +152,5 @@ class TrainConfig:
 
 
 # Keys of a run's record that describe the run rather than configure it.
-RECORD_ONLY = ("world_size", "precision_used", "threads_used", "init_sha256")
+RECORD_ONLY = ("world_size", "precision_used", "threads_used", "init_sha256",
+               "distill_sha256")
