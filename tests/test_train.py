@@ -174,8 +174,8 @@ def test_tiny_run_lowers_the_loss(data_dir: Path, tmp_path: Path,
     seen: list[dict[str, float]] = []
     real = CaseModel.loss
 
-    def loss(self: CaseModel, batch: dict[str, torch.Tensor]) -> Any:
-        total, parts = real(self, batch)
+    def loss(self: CaseModel, batch: dict[str, torch.Tensor], *args: Any) -> Any:
+        total, parts = real(self, batch, *args)
         seen.append(parts)
         return total, parts
     monkeypatch.setattr(CaseModel, "loss", loss)
