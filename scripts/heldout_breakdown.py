@@ -53,11 +53,11 @@ class HeldOutBreakdownCommand:
     states: int = 4096  # as train.py's --heldout-states
     threads: int = 1
     out: Path | None = None  # also write the figures as JSON here
-    # also score each model with the waypoints at these lookaheads k (0..MAX_LOOKAHEAD)
+    # also score each model with the waypoints at these lookaheads k (0..1024)
     lookaheads: tuple[int, ...] = ()
 
 
-MAX_LOOKAHEAD = 1024  # far past any demo's length (I is clipped to T)
+MAX_LOOKAHEAD = 1024  # far past any demo's length (I is clipped to T); in --help above
 
 
 def same_subtask(data: PairData, idx: dict[str, np.ndarray]) -> np.ndarray:

@@ -137,9 +137,13 @@ def test_train_config_checks() -> None:
                          ({"heldout_every": -1}, "heldout_every"),
                          ({"stop_after_minutes": 0.0}, "stop_after_minutes must be finite"),
                          ({"stop_after_minutes": float("inf")}, "finite and > 0, got inf"),
-                         ({"distill_weight": 0.0}, r"distill_weight must be in \(0, 1\]"),
+                         ({"distill_weight": 0.0, "distill_from": ["t.pt"]},
+                          r"distill_weight must be in \(0, 1\]"),
                          ({"distill_weight": 1.5}, "distill_weight must be in"),
                          ({"distill_weight": float("nan")}, "distill_weight must be in"),
+                         ({"distill_weight": 0.2}, r"it needs distill_from \(no teacher"),
+                         ({"distill_from": "t.pt"}, "a list of model files, got the single "
+                                                    "str 't.pt'"),
                          ({"no_such_key": 1}, "unknown training config keys.*no_such_key")):
         with pytest.raises(ValueError, match=message):
             TrainConfig.from_dict(bad)
@@ -572,6 +576,10 @@ def test_distillation_targets_the_teachers_and_resumes(data_dir: Path,
                         weights(tmp_path / "cut" / "model.pt"))
     cut2 = replace(student, name="cut2")
     train(cut2, stop_requested=lambda: True)
+    with pytest.raises(ValueError, match="the same teachers in another order"):
+        train(replace(cut2, distill_from=tuple(str(p) for p in reversed(teachers))))
+    with pytest.raises(ValueError, match=r"differs in \['distill_from'\]"):
+        train(replace(cut2, distill_from=()))
     shutil.copy(teachers[0], moved[1])  # a teacher file now holds another model
     with pytest.raises(ValueError, match="distilled from teachers of other contents"):
         train(replace(cut2, distill_from=tuple(str(p) for p in moved)))
@@ -583,8 +591,11 @@ def test_distillation_refuses_a_teacher_it_cannot_use(data_dir: Path, tmp_path: 
     source = tmp_path / "base" / "model.pt"
     leak = tmp_path / "other_split.pt"
     save_checkpoint(leak, load_model(source), data_split={"test_fraction": 0.5})
+    unknown = tmp_path / "no_split.pt"
+    save_checkpoint(unknown, load_model(source), train_config={"k": 4})
     for name, teacher, kw, message in (
             ("leak", leak, {}, "test fraction 0.5, this data's is .*unseen task lists"),
+            ("unknown", unknown, {}, "no_split.pt: records no data split"),
             ("k2", source, {"k": 2}, "trained with k = 4, this run has k = 2"),
             ("gone", tmp_path / "gone.pt", {}, "--distill-from .*gone.pt: checkpoint file")):
         with pytest.raises(ValueError, match=message):

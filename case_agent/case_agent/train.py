@@ -240,7 +240,13 @@ def _train(config: TrainConfig, world: _World,
     if ckpt_path.exists():
         payload = load_checkpoint(ckpt_path)
         _check_resumable(payload, config, world, precision, ckpt_path, data_record)
-        saved_sha = payload.get("train_config", {}).get("distill_sha256", [])
+        saved_record = payload.get("train_config", {})
+        saved_sha = saved_record.get("distill_sha256", [])
+        if teacher_sha != saved_sha and sorted(teacher_sha) == sorted(saved_sha):
+            raise ValueError(f"{ckpt_path}: its run was distilled from the same teachers in "
+                             f"another order (the ensemble's sums would differ in the last "
+                             f"bits): give --distill-from in the recorded order, "
+                             f"{saved_record.get('distill_from')}")
         if teacher_sha != saved_sha:
             raise ValueError(f"{ckpt_path}: its run was distilled from teachers of other "
                              f"contents (sha256 {saved_sha}, now {teacher_sha}); use "
@@ -424,6 +430,10 @@ def _teachers(config: TrainConfig, test_fraction: float
         except ValueError as e:
             raise ValueError(f"--distill-from {e}") from e
         trained = training_test_fraction(payload)
+        if trained is None:
+            raise ValueError(f"--distill-from {path}: records no data split (and its "
+                             f"training data is not at hand): it may have learnt this run's "
+                             f"unseen task lists")
         if trained != test_fraction:
             raise ValueError(f"--distill-from {path}: trained on a split of test fraction "
                              f"{trained}, this data's is {test_fraction}: it may have learnt "
@@ -451,12 +461,12 @@ def _check_resumable(payload: dict[str, Any], config: TrainConfig, world: _World
     if "data" in changed and os.path.realpath(str(saved["data"])) == os.path.realpath(
             config.data):
         changed.discard("data")
-    # The same init file, named another way or moved: the same bytes (its weights are in
-    # the checkpoint anyway).
     # Teachers named another way or moved: their contents are checked by their sha256.
     if ("distill_from" in changed and len(saved["distill_from"]) == len(now["distill_from"])
             and all(Path(p).is_file() for p in now["distill_from"])):
         changed.discard("distill_from")
+    # The same init file, named another way or moved: the same bytes (its weights are in
+    # the checkpoint anyway).
     if ("init_from" in changed and saved["init_from"] and now["init_from"]
             and Path(now["init_from"]).is_file()
             and file_sha256(now["init_from"]) == saved.get("init_sha256")):

@@ -18,6 +18,7 @@ LR_SCHEDULES = ("constant", "cosine")
 # The held-out sample's largest size: each state holds six 33x30 RGB frames (18 KB), so this
 # is 2.3 GB in memory, and an accuracy near 0.96 is then known to a standard error of 0.0005.
 MAX_HELDOUT_STATES = 1 << 17
+DISTILL_WEIGHT = 0.5  # TrainConfig.distill_weight's default
 
 
 @dataclass(frozen=True)
@@ -73,11 +74,12 @@ class TrainConfig:
     # Knowledge distillation: the model files of one or more teachers (any network, trained
     # on this data's split with this k). Their ensemble's action distribution (the
     # renormalized geometric mean, network_policy.ensemble_logits) is a soft target beside
-    # the expert's action: loss_a = (1 - w) CE(expert action) + w KL(teachers || model),
-    # w = distill_weight. Recorded with the files' sha256 (distill_sha256).
+    # the expert's action: the action loss is (1 - w) CE(expert action) + w KL(teachers ||
+    # model), w = distill_weight (loss_a stays the CE, loss_distill is the KL). Recorded
+    # with the files' sha256 (distill_sha256).
     distill_from: tuple[str, ...] = ()
     # w of distill_from: the teachers' share of the action loss, in (0, 1]
-    distill_weight: float = 0.5
+    distill_weight: float = DISTILL_WEIGHT
 
     def __post_init__(self) -> None:
         if not isinstance(self.model, ModelConfig):
@@ -99,9 +101,15 @@ class TrainConfig:
                 math.isfinite(self.stop_after_minutes) and self.stop_after_minutes > 0):
             raise ValueError(f"stop_after_minutes must be finite and > 0, got "
                              f"{self.stop_after_minutes}")
+        if isinstance(self.distill_from, (str, Path)):  # tuple() would split it
+            raise ValueError(f"distill_from must be a list of model files, got the single "
+                             f"{type(self.distill_from).__name__} {str(self.distill_from)!r}")
         object.__setattr__(self, "distill_from", tuple(str(p) for p in self.distill_from))
         if not (math.isfinite(self.distill_weight) and 0 < self.distill_weight <= 1):
             raise ValueError(f"distill_weight must be in (0, 1], got {self.distill_weight}")
+        if not self.distill_from and self.distill_weight != DISTILL_WEIGHT:
+            raise ValueError(f"distill_weight ({self.distill_weight}) is the teachers' share "
+                             f"of the loss: it needs distill_from (no teacher was given)")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.lr_schedule not in LR_SCHEDULES:
