@@ -81,10 +81,10 @@ def lookahead_scores(model: torch.nn.Module, at_k: dict[int, dict[str, np.ndarra
                      label: torch.Tensor) -> dict:
     """One model's accuracy on the held-out batches of several lookaheads k (the same
     states, other waypoints), and that of the mean of its log-probabilities over them."""
-    lps = {j: torch.log_softmax(batch_logits(model, b), dim=1) for j, b in at_k.items()}
-    mean = torch.stack(list(lps.values())).mean(0)
-    return {"accuracy_by_lookahead": {j: float((lp.argmax(1) == label).float().mean())
-                                      for j, lp in lps.items()},
+    logits = {j: batch_logits(model, b) for j, b in at_k.items()}
+    mean = ensemble_logits(list(logits.values()))
+    return {"accuracy_by_lookahead": {j: float((x.argmax(1) == label).float().mean())
+                                      for j, x in logits.items()},
             "accuracy_over_lookaheads": float((mean.argmax(1) == label).float().mean())}
 
 

@@ -36,9 +36,9 @@ from .checkpoint import (PolicyDefaults, load_checkpoint, model_from_checkpoint,
                          policy_defaults, save_checkpoint, training_test_fraction)
 from .heldout import HeldOutStates
 from .model import FRAMES, CaseModel
-from .network_policy import ensemble_logits
 from .model_config import CPV_CHANNELS, CPV_STRIDES, ModelConfig
-from .train_config import LR_SCHEDULES, PRECISIONS, TrainConfig  # noqa: F401
+from .network_policy import ensemble_logits
+from .train_config import DISTILL_WEIGHT, LR_SCHEDULES, PRECISIONS, TrainConfig  # noqa: F401
 
 # Keys of the record that may differ between a run and its resumption without changing its
 # result. Settings that do not change what is computed (runs_dir: a run folder may be
@@ -55,7 +55,7 @@ _BEFORE_THE_FIELD = {"channels": list(CPV_CHANNELS), "strides": list(CPV_STRIDES
                      "precision": "fp32", "heldout_every": 0, "heldout_states": 4096,
                      "snapshot_every": 0, "hidden": 256, "margin": 1.0, "lambda_h": 1.0,
                      "lambda_p": 1.0, "progress": "latent", "init_from": "",
-                     "distill_from": [], "distill_weight": 0.5}
+                     "distill_from": [], "distill_weight": DISTILL_WEIGHT}
 
 
 def bf16_supported() -> bool:
@@ -402,16 +402,21 @@ def _initial_weights(config: TrainConfig, test_fraction: float
         raise ValueError(f"--init-from {path}: its network differs from this run's in "
                          + ", ".join(f"{k} ({theirs.get(k)!r}, here {ours[k]!r})"
                                      for k in differ))
+    _check_trained_split(payload, f"--init-from {path}", test_fraction)
+    return model.state_dict(), file_sha256(path)
+
+
+def _check_trained_split(payload: dict[str, Any], what: str, test_fraction: float) -> None:
+    """Refuse a model file (`what` names it) whose training may have seen this run's
+    unseen task lists: one trained on another split, or recording none."""
     trained = training_test_fraction(payload)
     if trained is None:
-        raise ValueError(f"--init-from {path}: records no data split (and its training data "
-                         f"is not at hand): its training may have seen this run's unseen "
-                         f"task lists")
+        raise ValueError(f"{what}: records no data split (and its training data is not at "
+                         f"hand): its training may have seen this run's unseen task lists")
     if trained != test_fraction:
-        raise ValueError(f"--init-from {path}: trained on a split of test fraction "
-                         f"{trained}, this data's is {test_fraction}: its training may "
-                         f"have seen this run's unseen task lists")
-    return model.state_dict(), file_sha256(path)
+        raise ValueError(f"{what}: trained on a split of test fraction {trained}, this "
+                         f"data's is {test_fraction}: its training may have seen this run's "
+                         f"unseen task lists")
 
 
 def _teachers(config: TrainConfig, test_fraction: float
@@ -429,15 +434,7 @@ def _teachers(config: TrainConfig, test_fraction: float
             k = policy_defaults(payload, path).k
         except ValueError as e:
             raise ValueError(f"--distill-from {e}") from e
-        trained = training_test_fraction(payload)
-        if trained is None:
-            raise ValueError(f"--distill-from {path}: records no data split (and its "
-                             f"training data is not at hand): it may have learnt this run's "
-                             f"unseen task lists")
-        if trained != test_fraction:
-            raise ValueError(f"--distill-from {path}: trained on a split of test fraction "
-                             f"{trained}, this data's is {test_fraction}: it may have learnt "
-                             f"this run's unseen task lists")
+        _check_trained_split(payload, f"--distill-from {path}", test_fraction)
         if k != config.k:
             raise ValueError(f"--distill-from {path}: trained with k = {k}, this run has "
                              f"k = {config.k}")
