@@ -173,6 +173,24 @@ def test_batch_logits_are_what_loss_scores(variant: str) -> None:
     assert parts["accuracy"] == pytest.approx(accuracy)
 
 
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_batch_logits_encode_only_the_plans_pairs(variant: str) -> None:
+    """Scoring encodes with g the two pairs of the plan for each sample (2 B rows), not the
+    assistive losses' ones that `loss` also needs (a teacher or a held-out script would
+    pay for them for nothing)."""
+    model = make_model(variant).eval()
+    batch = random_batch()
+    rows: list[int] = []
+    hook = model.g.register_forward_hook(lambda _m, args, _out: rows.append(args[0].shape[0]))
+    with torch.no_grad():
+        model.batch_logits({k: v for k, v in batch.items() if k != "action"})
+        model.loss(batch)
+    hook.remove()
+    assert rows[0] == 2 * B
+    # loss: for CPV-FULL the per-pair (R0, RT), and for both assistive variants the others.
+    assert rows[1] > rows[0] if model.config.uses_assistive_losses else rows[1] == rows[0]
+
+
 # --- losses ----------------------------------------------------------------------------
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_loss_parts_per_variant(variant: str) -> None:

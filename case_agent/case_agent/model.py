@@ -93,13 +93,15 @@ class CaseModel(nn.Module):
     # --- batches of uint8 frames (training, held-out states) ------------------------
     def batch_logits(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """Per-sample action logits (fp32) for a batch of uint8 frames laid out as for
-        `loss` (no `action` needed): what `loss` scores, for callers that only score."""
-        return self._forward(batch)[0]
+        `loss` (no `action` needed): what `loss` scores, for callers that only score.
+        Only the pairs the plan needs are encoded (not the assistive losses' ones)."""
+        return self._forward(batch, assistive=False)[0]
 
-    def _forward(self, batch: dict[str, torch.Tensor]
+    def _forward(self, batch: dict[str, torch.Tensor], assistive: bool = True
                  ) -> tuple[torch.Tensor, Callable[[tuple[str, str]], torch.Tensor],
                             Callable[[tuple[str, str]], torch.Tensor], torch.Tensor]:
-        """Logits, g(pair) per sample, g(pair) per pair of demos, and `group`."""
+        """Logits, g(pair) per sample, g(pair) per pair of demos, and `group`; with
+        `assistive` (and a variant that has them) also the assistive losses' pairs."""
         cfg = self.config
         n_step = batch["Ut"].shape[0]
         group = batch.get("group")
@@ -128,7 +130,7 @@ class CaseModel(nn.Module):
             pairs += [("R0", "RT"), ("U0", "Ut")]
         else:
             pairs += [("Ut", "UN"), ("RI", "RT")]
-        if cfg.uses_assistive_losses:
+        if cfg.uses_assistive_losses and assistive:
             for p in (("U0", "Ut"), ("Ut", "UN"), ("U0", "UN"), ("R0", "RT")):
                 if p not in pairs:
                     pairs.append(p)
