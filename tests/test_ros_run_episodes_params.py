@@ -54,3 +54,42 @@ def test_a_late_answer_from_the_policy_is_asked_again_not_taken_as_no_parameters
         rclpy.shutdown()
         policy.close()
         spinner.join(timeout=5)
+
+
+def test_a_forged_parameter_event_of_unknown_type_is_kept_by_name_not_fatal():
+    """Anyone may publish on /parameter_events: an event naming the watched policy with a
+    value type rclpy knows no conversion for (rclpy raises RuntimeError) is kept as a
+    string naming the type, and the runner goes on taking the next, well-formed one."""
+    from rcl_interfaces.msg import Parameter, ParameterEvent
+
+    from case_agent.ros.run_episodes import POLICY_PARAMS
+
+    forger = Probe("params_forger")
+    pub = forger.node.create_publisher(ParameterEvent, "/parameter_events", 10)
+    rclpy.init()
+    try:
+        node = rclpy.create_node("params_forged_runner")
+        runner = Runner(node, parse_args(["--namespaces", NS]))
+        runner.watching = True
+        name = runner.policy_name(NS)
+        param = POLICY_PARAMS[0]
+        bad = ParameterEvent(node=name, changed_parameters=[
+            Parameter(name=param, value=ParameterValue(type=99))])
+        good = ParameterEvent(node=name, changed_parameters=[
+            Parameter(name=param, value=ParameterValue(type=ParameterType.PARAMETER_STRING,
+                                                       string_value="expert"))])
+        kept = runner.param_events
+        deadline = time.monotonic() + 20
+        # Each published until taken (discovery may drop the first ones).
+        while (not kept.get(name) or kept[name][-1]["value"] != "expert") \
+                and time.monotonic() < deadline:
+            pub.publish(good if kept.get(name) else bad)
+            forger.spin_for(0.05)
+            runner.spin_until(lambda: False, 0.1)
+        values = [event["value"] for event in kept.get(name, [])]
+        assert values[-1:] == ["expert"] and len(values) >= 2, values
+        assert set(values[:-1]) == {"<a parameter value of unknown type 99>"}, values
+        node.destroy_node()
+    finally:
+        rclpy.shutdown()
+        forger.close()

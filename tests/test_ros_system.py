@@ -87,6 +87,19 @@ def test_run_episodes_arguments_for_several_pairs():
         assert exit_.value.code == 2, bad
 
 
+def test_run_episodes_refuses_a_summary_it_could_not_write_before_playing(tmp_path, capsys):
+    from case_agent.ros.run_episodes import parse_args
+
+    (tmp_path / "file").write_text("")
+    with pytest.raises(SystemExit) as exit_:
+        parse_args(["--summary", str(tmp_path / "file" / "summary.json")])
+    assert exit_.value.code == 2
+    assert f"--summary {tmp_path / 'file' / 'summary.json'}: cannot write it: " \
+        f"{tmp_path / 'file'} is a file, not a folder" in capsys.readouterr().err
+    assert parse_args(["--summary", str(tmp_path / "new" / "summary.json")]).summary
+    assert not (tmp_path / "new").exists()  # asked, and nothing left behind
+
+
 
 def _qos_label(qos) -> str:
     for label, known in (("default", interface.DEFAULT), ("latched", interface.LATCHED),

@@ -60,7 +60,7 @@ from typing import Any
 import rclpy
 from case_msgs.msg import EpisodeResult
 from case_msgs.srv import GetEpisodeResult, ResetEpisode
-from craft_sim.files import atomic_write_json
+from craft_sim.files import atomic_write_json, why_unwritable
 from craft_sim.oneshot.episode import EVAL_SIZES, evaluation_size
 from craft_sim.ros.plumbing import convert
 from craft_sim.ros.plumbing import interface as ifc
@@ -168,6 +168,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         p.error("--timeout must be > 0 and --wait >= 0")
     if args.base_timeout <= 0 or args.step_timeout <= 0:
         p.error("--base-timeout and --step-timeout must be > 0")
+    if (why := why_unwritable(args.summary)) is not None:  # before the episodes, not after
+        p.error(f"--summary {why}")
     return args
 
 
@@ -235,6 +237,15 @@ class Pair:
             self.strays += 1
 
 
+def _python_value(value: Any) -> Any:
+    """A ParameterValue as Python, or a string naming its type where rclpy knows no such
+    type (anyone may publish on /parameter_events: a forged event must not end the run)."""
+    try:
+        return parameter_value_to_python(value)
+    except RuntimeError:
+        return f"<a parameter value of unknown type {int(value.type)}>"
+
+
 def _name(namespace: str, name: str) -> str:
     """`name` (relative) under `namespace` ("" or "/x": the node's own namespace then)."""
     return f"{namespace.rstrip('/')}/{name}" if namespace else name
@@ -281,8 +292,7 @@ class Runner:
         kept = self.param_events.setdefault(msg.node, [])
         for param in msg.changed_parameters:
             if param.name in POLICY_PARAMS and len(kept) < MAX_PARAM_EVENTS:
-                kept.append({"name": param.name,
-                             "value": parameter_value_to_python(param.value)})
+                kept.append({"name": param.name, "value": _python_value(param.value)})
 
     def policy_changes(self, before: list[dict[str, Any]]) -> list[dict[str, Any]]:
         """The pairs whose policy parameters changed during the run (read again now, and
@@ -394,7 +404,7 @@ class Runner:
                 return {}
             res = self.call(client, GetParameters.Request(names=list(POLICY_PARAMS)), 2.0)
             if res is not None:
-                return {name: parameter_value_to_python(v)
+                return {name: _python_value(v)
                         for name, v in zip(POLICY_PARAMS, res.values) if v.type != 0}
         return {}
 
