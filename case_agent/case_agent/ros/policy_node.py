@@ -59,11 +59,9 @@ case_agent.expert_policy.ExpertPolicy, which plans with craft_sim.oneshot.expert
 
 from __future__ import annotations
 
-import functools
 import sys
 import time
 from collections import OrderedDict
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -76,7 +74,7 @@ from craft_sim.oneshot.episode import SAMPLER_STREAM, key_seed
 from craft_sim.ros.plumbing import convert
 from craft_sim.ros.plumbing import interface as ifc
 from craft_sim.ros.plumbing.calls import ServiceCaller
-from craft_sim.ros.plumbing.diagnostics import CounterBoard
+from craft_sim.ros.plumbing.diagnostics import CALLBACK_ERRORS, CounterBoard, guarded
 from craft_sim.ros.plumbing.spin import spin_node, takes_info
 from craft_sim.ros.plumbing.params import (ConfigError, ConfigUpdater, declare_config, given_value,
                                            param)
@@ -231,19 +229,6 @@ class GoalTrack:
         return (self.episode_id, *self.stamp)
 
 
-def guarded(method: Callable[..., None]) -> Callable[..., None]:
-    """A callback that no input can end: an exception is counted (callback_errors) and
-    logged (throttled), and the node carries on."""
-    @functools.wraps(method)
-    def run(self: PolicyNode, *args: Any) -> None:
-        try:
-            method(self, *args)
-        except Exception as e:  # noqa: BLE001 - a node logs and carries on
-            self.counters.warn("callback_errors", f"{method.__name__}: {type(e).__name__}: "
-                                                  f"{e}")
-    return run
-
-
 class PolicyNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("policy_node", **kwargs)
@@ -258,7 +243,7 @@ class PolicyNode(Node):
             "bad_goal", "bad_state", "bad_reference", "reference_failures",
             "reference_refused", "stale_answers", "expert_fallbacks", "controller_failures",
             "other_episode", "ignored_goals", "foreign_goal", "participant_switches",
-            "unexpected_step", "future_stamp", "resent_actions", "callback_errors"),
+            "unexpected_step", "future_stamp", "resent_actions", CALLBACK_ERRORS),
             what=f"policy ({c.mode})")
         group = ReentrantCallbackGroup()
         # Both take the message info (the publisher, see _goal_of): wrapped for every executor.

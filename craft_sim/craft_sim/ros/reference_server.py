@@ -20,7 +20,7 @@ from rclpy.node import Node
 
 from ..oneshot.expert import ExpertFailure
 from .plumbing import convert
-from .plumbing.diagnostics import CounterBoard
+from .plumbing.diagnostics import CALLBACK_ERRORS, CounterBoard, guarded_service
 from .plumbing.interface import GET_REFERENCE, GET_WAYPOINT, SERVICE_QOS
 from .plumbing.spin import spin_node
 from .plumbing.params import ConfigUpdater, declare_config, param
@@ -48,7 +48,8 @@ class ReferenceServer(Node):
         self.store = ReferenceStore(self.config.cache_size, self.config.seed)
         self.counters = CounterBoard(self, ("references_created", "references_cached",
                                             "waypoints", "bad_reference_request",
-                                            "unknown_reference", "bad_waypoint_request"),
+                                            "unknown_reference", "bad_waypoint_request",
+                                            CALLBACK_ERRORS),
                                      what="references")
         self.create_service(GetReference, GET_REFERENCE, self._on_get_reference,
                             qos_profile=SERVICE_QOS)
@@ -70,6 +71,7 @@ class ReferenceServer(Node):
             ref.extras["images"] = images
         return images
 
+    @guarded_service
     def _on_get_reference(self, request: GetReference.Request,
                           response: GetReference.Response) -> GetReference.Response:
         try:
@@ -91,6 +93,7 @@ class ReferenceServer(Node):
             self.get_logger().info(response.message)
         return response
 
+    @guarded_service
     def _on_get_waypoint(self, request: GetWaypoint.Request,
                          response: GetWaypoint.Response) -> GetWaypoint.Response:
         try:

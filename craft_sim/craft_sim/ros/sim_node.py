@@ -46,7 +46,7 @@ from ..oneshot.split import TEST, TRAIN
 from ..text import quoted
 from ..world.tasks import parse_tasks
 from .plumbing import convert
-from .plumbing.diagnostics import CounterBoard
+from .plumbing.diagnostics import CALLBACK_ERRORS, CounterBoard, guarded, guarded_service
 from .plumbing import interface as ifc
 from .plumbing.participant import participant_of, publisher_of, same_participant
 from .plumbing.spin import spin_node, takes_info
@@ -131,7 +131,7 @@ class SimNode(Node):
         self.counters = CounterBoard(self, ("actions", "episodes_started", "episodes_finished",
                                             "episodes_succeeded", "resets_refused",
                                             "unsolvable_maps", "republished_steps",
-                                            "ready_timeouts")
+                                            "ready_timeouts", CALLBACK_ERRORS)
                                      + REJECTIONS,
                                      what="simulator")
         self.pub_obs = ifc.publisher(self, ifc.OBSERVATION)
@@ -184,6 +184,7 @@ class SimNode(Node):
     def _stamp(self):
         return self.get_clock().now().to_msg()
 
+    @guarded_service
     def _on_reset(self, request: ResetEpisode.Request,
                   response: ResetEpisode.Response) -> ResetEpisode.Response:
         try:
@@ -198,6 +199,7 @@ class SimNode(Node):
         response.step_limit = limit
         return response
 
+    @guarded_service
     def _on_get_result(self, request: GetEpisodeResult.Request,
                        response: GetEpisodeResult.Response) -> GetEpisodeResult.Response:
         eid = int(request.episode_id)
@@ -247,6 +249,7 @@ class SimNode(Node):
         return True, message, start.episode_id, start.step_limit
 
     # --- the step-0 handshake -------------------------------------------------------------
+    @guarded
     def _on_ready(self, msg: AgentReady) -> None:
         # Another episode's ready (an earlier one, latched; another simulator's) is no
         # answer to the hold. A ready pins no agent: anyone can send one, and a forger's
@@ -262,6 +265,7 @@ class SimNode(Node):
         """The episode's agent is now gid's participant (b"": nobody yet); `by`: why."""
         self._agent, self._agent_by = gid, by
 
+    @guarded
     def _ready_timed_out(self) -> None:
         if self._held is not None:
             self.counters.warn("ready_timeouts", (
@@ -316,6 +320,7 @@ class SimNode(Node):
                                    published_image=time_ns())
         self._step_published = time.monotonic()
 
+    @guarded
     def _republish(self) -> None:
         """The current step again, unchanged, when no action came for republish_period: a
         policy that started (or restarted) after it was published gets it too (per-step
@@ -343,6 +348,7 @@ class SimNode(Node):
                                f"{end.steps} steps, tasks {list(end.tasks)}")
         self.counters.flush()
 
+    @guarded
     def _on_action(self, msg: Action, info: dict) -> None:
         received = time_ns()
         gid = publisher_of(info)

@@ -11,9 +11,10 @@ a flood of bad input cannot flood the log (the counters still count every one)."
 
 from __future__ import annotations
 
+import functools
 import time
 from collections import Counter
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 from case_msgs.msg import Counters
@@ -123,3 +124,37 @@ class CounterBoard:
             level, message = self.health()
             publish_health(self.node, self._health_pub, [health_status(
                 f"{self.node.get_name()}: {self.what}", self.values, level, message)])
+
+
+CALLBACK_ERRORS = "callback_errors"  # the counter of what a guarded callback raised
+
+
+def guarded(method: Callable[..., None]) -> Callable[..., None]:
+    """A node's subscription or timer callback that no input can end: an exception is
+    counted (``callback_errors`` of the node's ``counters``, a CounterBoard) and logged
+    (throttled), and the node carries on."""
+    @functools.wraps(method)
+    def run(self: Any, *args: Any) -> None:
+        try:
+            method(self, *args)
+        except Exception as e:  # noqa: BLE001 - a node logs and carries on
+            self.counters.warn(CALLBACK_ERRORS, f"{method.__name__}: {type(e).__name__}: {e}")
+    return run
+
+
+def guarded_service(method: Callable[[Any, Any, Any], Any]) -> Callable[[Any, Any, Any], Any]:
+    """A service callback that no request can end: as `guarded`, and the client still gets
+    an answer, a fresh response (its refusal fields at their defaults: accepted, ok, found
+    false) whose ``message`` names the error."""
+    @functools.wraps(method)
+    def run(self: Any, request: Any, response: Any) -> Any:
+        try:
+            return method(self, request, response)
+        except Exception as e:  # noqa: BLE001 - a node logs and carries on
+            what = f"{method.__name__}: {type(e).__name__}: {e}"
+            self.counters.warn(CALLBACK_ERRORS, what)
+            answer = type(response)()
+            if hasattr(answer, "message"):
+                answer.message = clipped(f"internal error in {what}")
+            return answer
+    return run
