@@ -5,8 +5,9 @@
     python scripts/success_curve.py runs/agent/case_ci_w128_s0 runs/old/case_ci_l_k4_s0 \
         --episodes 700 --plot docs/success_vs_hours.png
 
-Each snapshot's evaluation is kept next to it (snapshots/eval_<samples>_<episodes>.json),
-so a rerun evaluates only new snapshots.
+Each snapshot's evaluation is kept next to it (snapshots/eval_<samples>_<episodes>.json, with
+_seed<S> before .json for a --seed other than the default), so a rerun evaluates only new
+snapshots; a kept one of other episodes (its config) is evaluated again.
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ import tyro
 
 from case_agent.checkpoint import (load_checkpoint, model_from_checkpoint, policy_defaults,
                                    training_test_fraction)
-from case_agent.evaluate import EvalConfig, make_episodes, run_episodes, summarize
+from case_agent.evaluate import (EvalConfig, config_record, make_episodes, run_episodes,
+                                 summarize)
 from case_agent.network_policy import NetworkPolicy
 from craft_sim.files import atomic_path, atomic_write_json, why_unwritable
 
@@ -34,10 +36,20 @@ def snapshots(run: Path) -> list[Path]:
     return sorted(found, key=lambda p: int(p.stem.split("_")[1]))
 
 
+def evaluation_path(path: Path, episodes_config: EvalConfig) -> Path:
+    """Where a snapshot's evaluation is kept: eval_<samples>_<episodes>.json for the
+    evaluation's default seed, eval_<samples>_<episodes>_seed<S>.json for another."""
+    seed = "" if episodes_config.seed == EvalConfig.seed else f"_seed{episodes_config.seed}"
+    return path.with_name(f"eval_{path.stem.split('_')[1]}_{episodes_config.episodes}"
+                          f"{seed}.json")
+
+
 def evaluate_snapshot(path: Path, episodes_config: EvalConfig, cache: dict) -> dict:
-    out = path.with_name(f"eval_{path.stem.split('_')[1]}_{episodes_config.episodes}.json")
+    out = evaluation_path(path, episodes_config)
     if out.exists():
-        return json.loads(out.read_text())
+        kept = json.loads(out.read_text())
+        if kept.get("config") == config_record(episodes_config):
+            return kept  # else of other episodes (another test fraction): evaluated again
     payload = load_checkpoint(path)
     fraction = training_test_fraction(payload)
     if fraction is not None and fraction != episodes_config.test_fraction:

@@ -1098,6 +1098,19 @@ def test_success_curve_evaluates_every_snapshot_once(data_dir: Path, tmp_path: P
     stamps = [p.stat().st_mtime_ns for p in evals]
     proc = subprocess.run(args, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0 and [p.stat().st_mtime_ns for p in evals] == stamps
+    # Another seed: other episodes, kept apart (the default seed's are left as they were).
+    proc = subprocess.run([*args, "--seed", "5"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    other = sorted((tmp_path / "curve" / "snapshots").glob("eval_*_7_seed5.json"))
+    assert len(other) == 2 and [p.stat().st_mtime_ns for p in evals] == stamps
+    assert json.loads(other[0].read_text())["config"]["seed"] == 5
+    # A kept evaluation of other episodes under the name (a file from before the seed was
+    # in it, of another seed) is not taken for these: evaluated again.
+    stale = json.loads(other[0].read_text())
+    evals[0].write_text(json.dumps({**stale, "success": -1.0}))
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads(evals[0].read_text()) == first
     proc = subprocess.run([sys.executable, str(script), str(tmp_path)], capture_output=True,
                           text=True, timeout=60)
     assert proc.returncode == 2 and "no snapshots" in proc.stderr

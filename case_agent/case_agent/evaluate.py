@@ -110,6 +110,11 @@ def world_state(env: VecCraftEnv, i: int) -> State:
             "layout": env.world(i).to_layout()}
 
 
+def config_record(config: EvalConfig) -> dict[str, Any]:
+    """The evaluation's config as its summary records it (JSON's types)."""
+    return {**asdict(config), "sizes": list(config.sizes)}
+
+
 def summarize(result: dict[str, np.ndarray], config: EvalConfig,
               extra: dict[str, Any] | None = None) -> dict[str, Any]:
     ok, steps, size = result["success"], result["steps"], result["size"]
@@ -120,7 +125,7 @@ def summarize(result: dict[str, np.ndarray], config: EvalConfig,
                             "mean_success_length": float(steps[m & ok].mean())
                             if (m & ok).any() else None}
     return {
-        "config": {**asdict(config), "sizes": list(config.sizes)},
+        "config": config_record(config),
         "privileged": config.progress in PRIVILEGED_MODES or config.reference == OWN_MAP,
         "episodes": int(len(ok)),
         "success": float(ok.mean()),
