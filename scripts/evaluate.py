@@ -97,9 +97,9 @@ def main(argv: list[str] | None = None) -> int:
                         recorded.k, training_test_fraction(payload)):
                     raise ValueError(f"--ensemble {path}: trained with another k or split "
                                      f"than {a.checkpoint}")
+            trained_fraction = training_test_fraction(payload)
         except ValueError as e:
             return fail(str(e))
-        trained_fraction = training_test_fraction(payload)
         # The command line again, its defaults now the checkpoint's: a flag still wins.
         a = parse_args(argv, replace(a, k=recorded.k, evaluation=replace(
             EvalConfig(), progress=recorded.progress,

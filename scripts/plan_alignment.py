@@ -20,7 +20,7 @@ import torch
 import tyro
 
 from case_agent.alignment import plan_alignment
-from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
+from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
 from case_agent.heldout import check_heldout_split, heldout_draw
 from case_agent.train_config import MAX_HELDOUT_STATES, TrainConfig
 from craft_sim.data.dataset import PairData
@@ -58,17 +58,18 @@ def main(argv: list[str] | None = None) -> int:
         model = model_from_checkpoint(payload, cmd.checkpoint).eval()
         check_heldout_split(cmd.data, payload, cmd.checkpoint)
         data = PairData(cmd.data, TEST)
+        k = policy_defaults(payload, cmd.checkpoint).k
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    train_config = payload["train_config"]
+    train_config = payload.get("train_config", {})
     states = cmd.states if cmd.states is not None else int(
         train_config.get("heldout_states", TrainConfig.heldout_states))
     if states < 2:  # the run's own, from a run of --heldout-states 1
         print(f"error: --states must be at least 2 (distances between states), got {states}",
               file=sys.stderr)
         return 2
-    idx, batch = heldout_draw(data, states, int(train_config["k"]))
+    idx, batch = heldout_draw(data, states, k)
     pairs = idx["pair"]
     lists = np.unique(data.pair_tasks[pairs], axis=0, return_inverse=True)[1].reshape(-1)
     figures = {"checkpoint": str(cmd.checkpoint), "variant": model.config.variant,

@@ -24,7 +24,7 @@ from typing import Annotated
 import torch
 import tyro
 
-from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
+from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
 from case_agent.evaluate import EvalConfig, best_mean_std
 from case_agent.heldout import HeldOutStates, check_heldout_split
 from case_agent.run_jobs import (evaluate_command, evaluation_current, run_script,
@@ -72,7 +72,7 @@ def heldout_accuracy(cmd: SeedTableCommand, checkpoint: Path) -> float:
         return json.loads(out.read_text())["accuracy"]
     payload = load_checkpoint(checkpoint)
     model = model_from_checkpoint(payload, checkpoint).eval()
-    k = int(payload["train_config"]["k"])  # (its split: checked by main before any work)
+    k = policy_defaults(payload, checkpoint).k  # (its split: checked by main before any work)
     accuracy = HeldOutStates(cmd.data, cmd.heldout_states, k).evaluate(model)["accuracy"]
     atomic_write_json(out, {"checkpoint": str(checkpoint), "accuracy": accuracy})
     return accuracy
@@ -112,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
             payload = load_checkpoint(checkpoint)
             model_from_checkpoint(payload, checkpoint)  # its weights fit its network
             check_heldout_split(cmd.data, payload, checkpoint)
+            policy_defaults(payload, checkpoint)  # its k, read for the held-out states
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

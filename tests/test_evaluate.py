@@ -656,6 +656,15 @@ def test_evaluation_uses_the_split_the_checkpoint_was_trained_on(tmp_path: Path)
     assert training_test_fraction({"train_config": {"data": str(data)}}) == 0.25
     assert training_test_fraction({"train_config": {"data": str(tmp_path / "gone")}}) is None
     assert training_test_fraction({}) is None
+    # A meta.json that says nothing readable: an error naming it, from the script too.
+    (data / "meta.json").write_text("{not json")
+    with pytest.raises(ValueError, match=r"meta.json \(the checkpoint's training data\)"):
+        training_test_fraction({"train_config": {"data": str(data)}})
+    old = tmp_path / "old.pt"
+    save_checkpoint(old, lively_model("case"), train_config={"k": 3, "data": str(data)})
+    proc = run_script("--checkpoint", str(old), "--episodes", "2")
+    assert proc.returncode == 2 and "cannot read its config.test_fraction" in proc.stderr, \
+        proc.stderr[-2000:]
 
 
 def test_diagnose_script_reports_the_failures(tmp_path: Path) -> None:

@@ -68,6 +68,16 @@ def test_the_script_writes_its_figures_and_refuses_a_bad_checkpoint(states, tmp_
     figures = json.loads(out.read_text())
     assert figures["variant"] == "cpv_full" and figures["states"] == 50
     assert 0 <= figures["accuracy_goal"] <= 1
+    # A model saved outside training (no train_config): its policy's k, the legacy default.
+    from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
+
+    trained = load_checkpoint(tmp_path / "runs" / "t" / "model.pt")
+    save_checkpoint(tmp_path / "bare.pt", model_from_checkpoint(trained),
+                    data_split=trained["data_split"])
+    assert plan_alignment_script.main([
+        "--checkpoint", str(tmp_path / "bare.pt"), "--data", str(data), "--states", "50",
+        "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["states"] == 50
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
     assert plan_alignment_script.main(["--checkpoint", str(bad), "--data", str(data)]) == 2

@@ -118,5 +118,9 @@ def training_test_fraction(payload: dict[str, Any]) -> float | None:
     data = payload.get("train_config", {}).get("data")
     meta = Path(data) / "meta.json" if data else None
     if meta is not None and meta.is_file():
-        return float(json.loads(meta.read_text())["config"]["test_fraction"])
+        try:  # any data format's meta.json: only this one field is read
+            return float(json.loads(meta.read_text())["config"]["test_fraction"])
+        except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"{meta} (the checkpoint's training data): cannot read its "
+                             f"config.test_fraction ({type(e).__name__}: {e})") from e
     return None
