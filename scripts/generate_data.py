@@ -60,12 +60,23 @@ def parse_args(argv: list[str] | None) -> tuple[GenerationConfig, GenerateComman
 def main(argv: list[str] | None = None) -> int:
     config, args = parse_args(argv)
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:  # a file by that name, a folder not ours
+        print(f"error: --out {out}: cannot make the folder: {e.strerror or e}",
+              file=sys.stderr)
+        return 2
     identity = {"format_version": FORMAT_VERSION, "code_version": code_version(),
                 "config": config_dict(config)}
     ident_path = out / "config.json"
     if ident_path.exists():
-        previous = json.loads(ident_path.read_text())
+        try:
+            previous = json.loads(ident_path.read_text())
+        except (OSError, UnicodeDecodeError, ValueError) as e:
+            print(f"error: {ident_path}: cannot read the configuration this folder's data "
+                  f"was made with ({type(e).__name__}: {e}); use another --out (or delete "
+                  "that folder)", file=sys.stderr)
+            return 2
         if previous != identity:
             print(f"error: {out} holds data made with another configuration or code version:\n"
                   f"  there: {previous}\n  now:   {identity}\n"

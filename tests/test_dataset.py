@@ -399,6 +399,19 @@ def test_rerun_with_another_config_is_refused(tiny: Path, tmp_path: Path) -> Non
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
 
 
+def test_an_out_that_is_a_file_or_holds_a_bad_config_is_refused_by_name(tmp_path: Path) -> None:
+    (tmp_path / "file").write_text("")
+    proc = generate(tmp_path / "file", *TINY, check=False)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    assert f"--out {tmp_path / 'file'}: cannot make the folder" in proc.stderr
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "config.json").write_text("{not json")
+    proc = generate(tmp_path / "bad", *TINY, check=False)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    assert f"{tmp_path / 'bad' / 'config.json'}: cannot read the configuration" in proc.stderr
+    assert [p.name for p in (tmp_path / "bad").iterdir()] == ["config.json"]  # left as it was
+
+
 # --- bad input files -------------------------------------------------------------------
 @pytest.fixture()
 def damaged(tiny: Path, tmp_path: Path) -> Path:
