@@ -44,7 +44,8 @@ sim-demo: setup
 lock:
 	@test -x $(VENV)/bin/python || bash scripts/setup_env.sh
 	$(VENV)/bin/python -m pip install --disable-pip-version-check -q -r requirements.txt
-	$(VENV)/bin/python scripts/setup/freeze_lock.py > requirements-lock.txt
+	$(VENV)/bin/python scripts/setup/freeze_lock.py > requirements-lock.txt.tmp
+	mv requirements-lock.txt.tmp requirements-lock.txt  # a failed freeze keeps the lock
 
 # Remove the colcon build; `distclean` also removes the venv.
 clean:

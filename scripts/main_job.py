@@ -74,15 +74,21 @@ RESULTS = ("bags", "summary.json", "episode.gif")  # one run's, replaced togethe
 
 def promote(staging: Path, out: Path) -> None:
     """A run that succeeded: its results in staging replace the last run's in out (the last
-    GIF goes too: a new one is drawn from the new bags), and staging is removed."""
+    GIF goes too: a new one is drawn from the new bags), and staging is removed. The last
+    run's are moved aside (out/.previous_run) before the new ones are moved in, and deleted
+    only then: a crash in between leaves them there, not deleted with nothing in their
+    place (the next promote clears it)."""
+    aside = out / ".previous_run"
+    if aside.exists():
+        shutil.rmtree(aside)
+    aside.mkdir()
     for name in RESULTS:
-        old = out / name
-        if old.is_dir():
-            shutil.rmtree(old)
-        elif old.exists():
-            old.unlink()
+        if (out / name).exists() or (out / name).is_symlink():
+            (out / name).rename(aside / name)
+    for name in RESULTS:
         if (staging / name).exists():
-            (staging / name).rename(old)
+            (staging / name).rename(out / name)
+    shutil.rmtree(aside)
     shutil.rmtree(staging)
 
 
@@ -247,8 +253,12 @@ def main(argv: list[str] | None = None) -> int:
         shown = next((b for b in bag_dirs for ns, i in won
                       if b.name.endswith(f"_{i:06d}") and (not ns or b.parent.name == ns)),
                      bag_dirs[0])
-        n = episode_gif(shown, gif, namespace="" if a.pairs == 1 else f"/{shown.parent.name}")
-        print(f"GIF of {shown.name} ({n} frames): {gif}")
+        try:
+            n = episode_gif(shown, gif,
+                            namespace="" if a.pairs == 1 else f"/{shown.parent.name}")
+            print(f"GIF of {shown.name} ({n} frames): {gif}")
+        except ValueError as e:  # a bag without observations: the run's results still stand
+            print(f"warning: no GIF: {e}", file=sys.stderr)
     print(f"summary: {summary_path}")
     print(f"overall success: {summary['n_success']}/{summary['n_episodes']} unseen-task "
           f"episodes on {a.pairs} pair{'s' if a.pairs > 1 else ''} "

@@ -32,6 +32,32 @@ def test_a_successful_run_replaces_the_last_ones_results(tmp_path: Path) -> None
     assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
 
 
+def test_a_promote_cut_short_leaves_the_last_results_aside_and_the_next_one_clears_them(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "out"
+    (out / "bags" / "episode_000001").mkdir(parents=True)
+    (out / "summary.json").write_text("old")
+    staging = out / "incomplete"
+    (staging / "bags" / "episode_000007").mkdir(parents=True)
+    (staging / "summary.json").write_text("new")
+    real_rename = Path.rename
+
+    def crash_on_the_new(self: Path, target: Path) -> Path:
+        if self.parent == staging:
+            raise OSError("the machine went down")
+        return real_rename(self, target)
+
+    monkeypatch.setattr(Path, "rename", crash_on_the_new)
+    with pytest.raises(OSError):
+        main_job.promote(staging, out)
+    aside = out / ".previous_run"
+    assert (aside / "summary.json").read_text() == "old"  # not deleted
+    assert [b.name for b in (aside / "bags").iterdir()] == ["episode_000001"]
+    monkeypatch.setattr(Path, "rename", real_rename)
+    main_job.promote(staging, out)
+    assert (out / "summary.json").read_text() == "new" and not aside.exists()
+
+
 def test_the_refusals_in_the_node_logs_are_found(tmp_path: Path) -> None:
     (tmp_path / "policy_node.log").write_text(
         "policy_node: ready\npolicy_node: refused: mode network: /x.pt: not a readable "

@@ -43,8 +43,12 @@ def main() -> int:
         if '/opt/python/' in new:
             leftovers.append(cmake_file)
         if new != text:
-            with open(cmake_file, 'w', encoding='utf-8') as f:
+            # Beside it, then renamed over it: a rewrite cut short leaves the old file,
+            # still with /opt/python/ in it, so the next run rewrites it again.
+            tmp = f'{cmake_file}.tmp'
+            with open(tmp, 'w', encoding='utf-8') as f:
                 f.write(new)
+            os.replace(tmp, cmake_file)
             changed += 1
     print(f'fix_rosidl_cmake: rewrote {changed} file(s) to {py_include} and {np_include}')
     for cmake_file in leftovers:
