@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from craft_sim.world.affordance import noop_mask
-from craft_sim.oneshot.waypoint import waypoint_index
+from craft_sim.oneshot.waypoint import lookahead_index, progress_index
 
 from .checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
 from .model import CaseModel, cpv_todo, to_input, waypoint_embedding
@@ -174,9 +174,9 @@ class NetworkPolicy(Policy):
         if self.progress == "latent":
             p = d.argmin(dim=1).numpy()
         else:
-            p = np.asarray(waypoint_index(t, self.N[rows], self.T[rows], 0))
+            p = np.asarray(progress_index(t, self.N[rows], self.T[rows]))
         if self.lookahead == "fixed":
-            return np.minimum(p + self.k, self.T[rows])
+            return np.asarray(lookahead_index(p, self.k, self.T[rows]))
         j = torch.arange(d.shape[1])[None, :]
         p_t = torch.from_numpy(np.asarray(p, dtype=np.int64))[:, None]
         d_p = d.gather(1, p_t)

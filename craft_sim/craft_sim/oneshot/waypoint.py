@@ -17,10 +17,18 @@ def progress_index(t: int | np.ndarray, n: int | np.ndarray,
     return int(p) if p.ndim == 0 else p
 
 
-def waypoint_index(t: int | np.ndarray, n: int | np.ndarray, T: int | np.ndarray,
-                   k: int) -> int | np.ndarray:
+def lookahead_index(p: int | np.ndarray, k: int, T: int | np.ndarray) -> int | np.ndarray:
+    """I = min(p + k, T): k reference frames past the progress index p (however p was
+    found: from the step count, or from the latent match of the agent to the reference)."""
     if k < 0:
         raise ValueError(f"waypoint: k must be >= 0, got {k}")
-    p = progress_index(t, n, T)
     i = np.minimum(np.asarray(p) + k, np.asarray(T))
     return int(i) if np.ndim(i) == 0 else i
+
+
+def waypoint_index(t: int | np.ndarray, n: int | np.ndarray, T: int | np.ndarray,
+                   k: int) -> int | np.ndarray:
+    """The waypoint R_I of the agent at step t of an episode of expected length N."""
+    if k < 0:
+        raise ValueError(f"waypoint: k must be >= 0, got {k}")
+    return lookahead_index(progress_index(t, n, T), k, T)
