@@ -83,10 +83,20 @@ def pct(values: list[float]) -> dict[str, float | None]:
 
 
 def read_lines(folder: Path, node: str) -> dict[tuple[int, int], dict[str, int]]:
+    """The per-step records of a node's profile files. A streamed log of a node that was
+    killed may end in a half-written line: that last line is left out (said on stderr);
+    a bad line before it is an error."""
     out = {}
     for path in folder.glob(f"{node}.*.jsonl"):
-        for line in path.read_text().splitlines():
-            r = json.loads(line)
+        lines = path.read_text().splitlines()
+        for i, line in enumerate(lines):
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                if i == len(lines) - 1:
+                    print(f"{path}: its last line is cut short (left out)", file=sys.stderr)
+                    continue
+                raise ValueError(f"{path}, line {i + 1}: not a JSON record") from None
             out[(r["e"], r["t"])] = r
     return out
 
