@@ -38,8 +38,8 @@ import tyro
 
 from case_agent.evaluate import EvalConfig, best_mean_std
 from case_agent.run_jobs import (PY, Deadline, Interrupted, evaluate_command, evaluation_current,
-                                 keep_run, kept_record, kept_scalars, run_pool, run_script,
-                                 single_thread_env, steps_done, trained_to)
+                                 keep_run, kept_record, kept_scalars, read_json, run_pool,
+                                 run_script, single_thread_env, steps_done, trained_to)
 from case_agent.train import LR_SCHEDULES, PRECISIONS, TrainConfig, logged_scalars
 from case_agent.train_config import MAX_HELDOUT_STATES
 from craft_sim.files import atomic_path, atomic_write_bytes, file_sha256
@@ -162,7 +162,7 @@ def eval_path(run: Path, progress: str, plan_source: str | None) -> Path:
 
 
 def finished(run_dir: Path, samples: int) -> bool:
-    """Trained to this budget (batch 256)."""
+    """Trained to this budget (at the protocol's batch size, TrainConfig's)."""
     return trained_to(run_dir, samples)
 
 
@@ -186,7 +186,7 @@ def run_minutes(args: ReportConfig, jobs: list[Job]) -> dict[str, list[float]]:
     its rate, not its summed hours)."""
     times: dict[str, list[float]] = {}
     for j in jobs:
-        ts = _read_json(run_dir_of(args, j) / "train_summary.json")
+        ts = read_json(run_dir_of(args, j) / "train_summary.json")
         if ts and ts.get("samples_per_s"):
             times.setdefault(j.variant, []).append(args.samples / ts["samples_per_s"] / 60)
     return times
@@ -215,7 +215,7 @@ def expected_minutes(args: ReportConfig, jobs: list[Job], evals: list, job: Job)
     times = run_minutes(args, jobs).get(job.variant)
     if not times:
         return None
-    total = math.ceil(args.samples / 256)
+    total = math.ceil(args.samples / TrainConfig.batch_size)
     left = (total - min(steps_done(run), total)) / total
     return TIME_MARGIN * statistics.mean(times) * left + evaluations
 
@@ -286,10 +286,6 @@ def data_description(data: str) -> tuple[str, str]:
     return what, command
 
 
-def _read_json(path: Path) -> dict | None:
-    return json.loads(path.read_text()) if path.exists() else None
-
-
 def train_accuracy(run_dir: Path, last: int = 25) -> float | None:
     """Mean training accuracy over the last `last` logged batches (TensorBoard
     `train/accuracy`, one batch every log_every steps)."""
@@ -321,7 +317,7 @@ def write_results(args: ReportConfig, jobs: list[Job], evals: list,
     n_evals = sum(len(v) for v in done_evals.values())
     complete = n_jobs == len(jobs) and n_evals == len(evals)
 
-    configs = [c for c in (_read_json(run_dir_of(args, j) / "config.json") for j in jobs) if c]
+    configs = [c for c in (read_json(run_dir_of(args, j) / "config.json") for j in jobs) if c]
     run_cfg = configs[0] if configs else {}
     train_cmd = (f"python scripts/train.py --data {args.data} --variant VARIANT --k K --seed S "
                  f"--samples {args.samples} --lr-schedule {args.lr_schedule} --threads 1 "
@@ -450,7 +446,7 @@ def write_results(args: ReportConfig, jobs: list[Job], evals: list,
             "|---|---:|---:|---:|---|"]
     for j in jobs:
         run_dir = run_dir_of(args, j)
-        ts = _read_json(run_dir / "train_summary.json")
+        ts = read_json(run_dir / "train_summary.json")
         if not ts or not finished(run_dir, args.samples):
             continue
         acc = train_accuracy(run_dir)
@@ -501,10 +497,10 @@ def heldout_section(args: ReportConfig, jobs: list[Job]) -> list[str]:
             if j.variant != variant or j.k != 4 or j.seed not in args.seeds:
                 continue
             run = run_dir_of(args, j)
-            ts = _read_json(run / "train_summary.json")
+            ts = read_json(run / "train_summary.json")
             if ts and finished(run, args.samples) and ts.get("heldout"):
                 accuracy.append(ts["heldout"]["accuracy"])
-            a = _read_json(run / ALIGNMENT)
+            a = read_json(run / ALIGNMENT)
             if a and finished(run, args.samples) and evaluation_current(run / ALIGNMENT, run):
                 align.append(a)
         if not accuracy and not align:

@@ -18,7 +18,6 @@ to runs/sweep/sweep.md and printed.
 
 from __future__ import annotations
 
-import json
 import statistics
 import subprocess
 import sys
@@ -27,8 +26,9 @@ from pathlib import Path
 
 import tyro
 
+from case_agent.evaluate import EvalConfig
 from case_agent.run_jobs import (PY, Deadline, Interrupted, evaluate_command, evaluation_current,
-                                 run_pool, run_script, single_thread_env, trained_to)
+                                 read_json, run_pool, run_script, single_thread_env, trained_to)
 from craft_sim.files import atomic_write_bytes
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -62,7 +62,7 @@ class SweepConfig:
     jobs: int = 2  # runs side by side, one thread each
     heldout_every: int = 1000  # steps
     episodes: int = 700
-    eval_seed: int = 10_000
+    eval_seed: int = EvalConfig.seed  # the report's episodes
     max_minutes: float | None = None  # start no new job after this many minutes
     write_only: bool = False
     # train.py flags given to every run, over the setting's (e.g. tiny widths for a test).
@@ -93,7 +93,7 @@ def finished(path: Path, config: SweepConfig, setting: str) -> bool:
 def flag_mismatches(path: Path, config: SweepConfig, setting: str) -> list[str]:
     """The flags of the setting (overrides included) that the run's recorded config.json
     does not have ("name: recorded X, wanted Y"); none for a run not started yet."""
-    recorded = _read(path / "config.json")
+    recorded = read_json(path / "config.json")
     if recorded is None:
         return []
     out = []
@@ -139,10 +139,6 @@ def pipeline(config: SweepConfig, setting: str, seed: int, env: dict[str, str]) 
                                     "latent"), ROOT, env)
 
 
-def _read(path: Path) -> dict | None:
-    return json.loads(path.read_text()) if path.exists() else None
-
-
 def table(config: SweepConfig) -> str:
     lines = [
         f"Sweep at {config.samples:,} samples per run, seeds {list(config.seeds)}: held-out "
@@ -159,14 +155,14 @@ def table(config: SweepConfig) -> str:
         acc, succ, eight, minutes = [], [], [], []
         for seed in config.seeds:
             path = run_dir(config, setting, seed)
-            summary = _read(path / "train_summary.json")
+            summary = read_json(path / "train_summary.json")
             if summary is None or not finished(path, config, setting) \
                     or flag_mismatches(path, config, setting):
                 continue  # not done, or another setting's run (other overrides)
             if "accuracy" in summary.get("heldout", {}):
                 acc.append(summary["heldout"]["accuracy"])
             minutes.append(summary["train_seconds"] / 60)
-            ev = _read(path / "eval_latent.json")
+            ev = read_json(path / "eval_latent.json")
             if ev is not None:
                 succ.append(ev["success"])
                 if "8" in ev["per_size"]:

@@ -25,6 +25,8 @@ from typing import Any, TypeVar
 
 from craft_sim.files import atomic_write_bytes, atomic_write_json, file_sha256
 
+from .train_config import TrainConfig
+
 PY = sys.executable
 # A run kept without its weights: its record (the model's sha256, the protocol, the
 # evaluations that were current, logged scalars); written last by keep_run, so a half-kept
@@ -101,7 +103,8 @@ def _signal_running(signum: int | None) -> None:
                 proc.send_signal(signum)
 
 
-def trained_to(run_dir: Path, samples: int, batch_size: int = 256) -> bool:
+def trained_to(run_dir: Path, samples: int,
+               batch_size: int = TrainConfig.batch_size) -> bool:
     """The run's model exists and its training reached `samples` at this batch size. A run
     made with a smaller budget is extended by training it again with the larger one."""
     summary = run_dir / "train_summary.json"
@@ -109,6 +112,11 @@ def trained_to(run_dir: Path, samples: int, batch_size: int = 256) -> bool:
             or not summary.exists():
         return False
     return json.loads(summary.read_text())["steps"] >= math.ceil(samples / batch_size)
+
+
+def read_json(path: Path) -> dict | None:
+    """A JSON file's contents, None when there is no such file."""
+    return json.loads(path.read_text()) if path.exists() else None
 
 
 def steps_done(run_dir: Path) -> int:
