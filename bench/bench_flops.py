@@ -87,8 +87,9 @@ def time_steps(model: CaseModel, optimizer: torch.optim.Optimizer,
 def time_matmul(precision: str, n: int = 1024, reps: int = 20) -> float:
     """GFLOP/s of an n x n matrix product on this thread."""
     dtype = torch.bfloat16 if precision == "bf16" else torch.float32
-    a = torch.randn(n, n).to(dtype)
-    b = torch.randn(n, n).to(dtype)
+    rng = torch.Generator().manual_seed(0)  # the same operands every run
+    a = torch.randn(n, n, generator=rng).to(dtype)
+    b = torch.randn(n, n, generator=rng).to(dtype)
     a @ b
     t0 = time.perf_counter()
     for _ in range(reps):
