@@ -30,7 +30,7 @@ from torch.utils.flop_counter import FlopCounterMode
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "craft_sim"))
 sys.path.insert(0, str(ROOT / "case_agent"))
-from case_agent.model import FRAMES, CaseModel, ModelConfig  # noqa: E402
+from case_agent.model import FRAMES, CaseModel, ModelConfig, seeded_model  # noqa: E402
 from craft_sim import N_ACTIONS, OBS_SHAPE  # noqa: E402
 from bench_output import emit  # noqa: E402
 
@@ -112,8 +112,7 @@ def compare_compile(batch: dict[str, torch.Tensor], steps: int, repeats: int,
         compile_s = 0.0
         for _ in range(repeats):
             for mode in rates:
-                torch.manual_seed(0)
-                model = CaseModel(cfg)
+                model = seeded_model(cfg, 0)
                 optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
                 loss_fn = (torch.compile(model.loss_tensors) if mode == "compiled"
                            else model.loss_tensors)
@@ -176,11 +175,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.batch_size < 2 or args.steps < 1 or args.repeats < 1:
         parser.error("--batch-size must be >= 2, --steps and --repeats >= 1")
     torch.set_num_threads(1)
-    torch.manual_seed(0)
     batch = random_batch(args.batch_size, seed=0)
     if args.compile:
         return compare_compile(batch, args.steps, args.repeats, args.out)
-    models = {name: CaseModel(cfg) for name, cfg in MODELS.items()}
+    models = {name: seeded_model(cfg, i) for i, (name, cfg) in enumerate(MODELS.items())}
     optimizers = {name: torch.optim.Adam(m.parameters(), lr=1e-3) for name, m in models.items()}
     if args.profile:
         return profile(models, optimizers, batch)

@@ -93,14 +93,11 @@ def make_checkpoint(given: str | None, tmp: Path) -> tuple[Path, str]:
         return Path(given), f"given: {given}"
     if DEFAULT_CHECKPOINT.is_file():
         return DEFAULT_CHECKPOINT, f"default: {DEFAULT_CHECKPOINT.relative_to(ROOT)}"
-    import torch
     from case_agent.checkpoint import save_checkpoint
-    from case_agent.model import CaseModel, ModelConfig
+    from case_agent.model import ModelConfig, seeded_model
 
     path = tmp / "random_default_size.pt"
-    with torch.random.fork_rng(devices=[]):  # seeded weights, the global state untouched
-        torch.manual_seed(0)
-        model = CaseModel(ModelConfig())
+    model = seeded_model(ModelConfig(), 0)
     save_checkpoint(path, model, train_config={"k": K})
     return path, ("random weights, ModelConfig() (case_ci_l, embed 256, hidden 256), torch "
                   "seed 0: case_agent/checkpoints/default.pt does not exist")

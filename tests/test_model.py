@@ -412,3 +412,21 @@ def test_strides_set_the_resolution_and_are_part_of_the_config() -> None:
     old = ModelConfig().to_dict()
     del old["strides"]
     assert ModelConfig(**old).strides == (2, 2)
+
+
+def test_seeded_model_depends_on_its_seed_alone() -> None:
+    """seeded_model: the same seed, the same weights, whatever torch's global state; the
+    global state is left as it was."""
+    from case_agent.model import seeded_model
+
+    cfg = ModelConfig(variant="case_ci", channels=(4, 4, 4), embed_dim=8, hidden=8)
+    torch.manual_seed(123)
+    before = torch.random.get_rng_state()
+    a = seeded_model(cfg, 3).state_dict()
+    assert torch.equal(torch.random.get_rng_state(), before)
+    torch.rand(5)  # another global state
+    b = seeded_model(cfg, 3).state_dict()
+    c = seeded_model(cfg, 4).state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(a[k], c[k]) for k in a)
+

@@ -214,6 +214,15 @@ class CaseModel(nn.Module):
         return total, parts
 
 
+def seeded_model(config: ModelConfig, seed: int) -> CaseModel:
+    """A CaseModel whose initial weights come from `seed` alone (torch's layers initialise
+    from its global generator: seeded inside fork_rng, so the caller's random state is
+    left as it was; every process makes the same weights)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return CaseModel(config)
+
+
 def waypoint_embedding(g_current_goal: torch.Tensor, g_waypoint_ref_goal: torch.Tensor
                        ) -> torch.Tensor:
     """W = g(U_t, U_N) - g(R_I, R_T) (paper, Eq. 1)."""

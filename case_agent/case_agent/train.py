@@ -35,7 +35,7 @@ from craft_sim.files import atomic_write_json, file_sha256
 from .checkpoint import (PolicyDefaults, load_checkpoint, model_from_checkpoint,
                          policy_defaults, save_checkpoint, training_test_fraction)
 from .heldout import HeldOutStates
-from .model import FRAMES, CaseModel
+from .model import FRAMES, CaseModel, seeded_model
 from .model_config import CPV_CHANNELS, CPV_STRIDES, ModelConfig
 from .network_policy import ensemble_logits
 from .train_config import DISTILL_WEIGHT, LR_SCHEDULES, PRECISIONS, TrainConfig  # noqa: F401
@@ -222,13 +222,9 @@ def _train(config: TrainConfig, world: _World,
     if world.leader:
         run_dir.mkdir(parents=True, exist_ok=True)
 
-    # Seeding: the model's initial weights from torch's generator (layers initialise from
-    # the global one: seeded inside fork_rng, so the caller's random state is left as it
-    # was; every process makes the same weights), each process's data stream from its own
-    # numpy Generator; all restored on resume.
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(config.seed)
-        model = CaseModel(config.model)
+    # Seeding: the model's initial weights from the run's seed (the same in every process),
+    # each process's data stream from its own numpy Generator; all restored on resume.
+    model = seeded_model(config.model, config.seed)
     if init is not None:
         model.load_state_dict(init[0])
     rng = np.random.default_rng(data_seed(config.seed, world))
