@@ -56,10 +56,13 @@ def test_a_late_answer_from_the_policy_is_asked_again_not_taken_as_no_parameters
         spinner.join(timeout=5)
 
 
-def test_a_forged_parameter_event_of_unknown_type_is_kept_by_name_not_fatal():
-    """Anyone may publish on /parameter_events: an event naming the watched policy with a
-    value type rclpy knows no conversion for (rclpy raises RuntimeError) is kept as a
-    string naming the type, and the runner goes on taking the next, well-formed one."""
+def test_forged_parameter_events_are_kept_as_json_the_summary_can_hold():
+    """Anyone may publish on /parameter_events: events naming the watched policy with a value
+    type rclpy knows no conversion for (rclpy raises RuntimeError), a byte array, a NaN, a
+    1 MB string are kept as JSON-safe, bounded values (a string naming the type, hex,
+    "nan", the string cut), and the runner goes on taking the next, well-formed one."""
+    import json
+
     from rcl_interfaces.msg import Parameter, ParameterEvent
 
     from case_agent.ros.run_episodes import POLICY_PARAMS
@@ -73,8 +76,13 @@ def test_a_forged_parameter_event_of_unknown_type_is_kept_by_name_not_fatal():
         runner.watching = True
         name = runner.policy_name(NS)
         param = POLICY_PARAMS[0]
+        forged = [ParameterValue(type=99),
+                  ParameterValue(type=ParameterType.PARAMETER_BYTE_ARRAY,
+                                 byte_array_value=[b"\x01", b"\xff"]),
+                  ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=float("nan")),
+                  ParameterValue(type=ParameterType.PARAMETER_STRING, string_value="x" * 10**6)]
         bad = ParameterEvent(node=name, changed_parameters=[
-            Parameter(name=param, value=ParameterValue(type=99))])
+            Parameter(name=param, value=v) for v in forged])
         good = ParameterEvent(node=name, changed_parameters=[
             Parameter(name=param, value=ParameterValue(type=ParameterType.PARAMETER_STRING,
                                                        string_value="expert"))])
@@ -87,8 +95,11 @@ def test_a_forged_parameter_event_of_unknown_type_is_kept_by_name_not_fatal():
             forger.spin_for(0.05)
             runner.spin_until(lambda: False, 0.1)
         values = [event["value"] for event in kept.get(name, [])]
-        assert values[-1:] == ["expert"] and len(values) >= 2, values
-        assert set(values[:-1]) == {"<a parameter value of unknown type 99>"}, values
+        assert values[-1:] == ["expert"] and len(values) >= 5, [str(v)[:80] for v in values]
+        assert values[:4] == ["<a parameter value of unknown type 99>", ["01", "ff"], "nan",
+                              "x" * 1000 + "... (1000000 characters)"]
+        text = json.dumps(kept, allow_nan=False)  # what the summary writes: valid JSON
+        assert len(text) < 50 * 4 * 1100
         node.destroy_node()
     finally:
         rclpy.shutdown()

@@ -49,6 +49,7 @@ refused or timed out or the simulator was not there, 2 for bad arguments.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -69,6 +70,7 @@ from craft_sim.ros.system import pair_namespace
 from craft_sim.oneshot.session import INT64_MAX, UINT32_MAX
 from craft_sim.world.tasks import MAX_LIST_SIZE
 from craft_sim.oneshot.split import TEST
+from craft_sim.text import clipped
 from rcl_interfaces.msg import ParameterEvent
 from rcl_interfaces.srv import GetParameters
 from rclpy.executors import ExternalShutdownException
@@ -85,6 +87,7 @@ STEP_TIMEOUT = 0.25  # seconds per step of the limit (the ROS loop runs 200+ ste
 # given up (the graph can lag a node's start or a restart by a moment)
 GONE_AFTER = 3.0
 MAX_PARAM_EVENTS = 50  # changes of a policy's parameters kept for the summary (per pair)
+MAX_PARAM_ITEMS = 64  # items of an array parameter's value kept in the summary
 # An episode's result is taken only from the simulator's own record (get_episode_result):
 # asked up to VERIFY_TRIES times, VERIFY_TIMEOUT s each, and never taken unchecked.
 VERIFY_TRIES, VERIFY_TIMEOUT = 3, 5.0
@@ -238,12 +241,27 @@ class Pair:
 
 
 def _python_value(value: Any) -> Any:
-    """A ParameterValue as Python, or a string naming its type where rclpy knows no such
-    type (anyone may publish on /parameter_events: a forged event must not end the run)."""
+    """A ParameterValue as the summary's JSON can hold it: a string naming its type where
+    rclpy knows no such type, bytes as hex, a float that is not finite as its name
+    ("nan", "inf"), a string cut to 1000 characters (anyone may publish on
+    /parameter_events: a forged event must neither end the run nor make its summary
+    unwritable, invalid JSON or huge)."""
     try:
-        return parameter_value_to_python(value)
+        return _json_safe(parameter_value_to_python(value))
     except RuntimeError:
         return f"<a parameter value of unknown type {int(value.type)}>"
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, (bytes, bytearray)):
+        return clipped(bytes(value).hex())
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, str):
+        return clipped(value)
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value[:MAX_PARAM_ITEMS]]
+    return value
 
 
 def _name(namespace: str, name: str) -> str:
