@@ -92,6 +92,17 @@ def promote(staging: Path, out: Path) -> None:
     shutil.rmtree(staging)
 
 
+def restore_aside(out: Path) -> None:
+    """After a promote cut short between its moves (out/.previous_run holds the last run's
+    results and out none of them): move them back, so that out holds them again."""
+    aside = out / ".previous_run"
+    if aside.is_dir() and not any((out / name).exists() for name in RESULTS):
+        for name in RESULTS:
+            if (aside / name).exists():
+                (aside / name).rename(out / name)
+        shutil.rmtree(aside)
+
+
 def refusals(logs: Path) -> list[str]:
     """The lines of the nodes' logs where a node refused something or failed."""
     found = []
@@ -174,6 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     bags, summary_path = staging / "bags", staging / "summary.json"
     logs = out / "logs"
     try:
+        restore_aside(out)  # a promote cut short: the last good run's results back
         if staging.exists():
             shutil.rmtree(staging)  # an earlier failed run's partial output
         staging.mkdir(parents=True)

@@ -58,6 +58,21 @@ def test_a_promote_cut_short_leaves_the_last_results_aside_and_the_next_one_clea
     assert (out / "summary.json").read_text() == "new" and not aside.exists()
 
 
+def test_the_next_run_puts_the_results_a_cut_promote_left_aside_back(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    (out / ".previous_run" / "bags" / "episode_000001").mkdir(parents=True)
+    (out / ".previous_run" / "summary.json").write_text("old")
+    main_job.restore_aside(out)
+    assert (out / "summary.json").read_text() == "old"
+    assert [b.name for b in (out / "bags").iterdir()] == ["episode_000001"]
+    assert not (out / ".previous_run").exists()
+    # With results in out (the new ones were moved in), what is aside is left to promote.
+    (out / ".previous_run").mkdir()
+    (out / ".previous_run" / "summary.json").write_text("older")
+    main_job.restore_aside(out)
+    assert (out / "summary.json").read_text() == "old"
+
+
 def test_the_refusals_in_the_node_logs_are_found(tmp_path: Path) -> None:
     (tmp_path / "policy_node.log").write_text(
         "policy_node: ready\npolicy_node: refused: mode network: /x.pt: not a readable "

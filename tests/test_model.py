@@ -429,4 +429,3 @@ def test_seeded_model_depends_on_its_seed_alone() -> None:
     c = seeded_model(cfg, 4).state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert any(not torch.equal(a[k], c[k]) for k in a)
-

@@ -6,6 +6,7 @@ decorated callbacks, and a probe that publishes to it and calls it."""
 
 from __future__ import annotations
 
+import pytest
 import rclpy
 from case_msgs.srv import GetEpisodeResult
 from std_msgs.msg import String
@@ -21,6 +22,7 @@ class Fragile:
     """Callbacks with a bug that one input reaches (a message "boom", episode id 0)."""
 
     def __init__(self, node) -> None:
+        self.context = node.context  # what a Node's own callbacks see as self.context
         self.counters = CounterBoard(node, (CALLBACK_ERRORS,), what="test")
         self.taken: list[str] = []
         node.create_subscription(String, TOPIC, self._on_text, 10)
@@ -30,11 +32,16 @@ class Fragile:
     def _on_text(self, msg: String) -> None:
         if msg.data == "boom":
             raise KeyError("a key that is not there")
+        if msg.data == "stop":  # a Ctrl-C inside a C call, as rclpy returns it
+            raise SystemError("a call returned a result with an exception set") \
+                from KeyboardInterrupt()
         self.taken.append(msg.data)
 
     @guarded_service
     def _on_get(self, request, response):
         response.found = True  # set before the bug: the answer must not keep it
+        if request.episode_id == 98:
+            raise SystemError("cut short") from KeyboardInterrupt()
         1 // int(request.episode_id)
         response.message = f"episode {request.episode_id}"
         return response
@@ -72,6 +79,13 @@ def test_a_raising_callback_is_counted_and_the_node_carries_on() -> None:
         assert fragile.counters.values[CALLBACK_ERRORS] == 2
         good = call(3)
         assert good.found and good.message == "episode 3"
+        # A stop is not an error: raised on (spin_node judges it), not counted, no answer.
+        with pytest.raises(SystemError):
+            fragile._on_text(String(data="stop"))
+        with pytest.raises(SystemError):
+            fragile._on_get(GetEpisodeResult.Request(episode_id=98),
+                            GetEpisodeResult.Response())
+        assert fragile.counters.values[CALLBACK_ERRORS] == 2
     finally:
         client.close()
         host.close()

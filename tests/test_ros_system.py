@@ -100,7 +100,6 @@ def test_run_episodes_refuses_a_summary_it_could_not_write_before_playing(tmp_pa
     assert not (tmp_path / "new").exists()  # asked, and nothing left behind
 
 
-
 def _qos_label(qos) -> str:
     for label, known in (("default", interface.DEFAULT), ("latched", interface.LATCHED),
                          ("results", interface.RESULTS)):

@@ -25,6 +25,7 @@ from std_msgs.msg import Header
 from craft_sim.text import clipped
 from . import convert
 from .interface import COUNTERS, DIAGNOSTICS, qos_of
+from .spin import is_stop
 
 OK, WARN, ERROR = 0, 1, 2  # DiagnosticStatus levels
 HEALTH_HOLD = 10.0  # s a WARN or ERROR stays after the problem that raised it
@@ -132,12 +133,14 @@ CALLBACK_ERRORS = "callback_errors"  # the counter of what a guarded callback ra
 def guarded(method: Callable[..., None]) -> Callable[..., None]:
     """A node's subscription or timer callback that no input can end: an exception is
     counted (``callback_errors`` of the node's ``counters``, a CounterBoard) and logged
-    (throttled), and the node carries on."""
+    (throttled), and the node carries on; one of a stop (`spin.is_stop`) is raised on."""
     @functools.wraps(method)
     def run(self: Any, *args: Any) -> None:
         try:
             method(self, *args)
         except Exception as e:  # noqa: BLE001 - a node logs and carries on
+            if is_stop(e, self.context):
+                raise  # the node is stopping: spin_node's to judge, not an error
             self.counters.warn(CALLBACK_ERRORS, f"{method.__name__}: {type(e).__name__}: {e}")
     return run
 
@@ -151,6 +154,8 @@ def guarded_service(method: Callable[[Any, Any, Any], Any]) -> Callable[[Any, An
         try:
             return method(self, request, response)
         except Exception as e:  # noqa: BLE001 - a node logs and carries on
+            if is_stop(e, self.context):
+                raise  # a request cut short by the stop gets no answer, not a blank one
             what = f"{method.__name__}: {type(e).__name__}: {e}"
             self.counters.warn(CALLBACK_ERRORS, what)
             answer = type(response)()

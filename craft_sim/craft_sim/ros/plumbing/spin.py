@@ -153,7 +153,7 @@ def stopped(exc: BaseException, context: Context) -> bool:
     down (`await_signal_shutdown`): call it before destroying anything."""
     while True:
         try:
-            stop = _is_stop(exc, context)
+            stop = is_stop(exc, context)
             if stop:
                 await_signal_shutdown(context)
             return stop
@@ -161,7 +161,9 @@ def stopped(exc: BaseException, context: Context) -> bool:
             exc = KeyboardInterrupt()
 
 
-def _is_stop(exc: BaseException | None, context: Context) -> bool:
+def is_stop(exc: BaseException | None, context: Context) -> bool:
+    """Whether `exc` is (or was caused by) a stop: the context shut down, a Ctrl-C, an
+    external shutdown (`stopped` without the wait)."""
     if not context.ok():
         return True
     seen: set[int] = set()
