@@ -29,6 +29,4 @@ def lookahead_index(p: int | np.ndarray, k: int, T: int | np.ndarray) -> int | n
 def waypoint_index(t: int | np.ndarray, n: int | np.ndarray, T: int | np.ndarray,
                    k: int) -> int | np.ndarray:
     """The waypoint R_I of the agent at step t of an episode of expected length N."""
-    if k < 0:
-        raise ValueError(f"waypoint: k must be >= 0, got {k}")
     return lookahead_index(progress_index(t, n, T), k, T)
