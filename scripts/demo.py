@@ -20,12 +20,12 @@ import time
 from dataclasses import dataclass, field
 
 import cv2
-import imageio.v3 as iio
 import numpy as np
 
 from craft_sim import CraftEnv
 from craft_sim.oneshot.expert import Unsolvable, solve
 from craft_sim.files import atomic_path
+from craft_sim.world.human_view import save_gif
 
 
 @dataclass
@@ -66,11 +66,6 @@ def run_episode(index: int, seed: int, keep_frames: bool, actor: str = "expert"
     env.close()
     return EpisodeResult(index, seed, list(info["tasks"]), info["step"], bool(info["success"]),
                          dict(info["events"]), frames)
-
-
-def save_gif(path: str, frames: list[np.ndarray], fps: float) -> None:
-    with atomic_path(path) as tmp:
-        iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0)
 
 
 def save_first_last(path: str, frames: list[np.ndarray]) -> None:

@@ -32,7 +32,6 @@ import time
 from collections.abc import Mapping
 from pathlib import Path
 
-import imageio.v3 as iio
 import numpy as np
 
 from craft_sim.ros import system
@@ -47,8 +46,7 @@ def episode_gif(bag: Path, path: Path, fps: float = 6.0, namespace: str = "") ->
     under `namespace`, e.g. /pair0, for a pair's recorder)."""
     from craft_sim.data.bags import read_bag
     from craft_sim.world.decode import decode_frames, frame_world
-    from craft_sim.files import atomic_path
-    from craft_sim.world.human_view import draw_world
+    from craft_sim.world.human_view import draw_world, save_gif
 
     images, tasks = [], ()
     goal_topic = f"{namespace}/craft/episode_goal"
@@ -64,9 +62,7 @@ def episode_gif(bag: Path, path: Path, fps: float = 6.0, namespace: str = "") ->
     frames = [draw_world(frame_world(coded["codes"][i], coded["agent"][i],
                                      coded["holding"][i], coded["hunger"][i]), tasks, i)
               for i in range(len(images))]
-    with atomic_path(path) as tmp:
-        iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0)
-    return len(frames)
+    return save_gif(path, frames, fps)
 
 
 RESULTS = ("bags", "summary.json", "episode.gif")  # one run's, replaced together

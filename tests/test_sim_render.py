@@ -179,3 +179,25 @@ def test_render_without_mode_returns_none() -> None:
 def test_bad_render_mode() -> None:
     with pytest.raises(ValueError, match="human"):
         CraftEnv(render_mode="human")
+
+
+def test_save_gif_writes_every_frame_and_refuses_nothing_to_write(tmp_path) -> None:
+    import imageio.v3 as iio
+
+    from craft_sim.world.human_view import save_gif
+
+    env = CraftEnv(render_mode="rgb_array")
+    env.reset(seed=3)
+    frames = [env.render()]
+    for action in (RIGHT, PICKUP, RIGHT):
+        env.step(action)
+        frames.append(env.render())
+    path = tmp_path / "episode.gif"
+    assert save_gif(path, frames, fps=5.0) == 4
+    back = iio.imread(path, index=None)
+    assert back.shape[0] == 4 and back.shape[1:3] == frames[0].shape[:2]
+    with pytest.raises(ValueError, match="no frames"):
+        save_gif(tmp_path / "empty.gif", [], fps=5.0)
+    with pytest.raises(ValueError, match="fps must be positive"):
+        save_gif(tmp_path / "slow.gif", frames, fps=0.0)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["episode.gif"]  # nothing half-written

@@ -6,10 +6,12 @@ Not the network's observation (that is render.py); this one only has to be reada
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import cv2
 import numpy as np
 
+from ..files import atomic_path
 from .rules import NOTHING, RULES
 from .world import COLS, ROWS, World
 
@@ -113,3 +115,17 @@ def draw_world(world: World, tasks: Sequence[str] = (), step: int = 0,
         line += name + " "
     cv2.putText(img, line, (6, y), font, 0.4, (230, 230, 230), 1, cv2.LINE_AA)
     return img
+
+
+def save_gif(path: str | Path, frames: Sequence[np.ndarray], fps: float) -> int:
+    """Write human-view frames as an endlessly looping GIF, atomically; returns the frame
+    count. Refuses an empty sequence or a non-positive rate by name."""
+    import imageio.v3 as iio  # only the scripts that save animations need it
+
+    if len(frames) == 0:
+        raise ValueError(f"{path}: no frames to write")
+    if not fps > 0:
+        raise ValueError(f"{path}: fps must be positive, got {fps}")
+    with atomic_path(path) as tmp:
+        iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0)
+    return len(frames)
