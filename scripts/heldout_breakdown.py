@@ -15,12 +15,19 @@ heldout/accuracy (case_agent.heldout):
   reference waypoint R_I at other lookaheads, I = min(p + k, T), and that of the mean of
   its log-probabilities over those k (a per-state average over the waypoint choice, the
   cheapest ensemble one model has). If accuracy hardly moves with k, the waypoint's
-  position is not what limits the imitation.
+  position is not what limits the imitation;
+- fit against generalization (`--train-data`): each model's accuracy on as many states,
+  drawn the same way, of the *training* split of other data folders: the model's own
+  training data (how well it fits what it learned from) and a folder made with another
+  seed (new maps of training lists). If the three figures are close, the model is not
+  short of data or of generalization but of fit: capacity or optimization.
 
     python scripts/heldout_breakdown.py --checkpoints case_agent/checkpoints/default.pt \
         runs/agent/case_ci_w128_dart10_s0/model.pt
     python scripts/heldout_breakdown.py --checkpoints case_agent/checkpoints/default.pt \
         --lookaheads 1 2 3 4 5 6 7 8
+    python scripts/heldout_breakdown.py --checkpoints case_agent/checkpoints/default.pt \
+        --train-data data/paper data/fresh_s7
 """
 
 from __future__ import annotations
@@ -40,7 +47,7 @@ from case_agent.train_config import MAX_HELDOUT_STATES
 from craft_sim.data.dataset import PairData
 from craft_sim.data.replay import demo_events, next_event
 from craft_sim.files import atomic_write_json, why_unwritable
-from craft_sim.oneshot.split import TEST
+from craft_sim.oneshot.split import TEST, TRAIN
 from craft_sim.oneshot.waypoint import progress_index
 
 
@@ -55,6 +62,8 @@ class HeldOutBreakdownCommand:
     out: Path | None = None  # also write the figures as JSON here
     # also score each model with the waypoints at these lookaheads k (0..1024)
     lookaheads: tuple[int, ...] = ()
+    # also score each model on states of these data folders' training splits
+    train_data: tuple[str, ...] = ()
 
 
 MAX_LOOKAHEAD = 1024  # far past any demo's length (I is clipped to T); in --help above
@@ -114,8 +123,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"the checkpoints were trained with different k ({sorted(ks)}); "
                              "their held-out states differ")
         for payload, path in zip(payloads, cmd.checkpoints):
-            check_heldout_split(cmd.data, payload, path)
+            for folder in (cmd.data, *cmd.train_data):  # the same lists held out in each
+                check_heldout_split(folder, payload, path)
         data = PairData(cmd.data, TEST)
+        fit = {folder: PairData(folder, TRAIN) for folder in dict.fromkeys(cmd.train_data)}
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -124,6 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     # The same (pair, t) at other lookaheads: the draw does not depend on k.
     at_k = {j: heldout_draw(data, cmd.states, j)[1] for j in dict.fromkeys(cmd.lookaheads)}
     label = torch.from_numpy(batch["action"])
+    at_fit = {folder: heldout_draw(d, cmd.states, k)[1] for folder, d in fit.items()}
     same = same_subtask(data, idx)
     figures: dict = {"states": cmd.states, "same_subtask_share": float(same.mean()),
                      "models": []}
@@ -149,6 +161,13 @@ def main(argv: list[str] | None = None) -> int:
                   + ", ".join(f"{j}: {a:.4f}" for j, a in row["accuracy_by_lookahead"].items())
                   + f"; the mean of its log-probabilities over them: "
                   f"{row['accuracy_over_lookaheads']:.4f}")
+        if at_fit:
+            row["accuracy_train_split"] = {
+                folder: float((batch_logits(model, b).argmax(1)
+                               == torch.from_numpy(b["action"])).float().mean())
+                for folder, b in at_fit.items()}
+            print("  on training-split states of " + ", ".join(
+                f"{folder}: {a:.4f}" for folder, a in row["accuracy_train_split"].items()))
     if len(all_lp) > 1:
         ensemble = (ensemble_logits(all_lp).argmax(1) == label).numpy()
         figures.update(ensemble_accuracy=float(ensemble.mean()),

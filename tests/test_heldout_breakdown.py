@@ -17,7 +17,7 @@ from case_agent.checkpoint import load_checkpoint, model_from_checkpoint
 from case_agent.heldout import HeldOutStates, argmax_actions, batch_logits, heldout_draw
 from craft_sim.data.dataset import PairData
 from craft_sim.data.replay import NO_EVENT, demo_events, demo_world, next_event
-from craft_sim.oneshot.split import TEST
+from craft_sim.oneshot.split import TEST, TRAIN
 from craft_sim.world.tasks import required_events
 
 heldout_breakdown = load_script("heldout_breakdown")
@@ -109,3 +109,24 @@ def test_lookaheads_score_the_same_states_at_other_waypoints(
     assert "with the waypoint at k = 4:" in capsys.readouterr().out
     assert heldout_breakdown.main(argv + ["2", "-1", "5000"]) == 2
     assert "--lookaheads must be in 0..1024, got [-1, 5000]" in capsys.readouterr().err
+
+
+def test_train_data_scores_training_split_states_of_each_folder(
+        data: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    path = tiny_model(data, tmp_path / "runs", "s0", seed=0)
+    other = tiny_data(tmp_path / "other", "--seed", "7", n_train=30, n_test=4)
+    out = tmp_path / "fit.json"
+    argv = ["--data", str(data), "--states", "200", "--out", str(out),
+            "--checkpoints", str(path), "--train-data", str(data), str(other)]
+    assert heldout_breakdown.main(argv) == 0
+    row = json.loads(out.read_text())["models"][0]
+    model = model_from_checkpoint(load_checkpoint(path)).eval()
+    for folder in (data, other):
+        _, batch = heldout_draw(PairData(str(folder), TRAIN), 200, 4)
+        assert row["accuracy_train_split"][str(folder)] == pytest.approx(
+            float((argmax_actions(model, batch) == batch["action"]).mean()))
+    assert "on training-split states of" in capsys.readouterr().out
+    # A folder whose split holds other lists out is refused by name, before any work.
+    wider = tiny_data(tmp_path / "wider", "--test-fraction", "0.4", n_train=30, n_test=4)
+    assert heldout_breakdown.main(argv[:-2] + [str(wider)]) == 2
+    assert "test fraction 0.2" in capsys.readouterr().err
