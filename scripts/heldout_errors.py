@@ -10,6 +10,11 @@ break), *worse by n* when the rest takes n more steps, *fatal* when the list can
 be done. So "accuracy counting ties" is the figure a perfect imitator of the expert's
 choices among equals would not need to reach.
 
+Before that, every held-out state's label is checked against the expert replanned from
+that state alone (its world and the tasks left): where the two agree on (nearly) every
+state, the labels are a function of the state, which a Markov policy can learn exactly;
+where they disagree, the demo's earlier plan shows through and caps the accuracy.
+
     python scripts/heldout_errors.py --checkpoint case_agent/checkpoints/default.pt
 """
 
@@ -62,6 +67,19 @@ def rest_length(start: World, now: World, tasks: tuple[str, ...], action: int) -
         return float("inf")
 
 
+def replanned_action(start: World, now: World, tasks: tuple[str, ...]) -> int | None:
+    """The first action of the expert replanned from `now` for the tasks left (None when
+    nothing is left or it cannot plan: never so at a recorded expert state)."""
+    left = remaining_tasks(tasks, events_since(start, now))
+    if not left:
+        return None
+    try:
+        actions = solve(now, left).actions
+    except (Unsolvable, ExpertFailure):
+        return None
+    return int(actions[0]) if actions else None
+
+
 def main(argv: list[str] | None = None) -> int:
     cmd = tyro.cli(HeldOutErrorsCommand, args=argv, prog="scripts/heldout_errors.py",
                    description=__doc__.splitlines()[0])
@@ -85,6 +103,11 @@ def main(argv: list[str] | None = None) -> int:
     idx, batch = heldout_draw(data, cmd.states, k)  # the very states of HeldOutStates
     predicted = argmax_actions(model, batch)
     wrong = np.flatnonzero(predicted != batch["action"])
+    replanned_same = 0
+    for i in range(len(batch["action"])):
+        pair, t = int(idx["pair"][i]), int(idx["t"][i])
+        start, now = demo_world(data, 2 * pair, t)
+        replanned_same += replanned_action(start, now, data.tasks(pair)) == batch["action"][i]
     kinds: Counter = Counter()
     confusions: Counter = Counter()
     for i in wrong:
@@ -107,9 +130,12 @@ def main(argv: list[str] | None = None) -> int:
         "checkpoint": str(cmd.checkpoint), "states": n, "accuracy": accuracy,
         "errors": len(wrong), "kinds": dict(kinds),
         "accuracy_counting_ties": accuracy + kinds["as good"] / n,
+        "labels_replanned_same": replanned_same / n,
         "confusions": {f"{a}->{b}": c for (a, b), c in confusions.most_common(8)},
     }
-    print(f"held-out states: {n}; argmax accuracy {accuracy:.4f} ({len(wrong)} errors)")
+    print(f"held-out states: {n}; the expert replanned from the state itself gives the "
+          f"label in {replanned_same} of them ({replanned_same / n:.4f})")
+    print(f"argmax accuracy {accuracy:.4f} ({len(wrong)} errors)")
     for kind, count in sorted(kinds.items()):
         print(f"  {kind}: {count} ({count / n:.4f} of all states)")
     print(f"accuracy counting ties: {figures['accuracy_counting_ties']:.4f}")

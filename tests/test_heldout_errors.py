@@ -36,6 +36,7 @@ def test_the_errors_are_heldout_accuracy_s_and_each_is_classified(tmp_path: Path
     want = HeldOutStates(str(data), 200, 4).evaluate(model)["accuracy"]
     assert figures["accuracy"] == pytest.approx(want, abs=1e-6)
     assert sum(figures["kinds"].values()) == figures["errors"] > 0
+    assert 0 < figures["labels_replanned_same"] <= 1
 
 
 def test_a_model_of_another_split_or_a_bad_file_is_refused(tmp_path: Path, capsys) -> None:
@@ -78,3 +79,23 @@ def test_rest_length_counts_the_steps_left_and_a_wrong_way() -> None:
         after.step(first)
         undo = RULES.actions.index(back[name])
         assert heldout_errors.rest_length(data_world, after, tasks, undo) >= n - 1
+
+
+def test_replanned_action_is_the_plans_own_along_an_expert_demo() -> None:
+    rng = np.random.default_rng(11)
+    while True:
+        tasks = sample_tasks(rng, 3)
+        start = sample_world(rng, tasks)
+        try:
+            plan = solve(start, tasks)
+        except Unsolvable:
+            continue
+        break
+    now, agree = start.copy(), 0
+    for action in plan.actions:
+        agree += heldout_errors.replanned_action(start, now, tasks) == action
+        now.step(action)
+    # The expert is Markov in its world and the tasks left (the figure the script reports
+    # for the data's states); at the end nothing is left to plan.
+    assert agree == len(plan.actions)
+    assert heldout_errors.replanned_action(start, now, tasks) is None
