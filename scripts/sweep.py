@@ -49,6 +49,9 @@ SETTINGS: dict[str, dict[str, str]] = {  # in the order they run
     "w16": {"channels": "16 32 64"},
     # Resolution: the third conv keeps the 6x5 map (no stride), 1.84x the arithmetic.
     "st21": {"strides": "2 1"},
+    # Resolution, the other way: the second conv keeps the 11x10 map, the third strides to
+    # 6x5 (st21's linear layer and parameter count), 1.83x st21's arithmetic per frame pair.
+    "st12": {"strides": "1 2"},
 }
 
 
