@@ -17,10 +17,10 @@ heldout/accuracy (case_agent.heldout):
   cheapest ensemble one model has). If accuracy hardly moves with k, the waypoint's
   position is not what limits the imitation;
 - fit against generalization (`--train-data`): each model's accuracy on as many states,
-  drawn the same way, of the *training* split of other data folders: the model's own
-  training data (how well it fits what it learned from) and a folder made with another
-  seed (new maps of training lists). If the three figures are close, the model is not
-  short of data or of generalization but of fit: capacity or optimization.
+  drawn the same way, of the *training* split of each given data folder: the model's own
+  training data (how well it fits what it learned from) or a folder made with another
+  seed (new maps of training lists). If these figures and the held-out one are close, the
+  model is not short of data or of generalization but of fit: capacity or optimization.
 
     python scripts/heldout_breakdown.py --checkpoints case_agent/checkpoints/default.pt \
         runs/agent/case_ci_w128_dart10_s0/model.pt
@@ -123,10 +123,20 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"the checkpoints were trained with different k ({sorted(ks)}); "
                              "their held-out states differ")
         for payload, path in zip(payloads, cmd.checkpoints):
-            for folder in (cmd.data, *cmd.train_data):  # the same lists held out in each
-                check_heldout_split(folder, payload, path)
+            check_heldout_split(cmd.data, payload, path)
         data = PairData(cmd.data, TEST)
-        fit = {folder: PairData(folder, TRAIN) for folder in dict.fromkeys(cmd.train_data)}
+        fit = {}  # each folder once, however it is spelled
+        for folder in cmd.train_data:
+            if any(Path(folder).resolve() == Path(f).resolve() for f in fit):
+                continue
+            for payload, path in zip(payloads, cmd.checkpoints):
+                try:
+                    check_heldout_split(folder, payload, path)
+                except ValueError as e:  # here its training split may hold held-out lists
+                    raise ValueError(f"--train-data {folder}: its split is not the model's, "
+                                     f"so its training lists may be ones the model never "
+                                     f"trained on ({e})") from None
+            fit[folder] = PairData(folder, TRAIN)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

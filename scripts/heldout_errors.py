@@ -5,15 +5,17 @@ model's argmax action differs from the expert's, replan with the expert after ea
 two actions and compare how many steps the rest of the list then takes.
 
 An error is *as good* when the model's action leaves no longer a plan than the expert's
-own (the expert's label is one of several equally short ways on: a tie the image cannot
-break), *worse by n* when the rest takes n more steps, *fatal* when the list can no longer
-be done. So "accuracy counting ties" is the figure a perfect imitator of the expert's
-choices among equals would not need to reach.
+own (the expert's label is one of several equally short ways on: a tie that the expert's
+fixed search order breaks, not anything a person sees in the image), *worse by n* when
+the rest takes n more steps, *fatal* when the list can no longer be done. So "accuracy
+counting ties" is the figure a perfect imitator of the expert's choices among equals
+would not need to reach.
 
 Before that, every held-out state's label is checked against the expert replanned from
 that state alone (its world and the tasks left): where the two agree on (nearly) every
-state, the labels are a function of the state, which a Markov policy can learn exactly;
-where they disagree, the demo's earlier plan shows through and caps the accuracy.
+state, the labels are a function of the world and the tasks left (the most a policy that
+knew both could reach is that share; the network must also infer the tasks left from its
+images); where they disagree, the demo's earlier plan shows through and caps the accuracy.
 
     python scripts/heldout_errors.py --checkpoint case_agent/checkpoints/default.pt
 """
@@ -35,11 +37,9 @@ from case_agent.train_config import MAX_HELDOUT_STATES
 from craft_sim.data.dataset import PairData
 from craft_sim.data.replay import demo_world
 from craft_sim.files import atomic_write_json, why_unwritable
-from craft_sim.oneshot.expert import ExpertFailure, Unsolvable, solve
-from craft_sim.oneshot.perturbed_demos import events_since
+from craft_sim.oneshot.perturbed_demos import plan_rest
 from craft_sim.world.rules import RULES
 from craft_sim.oneshot.split import TEST
-from craft_sim.world.tasks import remaining_tasks
 from craft_sim.world.world import World
 
 
@@ -58,26 +58,15 @@ def rest_length(start: World, now: World, tasks: tuple[str, ...], action: int) -
     """Steps the expert needs for the rest of the list after `action` (inf: not doable)."""
     w = now.copy()
     w.step(action)
-    left = remaining_tasks(tasks, events_since(start, w))
-    if not left:
-        return 0.0
-    try:
-        return float(len(solve(w, left).actions))
-    except (Unsolvable, ExpertFailure):
-        return float("inf")
+    plan = plan_rest(start, w, tasks)
+    return float("inf") if plan is None else float(len(plan))
 
 
 def replanned_action(start: World, now: World, tasks: tuple[str, ...]) -> int | None:
     """The first action of the expert replanned from `now` for the tasks left (None when
     nothing is left or it cannot plan: never so at a recorded expert state)."""
-    left = remaining_tasks(tasks, events_since(start, now))
-    if not left:
-        return None
-    try:
-        actions = solve(now, left).actions
-    except (Unsolvable, ExpertFailure):
-        return None
-    return int(actions[0]) if actions else None
+    plan = plan_rest(start, now, tasks)
+    return None if plan is None or len(plan) == 0 else int(plan[0])
 
 
 def main(argv: list[str] | None = None) -> int:

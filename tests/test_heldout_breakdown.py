@@ -117,9 +117,11 @@ def test_train_data_scores_training_split_states_of_each_folder(
     other = tiny_data(tmp_path / "other", "--seed", "7", n_train=30, n_test=4)
     out = tmp_path / "fit.json"
     argv = ["--data", str(data), "--states", "200", "--out", str(out),
-            "--checkpoints", str(path), "--train-data", str(data), str(other)]
+            "--checkpoints", str(path), "--train-data", str(data), str(other),
+            str(other) + "/"]  # the same folder spelled twice is scored once
     assert heldout_breakdown.main(argv) == 0
     row = json.loads(out.read_text())["models"][0]
+    assert list(row["accuracy_train_split"]) == [str(data), str(other)]
     model = model_from_checkpoint(load_checkpoint(path)).eval()
     for folder in (data, other):
         _, batch = heldout_draw(PairData(str(folder), TRAIN), 200, 4)
@@ -128,5 +130,7 @@ def test_train_data_scores_training_split_states_of_each_folder(
     assert "on training-split states of" in capsys.readouterr().out
     # A folder whose split holds other lists out is refused by name, before any work.
     wider = tiny_data(tmp_path / "wider", "--test-fraction", "0.4", n_train=30, n_test=4)
-    assert heldout_breakdown.main(argv[:-2] + [str(wider)]) == 2
-    assert "test fraction 0.2" in capsys.readouterr().err
+    assert heldout_breakdown.main(argv[:-3] + [str(wider)]) == 2
+    err = capsys.readouterr().err
+    assert f"--train-data {wider}: its split is not the model's" in err
+    assert "test fraction 0.2" in err

@@ -36,7 +36,9 @@ def test_the_errors_are_heldout_accuracy_s_and_each_is_classified(tmp_path: Path
     want = HeldOutStates(str(data), 200, 4).evaluate(model)["accuracy"]
     assert figures["accuracy"] == pytest.approx(want, abs=1e-6)
     assert sum(figures["kinds"].values()) == figures["errors"] > 0
-    assert 0 < figures["labels_replanned_same"] <= 1
+    # Clean expert data: every label is the replanned expert's (a wrong demo or step in the
+    # script's loop would agree only by chance, about one in six).
+    assert figures["labels_replanned_same"] >= 0.99
 
 
 def test_a_model_of_another_split_or_a_bad_file_is_refused(tmp_path: Path, capsys) -> None:
@@ -95,7 +97,7 @@ def test_replanned_action_is_the_plans_own_along_an_expert_demo() -> None:
     for action in plan.actions:
         agree += heldout_errors.replanned_action(start, now, tasks) == action
         now.step(action)
-    # The expert is Markov in its world and the tasks left (the figure the script reports
-    # for the data's states); at the end nothing is left to plan.
+    # The expert is Markov in its world and the tasks left along this demo (not always: the
+    # data's held-out states have one exception in 4,096); at the end nothing is left.
     assert agree == len(plan.actions)
     assert heldout_errors.replanned_action(start, now, tasks) is None

@@ -39,6 +39,19 @@ def events_since(start: World, now: World) -> list[int]:
     return [n - s for n, s in zip(now.events, start.events)]
 
 
+def plan_rest(start: World, now: World, tasks: Sequence[str]) -> np.ndarray | None:
+    """The expert's plan from `now` for what is left of `tasks` (begun at `start`): an
+    empty plan when nothing is left, None when the rest can no longer be done (or the
+    planner cannot find it)."""
+    left = remaining_tasks(tasks, events_since(start, now))
+    if not left:
+        return np.zeros(0, dtype=np.uint8)
+    try:
+        return np.asarray(solve(now, left).actions, dtype=np.uint8)
+    except (Unsolvable, ExpertFailure):
+        return None
+
+
 def perturbed_demo(rng: np.random.Generator, world: World, tasks: Sequence[str],
                    noise: float, max_steps: int = 2000) -> PerturbedDemo:
     """A demonstration of `tasks` from `world` (not modified) in which each step executes a
@@ -65,10 +78,8 @@ def perturbed_demo(rng: np.random.Generator, world: World, tasks: Sequence[str],
         if action != label:
             trial = w.copy()
             trial.step(action)
-            left = remaining_tasks(tasks, events_since(world, trial))
-            try:
-                new_plan = solve(trial, left).actions if left else []
-            except (Unsolvable, ExpertFailure):
+            new_plan = plan_rest(world, trial, tasks)
+            if new_plan is None:
                 refused += 1
                 action = label
             else:
