@@ -59,17 +59,20 @@ def test_a_model_of_another_split_or_a_bad_file_is_refused(tmp_path: Path, capsy
     assert not (tmp_path / "e.json").exists()
 
 
-def test_rest_length_counts_the_steps_left_and_a_wrong_way() -> None:
-    data_world = None
-    rng = np.random.default_rng(5)
-    while data_world is None:
-        tasks = sample_tasks(rng, 2)
-        w = sample_world(rng, tasks)
+def solvable(seed: int, size: int):
+    """(tasks, world, the expert's plan) of the first solvable draw of a seeded stream."""
+    rng = np.random.default_rng(seed)
+    while True:
+        tasks = sample_tasks(rng, size)
+        world = sample_world(rng, tasks)
         try:
-            plan = solve(w, tasks)
+            return tasks, world, solve(world, tasks)
         except Unsolvable:
             continue
-        data_world = w
+
+
+def test_rest_length_counts_the_steps_left_and_a_wrong_way() -> None:
+    tasks, data_world, plan = solvable(5, 2)
     first = plan.actions[0]
     n = len(plan.actions)
     assert heldout_errors.rest_length(data_world, data_world, tasks, first) <= n - 1
@@ -84,15 +87,7 @@ def test_rest_length_counts_the_steps_left_and_a_wrong_way() -> None:
 
 
 def test_replanned_action_is_the_plans_own_along_an_expert_demo() -> None:
-    rng = np.random.default_rng(11)
-    while True:
-        tasks = sample_tasks(rng, 3)
-        start = sample_world(rng, tasks)
-        try:
-            plan = solve(start, tasks)
-        except Unsolvable:
-            continue
-        break
+    tasks, start, plan = solvable(11, 3)
     now, agree = start.copy(), 0
     for action in plan.actions:
         agree += heldout_errors.replanned_action(start, now, tasks) == action
