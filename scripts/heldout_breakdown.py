@@ -41,7 +41,8 @@ import torch
 import tyro
 
 from case_agent.checkpoint import load_checkpoint, model_from_checkpoint, policy_defaults
-from case_agent.heldout import batch_logits, check_heldout_split, heldout_draw
+from case_agent.heldout import (argmax_actions, batch_logits, check_heldout_split,
+                                heldout_draw)
 from case_agent.network_policy import ensemble_logits
 from case_agent.train_config import MAX_HELDOUT_STATES
 from craft_sim.data.dataset import PairData
@@ -173,8 +174,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{row['accuracy_over_lookaheads']:.4f}")
         if at_fit:
             row["accuracy_train_split"] = {
-                folder: float((batch_logits(model, b).argmax(1)
-                               == torch.from_numpy(b["action"])).float().mean())
+                folder: float((argmax_actions(model, b) == b["action"]).mean())
                 for folder, b in at_fit.items()}
             print("  on training-split states of " + ", ".join(
                 f"{folder}: {a:.4f}" for folder, a in row["accuracy_train_split"].items()))

@@ -93,17 +93,16 @@ def main(argv: list[str] | None = None) -> int:
     predicted = argmax_actions(model, batch)
     wrong = np.flatnonzero(predicted != batch["action"])
     replanned_same = 0
-    for i in range(len(batch["action"])):
-        pair, t = int(idx["pair"][i]), int(idx["t"][i])
-        start, now = demo_world(data, 2 * pair, t)
-        replanned_same += replanned_action(start, now, data.tasks(pair)) == batch["action"][i]
     kinds: Counter = Counter()
     confusions: Counter = Counter()
-    for i in wrong:
+    for i in range(len(batch["action"])):  # each state's demo replayed once for both checks
         pair, t = int(idx["pair"][i]), int(idx["t"][i])
         tasks = data.tasks(pair)
         start, now = demo_world(data, 2 * pair, t)
         label, mine = int(batch["action"][i]), int(predicted[i])
+        replanned_same += replanned_action(start, now, tasks) == label
+        if mine == label:
+            continue
         want = rest_length(start, now, tasks, label)
         got = rest_length(start, now, tasks, mine)
         if got == float("inf"):
