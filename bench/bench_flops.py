@@ -41,6 +41,8 @@ MODELS = {  # name -> ModelConfig
                                                             channels=(32, 64, 128)),
     "CASE+CI 32/64/128, strides 2 1 (the sweep's st21)": ModelConfig(
         variant="case_ci", channels=(32, 64, 128), strides=(2, 1)),
+    "CASE+CI 32/64/128, strides 1 2 (the sweep's st12)": ModelConfig(
+        variant="case_ci", channels=(32, 64, 128), strides=(1, 2)),
 }
 PRECISIONS = ("fp32", "bf16")
 
