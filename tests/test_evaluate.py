@@ -703,13 +703,13 @@ def test_diagnose_script_reports_the_failures(tmp_path: Path) -> None:
 # json.dumps(per-episode action lists)[:16], successes, total steps. A change of the policy
 # code that changes a single action fails here. First recorded before the policy redesign
 # (issue 10) and held through it; re-recorded, by the same code, when default.pt became
-# the recipe's seed 1 (issue 9: the best of 3 seeds), again when it became st21, and
-# when it became st21's seed 1.
+# the recipe's seed 1 (issue 9: the best of 3 seeds), again when it became st21, when it
+# became st21's seed 1, and when it became st12 (session 28).
 PINNED = {
-    "default": ({}, "a1163eb01868d6f4", 13, 562),
-    "greedy": ({"greedy": True}, "7ab6de955ea36670", 13, 556),
-    "lookahead latent": ({"lookahead": "latent"}, "98a4b6938c2c46d9", 13, 694),
-    "oracle": ({"progress": "oracle"}, "55d55c9709ebcd9d", 13, 702),
+    "default": ({}, "1604ce3f36fd8c0e", 13, 684),
+    "greedy": ({"greedy": True}, "ad0cb62d6694e7c5", 12, 942),
+    "lookahead latent": ({"lookahead": "latent"}, "4fd1eff797df920b", 13, 676),
+    "oracle": ({"progress": "oracle"}, "f2ec61c007696403", 13, 808),
     "expert": (None, "2dd0ddda23b77f6b", 14, 430),
 }
 
