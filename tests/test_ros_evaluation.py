@@ -31,9 +31,9 @@ from ros_helpers import (KEEP_ALL, NodeProcess, Probe, kill_with_children, probe
 
 ROOT = Path(__file__).resolve().parents[1]
 CHECKPOINT = ROOT / "case_agent" / "checkpoints" / "default.pt"
-# The second evaluation seed (with EvalConfig's, 10000, default.pt's greedy policy solves
-# all 7 since st21's seed 1 shipped, and st12 since session 28); greedy: 6 successes, 1
-# failure (size 8).
+# The second evaluation seed (with EvalConfig's, 10000, st21 seed 1's greedy policy solved
+# all 7, so the test could not see a failure): with default.pt (st12 seed 0, session 28),
+# greedy: 6 successes, 1 failure (size 8).
 SEED, EPISODES = 20_000, 7
 NAMESPACES = [system.pair_namespace(i) for i in range(2)]
 
